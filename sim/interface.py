@@ -1,0 +1,241 @@
+"""The robot interface: what every robot (simulated, perturbed target, or physical) offers a learner.
+
+Everything downstream (episode logs, the PILCO learner, the study engine) talks to a robot only through
+:class:`Robot`. A robot is episodic and runs at a fixed control period: ``reset(seed)`` starts an episode
+and returns the first state, ``step(command)`` holds ``command`` for one control period and returns the
+state at the end of it. An episode of ``T`` periods is ``reset`` followed by ``T`` calls to ``step``.
+
+Vectors are plain float64 numpy arrays:
+
+- a *state* is a ``S`` vector laid out by :class:`StateSpace` (names, units, which entries are angles);
+- a *command* is a ``F`` vector laid out by :class:`CommandSpace` (names, lower and upper bounds).
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from sim.errors import CommandError, DataError
+
+
+@dataclass(frozen=True)
+class StateSpace:
+    """Layout of a robot's state vector.
+
+    Args:
+        names: one name per entry, e.g. ``("roll_rate", ..., "yaw", "depth")``.
+        units: one unit string per entry (``"rad"``, ``"rad/s"``, ``"m"``).
+        angle_indices: entries that are angles in radians (unwrapped: continuous over an episode). A
+            learner feeds these to its models as ``sin``/``cos``.
+    """
+
+    names: tuple[str, ...]
+    units: tuple[str, ...]
+    angle_indices: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if len(self.names) != len(self.units):
+            raise ValueError(f"StateSpace: {len(self.names)} names but {len(self.units)} units")
+        bad = [i for i in self.angle_indices if not 0 <= i < len(self.names)]
+        if bad:
+            raise ValueError(f"StateSpace: angle indices {bad} outside 0..{len(self.names) - 1}")
+
+    @property
+    def dim(self) -> int:
+        """Number of state entries ``S``."""
+        return len(self.names)
+
+    def index(self, name: str) -> int:
+        """Position of the entry called ``name``; raises naming the valid names."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise KeyError(f"unknown state entry {name!r}; valid: {', '.join(self.names)}") from None
+
+
+@dataclass(frozen=True)
+class CommandSpace:
+    """Layout and bounds of a robot's command vector.
+
+    Args:
+        names: one name per entry, e.g. ``("back_left.amplitude", "back_left.frequency", ...)``.
+        low: `F` lower bounds.
+        high: `F` upper bounds (``high > low`` everywhere).
+    """
+
+    names: tuple[str, ...]
+    low: np.ndarray
+    high: np.ndarray
+
+    def __post_init__(self) -> None:
+        low = np.asarray(self.low, dtype=np.float64).reshape(-1)
+        high = np.asarray(self.high, dtype=np.float64).reshape(-1)
+        if not (len(self.names) == low.size == high.size):
+            raise ValueError(f"CommandSpace: {len(self.names)} names, {low.size} lows, {high.size} highs")
+        if np.any(high <= low):
+            raise ValueError("CommandSpace: every upper bound must exceed its lower bound")
+        object.__setattr__(self, "low", low)
+        object.__setattr__(self, "high", high)
+
+    @property
+    def dim(self) -> int:
+        """Number of command entries ``F``."""
+        return len(self.names)
+
+    def sample(self, rng: np.random.Generator) -> np.ndarray:
+        """A command drawn uniformly within the bounds (the paper's random commands), shape `F`."""
+        return rng.uniform(self.low, self.high)
+
+    def validate(self, command: Any) -> np.ndarray:
+        """Return ``command`` as a float64 `F` vector, or raise :class:`CommandError` naming the entry."""
+        u = np.asarray(command, dtype=np.float64)
+        if u.shape != (self.dim,):
+            raise CommandError(f"command has shape {u.shape}; expected ({self.dim},) with entries {self.names}")
+        for i, name in enumerate(self.names):
+            if not np.isfinite(u[i]):
+                raise CommandError(f"command entry {name!r} is {u[i]}; it must be finite")
+            if u[i] < self.low[i] - 1e-9 or u[i] > self.high[i] + 1e-9:
+                raise CommandError(
+                    f"command entry {name!r} = {u[i]:.6g} is outside its bounds "
+                    f"[{self.low[i]:.6g}, {self.high[i]:.6g}]"
+                )
+        return np.clip(u, self.low, self.high)
+
+
+class Robot(abc.ABC):
+    """An episodic robot driven by one command per control period.
+
+    Subclasses set :attr:`state_space`, :attr:`command_space`, :attr:`control_period` (seconds) and
+    :attr:`name`, and implement :meth:`reset` and :meth:`step`. :meth:`sensors` may return richer readings
+    (for logs) than the learner's state vector.
+    """
+
+    state_space: StateSpace
+    command_space: CommandSpace
+    control_period: float
+    name: str = "robot"
+
+    @abc.abstractmethod
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """Start an episode; ``seed`` fixes its randomness (initial state, noise). Returns the `S` state."""
+
+    @abc.abstractmethod
+    def step(self, command: np.ndarray) -> np.ndarray:
+        """Hold the `F` ``command`` for one control period; return the `S` state at its end."""
+
+    def sensors(self) -> dict[str, float]:
+        """Latest raw sensor readings (name → value) for logs; by default none beyond the state."""
+        return {}
+
+    def metadata(self) -> dict[str, Any]:
+        """Facts about this robot recorded in episode logs (name, profile, parameters)."""
+        return {"robot": self.name, "control_period": self.control_period}
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release resources (renderers, connections). Default: nothing."""
+
+
+@dataclass
+class Episode:
+    """One episode of experience.
+
+    Args:
+        states: `(T + 1) x S` states, ``states[0]`` from ``reset``.
+        commands: `T x F` commands, ``commands[t]`` held from state ``t`` to state ``t + 1``.
+        metadata: free-form facts (robot, task, seed, policy kind, iteration).
+        sensors: optional per-period raw sensor readings, ``T + 1`` dicts.
+    """
+
+    states: np.ndarray
+    commands: np.ndarray
+    metadata: dict[str, Any] = field(default_factory=dict)
+    sensors: list[dict[str, float]] | None = None
+
+    def __post_init__(self) -> None:
+        self.states = np.asarray(self.states, dtype=np.float64)
+        self.commands = np.asarray(self.commands, dtype=np.float64)
+        if self.states.ndim != 2 or self.commands.ndim != 2 or len(self.states) != len(self.commands) + 1:
+            raise DataError(
+                f"episode needs states (T+1, S) and commands (T, F); got {self.states.shape} and "
+                f"{self.commands.shape}"
+            )
+
+    @property
+    def length(self) -> int:
+        """Number of control periods ``T``."""
+        return len(self.commands)
+
+    def check_finite(self, episode_index: int | None = None) -> None:
+        """Raise :class:`DataError` naming the episode, step and entry of the first NaN/inf."""
+        where = f"episode {episode_index}" if episode_index is not None else "episode"
+        for arr, what in ((self.states, "state"), (self.commands, "command")):
+            bad = np.argwhere(~np.isfinite(arr))
+            if bad.size:
+                step, col = bad[0]
+                raise DataError(f"{where}, step {step}: {what} entry {col} is {arr[step, col]}")
+
+
+Policy = Callable[[np.ndarray, int], np.ndarray]
+"""A closed-loop controller: ``policy(state, t) -> command`` (`S` → `F`)."""
+
+
+def run_episode(
+    robot: Robot,
+    policy: Policy,
+    horizon: int,
+    *,
+    seed: int | None = None,
+    metadata: dict[str, Any] | None = None,
+    record_sensors: bool = True,
+) -> Episode:
+    """Run ``policy`` on ``robot`` for ``horizon`` control periods and return the :class:`Episode`.
+
+    Args:
+        robot: any :class:`Robot`.
+        policy: ``policy(state, t) -> command``; its command is validated against the robot's bounds.
+        horizon: number of control periods ``T`` (> 0).
+        seed: passed to ``robot.reset``.
+        metadata: extra facts stored with the episode.
+        record_sensors: keep ``robot.sensors()`` after every period.
+    """
+    if horizon <= 0:
+        raise ValueError(f"horizon must be a positive number of control periods, got {horizon}")
+    x = robot.reset(seed)
+    states = [x]
+    commands = []
+    sensors = [robot.sensors()] if record_sensors else None
+    for t in range(horizon):
+        u = robot.command_space.validate(policy(x, t))
+        x = robot.step(u)
+        states.append(x)
+        commands.append(u)
+        if sensors is not None:
+            sensors.append(robot.sensors())
+    meta = {**robot.metadata(), "seed": seed, "horizon": horizon, **(metadata or {})}
+    return Episode(np.stack(states), np.stack(commands), meta, sensors)
+
+
+def random_policy(command_space: CommandSpace, rng: np.random.Generator) -> Policy:
+    """The paper's bootstrap controller: a fresh uniform random command every period."""
+    return lambda state, t: command_space.sample(rng)
+
+
+def as_episodes(episodes: Sequence[Episode]) -> list[Episode]:
+    """Validate a list of episodes (finite, consistent dimensions); raises naming episode and step."""
+    out = list(episodes)
+    if not out:
+        return out
+    s_dim, f_dim = out[0].states.shape[1], out[0].commands.shape[1]
+    for i, ep in enumerate(out):
+        if ep.states.shape[1] != s_dim or ep.commands.shape[1] != f_dim:
+            raise DataError(
+                f"episode {i} has state dim {ep.states.shape[1]} and command dim {ep.commands.shape[1]}; "
+                f"episode 0 has {s_dim} and {f_dim}"
+            )
+        ep.check_finite(i)
+    return out
