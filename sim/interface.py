@@ -95,7 +95,9 @@ class CommandSpace:
         """Return ``command`` as a float64 `F` vector, or raise :class:`CommandError` naming the entry."""
         u = np.asarray(command, dtype=np.float64)
         if u.shape != (self.dim,):
-            raise CommandError(f"command has shape {u.shape}; expected ({self.dim},) with entries {self.names}")
+            raise CommandError(
+                f"command has shape {u.shape}; expected ({self.dim},) with entries {self.names}"
+            )
         for i, name in enumerate(self.names):
             if not np.isfinite(u[i]):
                 raise CommandError(f"command entry {name!r} is {u[i]}; it must be finite")

@@ -1,0 +1,127 @@
+"""Periodic leg commands (PLC, paper eq. 1) and their bounds.
+
+A command for one flipper is ``u = (A, f, phi, b)``: the servo tracks the position target
+
+    phi_i(t) = A * sin(2 * pi * f * t + phi) + b        (radians)
+
+where ``t`` is the time in seconds since the command started (so a command is Markov: its effect does not
+depend on when in the episode it is issued). A command holds until the next one, one control period
+later. Positive angles turn the flipper tip down; ``b`` therefore also sets the direction of the
+flipper's average thrust (see :mod:`sim.hydro`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.errors import CommandError
+from sim.hydro import FLIPPERS
+from sim.interface import CommandSpace
+
+PLC_FIELDS: tuple[str, ...] = ("amplitude", "frequency", "phase", "offset")
+"""The four fields of a periodic leg command, in vector order."""
+
+AMPLITUDE_MAX = 1.0
+"""Largest amplitude A, radians (a flipper sweeps at most +-57 degrees about its offset)."""
+FREQUENCY_MAX = 3.5
+"""Largest frequency f, Hz (Aqua's default gait period is 0.4 s, i.e. 2.5 Hz)."""
+OFFSET_MAX = np.pi / 2
+"""Largest |offset| b, radians: from pointing straight up to straight down."""
+
+PLC_LOW = np.array([0.0, 0.0, -np.pi, -OFFSET_MAX])
+"""Lower bounds of (A rad, f Hz, phi rad, b rad)."""
+PLC_HIGH = np.array([AMPLITUDE_MAX, FREQUENCY_MAX, np.pi, OFFSET_MAX])
+"""Upper bounds of (A rad, f Hz, phi rad, b rad)."""
+
+
+@dataclass(frozen=True)
+class PeriodicLegCommand:
+    """One flipper's periodic command.
+
+    Args:
+        amplitude: ``A``, radians, in ``[0, AMPLITUDE_MAX]``.
+        frequency: ``f``, Hz, in ``[0, FREQUENCY_MAX]``.
+        phase: ``phi``, radians, in ``[-pi, pi]``.
+        offset: ``b``, radians, in ``[-OFFSET_MAX, OFFSET_MAX]``.
+    """
+
+    amplitude: float
+    frequency: float
+    phase: float = 0.0
+    offset: float = 0.0
+
+    def as_array(self) -> np.ndarray:
+        """``(A, f, phi, b)`` as a float64 vector."""
+        return np.array([self.amplitude, self.frequency, self.phase, self.offset], dtype=np.float64)
+
+    def target(self, t: np.ndarray) -> np.ndarray:
+        """Servo position target, radians, at times ``t`` (seconds since the command started)."""
+        return self.amplitude * np.sin(2 * np.pi * self.frequency * t + self.phase) + self.offset
+
+
+def validate_flippers(flippers: Sequence[str]) -> tuple[str, ...]:
+    """Check flipper names (known, no repeats); returns them in model order."""
+    names = tuple(flippers)
+    unknown = [f for f in names if f not in FLIPPERS]
+    if unknown:
+        raise CommandError(f"unknown flipper(s) {unknown}; valid: {', '.join(FLIPPERS)}")
+    if len(set(names)) != len(names):
+        raise CommandError(f"flipper listed twice in {list(names)}")
+    if not names:
+        raise CommandError(f"at least one active flipper is needed; valid: {', '.join(FLIPPERS)}")
+    return tuple(f for f in FLIPPERS if f in names)
+
+
+def plc_command_space(active_flippers: Sequence[str]) -> CommandSpace:
+    """The command vector for ``active_flippers``: 4 entries per flipper, ``"<flipper>.<field>"``."""
+    flippers = validate_flippers(active_flippers)
+    names = tuple(f"{f}.{k}" for f in flippers for k in PLC_FIELDS)
+    return CommandSpace(names, np.tile(PLC_LOW, len(flippers)), np.tile(PLC_HIGH, len(flippers)))
+
+
+def commands_from_mapping(
+    active_flippers: Sequence[str], commands: dict[str, PeriodicLegCommand | Sequence[float]]
+) -> np.ndarray:
+    """Build the command vector from ``{flipper: PeriodicLegCommand or (A, f, phi, b)}``.
+
+    Every active flipper must be given; a flipper that is not active is an error naming the active ones.
+    """
+    flippers = validate_flippers(active_flippers)
+    extra = [k for k in commands if k not in flippers]
+    if extra:
+        raise CommandError(f"command for inactive or unknown flipper(s) {extra}; active: {list(flippers)}")
+    missing = [f for f in flippers if f not in commands]
+    if missing:
+        raise CommandError(f"no command for active flipper(s) {missing}")
+    parts = []
+    for f in flippers:
+        c = commands[f]
+        parts.append(c.as_array() if isinstance(c, PeriodicLegCommand) else np.asarray(c, dtype=np.float64))
+    u = np.concatenate(parts)
+    plc_command_space(flippers).validate(u)
+    return u
+
+
+def servo_targets(command: np.ndarray, n_flippers: int, times: np.ndarray) -> np.ndarray:
+    """Position targets of every active flipper over one period.
+
+    Args:
+        command: `4 * n_flippers` command vector.
+        n_flippers: number of active flippers.
+        times: `n` times, seconds since the command started.
+
+    Returns:
+        `n x n_flippers` targets, radians.
+    """
+    u = command.reshape(n_flippers, 4)
+    amp, freq, phase, offset = u[:, 0], u[:, 1], u[:, 2], u[:, 3]
+    return amp * np.sin(2 * np.pi * freq * times[:, None] + phase) + offset
+
+
+def check_command(command: np.ndarray, active_flippers: Sequence[str]) -> np.ndarray:
+    """Validate a raw command vector for ``active_flippers``; the error names flipper and field."""
+    space = plc_command_space(active_flippers)
+    return space.validate(command)

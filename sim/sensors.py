@@ -1,0 +1,121 @@
+"""The swimmer's sensors and the learner's state vector (defined here, once).
+
+Sensors (as on Aqua): an IMU giving orientation (roll, pitch, yaw) and body-frame angular rates, a
+pressure sensor giving depth, and flipper encoders. Each reading gets Gaussian noise and the whole
+observation a latency, both configurable in :class:`SensorConfig`.
+
+The learner's state (:data:`SWIMMER_STATE`), in order:
+
+====  ============  ======  ==========================================================
+ idx  name          unit    meaning
+====  ============  ======  ==========================================================
+ 0    roll_rate     rad/s   gyro, body x (forward)
+ 1    pitch_rate    rad/s   gyro, body y (left)
+ 2    yaw_rate      rad/s   gyro, body z (up)
+ 3    roll          rad     angle, ZYX Euler, unwrapped over the episode
+ 4    pitch         rad     angle, ZYX Euler
+ 5    yaw           rad     angle, ZYX Euler, unwrapped, 0 at reset
+ 6    depth         m       below the surface, from pressure
+====  ============  ======  ==========================================================
+
+Entries 3, 4, 5 are angles (a learner feeds them to its models as sin/cos). Roll and yaw are unwrapped
+using every physics step of the period, so a 180 degree target is not split by a wrap-around and a
+corkscrew's roll grows continuously. Encoder angles are logged but not part of the learner's state:
+sampled once per period they only show the phase of the oscillation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.errors import ConfigError
+from sim.interface import StateSpace
+
+SWIMMER_STATE = StateSpace(
+    names=("roll_rate", "pitch_rate", "yaw_rate", "roll", "pitch", "yaw", "depth"),
+    units=("rad/s", "rad/s", "rad/s", "rad", "rad", "rad", "m"),
+    angle_indices=(3, 4, 5),
+)
+"""The learner's state vector of the swimmer (see the module docstring)."""
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Noise and latency of the swimmer's sensors.
+
+    Args:
+        orientation_noise: standard deviation of roll, pitch and yaw, radians.
+        gyro_noise: standard deviation of each angular rate, rad/s.
+        depth_noise: standard deviation of depth, metres.
+        encoder_noise: standard deviation of each flipper encoder, radians.
+        latency: age of every reading when it is returned, seconds (at most one control period).
+    """
+
+    orientation_noise: float = 0.01
+    gyro_noise: float = 0.01
+    depth_noise: float = 0.01
+    encoder_noise: float = 0.002
+    latency: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("orientation_noise", "gyro_noise", "depth_noise", "encoder_noise", "latency"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value < 0:
+                raise ConfigError(f"SensorConfig.{name} = {value!r}; it must be finite and >= 0")
+
+    def state_noise(self) -> np.ndarray:
+        """Per-entry noise standard deviation of :data:`SWIMMER_STATE`, shape `7`."""
+        g, o = self.gyro_noise, self.orientation_noise
+        return np.array([g, g, g, o, o, o, self.depth_noise])
+
+
+def quat_to_euler(quat: np.ndarray) -> np.ndarray:
+    """ZYX Euler angles (roll, pitch, yaw) of unit quaternions.
+
+    Args:
+        quat: `... x 4` quaternions ``(w, x, y, z)``, body-to-world.
+
+    Returns:
+        `... x 3` angles, radians: roll and yaw in ``(-pi, pi]``, pitch in ``[-pi/2, pi/2]``.
+    """
+    w, x, y, z = np.moveaxis(quat, -1, 0)
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def euler_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """Unit quaternion ``(w, x, y, z)`` of ZYX Euler angles in radians (inverse of :func:`quat_to_euler`)."""
+    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
+    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
+    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
+    return np.array(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
+    )
+
+
+def unwrap_continuing(angles: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
+    """Unwrap a sequence of angles so it continues from ``previous`` without 2 pi jumps.
+
+    Args:
+        angles: `n x k` wrapped angles, radians, in time order.
+        previous: `k` unwrapped angles just before ``angles[0]`` (None: start fresh).
+
+    Returns:
+        `n x k` unwrapped angles.
+    """
+    if previous is None:
+        return np.unwrap(angles, axis=0)
+    joined = np.concatenate([previous[None, :], angles], axis=0)
+    # Unwrap the differences only, anchored at the (already unwrapped) previous value.
+    steps = np.diff(joined, axis=0)
+    steps = (steps + np.pi) % (2 * np.pi) - np.pi
+    return previous[None, :] + np.cumsum(steps, axis=0)
