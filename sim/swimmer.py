@@ -38,14 +38,17 @@ mass joins the hull's; their drag is part of the hull's drag coefficients).
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-import mujoco
-import numpy as np
-from mujoco import rollout as mj_rollout
+if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+    os.environ["MUJOCO_GL"] = "egl"  # headless offscreen rendering (sim.render); must precede the import
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from mujoco import rollout as mj_rollout  # noqa: E402
 
 from sim.errors import ConfigError, SimulationDivergedError
 from sim.hydro import FLIPPERS, HydroParams
@@ -438,12 +441,19 @@ class SwimmerRobot(Robot):
         self._steps_taken = 0
 
     # ----------------------------------------------------------------------------------------- robot API
-    def reset(self, seed: int | None = None) -> np.ndarray:
-        """Start an episode at the start depth, level up to a small random roll/pitch, yaw 0, at rest."""
+    def reset(self, seed: int | None = None, *, attitude: tuple[float, float] | None = None) -> np.ndarray:
+        """Start an episode at the start depth, level up to a small random roll/pitch, yaw 0, at rest.
+
+        Args:
+            seed: fixes the initial perturbation and the sensor noise of the episode.
+            attitude: ``(roll, pitch)`` in radians to start from instead of the random perturbation.
+        """
         self._rng = np.random.default_rng(seed)
         cfg = self.config
         mujoco.mj_resetData(self.model, self.data)
         roll, pitch = self._rng.normal(0.0, cfg.initial_attitude_std, 2)
+        if attitude is not None:
+            roll, pitch = attitude
         q = self._idx.root_qpos
         self.data.qpos[q : q + 3] = [0.0, 0.0, -cfg.start_depth]
         self.data.qpos[q + 3 : q + 7] = euler_to_quat(roll, pitch, 0.0)
@@ -456,6 +466,7 @@ class SwimmerRobot(Robot):
         self._time = 0.0
         self._steps_taken = 0
         self._angles = None
+        self.last_period_states = self._state[None, :].copy()
         sensordata = self.data.sensordata.copy()[None, :]
         self._finish(sensordata)
         return self._obs.copy()
@@ -557,6 +568,7 @@ class SwimmerRobot(Robot):
                 f"(period {self._steps_taken}, step {bad}); check HydroParams {self.hydro.to_dict()}"
             )
         self._state = states[-1].copy()
+        self.last_period_states = states  # `nstep x nstate` physics states of the period (for rendering)
         self._time += self.control_period
         self._steps_taken += 1
         self._finish(sensordata)

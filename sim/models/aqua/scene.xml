@@ -21,8 +21,8 @@
 
   <worldbody>
     <light pos="0 0 3" dir="0 0 -1" directional="true"/>
-    <geom name="floor" type="plane" size="0 0 0.05" pos="0 0 -8" material="sand" contype="1" conaffinity="1"/>
-    <camera name="chase" mode="trackcom" pos="-1.6 -1.6 -1.2" xyaxes="1 -1 0 0.35 0.35 1"/>
+    <geom name="floor" type="plane" size="0 0 0.05" pos="0 0 -12" material="sand" contype="1" conaffinity="1"/>
+    <camera name="chase" mode="trackcom" pos="-1.3 -1.3 -1.55" xyaxes="1 -1 0 0.2 0.2 1"/>
     <camera name="top" mode="trackcom" pos="0 0 1.0" xyaxes="1 0 0 0 1 0"/>
   </worldbody>
 </mujoco>

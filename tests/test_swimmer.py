@@ -1,0 +1,286 @@
+"""Physical and interface tests of the MuJoCo swimmer (sim/)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from sim import CommandError, ConfigError, run_episode
+from sim.hydro import FLIPPERS, HydroParams
+from sim.plc import PLC_HIGH, PLC_LOW, PeriodicLegCommand, commands_from_mapping
+from sim.robots import TARGET_PROFILES, make_source_robot, make_target_robot
+from sim.sensors import SWIMMER_STATE, SensorConfig, euler_to_quat, quat_to_euler
+from sim.swimmer import MODEL_DIR, SwimmerConfig, SwimmerRobot, step_batch, thrust_magnitude
+
+QUIET = SensorConfig(orientation_noise=0, gyro_noise=0, depth_noise=0, encoder_noise=0)
+STILL = SwimmerConfig(initial_attitude_std=0.0, initial_rate_std=0.0)
+ALL_SIX = SwimmerConfig(active_flippers=FLIPPERS, initial_attitude_std=0.0, initial_rate_std=0.0)
+
+
+def quiet_robot(config: SwimmerConfig = STILL, **hydro: float) -> SwimmerRobot:
+    return SwimmerRobot(HydroParams().replace(**hydro), QUIET, config)
+
+
+def swim(robot: SwimmerRobot, command: np.ndarray, seconds: int, **reset_kwargs) -> np.ndarray:
+    """Hold ``command`` for ``seconds`` periods; returns the `seconds+1 x 7` observed states."""
+    states = [robot.reset(0, **reset_kwargs)]
+    for _ in range(seconds):
+        states.append(robot.step(command))
+    return np.array(states)
+
+
+def pair(left: tuple[float, ...], right: tuple[float, ...]) -> np.ndarray:
+    return np.array([*left, *right], dtype=float)
+
+
+# ------------------------------------------------------------------------------------------ model files
+def test_model_folder_has_robot_scene_and_readme():
+    for name in ("aqua.xml", "scene.xml", "README.md"):
+        assert (MODEL_DIR / name).is_file(), name
+
+
+@pytest.mark.parametrize("scene", sorted(MODEL_DIR.glob("scene*.xml")), ids=lambda p: Path(p).name)
+def test_scene_steps_under_random_control_without_warnings(scene):
+    model = mujoco.MjModel.from_xml_path(str(scene))
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(0)
+    lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+    for _ in range(1000):
+        data.ctrl[:] = lo + (hi - lo) * rng.uniform(size=model.nu) * 0.2
+        mujoco.mj_step(model, data)
+    assert np.all(np.isfinite(data.qpos))
+    assert all(w.number == 0 for w in data.warning), [w.number for w in data.warning]
+
+
+def test_built_model_has_only_active_flipper_joints_and_the_stated_mass():
+    robot = quiet_robot()
+    joints = {robot.model.joint(i).name for i in range(robot.model.njnt)}
+    assert joints == {"root", "back_left", "back_right"}
+    assert robot.model.body_subtreemass[robot.model.body("aqua").id] == pytest.approx(16.4 + 6 * 0.065)
+
+
+# ------------------------------------------------------------------------------------------ physics
+def test_at_rest_holds_depth_and_attitude():
+    robot = quiet_robot()
+    states = swim(robot, np.zeros(8), 20)
+    assert np.max(np.abs(states[:, 6] - 2.0)) < 0.05  # depth, m
+    assert np.max(np.abs(states[:, 3:6])) < 0.05  # roll, pitch, yaw, rad
+    assert np.linalg.norm(robot.true_position()[:2]) < 0.05
+
+
+def test_symmetric_flapping_swims_forward_without_yaw_drift():
+    robot = quiet_robot()
+    states = swim(robot, pair((0.8, 2.5, 0, 0), (0.8, 2.5, 0, 0)), 10)
+    assert robot.true_position()[0] > 1.0  # metres forward in 10 s
+    assert np.max(np.abs(states[:, 5])) < 0.05  # yaw
+    assert np.max(np.abs(states[:, 3])) < 0.05  # roll
+
+
+def test_amplitude_asymmetry_yaws_toward_the_weaker_side():
+    # Left flipper stronger: the left side is pushed forward, the nose turns right (yaw decreases,
+    # z up); the weaker flipper is on the right.
+    robot = quiet_robot()
+    states = swim(robot, pair((0.9, 2.5, 0, 0), (0.3, 2.5, 0, 0)), 5)
+    assert states[-1, 5] < -0.3
+    mirrored = swim(robot, pair((0.3, 2.5, 0, 0), (0.9, 2.5, 0, 0)), 5)
+    assert mirrored[-1, 5] == pytest.approx(-states[-1, 5], rel=0.05)
+
+
+def test_opposite_offsets_roll_it():
+    # Left offset down (thrust up on the left), right offset up: left side rises = positive roll about x.
+    robot = quiet_robot()
+    states = swim(robot, pair((1.0, 3.0, 0, 1.2), (1.0, 3.0, 0, -1.2)), 5)
+    assert states[-1, 3] > 0.3
+    mirrored = swim(robot, pair((1.0, 3.0, 0, -1.2), (1.0, 3.0, 0, 1.2)), 5)
+    assert mirrored[-1, 3] < -0.3
+
+
+def test_thirty_degree_roll_recovers():
+    robot = quiet_robot()
+    states = swim(robot, np.zeros(8), 20, attitude=(np.radians(30), 0.0))
+    assert states[0, 3] == pytest.approx(np.radians(30), abs=1e-6)
+    assert abs(states[-1, 3]) < np.radians(5)
+    assert np.max(np.abs(states[-5:, 3])) < np.radians(8)
+
+
+def test_six_flippers_reach_a_steady_forward_speed_in_the_reference_range():
+    # REFERENCE section 2: about 0.4 m/s from a quick model with the same thrust and drag.
+    robot = quiet_robot(ALL_SIX)
+    command = np.tile([0.5, 2.5, 0, 0], 6)
+    robot.reset(0)
+    speeds = []
+    for _ in range(20):
+        robot.step(command)
+        speeds.append(robot.true_velocity()[0])
+    assert 0.25 < speeds[-1] < 0.55
+    assert abs(speeds[-1] - speeds[-3]) < 0.02  # steady
+
+
+def test_u_turn_is_reachable_with_a_constant_two_flipper_command():
+    robot = quiet_robot()
+    states = swim(robot, pair((1.0, 3.5, 0, 0), (0.0, 0.0, 0, 0)), 20)
+    assert states[:, 5].min() <= -np.pi  # through 180 degrees of yaw (unwrapped)
+
+
+def test_flippers_track_the_plc_target():
+    robot = quiet_robot()
+    robot.reset(0)
+    command = pair((0.6, 1.0, 0.3, 0.2), (0.4, 1.5, -0.5, -0.1))
+    robot.step(command)
+    robot.step(command)  # encoder read at the end of the second period: t = 1 s since the command
+    cmds = [PeriodicLegCommand(*command[:4]), PeriodicLegCommand(*command[4:])]
+    for flipper, cmd in zip(("back_left", "back_right"), cmds, strict=True):
+        target = cmd.target(np.array([1.0 - robot.config.timestep]))[0]
+        assert robot.sensors()[f"{flipper}_encoder"] == pytest.approx(target, abs=0.05)
+
+
+def test_thrust_model_matches_the_reference_figure():
+    thrust = thrust_magnitude(HydroParams(), ("back_left",), np.array([0.5, 2.5, 0, 0]))
+    assert thrust[0] == pytest.approx(0.41, abs=0.01)  # REFERENCE section 2: 0.41 N at 0.5 rad, 2.5 Hz
+    assert thrust_magnitude(HydroParams(), ("back_left",), np.array([0.5, 0.0, 0, 0]))[0] == 0.0
+
+
+def test_sensor_latency_delays_the_observation():
+    fast = quiet_robot()
+    slow = SwimmerRobot(HydroParams(), SensorConfig(0, 0, 0, 0, latency=0.05), STILL)
+    command = pair((1.0, 3.5, 0, 0), (0.0, 0.0, 0, 0))
+    a, b = swim(fast, command, 3), swim(slow, command, 3)
+    assert abs(b[-1, 5]) < abs(a[-1, 5])  # the delayed yaw lags behind
+    assert b[-1, 5] == pytest.approx(a[-1, 5], abs=0.1)
+
+
+def test_sensor_noise_has_the_configured_size():
+    robot = SwimmerRobot(config=STILL)
+    robot.reset(0)
+    errors = []
+    for _ in range(40):
+        robot.step(np.zeros(8))
+        errors.append(robot.sensors()["depth"] + robot.true_position()[2])
+    assert 0.005 < np.std(errors) < 0.02
+
+
+# ------------------------------------------------------------------------------------------ interface
+def test_same_seed_same_trajectory_and_different_seeds_differ():
+    rng = np.random.default_rng(1)
+    robot = make_source_robot()
+    commands = [robot.command_space.sample(rng) for _ in range(4)]
+    runs = []
+    for seed in (3, 3, 4):
+        x = [robot.reset(seed)]
+        x += [robot.step(u) for u in commands]
+        runs.append(np.array(x))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert not np.allclose(runs[0], runs[2])
+
+
+def test_state_vector_is_defined_once_and_observations_are_finite_and_vary():
+    robot = make_source_robot()
+    episode = run_episode(robot, lambda x, t: robot.command_space.sample(np.random.default_rng(t)), 4, seed=0)
+    assert episode.states.shape == (5, SWIMMER_STATE.dim)
+    assert robot.state_space is SWIMMER_STATE
+    assert SWIMMER_STATE.angle_indices == (3, 4, 5)
+    assert np.all(np.isfinite(episode.states))
+    assert np.all(np.std(episode.states, axis=0) > 0)
+    assert set(episode.sensors[-1]) >= {"back_left_encoder", "back_right_encoder", "yaw", "depth"}
+
+
+def test_step_batch_equals_individual_steps():
+    robots = [make_source_robot(), make_target_robot("real"), make_source_robot()]
+    singles = [make_source_robot(), make_target_robot("real"), make_source_robot()]
+    rng = np.random.default_rng(5)
+    for r, s, seed in zip(robots, singles, (0, 1, 2), strict=True):
+        r.reset(seed)
+        s.reset(seed)
+    for _ in range(3):
+        commands = [robots[0].command_space.sample(rng) for _ in robots]
+        batched = step_batch(robots, commands)
+        single = [s.step(u) for s, u in zip(singles, commands, strict=True)]
+        for a, b in zip(batched, single, strict=True):
+            np.testing.assert_allclose(a, b, atol=1e-10)
+
+
+def test_every_target_profile_builds_and_the_default_differs_from_the_source():
+    command = pair((0.8, 2.5, 0, 0.4), (0.5, 2.0, 0, -0.3))
+    source = swim(quiet_robot(), command, 8)
+    for name in TARGET_PROFILES:
+        target = make_target_robot(
+            name,
+            sensor_overrides=dict(orientation_noise=0, gyro_noise=0, depth_noise=0),
+            initial_attitude_std=0.0,
+            initial_rate_std=0.0,
+        )
+        states = swim(target, command, 8)
+        assert np.all(np.isfinite(states))
+        gap = np.max(np.abs(states[:, 3:6] - source[:, 3:6]))
+        if name == "identical":
+            assert gap < 1e-9
+        if name == "real":
+            assert gap > 0.3  # radians: naive transfer must visibly suffer
+
+
+def test_euler_round_trip():
+    for angles in [(0.3, -0.2, 2.5), (-2.0, 0.5, -1.0)]:
+        np.testing.assert_allclose(quat_to_euler(euler_to_quat(*angles)), angles, atol=1e-12)
+
+
+def test_implicitfast_integrator_agrees_with_euler():
+    command = pair((0.8, 2.5, 0, 0.3), (0.4, 2.5, 0, -0.3))
+    a = swim(quiet_robot(), command, 5)
+    b = swim(
+        quiet_robot(SwimmerConfig(integrator="implicitfast", initial_attitude_std=0, initial_rate_std=0)),
+        command,
+        5,
+    )
+    np.testing.assert_allclose(a, b, atol=0.03)
+
+
+# ------------------------------------------------------------------------------------------ bad input
+@pytest.mark.parametrize(
+    ("command", "fragment"),
+    [
+        (pair((np.nan, 2, 0, 0), (0, 0, 0, 0)), "back_left.amplitude"),
+        (pair((0.5, 2, 0, 0), (0.5, 9.0, 0, 0)), "back_right.frequency"),
+        (pair((0.5, 2, 0, 3.0), (0.5, 2.0, 0, 0)), "back_left.offset"),
+        (pair((0.5, 2, np.inf, 0), (0.5, 2.0, 0, 0)), "back_left.phase"),
+        (np.zeros(5), "shape"),
+    ],
+)
+def test_invalid_commands_are_rejected_naming_flipper_and_field(command, fragment):
+    robot = quiet_robot()
+    robot.reset(0)
+    with pytest.raises(CommandError, match=fragment.replace(".", r"\.")):
+        robot.step(command)
+
+
+def test_unknown_flipper_and_profile_and_params_are_clear_errors():
+    with pytest.raises(CommandError, match="unknown flipper.*valid: front_left"):
+        SwimmerConfig(active_flippers=("back_left", "tail"))
+    with pytest.raises(CommandError, match="inactive or unknown"):
+        commands_from_mapping(
+            ("back_left", "back_right"), {"back_left": (0, 0, 0, 0), "front_left": (0, 0, 0, 0)}
+        )
+    with pytest.raises(ConfigError, match="unknown target profile 'pool'.*valid: real"):
+        make_target_robot("pool")
+    with pytest.raises(ConfigError, match="unknown HydroParams entry.*valid"):
+        HydroParams().replace(thrust_gian=0.3)
+    with pytest.raises(ConfigError, match=r"thrust_gain = 5 .*outside.*\[0.1, 2\]"):
+        HydroParams().replace(thrust_gain=5.0)
+    with pytest.raises(ConfigError, match="not a whole number of physics steps"):
+        SwimmerConfig(control_period=0.0015)
+    with pytest.raises(ConfigError, match="latency"):
+        SwimmerRobot(sensors=SensorConfig(latency=2.0))
+
+
+def test_command_bounds_are_named_and_documented():
+    space = quiet_robot().command_space
+    assert space.names[:4] == (
+        "back_left.amplitude",
+        "back_left.frequency",
+        "back_left.phase",
+        "back_left.offset",
+    )
+    np.testing.assert_array_equal(space.low[:4], PLC_LOW)
+    np.testing.assert_array_equal(space.high[:4], PLC_HIGH)
