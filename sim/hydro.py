@@ -65,7 +65,7 @@ class HydroParams:
     added_inertia_yaw: float = _p(0.55, "kg*m^2", 0.06, 0.55, "added inertia about body z")
     # Hydrostatics.
     net_buoyancy: float = _p(0.0, "N", -3.0, 3.0, "buoyancy minus weight (positive floats up)")
-    buoyancy_height: float = _p(0.002, "m", 0.0, 0.02, "centre of buoyancy above the centre of gravity")
+    buoyancy_height: float = _p(0.001, "m", 0.0, 0.02, "centre of buoyancy above the centre of gravity")
     # Flippers.
     flipper_drag_coef: float = _p(1.12, "1", 0.5, 2.0, "normal drag coefficient of a flipper plate")
     thrust_gain: float = _p(0.33, "N/(rad*Hz)", 0.1, 2.0, "average thrust per unit amplitude*frequency")

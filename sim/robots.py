@@ -64,7 +64,7 @@ TARGET_PROFILES: dict[str, TargetProfile] = {
                 "rot_damping_yaw": 0.45,
                 "added_inertia_roll": 0.3,
                 "added_inertia_yaw": 0.45,
-                "buoyancy_height": 0.003,
+                "buoyancy_height": 0.0015,
                 "net_buoyancy": 1.0,
                 "current_y": 0.1,
             },

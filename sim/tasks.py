@@ -24,8 +24,8 @@ Targets and weights (our choices; the paper gives the manoeuvres, not numbers):
  1     ``u_turn``              angle  yaw pi, roll 0, pitch 0                 angles 1
  2     ``knife_edge``          angle  roll pi/2, pitch 0, yaw 0               angles 1
  3     ``belly_up``            angle  roll pi, pitch 0, yaw 0                 angles 1
- 4     ``fast_corkscrew``      rate   roll_rate +0.8 rad/s, pitch 0, yaw 0    roll_rate 3.125, angles 1
- 5     ``slow_corkscrew``      rate   roll_rate -0.3 rad/s, pitch 0, yaw 0    roll_rate 22.2, angles 1
+ 4     ``fast_corkscrew``      rate   roll_rate +0.5 rad/s, pitch 0, yaw 0    roll_rate 8.0, angles 1
+ 5     ``slow_corkscrew``      rate   roll_rate -0.2 rad/s, pitch 0, yaw 0    roll_rate 50.0, angles 1
  6     ``u_turn_knife_edge``   angle  yaw pi, roll pi/2, pitch 0              angles 1
  7     ``u_turn_belly_up``     angle  yaw pi, roll pi, pitch 0                angles 1
 =====  ======================  =====  ======================================  =====================
@@ -77,12 +77,12 @@ ANGLE_WEIGHT = 1.0
 DEPTH_WEIGHT = 0.1
 """Loss weight on the depth error, 1/m²: weak next to the angles."""
 
-FAST_ROLL_RATE = 0.8
-"""Task 4 roll-rate target, radians per second (positive = clockwise seen from behind); about 7.9 s per
+FAST_ROLL_RATE = 0.5
+"""Task 4 roll-rate target, radians per second (positive = clockwise seen from behind); about 12.6 s per
 turn."""
 
-SLOW_ROLL_RATE = -0.3
-"""Task 5 roll-rate target, radians per second (negative = anti-clockwise seen from behind); about 21 s
+SLOW_ROLL_RATE = -0.2
+"""Task 5 roll-rate target, radians per second (negative = anti-clockwise seen from behind); about 31 s
 per turn."""
 
 _KINDS = ("angle", "rate")

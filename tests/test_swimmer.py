@@ -284,3 +284,25 @@ def test_command_bounds_are_named_and_documented():
     )
     np.testing.assert_array_equal(space.low[:4], PLC_LOW)
     np.testing.assert_array_equal(space.high[:4], PLC_HIGH)
+
+
+def test_fast_corkscrew_rate_is_reachable_with_two_flippers():
+    from sim.tasks import FAST_ROLL_RATE
+
+    robot = quiet_robot()
+    states = swim(robot, pair((1.0, 3.5, 0, np.pi / 2), (1.0, 3.5, 0, -np.pi / 2)), 20)
+    mean_rate = (states[-1, 3] - states[10, 3]) / 10.0  # unwrapped roll over the last 10 s
+    assert mean_rate >= FAST_ROLL_RATE
+
+
+def test_gymnasium_wrapper_drives_the_swimmer():
+    from gymnasium.utils.env_checker import check_env
+
+    from sim.gym_env import SwimmerEnv
+    from sim.tasks import get_task
+
+    env = SwimmerEnv(make_source_robot(), get_task("u_turn"), horizon=3)
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+    assert obs.shape == (7,) and -1.0 <= reward <= 0.0 and not terminated and not truncated
