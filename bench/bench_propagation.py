@@ -1,0 +1,233 @@
+"""Benchmark one step of PILCO moment-matching propagation (forward + backward) on the CPU.
+
+Run: ``python bench/bench_propagation.py [--threads N] [--repeats R] [--sizes 100 300 600]``.
+
+Setup: ``E = 10`` outputs (state dims), ``F = 8`` commands, ``D = 18`` raw GP inputs (no angles), a
+random Gaussian state-command input with a full covariance, and a GP whose hyperparameters are fixed
+(as during policy search). One "step" is :class:`dynamics_models.GPMomentMatcher` evaluated at
+``(mean, cov)`` followed by ``backward()`` of a scalar of all outputs to ``mean`` and ``cov`` (the cost
+inside L-BFGS policy optimisation). Exact GP at ``n`` points, and FITC with ``m`` pseudo-inputs.
+
+Useful FLOPs (forward), counted per step for ``c`` centres (``n`` exact, ``m`` sparse) and
+``p = E (E + 1) / 2`` output pairs; a multiply-add is 2 flops, ``exp``/``expm1`` 1 flop:
+
+- mean and cross-covariance, per output: ``2 c D²`` (solve ``B^-1`` for ``c`` right-hand sides) + ``8 c D``;
+- output covariance, per pair: ``2 c² (D + 2)`` (one augmented matmul forming the ``c x c`` exponent) +
+  ``3 c²`` (``expm1`` and the ``c x c`` matrix-vector product) + ``4 c D²`` + ``6 c D`` (quadratic forms);
+- model-uncertainty term, per output: ``3 c²`` (trace term) + ``c²`` per triangular factor (1 exact, 2 FITC).
+
+Forward + backward is counted as 3 x forward (backward of matmul-dominated code costs two forward
+passes). GFLOP/s = useful flops / measured seconds, compared with a float64 ``1024 x 1024`` matmul
+measured in the same run. When ``torchrl`` is importable, the same step through TorchRL's
+``GPWorldModel.uncertain_forward`` (given identical hyperparameters, ``beta`` and ``inv(K)``) is timed and
+checked against ours; its ``E x E x n x n x D`` intermediates limit it to sizes under ``--torchrl-mem-gb``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+
+import torch
+
+from dynamics_models import GPMomentMatcher
+
+E, F = 10, 8
+S_DIM = E
+D = S_DIM + F
+DT = torch.float64
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def useful_flops(c: int, sparse: bool) -> float:
+    """Forward useful flops of one propagation step with ``c`` centres (see module docstring)."""
+    p = E * (E + 1) / 2
+    mean = E * (2 * c * D**2 + 8 * c * D)
+    pairs = p * (2 * c * c * (D + 2) + 3 * c * c + 4 * c * D**2 + 6 * c * D)
+    var = E * (3 * c * c + (2 if sparse else 1) * c * c)
+    return mean + pairs + var
+
+
+def matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
+    a = torch.randn(size, size, dtype=DT)
+    b = torch.randn(size, size, dtype=DT)
+    a @ b
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t0)
+    return 2 * size**3 / min(times) / 1e9
+
+
+def make_problem(n: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    X = torch.randn(n, D, generator=g, dtype=DT)
+    Y = torch.sin(X @ torch.randn(D, E, generator=g, dtype=DT) / D**0.5)
+    Y = Y + 0.05 * torch.randn(n, E, generator=g, dtype=DT)
+    ell = 1.5 + torch.rand(E, D, generator=g, dtype=DT) * 2.0
+    sf2 = 0.5 + torch.rand(E, generator=g, dtype=DT)
+    sn2 = 0.01 * torch.ones(E, dtype=DT)
+    mean = 0.1 * torch.randn(D, generator=g, dtype=DT)
+    A = torch.randn(D, D, generator=g, dtype=DT)
+    cov = 0.05 * A @ A.T / D + 0.01 * torch.eye(D, dtype=DT)
+    return X, Y, ell, sf2, sn2, mean, cov
+
+
+def time_step(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def ours_step(mm: GPMomentMatcher, mean: torch.Tensor, cov: torch.Tensor):
+    def run():
+        m = mean.clone().requires_grad_(True)
+        c = cov.clone().requires_grad_(True)
+        M, S, C = mm(m, c)
+        (M.sum() + S.sum() + C.sum()).backward()
+        return M, S, C
+
+    return run
+
+
+def torchrl_setup(X, ell, sf2, sn2, mm: GPMomentMatcher, n: int):
+    from torchrl.modules import GPWorldModel
+
+    model = GPWorldModel(obs_dim=S_DIM, action_dim=F).to(DT)
+    model.X_tilde_train = X.clone()
+    model.ell = ell.clone()
+    model.alpha_sq = sf2[:, None].clone()
+    model.sigma_sq_eps = sn2.clone()
+    model._cached_inv_K_noisy = mm._unc[0].iK.detach().clone()
+    model._cached_beta = mm._beta.detach().clone()
+    return model
+
+
+def torchrl_step(model, mean: torch.Tensor, cov: torch.Tensor):
+    from tensordict import TensorDict
+
+    def run():
+        mx = mean[:S_DIM].clone().requires_grad_(True)
+        mu = mean[S_DIM:].clone().requires_grad_(True)
+        Sx = cov[:S_DIM, :S_DIM].clone().requires_grad_(True)
+        Su = cov[S_DIM:, S_DIM:].clone().requires_grad_(True)
+        # cov(x, u) = Sx @ C_xu  ->  C_xu = inv(Sx) cov(x, u)
+        Cxu = torch.linalg.solve(cov[:S_DIM, :S_DIM], cov[:S_DIM, S_DIM:]).requires_grad_(True)
+        td = TensorDict(
+            {
+                ("observation", "mean"): mx,
+                ("observation", "var"): Sx,
+                ("action", "mean"): mu,
+                ("action", "var"): Su,
+                ("action", "cross_covariance"): Cxu,
+            },
+            batch_size=[],
+        )
+        out = model.uncertain_forward(td)
+        m_t, s_t = out[("next", "observation", "mean")], out[("next", "observation", "var")]
+        (m_t.sum() + s_t.sum()).backward()
+        return m_t.detach(), s_t.detach()
+
+    return run
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[100, 300, 600])
+    ap.add_argument("--inducing", type=int, default=100, help="FITC pseudo-inputs m")
+    ap.add_argument("--torchrl-mem-gb", type=float, default=3.0, help="skip TorchRL above this estimate")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    print(
+        f"machine: {cpu_model()} | {platform.machine()} | torch {torch.__version__} | "
+        f"threads {torch.get_num_threads()} | python {platform.python_version()}"
+    )
+    try:
+        import os
+
+        print(
+            f"load average (1 min): {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs "
+            "(a shared machine skews timings)"
+        )
+    except OSError:
+        pass
+    ref = matmul_gflops()
+    print(f"reference: float64 1024x1024 matmul {ref:.1f} GFLOP/s")
+    try:
+        import torchrl
+
+        have_torchrl = True
+        print(f"torchrl {torchrl.__version__} found: timing GPWorldModel.uncertain_forward too")
+    except ImportError as exc:
+        have_torchrl = False
+        print(f"torchrl not importable ({exc}); skipping the TorchRL comparison")
+    print(f"E = {E}, F = {F}, D = {D}; one step = moment matching + backward to (mean, cov)\n")
+    header = f"{'model':<14}{'n':>6}{'c':>6}{'ms/step':>10}{'GFLOP/s':>10}{'% matmul':>10}"
+    header += f"{'torchrl ms':>12}{'ratio':>8}"
+    print(header)
+    print("-" * len(header))
+    for n in args.sizes:
+        X, Y, ell, sf2, sn2, mean, cov = make_problem(n)
+        for sparse in (False, True):
+            if sparse and args.inducing >= n:
+                continue
+            Z = (
+                X[torch.randperm(n, generator=torch.Generator().manual_seed(1))[: args.inducing]]
+                if sparse
+                else None
+            )
+            mm = GPMomentMatcher(X, Y, ell, sf2, sn2, inducing=Z)
+            c = args.inducing if sparse else n
+            t = time_step(ours_step(mm, mean, cov), args.repeats)
+            gf = 3 * useful_flops(c, sparse) / t / 1e9
+            tr_ms, ratio = "", ""
+            if have_torchrl and not sparse:
+                need_gb = 4 * E * E * n * n * D * 8 / 1e9
+                if need_gb > args.torchrl_mem_gb:
+                    tr_ms, ratio = f"skip({need_gb:.0f}GB)", ""
+                else:
+                    model = torchrl_setup(X, ell, sf2, sn2, mm, n)
+                    run_tr = torchrl_step(model, mean, cov)
+                    t_tr = time_step(run_tr, args.repeats)
+                    m_t, s_t = run_tr()
+                    M, Sd, C = mm(mean, cov)
+                    ours_t = cov[:S_DIM, :S_DIM] + Sd + C[:S_DIM] + C[:S_DIM].T + torch.diag(sn2)
+                    ours_t = ours_t + 1e-8 * torch.eye(S_DIM, dtype=DT)
+                    err_m = float((m_t - (mean[:S_DIM] + M)).abs().max())
+                    err_s = float((s_t - ours_t).abs().max() / ours_t.abs().max())
+                    tr_ms, ratio = f"{t_tr * 1e3:.1f}", f"{t_tr / t:.1f}x"
+                    print(
+                        f"  (torchrl vs ours at n = {n}: max |mean diff| {err_m:.1e}, "
+                        f"max |cov diff| / max |cov| {err_s:.1e})"
+                    )
+            name = f"FITC m={args.inducing}" if sparse else "exact"
+            row = f"{name:<14}{n:>6}{c:>6}{t * 1e3:>10.1f}{gf:>10.2f}{100 * gf / ref:>10.1f}"
+            print(row + f"{tr_ms:>12}{ratio:>8}")
+    print(
+        "\nratio = TorchRL time / ours (> 1: ours faster). GFLOP/s counts useful flops (fwd + bwd = 3 x fwd)."
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,724 @@
+"""Multi-output GP dynamics model for PILCO: one ARD SE GP per state dimension, as one gpytorch batch.
+
+The model learns state differences ``Delta = x_{t+1} - x_t`` (all ``S`` entries, angles unwrapped) from GP
+inputs ``z = [non-angle states, sin/cos of each angle (interleaved), commands]`` (``D_gp = S + A + F``
+entries for ``A`` angles). Its analytic propagation :meth:`GPDynamicsModel.predict_moments` takes a Gaussian
+over the *state + command* vector ``(x, u)`` (``D_in = S + F`` entries), maps the angles to sin/cos with exact
+moments (:func:`~dynamics_models.trig.trig_moments`) and moment-matches the GP
+(:class:`~dynamics_models.moment_match.GPMomentMatcher`).
+
+Fitting (pilcoV0.9 ``train.m``, with botorch / gpytorch):
+
+1. hyperparameters by maximising the exact marginal likelihood of every output at once, with botorch's
+   batched independent L-BFGS-B (``fit_gpytorch_mll`` on a multi-output ``SingleTaskGP``, batch shape
+   ``(S,)``), on inputs standardised to zero mean / unit variance and targets divided by their standard
+   deviation (*not* centred: the GP keeps a zero prior mean on the raw targets, so the exported
+   hyperparameters are exact for the raw data). The marginal likelihood carries pilco's ``hypCurb``
+   penalty, ``sum(((log ell - log std(z)) / log(lengthscale_max))**30) +
+   ((log sf - log sn) / log(snr_max))**30`` per output, which keeps lengthscales within
+   ``[std/100, 100 std]`` and the signal-to-noise ratio ``sf / sn`` below ``1000``; the noise variance has a
+   hard floor of ``noise_floor`` (default ``1e-4``) times the target's variance (a noise standard deviation
+   of at least 1 % of the target's), as a constraint. Retries start from seeded, resampled initial values
+   (log-uniform around pilco's initialisation); after ``max_attempts`` failures
+   :class:`~sim.errors.ModelFittingError` names the model and the data size.
+2. past ``max_exact_points`` training points: the FITC sparse GP (Snelson & Ghahramani 2006, pilco
+   ``gp1``) with ``n_inducing`` pseudo-inputs shared by all outputs, initialised as a seeded random subset
+   of the training inputs (pilco) and optimised with torch L-BFGS on the FITC negative log marginal
+   likelihood summed over outputs, the hyperparameters of step 1 held fixed (pilco ``fitc.m``).
+   Hyperparameters are trained on at most ``max_hyp_points`` points (a seeded random subset).
+
+Units: :meth:`GPDynamicsModel.hyperparameters` returns plain (not log) values in raw data units, so
+``moment_match(train_inputs, train_targets, **hyperparameters(), inducing=inducing)`` reproduces the model's
+GP. Internally the moment matching runs on targets divided by :attr:`GPDynamicsModel.target_scale` (so
+FITC's absolute ``1e-6`` ridge on ``K_mm`` is relative to a unit signal variance) and rescales the result.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import warnings
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from dynamics_models.moment_match import (
+    FITC_RIDGE,
+    GPMomentMatcher,
+    _sqdist,
+    _to_tensor,
+    robust_cholesky,
+    validate_gaussian,
+)
+from dynamics_models.trig import trig_moments
+from sim.errors import ConfigError, DataError, ModelFittingError
+from sim.interface import Episode, StateSpace, as_episodes
+
+__all__ = ["GPDynamicsModel", "fitc_nlml"]
+
+logger = logging.getLogger(__name__)
+DT = torch.float64
+PriorMean = Callable[[Tensor, Tensor], Any]
+"""``prior(x (N, S), u (N, F)) -> (N, S)`` predicted state difference, float64 tensors in."""
+
+
+def fitc_nlml(X: Tensor, Y: Tensor, Z: Tensor, ell: Tensor, sf2: Tensor, sn2: Tensor) -> Tensor:
+    """FITC negative log marginal likelihood per output (pilcoV0.9 ``fitc.m``, ``1e-6`` ridge on ``K_mm``).
+
+    Args:
+        X: `n x D` inputs; Y: `n x E` targets; Z: `m x D` shared pseudo-inputs;
+        ell: `E x D` lengthscales; sf2: `E` signal variances; sn2: `E` noise variances.
+
+    Returns:
+        `E` negative log marginal likelihoods (nats).
+    """
+    n, m = X.shape[0], Z.shape[0]
+    iell = (1.0 / ell)[:, None, :]
+    Xs, Zs = X[None] * iell, Z[None] * iell
+    eye = torch.eye(m, dtype=X.dtype, device=X.device)
+    Kmm = sf2[:, None, None] * torch.exp(-0.5 * _sqdist(Zs, Zs)) + FITC_RIDGE * eye
+    Kmn = sf2[:, None, None] * torch.exp(-0.5 * _sqdist(Zs, Xs))
+    L = robust_cholesky(Kmm, what=f"FITC K_mm (m = {m}, n = {n})")
+    V = torch.linalg.solve_triangular(L, Kmn, upper=False)
+    gam = 1.0 + (sf2[:, None] - (V * V).sum(-2)).clamp_min(0.0) / sn2[:, None]  # E x n
+    V = V / gam.sqrt()[:, None, :]
+    y = Y.T / gam.sqrt()
+    Am = robust_cholesky(
+        sn2[:, None, None] * eye + V @ V.transpose(-1, -2), what=f"FITC inner matrix (m = {m})"
+    )
+    b = torch.linalg.solve_triangular(Am, (V @ y[..., None]), upper=False).squeeze(-1)
+    return (
+        torch.log(torch.diagonal(Am, dim1=-2, dim2=-1)).sum(-1)
+        + 0.5 * (n - m) * torch.log(sn2)
+        + 0.5 * torch.log(gam).sum(-1)
+        + 0.5 * ((y * y).sum(-1) - (b * b).sum(-1)) / sn2
+        + 0.5 * n * math.log(2 * math.pi)
+    )
+
+
+def _curbed_mll_class():
+    """ExactMarginalLogLikelihood plus pilco's hypCurb penalty (built lazily: gpytorch import is slow)."""
+    from gpytorch.mlls import ExactMarginalLogLikelihood
+
+    class CurbedExactMLL(ExactMarginalLogLikelihood):
+        """Exact MLL minus ``hypCurb`` penalties per batch element (inputs standardised: ``std = 1``)."""
+
+        def __init__(self, likelihood, model, lengthscale_max: float, snr_max: float, power: int = 30):
+            super().__init__(likelihood, model)
+            self.log_ls_max = math.log(lengthscale_max)
+            self.log_snr_max = math.log(snr_max)
+            self.power = power
+
+        def _add_other_terms(self, res, params):
+            res = super()._add_other_terms(res, params)
+            kern = self.model.covar_module
+            log_ell = torch.log(kern.base_kernel.lengthscale).squeeze(-2)  # E x D
+            lsf = 0.5 * torch.log(kern.outputscale)  # E
+            lsn = 0.5 * torch.log(self.likelihood.noise).squeeze(-1)  # E
+            pen = ((log_ell / self.log_ls_max) ** self.power).sum(-1)
+            pen = pen + ((lsf - lsn) / self.log_snr_max) ** self.power
+            return res - pen
+
+    return CurbedExactMLL
+
+
+class GPDynamicsModel:
+    """GP model of ``Delta = x_{t+1} - x_t`` given ``(x_t, u_t)``, with analytic moment propagation.
+
+    Args:
+        state_space: the robot's state layout; its ``angle_indices`` enter the GP as sin/cos.
+        command_dim: number of command entries ``F``.
+        max_exact_points: above this many training points the FITC sparse GP is used.
+        n_inducing: FITC pseudo-inputs (shared by all outputs); None: ``max_exact_points`` (pilco's choice
+            of a constant propagation cost past the threshold).
+        seed: seeds the hyperparameter retries, the pseudo-input initialisation and the data subsets.
+        noise_floor: minimum noise variance as a fraction of each target's variance.
+        snr_max: signal-to-noise ratio limit ``sf / sn`` of the hypCurb penalty (pilco: 1000).
+        lengthscale_max: lengthscale limit, in input standard deviations, of the penalty (pilco: 100).
+        max_attempts: hyperparameter fits tried (first from pilco's initialisation, then resampled) until
+            one lands inside the penalty's box (``sf / sn <= 1.5 snr_max``, ``ell <= 1.5 lengthscale_max``).
+        restarts: resampled fits that always run after the first; the best penalised marginal likelihood
+            wins (guards against small-data optima where a short lengthscale interpolates the noise).
+        max_iter: L-BFGS-B iterations per hyperparameter fit.
+        inducing_iter: L-BFGS iterations for the pseudo-inputs.
+        max_hyp_points: at most this many (seeded random) points are used to train hyperparameters.
+        prior_mean: None (zero prior mean), a fitted :class:`GPDynamicsModel` (e.g. fitted to simulator
+            data; its posterior mean is used as this model's prior mean, and :meth:`predict_moments` stays
+            exact), or a callable ``prior(x (N, S), u (N, F)) -> (N, S)`` on float64 tensors (then only
+            :meth:`predict` is available, not :meth:`predict_moments`). The GP learns ``Delta - prior``.
+        name: used in messages.
+
+    Raises:
+        ConfigError: invalid options.
+    """
+
+    def __init__(
+        self,
+        state_space: StateSpace,
+        command_dim: int,
+        *,
+        max_exact_points: int = 300,
+        n_inducing: int | None = None,
+        seed: int = 0,
+        noise_floor: float = 1e-4,
+        snr_max: float = 1000.0,
+        lengthscale_max: float = 100.0,
+        max_attempts: int = 5,
+        restarts: int = 0,
+        max_iter: int = 500,
+        inducing_iter: int = 300,
+        max_hyp_points: int = 1000,
+        prior_mean: GPDynamicsModel | PriorMean | None = None,
+        name: str = "dynamics GP",
+    ) -> None:
+        if not isinstance(state_space, StateSpace):
+            raise ConfigError(
+                f"state_space must be a sim.interface.StateSpace, got {type(state_space).__name__}"
+            )
+        if int(command_dim) < 0:
+            raise ConfigError(f"command_dim must be >= 0, got {command_dim}")
+        if max_exact_points < 1 or (n_inducing is not None and n_inducing < 1):
+            raise ConfigError(
+                f"max_exact_points ({max_exact_points}) and n_inducing ({n_inducing}) must be >= 1"
+            )
+        if not 0 < noise_floor < 1:
+            raise ConfigError(f"noise_floor is a variance fraction in (0, 1), got {noise_floor}")
+        if snr_max <= 1 or lengthscale_max <= 1 or max_attempts < 1:
+            raise ConfigError("snr_max and lengthscale_max must exceed 1 and max_attempts must be >= 1")
+        if not 0 <= restarts < max_attempts:
+            raise ConfigError(f"restarts ({restarts}) must be in 0..max_attempts-1 ({max_attempts - 1})")
+        if isinstance(prior_mean, GPDynamicsModel):
+            if prior_mean.state_space != state_space or prior_mean.command_dim != command_dim:
+                raise ConfigError(f"prior_mean {prior_mean.name!r} models a different state/command layout")
+            if not prior_mean.is_fitted:
+                raise ConfigError(f"prior_mean {prior_mean.name!r} must be fitted first")
+        elif prior_mean is not None and not callable(prior_mean):
+            raise ConfigError(
+                "prior_mean must be None, a fitted GPDynamicsModel or a callable (x, u) -> Delta"
+            )
+        self.state_space = state_space
+        self.command_dim = int(command_dim)
+        self.options = {
+            "max_exact_points": int(max_exact_points),
+            "n_inducing": int(n_inducing) if n_inducing is not None else int(max_exact_points),
+            "seed": int(seed),
+            "noise_floor": float(noise_floor),
+            "snr_max": float(snr_max),
+            "lengthscale_max": float(lengthscale_max),
+            "max_attempts": int(max_attempts),
+            "restarts": int(restarts),
+            "max_iter": int(max_iter),
+            "inducing_iter": int(inducing_iter),
+            "max_hyp_points": int(max_hyp_points),
+        }
+        self.prior_mean = prior_mean
+        self.name = name
+        S = state_space.dim
+        self._angles = list(state_space.angle_indices)
+        self._plain = [i for i in range(S) if i not in set(self._angles)]
+        self._state: dict[str, Tensor | None] | None = None
+        self._matcher: GPMomentMatcher | None = None
+        self.fit_log: list[str] = []
+
+    # -- layout ----------------------------------------------------------------------------------------------
+    @property
+    def state_dim(self) -> int:
+        """``S``."""
+        return self.state_space.dim
+
+    @property
+    def input_dim(self) -> int:
+        """``D_in = S + F``: the state + command vector that :meth:`predict_moments` takes."""
+        return self.state_dim + self.command_dim
+
+    @property
+    def gp_input_dim(self) -> int:
+        """``D_gp = S + A + F``: GP inputs with every angle replaced by its sin and cos."""
+        return self.state_dim + len(self._angles) + self.command_dim
+
+    @property
+    def gp_input_names(self) -> list[str]:
+        """Names of the GP input entries, in order."""
+        names = [self.state_space.names[i] for i in self._plain]
+        for i in self._angles:
+            names += [f"sin({self.state_space.names[i]})", f"cos({self.state_space.names[i]})"]
+        return names + [f"u[{k}]" for k in range(self.command_dim)]
+
+    def gp_inputs(self, x: Any, u: Any) -> Tensor:
+        """GP inputs ``z`` `N x D_gp` from states `N x S` (angles in radians) and commands `N x F`."""
+        x = _to_tensor(x, "x")
+        u = _to_tensor(u, "u", x.device)
+        parts = [x[..., self._plain]]
+        if self._angles:
+            a = x[..., self._angles]
+            parts.append(torch.stack([torch.sin(a), torch.cos(a)], dim=-1).flatten(-2))
+        parts.append(u)
+        return torch.cat(parts, dim=-1)
+
+    # -- state -----------------------------------------------------------------------------------------------
+    @property
+    def is_fitted(self) -> bool:
+        """Whether :meth:`fit` (or :meth:`from_dict`) has set the model up."""
+        return self._state is not None
+
+    def _require_fitted(self) -> dict[str, Tensor | None]:
+        if self._state is None:
+            raise ConfigError(f"{self.name} is not fitted; call fit(episodes) first")
+        return self._state
+
+    @property
+    def sparse(self) -> bool:
+        """True when the model uses the FITC approximation."""
+        return self._require_fitted()["inducing"] is not None
+
+    @property
+    def num_data(self) -> int:
+        """Number of training transitions."""
+        return int(self._require_fitted()["train_inputs"].shape[0])
+
+    @property
+    def train_inputs(self) -> Tensor:
+        """`n x D_gp` GP training inputs (raw units, angles as sin/cos)."""
+        return self._require_fitted()["train_inputs"]
+
+    @property
+    def train_targets(self) -> Tensor:
+        """`n x S` GP training targets: ``Delta`` minus the prior mean (raw units)."""
+        return self._require_fitted()["train_targets"]
+
+    @property
+    def inducing(self) -> Tensor | None:
+        """`m x D_gp` FITC pseudo-inputs (raw units), or None for the exact GP."""
+        return self._require_fitted()["inducing"]
+
+    @property
+    def target_scale(self) -> Tensor:
+        """`S` target standard deviations the targets are divided by inside the model."""
+        return self._require_fitted()["target_scale"]
+
+    def hyperparameters(self) -> dict[str, Tensor]:
+        """Plain-valued hyperparameters in raw data units.
+
+        Returns:
+            ``lengthscales`` `S x D_gp` (units of the GP inputs), ``signal_var`` `S` and ``noise_var`` `S`
+            (units of ``Delta`` squared): the keyword arguments of :func:`moment_match`.
+        """
+        st = self._require_fitted()
+        return {
+            "lengthscales": st["lengthscales"],
+            "signal_var": st["signal_var"],
+            "noise_var": st["noise_var"],
+        }
+
+    # -- fitting ---------------------------------------------------------------------------------------------
+    def fit(self, episodes: Sequence[Episode]) -> GPDynamicsModel:
+        """Fit hyperparameters (and pseudo-inputs past the sparse threshold) to the episodes' transitions.
+
+        Args:
+            episodes: experience; every transition ``(x_t, u_t) -> x_{t+1}`` is a training point.
+
+        Returns:
+            ``self``, fitted.
+
+        Raises:
+            DataError: no transitions, wrong dimensions, NaN/inf (naming episode and step).
+            ModelFittingError: every hyperparameter fit failed (names the model and data size).
+        """
+        eps = as_episodes(episodes)
+        if not eps:
+            raise DataError(f"{self.name}: fit needs at least one episode")
+        S, F = self.state_dim, self.command_dim
+        if eps[0].states.shape[1] != S or eps[0].commands.shape[1] != F:
+            raise DataError(
+                f"{self.name}: episodes have state dim {eps[0].states.shape[1]} and command dim "
+                f"{eps[0].commands.shape[1]}; the model expects {S} ({', '.join(self.state_space.names)}) "
+                f"and {F}"
+            )
+        x = torch.as_tensor(np.concatenate([e.states[:-1] for e in eps]), dtype=DT)
+        u = torch.as_tensor(np.concatenate([e.commands for e in eps]), dtype=DT).reshape(len(x), F)
+        delta = torch.as_tensor(np.concatenate([np.diff(e.states, axis=0) for e in eps]), dtype=DT)
+        if len(x) == 0:
+            raise DataError(f"{self.name}: the episodes hold no transitions (every episode has T = 0)")
+        y = delta - self._prior_at(x, u)
+        if not bool(torch.isfinite(y).all()):
+            raise DataError(f"{self.name}: the prior mean returned non-finite values on the training data")
+        z = self.gp_inputs(x, u)
+        self._fit_arrays(z, y)
+        return self
+
+    def _prior_at(self, x: Tensor, u: Tensor) -> Tensor:
+        if self.prior_mean is None:
+            return torch.zeros_like(x)
+        if isinstance(self.prior_mean, GPDynamicsModel):
+            return self.prior_mean.predict(x, u)[0]
+        out = _to_tensor(self.prior_mean(x, u), "prior_mean(x, u)")
+        if out.shape != x.shape:
+            raise DataError(f"prior_mean(x, u) returned shape {tuple(out.shape)}; expected {tuple(x.shape)}")
+        return out
+
+    def _fit_arrays(self, z: Tensor, y: Tensor) -> None:
+        """Fit to GP inputs `n x D_gp` and targets `n x S` (raw units)."""
+        opts = self.options
+        n, D = z.shape
+        gen = torch.Generator().manual_seed(opts["seed"])
+        z_mu, z_sd = z.mean(0), z.std(0) if n > 1 else torch.ones(D, dtype=DT)
+        z_sd = torch.where(z_sd > 1e-12, z_sd, torch.ones_like(z_sd))
+        # targets divided by their standard deviation, not centred (zero-mean GP); a target with zero
+        # variance falls back to its root mean square, then to 1
+        y_rms = y.pow(2).mean(0).sqrt()
+        y_sd = y.std(0) if n > 1 else torch.zeros_like(y_rms)
+        y_sd = torch.where(y_sd > 1e-12 * y_rms, y_sd, y_rms)
+        y_sd = torch.where(y_sd > 0, y_sd, torch.ones_like(y_sd))
+        ms_ratio = (y_rms / y_sd) ** 2  # mean square in scaled units (>= 1 up to n/(n-1))
+        zs, ys = (z - z_mu) / z_sd, y / y_sd
+        hyp_idx = torch.arange(n)
+        if n > opts["max_hyp_points"]:
+            hyp_idx = torch.randperm(n, generator=gen)[: opts["max_hyp_points"]].sort().values
+        ell_s, sf2_s, sn2_s = self._fit_hyperparameters(zs[hyp_idx], ys[hyp_idx], ms_ratio, gen)
+        ell = ell_s * z_sd  # raw units
+        inducing = None
+        if n > opts["max_exact_points"]:
+            m = min(opts["n_inducing"], n)
+            Zs0 = zs[torch.randperm(n, generator=gen)[:m]].clone()
+            Zs = self._fit_inducing(zs, ys, Zs0, ell_s, sf2_s, sn2_s)
+            inducing = Zs * z_sd + z_mu
+        self._state = {
+            "train_inputs": z,
+            "train_targets": y,
+            "lengthscales": ell,
+            "signal_var": sf2_s * y_sd**2,
+            "noise_var": sn2_s * y_sd**2,
+            "inducing": inducing,
+            "target_scale": y_sd,
+        }
+        self._build_matcher()
+
+    def _fit_hyperparameters(
+        self, zs: Tensor, ys: Tensor, ms_ratio: Tensor, gen: torch.Generator
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Penalised type-II ML on scaled data; returns `E x D` lengthscales, `E` sf2, `E` sn2 (scaled units).
+
+        ``ms_ratio`` `E` is each scaled target's mean square: the zero-mean GP's initial signal variance
+        (pilco initialises ``sf`` at the targets' standard deviation, which under-covers a target with a
+        large mean and can leave the fit in a noise-explains-the-offset optimum).
+        """
+        import gpytorch
+        from botorch.exceptions.errors import ModelFittingError as BotorchFittingError
+        from botorch.exceptions.warnings import InputDataWarning, OptimizationWarning
+        from botorch.fit import fit_gpytorch_mll
+        from botorch.models import SingleTaskGP
+        from gpytorch.constraints import GreaterThan
+        from gpytorch.kernels import RBFKernel, ScaleKernel
+        from gpytorch.likelihoods import GaussianLikelihood
+        from gpytorch.means import ZeroMean
+
+        opts = self.options
+        n, D = zs.shape
+        E = ys.shape[1]
+        floor = opts["noise_floor"]
+        CurbedMLL = _curbed_mll_class()
+        best: tuple[float, Tensor, Tensor, Tensor] | None = None
+        errors = []
+        for attempt in range(opts["max_attempts"]):
+            if attempt == 0:  # pilco train.m: ell = std(z), sn = std(y) / 10; sf² = mean(y²) (see above)
+                ell0 = torch.ones(E, D, dtype=DT)
+                sf0 = ms_ratio.clone()
+                sn0 = torch.full((E,), 0.01, dtype=DT)
+            else:
+                ell0 = torch.exp(
+                    torch.empty(E, D, dtype=DT).uniform_(math.log(0.3), math.log(5.0), generator=gen)
+                )
+                sf0 = ms_ratio * torch.exp(
+                    torch.empty(E, dtype=DT).uniform_(math.log(0.3), math.log(3.0), generator=gen)
+                )
+                sn0 = torch.exp(
+                    torch.empty(E, dtype=DT).uniform_(math.log(1e-3), math.log(0.3), generator=gen)
+                )
+            sn0 = sn0.clamp_min(2 * floor)
+            lik = GaussianLikelihood(batch_shape=torch.Size([E]), noise_constraint=GreaterThan(floor))
+            # gpytorch stores the bound in the default dtype (float32 rounds 1e-4 down): set it in float64
+            lik.noise_covar.raw_noise_constraint.lower_bound = torch.tensor(floor, dtype=DT)
+            kern = ScaleKernel(
+                RBFKernel(ard_num_dims=D, batch_shape=torch.Size([E])), batch_shape=torch.Size([E])
+            )
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", InputDataWarning)
+                model = SingleTaskGP(
+                    zs,
+                    ys,
+                    likelihood=lik,
+                    covar_module=kern,
+                    mean_module=ZeroMean(batch_shape=torch.Size([E])),
+                    outcome_transform=None,
+                )
+            model = model.to(DT)
+            kern.base_kernel.lengthscale = ell0[:, None, :]
+            kern.outputscale = sf0
+            lik.noise = sn0[:, None]
+            mll = CurbedMLL(lik, model, opts["lengthscale_max"], opts["snr_max"])
+            try:
+                with (
+                    warnings.catch_warnings(record=True) as caught,
+                    gpytorch.settings.max_cholesky_size(10**6),
+                ):
+                    warnings.simplefilter("always", OptimizationWarning)
+                    warnings.simplefilter("ignore", InputDataWarning)
+                    fit_gpytorch_mll(
+                        mll,
+                        optimizer_kwargs={"options": {"maxiter": opts["max_iter"]}},
+                        max_attempts=1,
+                        warning_handler=lambda w: True,  # judged below, on the result
+                    )
+                    mll.train()
+                    with torch.no_grad():
+                        loss = -mll(model(*model.train_inputs), model.train_targets)  # E, per point
+                for w in caught:
+                    logger.debug("%s attempt %d: %s", self.name, attempt, w.message)
+            except (BotorchFittingError, RuntimeError, ValueError) as exc:
+                errors.append(f"attempt {attempt + 1}: {type(exc).__name__}: {exc}")
+                continue
+            ell = kern.base_kernel.lengthscale.detach().reshape(E, D).clone()
+            sf2 = kern.outputscale.detach().reshape(E).clone()
+            sn2 = lik.noise.detach().reshape(E).clone()
+            total = float(loss.sum())
+            ok = all(bool(torch.isfinite(t).all()) for t in (ell, sf2, sn2)) and math.isfinite(total)
+            msg = f"{self.name} hyperparameter attempt {attempt + 1}: loss/point {total:.4g}"
+            self.fit_log.append(msg)
+            logger.info(msg)
+            if not ok:
+                errors.append(f"attempt {attempt + 1}: non-finite result")
+                continue
+            if best is None or total < best[0]:
+                best = (total, ell, sf2, sn2)
+            # accept the first fit inside the penalty's intended box; otherwise keep trying
+            snr = (sf2 / sn2).sqrt()
+            in_box = bool((snr <= opts["snr_max"] * 1.5).all()) and bool(
+                (ell <= 1.5 * opts["lengthscale_max"]).all()
+            )
+            if in_box and attempt >= opts["restarts"]:
+                break
+        if best is None:
+            raise ModelFittingError(
+                f"{self.name}: hyperparameter fitting failed in all {opts['max_attempts']} attempts on "
+                f"n = {n} points with D = {D} inputs and E = {E} outputs: " + "; ".join(errors[-3:])
+            )
+        return best[1], best[2], best[3]
+
+    def _fit_inducing(
+        self, zs: Tensor, ys: Tensor, Z0: Tensor, ell: Tensor, sf2: Tensor, sn2: Tensor
+    ) -> Tensor:
+        """Optimise shared pseudo-inputs (standardised units) on the FITC NLML, hyperparameters fixed."""
+        Z = Z0.clone().requires_grad_(True)
+        opt = torch.optim.LBFGS([Z], max_iter=self.options["inducing_iter"], line_search_fn="strong_wolfe")
+
+        def closure():
+            opt.zero_grad()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                loss = fitc_nlml(zs, ys, Z, ell, sf2, sn2).sum()
+            loss.backward()
+            return loss
+
+        with torch.no_grad():
+            start = float(fitc_nlml(zs, ys, Z0, ell, sf2, sn2).sum())
+        try:
+            opt.step(closure)
+            with torch.no_grad():
+                end = float(fitc_nlml(zs, ys, Z, ell, sf2, sn2).sum())
+        except (ModelFittingError, RuntimeError) as exc:
+            self.fit_log.append(
+                f"{self.name}: pseudo-input optimisation failed ({exc}); keeping the initial subset"
+            )
+            return Z0
+        if not (math.isfinite(end) and end <= start) or not bool(torch.isfinite(Z).all()):
+            self.fit_log.append(
+                f"{self.name}: pseudo-input optimisation did not improve; keeping the initial subset"
+            )
+            return Z0
+        self.fit_log.append(f"{self.name}: FITC NLML {start:.6g} -> {end:.6g} with m = {Z0.shape[0]}")
+        return Z.detach()
+
+    def _mean_parts(self) -> list[tuple[Tensor, Tensor, Tensor, Tensor]]:
+        """This model's posterior mean (and prior chain) as RBF nets: (centres, raw beta, ell, sf2)."""
+        st = self._require_fitted()
+        mm = self._own_matcher(st)
+        parts = [(mm.centres, mm.beta * st["target_scale"], st["lengthscales"], mm._sf2)]
+        if isinstance(self.prior_mean, GPDynamicsModel):
+            parts += self.prior_mean._mean_parts()
+        elif self.prior_mean is not None:
+            raise ConfigError(
+                f"{self.name}: analytic propagation needs prior_mean to be None or a GPDynamicsModel, "
+                "not a callable"
+            )
+        return parts
+
+    def _own_matcher(self, st: dict[str, Tensor | None]) -> GPMomentMatcher:
+        ys = st["target_scale"]
+        return GPMomentMatcher(
+            st["train_inputs"],
+            st["train_targets"] / ys,
+            st["lengthscales"],
+            st["signal_var"] / ys**2,
+            st["noise_var"] / ys**2,
+            inducing=st["inducing"],
+        )
+
+    def _build_matcher(self) -> None:
+        st = self._require_fitted()
+        own = self._own_matcher(st)
+        self._own = own
+        if self.prior_mean is None:
+            self._matcher = own
+        elif isinstance(self.prior_mean, GPDynamicsModel):
+            ys = st["target_scale"]
+            parts = [own] + [
+                GPMomentMatcher.from_beta(c, b / ys, ell, sf2, diag_jitter=0.0)
+                for c, b, ell, sf2 in self.prior_mean._mean_parts()
+            ]
+            self._matcher = GPMomentMatcher.sum_of(parts)
+        else:
+            self._matcher = None  # callable prior: point predictions only
+
+    # -- prediction ------------------------------------------------------------------------------------------
+    def predict(self, x: Any, u: Any, *, include_noise: bool = False) -> tuple[Tensor, Tensor]:
+        """Point predictions of ``Delta`` (for diagnostics).
+
+        Args:
+            x: `N x S` states (radians for angles); u: `N x F` commands.
+            include_noise: add the learned observation-noise variance.
+
+        Returns:
+            ``mean`` `N x S` (prior mean included) and ``var`` `N x S` (the GP's latent variance).
+        """
+        st = self._require_fitted()
+        x = _to_tensor(x, "x")
+        u = _to_tensor(u, "u", x.device)
+        if x.ndim != 2 or x.shape[1] != self.state_dim or u.shape != (x.shape[0], self.command_dim):
+            raise DataError(
+                f"predict needs x (N, {self.state_dim}) and u (N, {self.command_dim}); got "
+                f"{tuple(x.shape)} and {tuple(u.shape)}"
+            )
+        mu, var = self._own.predict(self.gp_inputs(x, u))
+        ys = st["target_scale"]
+        mu, var = mu * ys + self._prior_at(x, u), var * ys**2
+        if include_noise:
+            var = var + st["noise_var"]
+        return mu, var
+
+    def predict_moments(
+        self, mean: Any, cov: Any, *, include_noise: bool = False, return_v: bool = False
+    ) -> tuple[Tensor, ...]:
+        """Moments of ``Delta`` for a Gaussian state + command ``(x, u) ~ N(mean, cov)``.
+
+        Angles are mapped to sin/cos with exact moments; the GP prediction is exact moment matching on
+        that augmented Gaussian. ``Cov[(x, u), Delta]`` is chained through the augmentation as pilco's
+        ``propagate.m`` does, ``Cov[(x, u), z] inv(Cov[z]) Cov[z, Delta]`` (exact when there are no angles).
+
+        Args:
+            mean: `... x (S + F)` mean of the state (radians for angles) and command.
+            cov: `... x (S + F) x (S + F)` covariance.
+            include_noise: add the learned noise variance to ``S`` (predicting a measured next state);
+                pilco's ``propagate.m`` does not.
+            return_v: also return ``V = inv(cov) C`` (computed without inverting ``cov``).
+
+        Returns:
+            ``M`` `... x S` mean of ``Delta``; ``S`` `... x S x S` its covariance; ``C`` `... x (S + F) x S`
+            ``Cov[(x, u), Delta]`` (plain covariance); ``V`` when ``return_v``.
+        """
+        st = self._require_fitted()
+        if self._matcher is None:
+            self._mean_parts()  # raises the explanatory ConfigError
+        mean, cov = validate_gaussian(mean, cov, self.input_dim)
+        S = self.state_dim
+        A = len(self._angles)
+        lin_x = self._plain + list(range(S, self.input_dim))  # entries of (x, u) copied into z
+        D_in, D_z = self.input_dim, self.gp_input_dim
+        n_plain = len(self._plain)
+        # z = [x_plain, trig, u]; Cxz = Cov[(x,u), z]; Vxz = inv(cov) Cxz
+        eye = torch.eye(D_in, dtype=DT, device=mean.device)
+        if A:
+            Mt, St, Ct, Vt = trig_moments(mean, cov, self._angles, return_v=True, validate=False)
+        lin_i = torch.tensor(lin_x, dtype=torch.long, device=mean.device)
+        C_lin = cov[..., :, lin_i]
+        V_lin = eye[:, lin_i].expand(C_lin.shape)
+        if A:
+            Cxz = torch.cat([C_lin[..., :n_plain], Ct, C_lin[..., n_plain:]], dim=-1)
+            Vxz = torch.cat([V_lin[..., :n_plain], Vt, V_lin[..., n_plain:]], dim=-1)
+            mz = torch.cat([mean[..., self._plain], Mt, mean[..., S:]], dim=-1)
+            rows_lin = Cxz[..., lin_i, :]  # Cov[z_lin, z]
+            trig_rows = torch.cat([Ct[..., self._plain, :], St, Ct[..., S:, :]], dim=-2).transpose(-1, -2)
+            cov_z = torch.cat([rows_lin[..., :n_plain, :], trig_rows, rows_lin[..., n_plain:, :]], dim=-2)
+            cov_z = 0.5 * (cov_z + cov_z.transpose(-1, -2))
+        else:
+            Cxz, Vxz = C_lin, V_lin
+            mz = mean[..., lin_i]
+            cov_z = cov[..., lin_i[:, None], lin_i[None, :]]
+        assert cov_z.shape[-1] == D_z
+        M, Sd, _, Vz = self._matcher(mz, cov_z, validate=False, return_v=True)
+        ys = st["target_scale"]
+        M = M * ys
+        Sd = Sd * (ys[:, None] * ys[None, :])
+        Vz = Vz * ys
+        C = Cxz @ Vz
+        if include_noise:
+            Sd = Sd + torch.diag(st["noise_var"])
+        if return_v:
+            return M, Sd, C, Vxz @ Vz
+        return M, Sd, C
+
+    # -- persistence -----------------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-tensor description of the fitted model (no refit needed to restore it).
+
+        A GP prior mean is stored nested under ``"prior"``; a callable prior is not serialisable, so
+        ``"prior_kind"`` records ``"callable"`` and :meth:`from_dict` must be given it again.
+        """
+        st = self._require_fitted()
+        if isinstance(self.prior_mean, GPDynamicsModel):
+            prior, kind = self.prior_mean.to_dict(), "gp"
+        else:
+            prior, kind = None, "callable" if self.prior_mean is not None else "none"
+        return {
+            "format": "swimgait.GPDynamicsModel/1",
+            "name": self.name,
+            "state_space": {
+                "names": list(self.state_space.names),
+                "units": list(self.state_space.units),
+                "angle_indices": list(self.state_space.angle_indices),
+            },
+            "command_dim": self.command_dim,
+            "options": dict(self.options),
+            "state": {k: (None if v is None else v.detach().clone()) for k, v in st.items()},
+            "prior": prior,
+            "prior_kind": kind,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], *, prior_mean: PriorMean | None = None) -> GPDynamicsModel:
+        """Rebuild a model saved by :meth:`to_dict`.
+
+        Args:
+            data: the dictionary.
+            prior_mean: the callable prior, when the saved model had one.
+        """
+        if data.get("format") != "swimgait.GPDynamicsModel/1":
+            raise DataError(f"not a saved GPDynamicsModel (format {data.get('format')!r})")
+        ss = data["state_space"]
+        space = StateSpace(tuple(ss["names"]), tuple(ss["units"]), tuple(ss["angle_indices"]))
+        if data["prior_kind"] == "gp":
+            prior: Any = cls.from_dict(data["prior"])
+        elif data["prior_kind"] == "callable":
+            if prior_mean is None:
+                raise ConfigError(
+                    f"{data['name']} was fitted with a callable prior_mean; pass it to from_dict"
+                )
+            prior = prior_mean
+        else:
+            prior = None
+        model = cls(space, data["command_dim"], prior_mean=prior, name=data["name"], **data["options"])
+        model._state = {k: (None if v is None else _to_tensor(v, k)) for k, v in data["state"].items()}
+        model._build_matcher()
+        return model

@@ -1,0 +1,847 @@
+"""Exact moment matching of Gaussian-process predictions at Gaussian inputs (PILCO).
+
+For ``E`` independent GPs with ARD squared-exponential kernels
+
+    k_a(x, x') = sf2_a * exp(-1/2 * sum_d (x_d - x'_d)**2 / ell_ad**2),
+
+and a Gaussian input ``x ~ N(mean, cov)``, this module returns the first two moments of the prediction
+``f(x)`` and the input–output cross-covariance, computed in closed form exactly as pilcoV0.9 does
+(``gp0.m`` exact GP, ``gp1.m`` FITC sparse GP, ``gp2.m`` mean-only / RBF network):
+
+- ``M (... x E)``: ``E_x[E_f[f(x)]]``;
+- ``S (... x E x E)``: ``Cov_{x,f}[f(x)]``, the *full* output covariance. With model uncertainty its diagonal
+  also holds ``E_x[Var_f[f_a(x)]]`` (the GP's own uncertainty, *without* the observation noise
+  ``noise_var``); without it (mean-only) ``1e-6`` is added to every diagonal entry (pilco ``gp2``);
+- ``C (... x D x E)``: ``Cov[x, f(x)]``, the *plain* covariance. pilcoV0.9 returns ``inv(cov) @ C`` instead;
+  multiply our ``C`` by ``inv(cov)`` on the left if you need its convention.
+
+Notation (Deisenroth's thesis, eq. 2.3x): with ``zeta_i = c_i - mean`` (``c_i`` the centres, i.e. training
+inputs or FITC pseudo-inputs), ``Lambda_a = diag(ell_a**2)``, ``B_a = Lambda_a^-1/2 cov Lambda_a^-1/2 + I``:
+
+    M_a   = sf2_a |B_a|^-1/2 sum_i beta_ia exp(-1/2 zeta_i' (cov + Lambda_a)^-1 zeta_i)
+    Q_ab  = ∫ k_a(x, c_i) k_b(x, c_j) N(x | mean, cov) dx                                  (an n x n matrix)
+          = exp(log sf2_a + log sf2_b - |zeta_i/ell_a|²/2 - |zeta_j/ell_b|²/2 + z_ij' R_ab^-1 cov z_ij / 2)
+            / sqrt|R_ab|,
+    z_ij  = Lambda_a^-1 zeta_i + Lambda_b^-1 zeta_j,   R_ab = cov (Lambda_a^-1 + Lambda_b^-1) + I
+    S_ab  = beta_a' Q_ab beta_b - M_a M_b + delta_ab (sf2_a - tr(iK_a Q_aa))   (model uncertainty)
+
+``Q_ab`` is formed with the log-sum trick from the ``n x D`` scaled inputs and one ``D x D`` quadratic form
+per output pair (never an ``E x E x n x n x D`` array): memory is ``O(p n² + E n D)`` per input, ``p``
+the output pairs evaluated together (pairs are processed in chunks under a memory budget). ``R_ab^-1 cov`` is
+evaluated in the symmetric, well-conditioned form ``P^-1/2 (A + I)^-1 A P^-1/2`` with
+``P = Lambda_a^-1 + Lambda_b^-1`` and ``A = P^1/2 cov P^1/2`` (so ``cov`` may be singular, even zero).
+
+Everything is float64 torch and differentiable by autograd with respect to every argument (inputs, targets,
+hyperparameters, pseudo-inputs, mean and covariance). Leading batch dimensions of ``mean``/``cov`` (restarts,
+several start states) are evaluated in one pass; model arguments may carry leading batch dimensions too,
+broadcast against them.
+
+Numerics follow pilcoV0.9: no jitter on ``K + noise_var I`` unless its Cholesky fails (then adaptive jitter,
+then :class:`~sim.errors.ModelFittingError`); FITC adds an absolute ``1e-6`` ridge to ``K_mm`` everywhere it
+appears; the mean-only variant adds ``1e-6`` to every diagonal entry of ``S``.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from sim.errors import DataError, ModelFittingError
+
+__all__ = [
+    "FITC_RIDGE",
+    "MEAN_ONLY_JITTER",
+    "GPMomentMatcher",
+    "moment_match",
+    "moment_match_from_beta",
+    "robust_cholesky",
+]
+
+FITC_RIDGE = 1e-6
+"""Absolute ridge added to ``K_mm`` in the FITC approximation (pilcoV0.9 ``gp1.m``/``fitc.m``)."""
+
+MEAN_ONLY_JITTER = 1e-6
+"""Added to every diagonal entry of ``S`` by the mean-only variant (pilcoV0.9 ``gp2.m``)."""
+
+_JITTER_START = 1e-9
+_JITTER_STOP = 1e-3
+_PAIR_BUDGET = 2**22  # float64 entries of one chunk of Q matrices (32 MiB)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# small helpers
+# ----------------------------------------------------------------------------------------------------------
+def _to_tensor(value: Any, name: str, device: torch.device | None = None) -> Tensor:
+    """Return ``value`` as float64 tensor (numpy/lists converted; float32 tensors upcast with a warning)."""
+    if isinstance(value, Tensor):
+        if value.dtype != torch.float64:
+            if not value.dtype.is_floating_point and value.dtype not in (torch.int32, torch.int64):
+                raise DataError(f"{name} has dtype {value.dtype}; expected a float64 tensor")
+            warnings.warn(
+                f"{name} has dtype {value.dtype}; converting to float64 (PILCO moment matching needs double "
+                "precision)",
+                stacklevel=3,
+            )
+            value = value.to(torch.float64)
+        return value
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"{name} could not be read as a float64 array: {exc}") from None
+    return torch.as_tensor(arr, dtype=torch.float64, device=device)
+
+
+def _first_device(*values: Any) -> torch.device | None:
+    for v in values:
+        if isinstance(v, Tensor):
+            return v.device
+    return None
+
+
+def _check_finite(t: Tensor, name: str) -> None:
+    if not bool(torch.isfinite(t).all()):
+        bad = torch.nonzero(~torch.isfinite(t.detach()))[0].tolist()
+        raise DataError(
+            f"{name} has a non-finite entry at index {tuple(bad)} (value {t.detach()[tuple(bad)]})"
+        )
+
+
+def _broadcast(shapes: dict[str, torch.Size]) -> torch.Size:
+    try:
+        return torch.broadcast_shapes(*shapes.values())
+    except RuntimeError:
+        desc = ", ".join(f"{k} {tuple(v)}" for k, v in shapes.items())
+        raise DataError(f"leading batch dimensions do not broadcast: {desc}") from None
+
+
+def _sqdist(a: Tensor, b: Tensor) -> Tensor:
+    """Squared distances between rows, ``... x n x D`` and ``... x m x D`` → ``... x n x m`` (clamped ≥ 0)."""
+    d = (a * a).sum(-1)[..., :, None] + (b * b).sum(-1)[..., None, :] - 2.0 * (a @ b.transpose(-1, -2))
+    return d.clamp_min(0.0)
+
+
+def robust_cholesky(A: Tensor, *, what: str) -> Tensor:
+    """Lower Cholesky factor of the SPD batch ``A`` (``... x n x n``), adding jitter only where it fails.
+
+    Follows pilcoV0.9 in adding nothing when the factorisation succeeds. Where it fails, a diagonal jitter
+    of ``1e-9, 1e-8, ..., 1e-3`` times the mean diagonal of that matrix is tried in turn (only on the failing
+    batch members), with a warning naming the jitter used.
+
+    Args:
+        A: `... x n x n` symmetric positive (semi-)definite matrices.
+        what: a description of the matrix for messages, e.g. ``"exact GP K + noise_var I (n = 40, D = 3)"``.
+
+    Returns:
+        `... x n x n` lower-triangular factor ``L`` with ``L L' = A (+ jitter I)``.
+
+    Raises:
+        ModelFittingError: when the factorisation fails even with the largest jitter.
+    """
+    L, info = torch.linalg.cholesky_ex(A)
+    if not bool((info != 0).any()):
+        return L
+    eye = torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
+    scale = A.detach().diagonal(dim1=-2, dim2=-1).abs().mean(-1).clamp_min(torch.finfo(A.dtype).tiny)
+    jitter = _JITTER_START
+    failed = info != 0
+    while jitter <= _JITTER_STOP * 1.0001:
+        add = torch.where(failed, scale * jitter, torch.zeros_like(scale))
+        L, info = torch.linalg.cholesky_ex(A + add[..., None, None] * eye)
+        if not bool((info != 0).any()):
+            warnings.warn(
+                f"Cholesky of {what} failed; succeeded after adding jitter {jitter:.0e} x mean diagonal to "
+                f"{int(failed.sum())} of {failed.numel()} matrices",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            return L
+        jitter *= 10.0
+    raise ModelFittingError(
+        f"Cholesky of {what} failed even with jitter {_JITTER_STOP:.0e} x mean diagonal "
+        f"({int((info != 0).sum())} of {info.numel()} matrices of size {A.shape[-1]} x {A.shape[-1]}). "
+        "Usual causes: duplicate inputs with (near-)zero noise variance, or a huge signal-to-noise "
+        "ratio; raise the noise floor or remove duplicates."
+    )
+
+
+def validate_gaussian(
+    mean: Any, cov: Any, dim: int, *, psd_tol: float = 1e-6, device: torch.device | None = None
+) -> tuple[Tensor, Tensor]:
+    """Check a Gaussian input and return it as float64 tensors with ``cov`` symmetrised.
+
+    Args:
+        mean: `... x D` means.
+        cov: `... x D x D` covariances (same leading dims as ``mean``).
+        dim: the expected ``D``.
+        psd_tol: relative tolerance: ``cov`` is accepted when ``cov + psd_tol * max(diag(cov)) I`` has a
+            Cholesky factor, i.e. eigenvalues down to about ``-psd_tol * max variance`` pass (round-off in
+            propagated covariances); zero variances (``cov = 0``) are allowed, as in pilco.
+
+    Returns:
+        ``(mean, cov)`` as float64 tensors, ``cov`` replaced by ``(cov + cov') / 2``.
+
+    Raises:
+        DataError: on shape mismatch, non-finite entries, asymmetric or clearly indefinite ``cov``.
+    """
+    device = device or _first_device(mean, cov)
+    mean = _to_tensor(mean, "mean", device)
+    cov = _to_tensor(cov, "cov", device)
+    if mean.ndim < 1 or mean.shape[-1] != dim:
+        raise DataError(
+            f"mean has shape {tuple(mean.shape)}; expected (..., {dim}) for a {dim}-D model input"
+        )
+    if cov.shape != mean.shape + (dim,):
+        raise DataError(
+            f"cov has shape {tuple(cov.shape)}; expected {tuple(mean.shape) + (dim,)} to match mean "
+            f"{tuple(mean.shape)}"
+        )
+    _check_finite(mean, "mean")
+    _check_finite(cov, "cov")
+    with torch.no_grad():
+        c = cov.detach()
+        scale = c.abs().amax(dim=(-1, -2))
+        asym = (c - c.transpose(-1, -2)).abs().amax(dim=(-1, -2))
+        bad = asym > 1e-8 * scale + 1e-300
+        if bool(bad.any()):
+            idx = tuple(torch.nonzero(bad)[0].tolist())
+            raise DataError(
+                f"cov{list(idx) if idx else ''} is not symmetric (max |cov - cov'| = {float(asym[idx]):.3g}, "
+                f"max |cov| = {float(scale[idx]):.3g}); pass (cov + cov') / 2"
+            )
+        diag_max = c.diagonal(dim1=-2, dim2=-1).amax(-1).clamp_min(0.0)
+        eye = torch.eye(dim, dtype=c.dtype, device=c.device)
+        _, info = torch.linalg.cholesky_ex(c + (psd_tol * diag_max + 1e-300)[..., None, None] * eye)
+        if bool((info != 0).any()):
+            idx = tuple(torch.nonzero(info != 0)[0].tolist())
+            lam = float(torch.linalg.eigvalsh(c[idx]).min())
+            where = f" (batch index {list(idx)})" if idx else ""
+            raise DataError(
+                f"cov{where} is not positive semi-definite: smallest eigenvalue {lam:.3g} with largest "
+                f"variance {float(diag_max[idx]):.3g}; an input covariance must be symmetric PSD"
+            )
+    return mean, 0.5 * (cov + cov.transpose(-1, -2))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the moment-matching core
+# ----------------------------------------------------------------------------------------------------------
+def _pair_groups(E: int) -> tuple[list[tuple[Tensor, Tensor]], Tensor]:
+    """Index pairs ``(a, b)``, ``a <= b``: the diagonal group first, then the off-diagonal one.
+
+    Returns the groups and a `P x (E*E)` 0/1 scatter matrix writing pair ``k`` to ``(a, b)`` and ``(b, a)``.
+    """
+    diag = torch.arange(E)
+    iu = torch.triu_indices(E, E, offset=1)
+    groups = [(diag, diag)]
+    if iu.shape[1]:
+        groups.append((iu[0], iu[1]))
+    ia = torch.cat([g[0] for g in groups])
+    ib = torch.cat([g[1] for g in groups])
+    scatter = torch.zeros(len(ia), E * E, dtype=torch.float64)
+    scatter[torch.arange(len(ia)), ia * E + ib] = 1.0
+    scatter[torch.arange(len(ia)), ib * E + ia] = 1.0
+    return groups, scatter
+
+
+@dataclass
+class _Uncertainty:
+    """Model-uncertainty data for a group of outputs (one GP): ``q' iK q = sum_k s_k |F_k^-1 q|²``.
+
+    Attributes:
+        outputs: the ``Eu`` output indices of the group.
+        m: number of centres of the group (its first ``m`` centres; the rest is zero-weight padding).
+        iK: `bm x Eu x m x m` matrices of the variance term (exact: ``(K + sn2 I)^-1``; FITC:
+            ``K_mm^-1 - Q_M^-1``).
+        factors: ``(F, s)`` pairs, ``F`` `bm x Eu x m x m` lower triangular and ``s`` `bm x Eu` scales, with
+            ``iK = sum_k s_k (F_k F_k')^-1``.
+    """
+
+    outputs: list[int]
+    m: int
+    iK: Tensor
+    factors: list[tuple[Tensor, Tensor]]
+
+
+def _logdet_i_plus(A: Tensor) -> Tensor:
+    """``log det(I + A)`` for symmetric PSD ``A`` (`... x D x D`), accurate also when ``A`` is tiny."""
+    return torch.log1p(torch.linalg.eigvalsh(A).clamp_min(-0.5)).sum(-1)
+
+
+def _moments_core(
+    centres: Tensor,
+    beta: Tensor,
+    ell: Tensor,
+    sf2: Tensor,
+    unc: list[_Uncertainty],
+    var_add: Tensor,
+    mean: Tensor,
+    cov: Tensor,
+    groups: list[tuple[Tensor, Tensor]],
+    scatter: Tensor,
+    pair_budget: int = _PAIR_BUDGET,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Moments of ``f_a(x) = sf2_a sum_i beta_ai exp(-|(x - c_ai)/ell_a|²/2)`` plus optional GP variance.
+
+    The output covariance is formed *centred*: with ``q_ai = E_x[k_a(x, c_i)]`` (so ``M_a = beta_a' q_a``),
+    ``Q_ab - q_a q_b' = q_a q_b' * expm1(delta_ab)`` where the exponent ``delta_ab`` is assembled from terms
+    that are each proportional to ``cov`` (log-determinants via ``log1p`` of eigenvalues). This is the same
+    quantity as pilco's ``beta' Q beta - M²`` but without its cancellation, which for ill-conditioned ``K``
+    (large ``|beta|``) loses ``eps (sum |beta q|)²`` and can make ``S`` indefinite at small input variance.
+    Likewise ``sf2 - tr(iK Q) = (sf2 - q' iK q) - tr(iK (Q - q q'))`` with ``q' iK q`` from triangular
+    solves.
+
+    Args:
+        centres: `bm x Ec x m x D` centres (``Ec`` is 1 when shared by all outputs, else ``E``).
+        beta: `bm x E x m` weights.
+        ell: `bm x E x D` lengthscales.
+        sf2: `bm x E` signal variances.
+        unc: model-uncertainty groups (empty for mean-only).
+        var_add: `bm x E` added to the diagonal of ``S`` (the mean-only jitter; 0 for uncertain outputs).
+        mean: `b x D`; cov: `b x D x D` (validated, symmetric).
+        groups, scatter: from :func:`_pair_groups`.
+
+    Returns:
+        ``M`` `B x E`, ``S`` `B x E x E`, ``C`` `B x D x E`, ``V = inv(cov) C`` `B x D x E` (computed without
+        inverting ``cov``), ``B`` the broadcast of ``bm`` and ``b``.
+    """
+    D = mean.shape[-1]
+    E = beta.shape[-2]
+    m = centres.shape[-2]
+    eye = torch.eye(D, dtype=mean.dtype, device=mean.device)
+    iell = 1.0 / ell  # bm x E x D
+    iell2 = iell * iell
+
+    # ---- mean and input-output covariance --------------------------------------------------------------
+    zeta = centres - mean[..., None, None, :]  # B x Ec x m x D
+    inn = zeta * iell[..., :, None, :]  # B x E x m x D   (zeta / ell)
+    cov_ = cov[..., None, :, :]  # b x 1 x D x D
+    Amat = iell[..., :, :, None] * cov_ * iell[..., :, None, :]  # Lambda^-1/2 cov Lambda^-1/2, B x E x D x D
+    Lb = torch.linalg.cholesky(Amat + eye)
+    t = torch.cholesky_solve(inn.transpose(-1, -2), Lb).transpose(-1, -2)  # inn B^-1, B x E x m x D
+    logdet_b = _logdet_i_plus(Amat)  # B x E
+    logc = torch.log(sf2) - 0.5 * logdet_b  # B x E
+    q = torch.exp(logc[..., None] - 0.5 * (inn * t).sum(-1))  # E_x[k_a(x, c_i)], B x E x m
+    w = q * beta  # B x E x m
+    M = w.sum(-1)  # B x E
+    tL = t * iell[..., :, None, :]  # (cov + Lambda)^-1 zeta, B x E x m x D
+    V = (w[..., None, :] @ tL).squeeze(-2)  # inv(cov) Cov[x, f], B x E x D
+    C = cov @ V.transpose(-1, -2)  # B x D x E
+    # g_ai = zeta_i' (Lambda^-1 - (cov + Lambda)^-1) zeta_i / 2 = t_i' A inn_i / 2, proportional to cov
+    g = 0.5 * (t * (inn @ Amat)).sum(-1)  # B x E x m
+
+    # ---- output covariance: centred Q_ab via the log-sum trick -----------------------------------------
+    u = inn * iell[..., :, None, :]  # zeta / ell², B x E x m x D
+    batch_numel = max(1, math.prod(torch.broadcast_shapes(u.shape[:-3], beta.shape[:-2])))
+    chunk = max(1, pair_budget // (batch_numel * m * m))
+    pair_vals = []
+    for gi, (ga, gb) in enumerate(groups):
+        is_diag = gi == 0
+        for s0 in range(0, len(ga), chunk):
+            ia, ib = ga[s0 : s0 + chunk].to(mean.device), gb[s0 : s0 + chunk].to(mean.device)
+            P = iell2[..., ia, :] + iell2[..., ib, :]  # bm x p x D
+            sq = torch.sqrt(P)
+            A2 = sq[..., :, None] * cov_ * sq[..., None, :]  # B x p x D x D
+            Lr = torch.linalg.cholesky(A2 + eye)
+            Tm = torch.cholesky_solve(A2, Lr)  # (A + I)^-1 A
+            Tm = 0.5 * (Tm + Tm.transpose(-1, -2))
+            T = Tm / (sq[..., :, None] * sq[..., None, :])  # R^-1 cov, B x p x D x D
+            const = 0.5 * (logdet_b[..., ia] + logdet_b[..., ib] - _logdet_i_plus(A2))  # B x p
+            ua = u[..., ia, :, :]
+            uaT = ua @ T
+            qa = 0.5 * (uaT * ua).sum(-1)
+            ea = qa - g[..., ia, :] + const[..., None]  # B x p x m
+            if is_diag:
+                ub, eb = ua, qa - g[..., ib, :]
+            else:
+                ub = u[..., ib, :, :]
+                eb = 0.5 * ((ub @ T) * ub).sum(-1) - g[..., ib, :]
+            # one matmul forms delta_ij = ea_i + eb_j + ua_i' T ub_j (augmented columns): B x p x m x m
+            one_a, one_b = torch.ones_like(ea)[..., None], torch.ones_like(eb)[..., None]
+            left = torch.cat([uaT, ea[..., None], one_a], dim=-1)
+            right = torch.cat([ub, one_b, eb[..., None]], dim=-1)
+            Ex = torch.expm1(left @ right.transpose(-1, -2))  # (Q - q q') / (q q')
+            wb = w[..., ib, :]
+            val = (w[..., ia, :] * (Ex @ wb[..., None]).squeeze(-1)).sum(-1)  # B x p
+            if is_diag:
+                for grp in unc:  # - tr(iK (Q - q q')) for this chunk's uncertain outputs
+                    sel = [(a - s0, j) for j, a in enumerate(grp.outputs) if s0 <= a < s0 + len(ia)]
+                    if not sel:
+                        continue
+                    ks = torch.tensor([s_[0] for s_ in sel], device=mean.device)
+                    js = torch.tensor([s_[1] for s_ in sel], device=mean.device)
+                    mu_ = grp.m
+                    qs = q[..., ks + s0, :mu_]
+                    tr = (
+                        ((grp.iK[..., js, :, :] * Ex[..., ks, :mu_, :mu_]) @ qs[..., None]).squeeze(-1) * qs
+                    ).sum(-1)
+                    val = val.index_add(-1, ks, -tr)
+            pair_vals.append(val)
+    S_pairs = torch.cat(pair_vals, dim=-1)  # B x P
+    S = (S_pairs @ scatter.to(S_pairs.device)).reshape(S_pairs.shape[:-1] + (E, E))
+    diag = var_add.expand(M.shape)
+    for grp in unc:  # + sf2 - q' iK q (the GP's variance at the "mean kernel vector")
+        outs = torch.tensor(grp.outputs, device=mean.device)
+        qg = q[..., outs, : grp.m]
+        v0 = sf2[..., outs].expand(qg.shape[:-1])
+        for F, scale in grp.factors:
+            z = torch.linalg.solve_triangular(F, qg[..., None], upper=False).squeeze(-1)
+            v0 = v0 - scale * (z * z).sum(-1)
+        diag = diag.index_add(-1, outs, v0)
+    S = S + torch.diag_embed(diag)
+    return M, S, C, V.transpose(-1, -2)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# public API
+# ----------------------------------------------------------------------------------------------------------
+class GPMomentMatcher:
+    """A GP (or RBF network) prepared for repeated moment matching at Gaussian inputs.
+
+    Construction does the per-model work once (kernel matrices, Cholesky factors, ``beta`` and the matrices
+    for the variance term); each call then only evaluates the moments at new ``(mean, cov)``. Construction is
+    differentiable: build the matcher inside an objective when its hyperparameters, data or pseudo-inputs
+    are being optimised (e.g. an RBF policy), outside it when they are fixed (the dynamics GP during policy
+    search: pass detached tensors and the graph holds only the propagation).
+
+    Model arguments may carry leading batch dimensions ``bm`` (e.g. one policy per restart), which broadcast
+    against the leading dimensions of the Gaussian inputs.
+
+    Args:
+        X: `bm x n x D` training inputs.
+        Y: `bm x n x E` training targets (the GP has zero prior mean).
+        lengthscales: `bm x E x D` ARD lengthscales (plain values, same units as ``X``), > 0.
+        signal_var: `bm x E` signal variances ``sf2`` (units of ``Y`` squared), > 0.
+        noise_var: `bm x E` observation-noise variances ``sn2`` (units of ``Y`` squared), >= 0 (> 0 for FITC).
+        inducing: `bm x m x D` FITC pseudo-inputs shared by all outputs (pilco ``gp1``), or None for the
+            exact GP.
+        model_uncertainty: True: full GP predictive moments (pilco ``gp0``/``gp1``); False: mean-only,
+            i.e. the GP posterior mean treated as a deterministic RBF network (pilco ``gp2``); ``beta`` is
+            still ``(K + sn2 I)^-1 Y`` and ``1e-6`` is added to the diagonal of ``S``.
+
+    Raises:
+        DataError: on mismatched shapes, non-finite or non-positive hyperparameters.
+        ModelFittingError: when a Cholesky factorisation fails even with adaptive jitter.
+    """
+
+    def __init__(
+        self,
+        X: Any,
+        Y: Any,
+        lengthscales: Any,
+        signal_var: Any,
+        noise_var: Any,
+        *,
+        inducing: Any | None = None,
+        model_uncertainty: bool = True,
+    ) -> None:
+        device = _first_device(X, Y, lengthscales, signal_var, noise_var, inducing)
+        X = _to_tensor(X, "X", device)
+        Y = _to_tensor(Y, "Y", device)
+        ell = _to_tensor(lengthscales, "lengthscales", device)
+        sf2 = _to_tensor(signal_var, "signal_var", device)
+        sn2 = _to_tensor(noise_var, "noise_var", device)
+        Z = None if inducing is None else _to_tensor(inducing, "inducing", device)
+        if X.ndim < 2 or Y.ndim < 2:
+            raise DataError(f"X and Y must be (n, D) and (n, E); got {tuple(X.shape)} and {tuple(Y.shape)}")
+        n, D = X.shape[-2:]
+        E = Y.shape[-1]
+        if Y.shape[-2] != n:
+            raise DataError(
+                f"X has {n} rows (shape {tuple(X.shape)}) but Y has {Y.shape[-2]} (shape {tuple(Y.shape)})"
+            )
+        _check_hyp_shapes(ell, sf2, D, E, sn2=sn2)
+        if Z is not None and (Z.ndim < 2 or Z.shape[-1] != D):
+            raise DataError(
+                f"inducing has shape {tuple(Z.shape)}; expected (m, {D}) to match X {tuple(X.shape)}"
+            )
+        shapes = {
+            "X": X.shape[:-2],
+            "Y": Y.shape[:-2],
+            "lengthscales": ell.shape[:-2],
+            "signal_var": sf2.shape[:-1],
+        }
+        shapes["noise_var"] = sn2.shape[:-1]
+        if Z is not None:
+            shapes["inducing"] = Z.shape[:-2]
+        _broadcast(shapes)
+        for t, name in ((X, "X"), (Y, "Y"), (ell, "lengthscales"), (sf2, "signal_var"), (sn2, "noise_var")):
+            _check_finite(t, name)
+        if Z is not None:
+            _check_finite(Z, "inducing")
+        _check_positive(ell, "lengthscales")
+        _check_positive(sf2, "signal_var")
+        if bool((sn2.detach() < 0).any()):
+            raise DataError(f"noise_var must be >= 0; got {sn2.detach().tolist()}")
+        if Z is not None and bool((sn2.detach() <= 0).any()):
+            raise DataError(f"the FITC sparse GP needs noise_var > 0; got {sn2.detach().tolist()}")
+
+        self._D, self._E = D, E
+        self.model_uncertainty = bool(model_uncertainty)
+        self.sparse = Z is not None
+        iell = (1.0 / ell)[..., :, None, :]  # bm x E x 1 x D
+        Xs = X[..., None, :, :] * iell  # bm x E x n x D
+        yT = Y.transpose(-1, -2)  # bm x n x E -> bm x E x n
+        if Z is None:
+            K = sf2[..., None, None] * torch.exp(-0.5 * _sqdist(Xs, Xs))
+            eye = torch.eye(n, dtype=K.dtype, device=K.device)
+            L = robust_cholesky(
+                K + sn2[..., None, None] * eye, what=f"exact GP K + noise_var I (n = {n}, D = {D})"
+            )
+            beta = torch.cholesky_solve(yT[..., None], L).squeeze(-1)  # bm x E x n
+            unc = []
+            if model_uncertainty:
+                ones = torch.ones(L.shape[:-2], dtype=L.dtype, device=L.device)
+                unc = [_Uncertainty(list(range(E)), n, torch.cholesky_inverse(L), [(L, ones)])]
+            centres = X[..., None, :, :]
+        else:
+            m = Z.shape[-2]
+            Zs = Z[..., None, :, :] * iell  # bm x E x m x D
+            eye = torch.eye(m, dtype=X.dtype, device=X.device)
+            Kmm = sf2[..., None, None] * torch.exp(-0.5 * _sqdist(Zs, Zs)) + FITC_RIDGE * eye
+            Kmn = sf2[..., None, None] * torch.exp(-0.5 * _sqdist(Zs, Xs))  # bm x E x m x n
+            L = robust_cholesky(Kmm, what=f"FITC K_mm + 1e-6 I (m = {m}, n = {n}, D = {D})")
+            Vm = torch.linalg.solve_triangular(L, Kmn, upper=False)  # inv(chol(Kmm)) Kmn
+            G = (sf2[..., None] - (Vm * Vm).sum(-2)).clamp_min(0.0)  # diag(Knn - Qnn), bm x E x n
+            gam = torch.sqrt(1.0 + G / sn2[..., None])
+            Vs = Vm / gam[..., None, :]
+            Am = robust_cholesky(
+                sn2[..., None, None] * eye + Vs @ Vs.transpose(-1, -2),
+                what=f"FITC inner matrix (m = {m}, n = {n})",
+            )
+            At = L @ Am  # chol(sn2 * Q_M) [Snelson's thesis, p. 40]
+            w = (Vs / gam[..., None, :]) @ yT[..., None]  # bm x E x m x 1
+            beta = torch.linalg.solve_triangular(
+                At.transpose(-1, -2), torch.linalg.solve_triangular(Am, w, upper=False), upper=True
+            ).squeeze(-1)
+            unc = []
+            if model_uncertainty:
+                iAt = torch.linalg.solve_triangular(At, eye.expand(At.shape), upper=False)
+                iK = torch.cholesky_inverse(L) - sn2[..., None, None] * (iAt.transpose(-1, -2) @ iAt)
+                ones = torch.ones(L.shape[:-2], dtype=L.dtype, device=L.device)
+                unc = [_Uncertainty(list(range(E)), m, iK, [(L, ones), (At, -sn2.expand(ones.shape))])]
+            centres = Z[..., None, :, :]
+        self._set_state(
+            centres=centres,
+            beta=beta,
+            ell=ell,
+            sf2=sf2,
+            unc=unc,
+            var_add=torch.zeros_like(sf2) if model_uncertainty else torch.full_like(sf2, MEAN_ONLY_JITTER),
+            out_map=None,
+        )
+
+    # -- alternative constructors --------------------------------------------------------------------------
+    @classmethod
+    def from_beta(
+        cls,
+        centres: Any,
+        beta: Any,
+        lengthscales: Any,
+        signal_var: Any,
+        *,
+        diag_jitter: float = MEAN_ONLY_JITTER,
+    ) -> GPMomentMatcher:
+        """Mean-only model ``f_a(x) = sf2_a sum_i beta_ia exp(-|(x - c_i) / ell_a|² / 2)``, weights given.
+
+        This is the RBF network of the paper (eq. 2, ``u = sum_i t_i phi_i(x)``): pass ``beta = t`` and
+        ``signal_var = 1``. No linear solve is done.
+
+        Args:
+            centres: `bm x n x D` basis-function centres.
+            beta: `bm x n x E` weights.
+            lengthscales: `bm x E x D` widths, > 0.
+            signal_var: `bm x E` scale ``sf2`` multiplying every basis function, > 0.
+            diag_jitter: added to each diagonal entry of ``S`` (pilco ``gp2`` uses ``1e-6``; pass 0 for the
+                exact moments of the network).
+        """
+        device = _first_device(centres, beta, lengthscales, signal_var)
+        c = _to_tensor(centres, "centres", device)
+        b = _to_tensor(beta, "beta", device)
+        ell = _to_tensor(lengthscales, "lengthscales", device)
+        sf2 = _to_tensor(signal_var, "signal_var", device)
+        if c.ndim < 2 or b.ndim < 2 or b.shape[-2] != c.shape[-2]:
+            raise DataError(
+                "centres (n, D) and beta (n, E) must have the same n; got "
+                f"{tuple(c.shape)} and {tuple(b.shape)}"
+            )
+        D, E = c.shape[-1], b.shape[-1]
+        _check_hyp_shapes(ell, sf2, D, E)
+        _broadcast(
+            {
+                "centres": c.shape[:-2],
+                "beta": b.shape[:-2],
+                "lengthscales": ell.shape[:-2],
+                "signal_var": sf2.shape[:-1],
+            }
+        )
+        for t, name in ((c, "centres"), (b, "beta"), (ell, "lengthscales"), (sf2, "signal_var")):
+            _check_finite(t, name)
+        _check_positive(ell, "lengthscales")
+        _check_positive(sf2, "signal_var")
+        if diag_jitter < 0:
+            raise DataError(f"diag_jitter must be >= 0; got {diag_jitter}")
+        self = cls.__new__(cls)
+        self._D, self._E = D, E
+        self.model_uncertainty = False
+        self.sparse = False
+        self._set_state(
+            centres=c[..., None, :, :],
+            beta=b.transpose(-1, -2),
+            ell=ell,
+            sf2=sf2,
+            unc=[],
+            var_add=torch.full_like(sf2, float(diag_jitter)),
+            out_map=None,
+        )
+        return self
+
+    @classmethod
+    def sum_of(cls, parts: Sequence[GPMomentMatcher]) -> GPMomentMatcher:
+        """A matcher for ``f(x) = sum_k f_k(x)`` of independent parts with the same input and output dims.
+
+        Moments are exact: the cross-covariances ``Cov_x[f_k(x), f_l(x)]`` are computed with the same ``Q``
+        formula (the parts' posteriors are independent, so the variance term appears only within a part).
+        Used for a GP dynamics model whose prior mean is another GP (prior outputs mean-only).
+
+        Args:
+            parts: matchers without batch dimensions on their model arguments.
+        """
+        if not parts:
+            raise DataError("sum_of needs at least one part")
+        D, E = parts[0]._D, parts[0]._E
+        for p in parts:
+            if (p._D, p._E) != (D, E):
+                raise DataError(f"sum_of parts must share (D, E); got {(p._D, p._E)} and {(D, E)}")
+            if p._beta.ndim != 2 or p._out_map is not None:
+                raise DataError("sum_of parts must be unbatched, un-combined matchers")
+        m = max(p._beta.shape[-1] for p in parts)
+        cs, bs, unc, offset = [], [], [], 0
+        for p in parts:
+            mp = p._beta.shape[-1]
+            c = p._centres.expand(E, mp, D)
+            pad = m - mp
+            if pad:  # zero-weight padding centres contribute exactly nothing
+                c = torch.cat([c, c[:, :1, :].expand(E, pad, D)], dim=1)
+            b = torch.nn.functional.pad(p._beta, (0, pad))
+            cs.append(c)
+            bs.append(b)
+            unc += [_Uncertainty([o + offset for o in g.outputs], g.m, g.iK, g.factors) for g in p._unc]
+            offset += E
+        self = cls.__new__(cls)
+        self._D, self._E = D, E
+        self.model_uncertainty = any(p.model_uncertainty for p in parts)
+        self.sparse = any(p.sparse for p in parts)
+        eye = torch.eye(E, dtype=torch.float64, device=bs[0].device)
+        self._set_state(
+            centres=torch.cat(cs, 0),
+            beta=torch.cat(bs, 0),
+            ell=torch.cat([p._ell for p in parts], 0),
+            sf2=torch.cat([p._sf2 for p in parts], 0),
+            unc=unc,
+            var_add=torch.cat([p._var_add for p in parts], 0),
+            out_map=torch.cat([eye] * len(parts), dim=1),
+        )
+        return self
+
+    def _set_state(self, *, centres, beta, ell, sf2, unc, var_add, out_map) -> None:
+        self._centres, self._beta, self._ell, self._sf2 = centres, beta, ell, sf2
+        self._unc, self._var_add, self._out_map = unc, var_add, out_map
+        self._groups, self._scatter = _pair_groups(beta.shape[-2])
+        self._scatter = self._scatter.to(beta.device)
+
+    # -- properties ----------------------------------------------------------------------------------------
+    @property
+    def input_dim(self) -> int:
+        """Input dimension ``D``."""
+        return self._D
+
+    @property
+    def output_dim(self) -> int:
+        """Output dimension ``E``."""
+        return self._E
+
+    @property
+    def beta(self) -> Tensor:
+        """`bm x m x E` weights ``(K + sn2 I)^-1 Y`` (exact), the FITC weights, or the given ``beta``."""
+        if self._out_map is not None:
+            raise AttributeError("beta is not defined for a combined (sum_of) matcher")
+        return self._beta.transpose(-1, -2)
+
+    @property
+    def centres(self) -> Tensor:
+        """`bm x m x D` centres: training inputs (exact), pseudo-inputs (FITC) or RBF centres."""
+        if self._out_map is not None:
+            raise AttributeError("centres is not defined for a combined (sum_of) matcher")
+        return self._centres.squeeze(-3)
+
+    # -- evaluation ----------------------------------------------------------------------------------------
+    def __call__(
+        self,
+        mean: Any,
+        cov: Any,
+        *,
+        validate: bool = True,
+        return_v: bool = False,
+        pair_budget: int = _PAIR_BUDGET,
+    ) -> tuple[Tensor, ...]:
+        """Moments of ``f(x)`` for ``x ~ N(mean, cov)``.
+
+        Args:
+            mean: `b x D` input means.
+            cov: `b x D x D` input covariances (symmetric positive semi-definite).
+            validate: check shapes, finiteness and PSD-ness of the input and symmetrise ``cov`` (cheap; keep
+                on unless profiling; with False, ``cov`` must already be exactly symmetric).
+            return_v: also return ``V = inv(cov) @ C`` `B x D x E` (pilco's convention), computed without
+                inverting ``cov`` (so also for singular ``cov``); chain rule for a larger state ``y``
+                containing ``x``: ``Cov[y, f(x)] = Cov[y, x] V``.
+            pair_budget: float64 entries of ``Q`` matrices formed at once (memory knob, default 4 Mi).
+
+        Returns:
+            ``M``: `B x E` mean; ``S``: `B x E x E` covariance; ``C``: `B x D x E` ``Cov[x, f(x)]`` (plain
+            covariance, *not* pilco's ``inv(cov) Cov``); ``B`` broadcasts ``b`` with the model batch dims;
+            then ``V`` when ``return_v``.
+        """
+        if validate:
+            mean, cov = validate_gaussian(mean, cov, self._D, device=self._beta.device)
+        else:
+            mean = _to_tensor(mean, "mean", self._beta.device)
+            cov = _to_tensor(cov, "cov", self._beta.device)
+        M, S, C, V = _moments_core(
+            self._centres,
+            self._beta,
+            self._ell,
+            self._sf2,
+            self._unc,
+            self._var_add,
+            mean,
+            cov,
+            self._groups,
+            self._scatter,
+            pair_budget,
+        )
+        if self._out_map is not None:
+            A = self._out_map
+            M = M @ A.T
+            S = A @ S @ A.T
+            S = 0.5 * (S + S.transpose(-1, -2))
+            C = C @ A.T
+            V = V @ A.T
+        return (M, S, C, V) if return_v else (M, S, C)
+
+    def predict(self, x: Any) -> tuple[Tensor, Tensor]:
+        """Posterior mean and latent variance (no observation noise) at deterministic inputs.
+
+        Args:
+            x: `b x N x D` inputs.
+
+        Returns:
+            ``mean`` `B x N x E` and ``var`` `B x N x E` (zero for mean-only parts).
+        """
+        x = _to_tensor(x, "x", self._beta.device)
+        if x.ndim < 2 or x.shape[-1] != self._D:
+            raise DataError(f"x has shape {tuple(x.shape)}; expected (..., N, {self._D})")
+        iell = (1.0 / self._ell)[..., :, None, :]
+        xs = x[..., None, :, :] * iell  # B x E x N x D
+        cs = self._centres * iell  # bm x E x m x D
+        k = self._sf2[..., None, None] * torch.exp(-0.5 * _sqdist(xs, cs))  # B x E x N x m
+        mu = (k @ self._beta[..., None]).squeeze(-1)  # B x E x N
+        var = torch.zeros_like(mu)
+        for grp in self._unc:  # sf2 - k' iK k via triangular solves
+            outs = torch.tensor(grp.outputs, device=mu.device)
+            ko = k[..., outs, :, : grp.m].transpose(-1, -2)  # B x Eu x m x N
+            v = self._sf2[..., outs, None].expand(ko.shape[:-2] + ko.shape[-1:])
+            for F, scale in grp.factors:
+                z = torch.linalg.solve_triangular(F, ko, upper=False)
+                v = v - scale[..., None] * (z * z).sum(-2)
+            var = var.index_add(-2, outs, v)
+        mu, var = mu.transpose(-1, -2), var.transpose(-1, -2)
+        if self._out_map is not None:
+            mu, var = mu @ self._out_map.T, var @ self._out_map.T
+        return mu, var
+
+
+def _check_hyp_shapes(ell: Tensor, sf2: Tensor, D: int, E: int, sn2: Tensor | None = None) -> None:
+    if ell.ndim < 2 or ell.shape[-2:] != (E, D):
+        raise DataError(f"lengthscales has shape {tuple(ell.shape)}; expected (E, D) = ({E}, {D})")
+    if sf2.ndim < 1 or sf2.shape[-1] != E:
+        raise DataError(f"signal_var has shape {tuple(sf2.shape)}; expected (E,) = ({E},)")
+    if sn2 is not None and (sn2.ndim < 1 or sn2.shape[-1] != E):
+        raise DataError(f"noise_var has shape {tuple(sn2.shape)}; expected (E,) = ({E},)")
+
+
+def _check_positive(t: Tensor, name: str) -> None:
+    if bool((t.detach() <= 0).any()):
+        raise DataError(f"{name} must be > 0 (plain values, not logs); got min {float(t.detach().min()):.3g}")
+
+
+def moment_match(
+    X: Any,
+    Y: Any,
+    lengthscales: Any,
+    signal_var: Any,
+    noise_var: Any,
+    mean: Any,
+    cov: Any,
+    inducing: Any | None = None,
+    model_uncertainty: bool = True,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Moments of a zero-mean GP posterior prediction at a Gaussian input (pilcoV0.9 gp0 / gp1 / gp2).
+
+    One call builds a :class:`GPMomentMatcher` and evaluates it; when calling repeatedly with the same model
+    (a rollout, an optimiser) build the matcher once instead.
+
+    Args:
+        X: `bm x n x D` training inputs.
+        Y: `bm x n x E` training targets.
+        lengthscales: `bm x E x D` ARD lengthscales (plain values, units of ``X``).
+        signal_var: `bm x E` signal variances (units of ``Y`` squared).
+        noise_var: `bm x E` noise variances (units of ``Y`` squared).
+        mean: `b x D` input means.
+        cov: `b x D x D` input covariances, symmetric positive semi-definite (zero allowed).
+        inducing: `bm x m x D` shared FITC pseudo-inputs, or None for the exact GP.
+        model_uncertainty: False for the mean-only variant (RBF network; adds ``1e-6`` to ``diag(S)``).
+
+    Returns:
+        ``M`` `B x E` predictive mean; ``S`` `B x E x E` predictive covariance (no observation noise);
+        ``C`` `B x D x E` the plain input–output covariance ``Cov[x, f(x)]`` (pilco returns
+        ``inv(cov) @ C``).
+
+    Raises:
+        DataError: mismatched shapes (named in the message), non-finite values, a covariance that is not
+            symmetric PSD, non-positive hyperparameters.
+        ModelFittingError: Cholesky failure after adaptive jitter.
+    """
+    matcher = GPMomentMatcher(
+        X, Y, lengthscales, signal_var, noise_var, inducing=inducing, model_uncertainty=model_uncertainty
+    )
+    return matcher(mean, cov)
+
+
+def moment_match_from_beta(
+    centres: Any,
+    beta: Any,
+    lengthscales: Any,
+    signal_var: Any,
+    mean: Any,
+    cov: Any,
+    *,
+    diag_jitter: float = MEAN_ONLY_JITTER,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Moments of the RBF net ``f_a(x) = sf2_a sum_i beta_ia exp(-|(x - c_i)/ell_a|²/2)`` at ``N(mean, cov)``.
+
+    See :meth:`GPMomentMatcher.from_beta`; returns ``(M, S, C)`` as :func:`moment_match` does.
+
+    Args:
+        centres: `bm x n x D`; beta: `bm x n x E`; lengthscales: `bm x E x D`; signal_var: `bm x E`;
+        mean: `b x D`; cov: `b x D x D`; diag_jitter: added to ``diag(S)`` (pilco ``gp2``: ``1e-6``).
+    """
+    return GPMomentMatcher.from_beta(centres, beta, lengthscales, signal_var, diag_jitter=diag_jitter)(
+        mean, cov
+    )
