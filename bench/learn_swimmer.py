@@ -1,0 +1,109 @@
+"""Tabula rasa PILCO on the swimmer: does task 1 (U-turn) get learned with two flippers?
+
+Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1] [--out runs/learn]``.
+For each seed: J random bootstrap episodes on the source simulator, then N learning iterations. Prints the
+learning curve (cumulative loss per episode, predicted loss, data size, fit/optimise seconds), the final
+yaw against the target, and the issue-3 criterion: mean loss of the last three iterations at most half
+the bootstrap episodes' mean, and final yaw within 20 degrees of the target. Writes one CSV per seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sim.robots import make_source_robot
+from sim.tasks import get_task
+from transfer.pilco import LearnerConfig, PILCOLearner, SaturatingLoss
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--iterations", type=int, default=10)
+    parser.add_argument("--task", default="1")
+    parser.add_argument("--bootstrap", type=int, default=5)
+    parser.add_argument("--n-basis", type=int, default=20)
+    parser.add_argument("--max-iterations", type=int, default=60, help="L-BFGS iterations per optimisation")
+    parser.add_argument("--max-seconds", type=float, default=120.0, help="time budget per optimisation")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", default="runs/learn")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    task = get_task(args.task)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = []
+    for seed in args.seeds:
+        robot = make_source_robot()
+        loss = SaturatingLoss.from_task(task, robot.state_space)
+        config = LearnerConfig(
+            horizon=20,
+            n_bootstrap=args.bootstrap,
+            n_basis=args.n_basis,
+            max_iterations=args.max_iterations,
+            max_seconds=args.max_seconds,
+        )
+        learner = PILCOLearner(robot, loss, config=config, seed=seed)
+        t0 = time.perf_counter()
+        boot = learner.bootstrap()
+        boot_losses = [loss.episode_cost(ep.states) for ep in boot]
+        rows = [
+            dict(seed=seed, iteration=-(len(boot) - i), kind="bootstrap", episode_loss=c)
+            for i, c in enumerate(boot_losses)
+        ]
+        print(
+            f"seed {seed}: bootstrap losses {np.round(boot_losses, 2).tolist()} "
+            f"(mean {np.mean(boot_losses):.2f})"
+        )
+        for _ in range(args.iterations):
+            rec = learner.iterate()
+            yaw = float(np.degrees(rec.episode.states[-1, 5]))
+            rows.append(
+                dict(
+                    seed=seed,
+                    iteration=rec.iteration,
+                    kind="learned",
+                    episode_loss=rec.episode_loss,
+                    predicted_loss=rec.predicted_loss,
+                    n_data=rec.n_data,
+                    fit_s=rec.fit_seconds,
+                    optimise_s=rec.optimise_seconds,
+                    final_yaw_deg=yaw,
+                )
+            )
+            print(
+                f"  iter {rec.iteration:2d}: loss {rec.episode_loss:6.2f} "
+                f"predicted {rec.predicted_loss:6.2f} "
+                f"n={rec.n_data:3d} fit {rec.fit_seconds:5.1f}s opt {rec.optimise_seconds:6.1f}s "
+                f"final yaw {yaw:7.1f} deg",
+                flush=True,
+            )
+        learned = [r["episode_loss"] for r in rows if r["kind"] == "learned"]
+        target_yaw = np.degrees(task.target.get("yaw", 0.0))
+        final_yaw = rows[-1]["final_yaw_deg"]
+        yaw_err = abs(((final_yaw - target_yaw + 180) % 360) - 180)
+        ok = np.mean(learned[-3:]) <= 0.5 * np.mean(boot_losses) and yaw_err <= 20
+        res = dict(
+            seed=seed,
+            bootstrap_mean=float(np.mean(boot_losses)),
+            last3_mean=float(np.mean(learned[-3:])),
+            final_yaw_error_deg=float(yaw_err),
+            passed=bool(ok),
+            wall_s=time.perf_counter() - t0,
+        )
+        summary.append(res)
+        print(f"seed {seed}: {json.dumps(res)}", flush=True)
+        import pandas as pd
+
+        pd.DataFrame(rows).to_csv(out / f"task{task.number}_seed{seed}.csv", index=False)
+    print("summary:", json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,226 @@
+"""PILCOLearner: records, seeded reproducibility, save/resume, bad input; optimiser guards."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from pendulum import PendulumRobot, SwingUpTask
+
+from sim.errors import ConfigError, DataError
+from sim.interface import Episode
+from transfer.pilco import (
+    LearnerConfig,
+    LinearPolicy,
+    PILCOLearner,
+    RBFPolicy,
+    SaturatingLoss,
+    optimise_policy,
+)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: one thread is fastest, and the test machine's cores are shared."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+TINY = LearnerConfig(horizon=6, n_bootstrap=1, n_basis=3, max_iterations=4, gp_options={"max_iter": 50})
+
+
+def _learner(seed: int = 0, **kw) -> PILCOLearner:
+    robot = PendulumRobot()
+    return PILCOLearner(robot, SaturatingLoss.from_task(SwingUpTask(), robot.state_space),
+                        config=kw.pop("config", TINY), seed=seed, **kw)
+
+
+def _numbers(learner: PILCOLearner) -> list:
+    return [
+        (r.iteration, r.episode_loss, r.predicted_loss, r.n_data, r.policy_params, r.episode.states.tolist())
+        for r in learner.records
+    ]
+
+
+def test_iterations_record_and_resume_reproduces(tmp_path) -> None:
+    a = _learner(seed=3)
+    a.bootstrap()
+    r0 = a.run_initial_policy()
+    a.iterate()
+    a.iterate()
+    assert [r.iteration for r in a.records] == [0, 1, 2]
+    assert r0.predicted_loss is None and r0.n_data == 0
+    assert [r.n_data for r in a.records[1:]] == [12, 18]  # bootstrap + iteration-0 episodes, then + 1
+    assert len(a.experience) == 4 and a.experience[-1] is a.records[-1].episode
+    for r in a.records:
+        assert math.isfinite(r.episode_loss) and 0 <= r.episode_loss <= TINY.horizon
+        assert r.episode_loss == pytest.approx(a.loss.episode_cost(r.episode.states))
+        assert np.all(np.isfinite(r.policy_params))
+    assert all(r.predicted_loss is not None and 0 <= r.predicted_loss <= TINY.horizon for r in a.records[1:])
+
+    b = _learner(seed=3)
+    b.bootstrap()
+    b.run_initial_policy()
+    b.iterate()
+    path = b.save(tmp_path / "run.json")
+    c = PILCOLearner.load(path, PendulumRobot())
+    assert _numbers(c) == _numbers(b)
+    c.iterate()
+    assert _numbers(c) == _numbers(a)
+    assert np.array_equal(c.policy.get_params(), a.policy.get_params())
+
+    # the learner's own model and policy: the predicted state covariances stay symmetric PSD
+    pred = c.predict()
+    assert torch.equal(pred.covs, pred.covs.transpose(-1, -2))
+    eig = torch.linalg.eigvalsh(pred.covs)
+    assert float(eig.min()) > -1e-10 * float(eig.max())
+
+    other = _learner(seed=4)
+    other.bootstrap()
+    assert not np.array_equal(other.experience[0].commands, a.experience[0].commands)
+
+
+def test_initial_state_estimated_when_robot_has_none() -> None:
+    class NoDist(PendulumRobot):
+        def initial_state_distribution(self):  # type: ignore[override]
+            return None
+
+    robot = NoDist()
+    learner = PILCOLearner(robot, SaturatingLoss.from_task(SwingUpTask(), robot.state_space), config=TINY)
+    with pytest.raises(ConfigError, match="bootstrap"):
+        learner.initial_state_distribution()
+    learner.bootstrap(3)
+    mean, cov = learner.initial_state_distribution()
+    x0 = np.stack([ep.states[0] for ep in learner.experience])
+    assert np.allclose(mean, x0.mean(0))
+    assert np.all(np.linalg.eigvalsh(cov) >= TINY.init_var_floor * (1 - 1e-9))
+
+
+def test_bad_experience_and_mismatched_inputs() -> None:
+    rng = np.random.default_rng(0)
+    good = Episode(rng.normal(size=(5, 2)), rng.normal(size=(4, 1)))
+    bad = Episode(rng.normal(size=(5, 2)), rng.normal(size=(4, 1)))
+    bad.states[3, 1] = np.nan
+    with pytest.raises(DataError, match=r"episode 1, step 3"):
+        _learner(initial_experience=[good, bad])
+    wide = Episode(rng.normal(size=(5, 3)), rng.normal(size=(4, 1)))
+    with pytest.raises(DataError, match=r"\(5, 3\).*\(T\+1, 2\)"):
+        _learner(initial_experience=[wide])
+    robot = PendulumRobot()
+    other = SaturatingLoss(
+        type(robot.state_space)(("a", "b", "c"), ("m", "m", "m")), [0, 0, 0], [1, 1, 1], 1.0)
+    with pytest.raises(ConfigError, match="3-entry state"):
+        PILCOLearner(robot, other)
+    from sim.interface import CommandSpace, StateSpace
+
+    s3 = StateSpace(("a", "b", "c"), ("m", "m", "m"))
+    pol = LinearPolicy(s3, CommandSpace(("u",), np.array([-1.0]), np.array([1.0])))
+    with pytest.raises(ConfigError, match="3 states"):
+        _learner(initial_policy=pol)
+    with pytest.raises(ConfigError, match="bootstrap"):
+        _learner().iterate()
+    with pytest.raises(ValueError, match="seed"):
+        LearnerConfig(gp_options={"seed": 1})
+    with pytest.raises(ValueError, match="extra"):
+        LearnerConfig(horizn=5)  # type: ignore[call-arg]
+
+
+def test_prior_mean_is_passed_to_the_model() -> None:
+    """A GP fitted elsewhere (e.g. on simulator data) becomes the dynamics model's prior mean."""
+    from dynamics_models import GPDynamicsModel
+
+    source = _learner(seed=1)
+    source.bootstrap(2)
+    prior = GPDynamicsModel(source.robot.state_space, 1, max_iter=50).fit(source.experience)
+    learner = _learner(seed=2, prior_mean=prior)
+    learner.bootstrap()
+    rec = learner.iterate()
+    assert learner.model.prior_mean is prior and rec.predicted_loss is not None
+
+
+def test_restarts_follow_the_given_policy_family() -> None:
+    """Restarts draw random policies shaped like the current one (here 2 basis functions, config says 3)."""
+    robot = PendulumRobot()
+    given = RBFPolicy.random(robot.state_space, robot.command_space, 2, seed=0)
+    config = TINY.model_copy(update={"restarts": 1, "max_iterations": 2})
+    learner = _learner(config=config, initial_policy=given)
+    learner.bootstrap()
+    rec = learner.iterate()
+    assert learner.policy is given and len(rec.policy_params) == len(given.get_params())
+    assert len(learner.last_optimisation.start_objectives) == 2
+
+
+def test_run_initial_policy_only_first() -> None:
+    learner = _learner(initial_policy=LinearPolicy.random(PendulumRobot().state_space,
+                                                          PendulumRobot().command_space, seed=0))
+    learner.run_initial_policy()
+    learner.iterate()
+    with pytest.raises(ConfigError, match="iteration 0"):
+        learner.run_initial_policy()
+
+
+# --------------------------------------------------------------------------------------------------
+def _toy_policy() -> LinearPolicy:
+    robot = PendulumRobot()
+    return LinearPolicy(robot.state_space, robot.command_space)
+
+
+def test_optimiser_never_returns_nan_params() -> None:
+    """The objective is NaN beyond 2, its unconstrained minimum at 3: the best finite point is kept."""
+    policy = _toy_policy()
+
+    def objective() -> torch.Tensor:
+        theta = torch.cat([p.reshape(-1) for p in policy.parameters()])
+        value = ((theta - 3.0) ** 2).sum()
+        return value if bool((theta <= 2.0).all()) else value * float("nan")
+
+    res = optimise_policy(policy, objective, max_iterations=30)
+    params = policy.get_params()
+    assert np.all(np.isfinite(params)) and np.all(params <= 2.0)
+    assert res.objective == pytest.approx(float(((params - 3.0) ** 2).sum()))
+    # bad trial points make the line search back off rather than end the search: it reaches the edge
+    assert res.n_bad_trials > 0 and res.objective < 4.0 * 1.01
+
+
+def test_optimiser_restarts_keep_best_and_clock_stops() -> None:
+    policy = _toy_policy()
+    target = torch.linspace(-1, 1, len(policy.get_params()), dtype=torch.float64)
+
+    def objective() -> torch.Tensor:
+        theta = torch.cat([p.reshape(-1) for p in policy.parameters()])
+        return ((theta - target) ** 2).sum() + 1.0
+
+    starts = []
+
+    def restart(k: int) -> np.ndarray:
+        starts.append(k)
+        return np.full(len(target), 10.0 * k)
+
+    res = optimise_policy(policy, objective, max_iterations=1, restarts=2, restart_params=restart)
+    assert starts == [1, 2] and len(res.start_objectives) == 3 and res.best_start == 0
+    assert res.objective == min(res.start_objectives)
+    res = optimise_policy(policy, objective, max_iterations=50, restarts=3, restart_params=restart,
+                          max_seconds=0.0)
+    assert res.stopped_by_clock and np.all(np.isfinite(policy.get_params()))
+
+
+def test_policy_roundtrip_and_protocol() -> None:
+    robot = PendulumRobot()
+    pol = RBFPolicy.random(robot.state_space, robot.command_space, 4, seed=1)
+    again = RBFPolicy.from_dict(pol.to_dict())
+    assert isinstance(again, RBFPolicy) and np.array_equal(again.get_params(), pol.get_params())
+    x = np.array([0.3, 2.0])
+    u = pol(x, 0)
+    assert u.shape == (1,) and u.dtype == np.float64 and np.array_equal(u, again(x, 5))
+    assert robot.command_space.low[0] <= u[0] <= robot.command_space.high[0]
+    with pytest.raises(ConfigError, match="shape"):
+        pol(np.zeros(3), 0)
+    with pytest.raises(ConfigError, match="parameters"):
+        pol.set_params(np.zeros(3))
+    with pytest.raises(ConfigError, match="finite"):
+        pol.set_params(np.full(len(pol.get_params()), np.nan))
+    lin = LinearPolicy.random(robot.state_space, robot.command_space, seed=2)
+    assert np.array_equal(LinearPolicy.from_dict(lin.to_dict()).get_params(), lin.get_params())

@@ -1,0 +1,247 @@
+"""Moments of the PILCO building blocks (squash, trig features, loss, policies) against seeded Monte Carlo."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from sim.interface import CommandSpace, StateSpace
+from transfer.pilco import LinearPolicy, RBFPolicy, SaturatingLoss, squash, squash_moments
+from transfer.pilco._features import TrigFeatures
+from transfer.pilco._squash import sin_moments
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: one thread is fastest, and the test machine's cores are shared."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+N_MC = 200_000
+D64 = torch.float64
+
+
+def _gaussian(dim: int, seed: int, scale: float = 0.5) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    m = torch.randn(dim, generator=g, dtype=D64)
+    A = scale * torch.randn(dim, dim, generator=g, dtype=D64)
+    return m, A @ A.T + 1e-3 * torch.eye(dim, dtype=D64)
+
+
+def _samples(m: torch.Tensor, s: torch.Tensor, seed: int, n: int = N_MC) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return m + torch.randn(n, len(m), generator=g, dtype=D64) @ torch.linalg.cholesky(s).T
+
+
+def _mc(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    yc, xc = y - y.mean(0), x - x.mean(0)
+    return y.mean(0), yc.T @ yc / len(y), xc.T @ yc / len(y)
+
+
+def _close(a: torch.Tensor, b: torch.Tensor, atol: float) -> None:
+    assert torch.allclose(a, b, atol=atol, rtol=0), f"max |diff| {float((a - b).abs().max()):.3g}\n{a}\n{b}"
+
+
+# --------------------------------------------------------------------------------------------------
+def test_sin_moments_match_mc() -> None:
+    m, s = _gaussian(3, 0)
+    A = torch.tensor([[1.0, 0.0, 0.5], [0.0, 2.0, -1.0], [1.0, 1.0, 1.0]], dtype=D64)
+    b = torch.tensor([0.1, -0.4, 1.0], dtype=D64)
+    M, S, V = sin_moments(m, s, A, b)
+    x = _samples(m, s, 1)
+    Mm, Sm, Cm = _mc(x, torch.sin(x @ A.T + b))
+    _close(M, Mm, 5e-3)
+    _close(S, Sm, 5e-3)
+    _close(s @ V, Cm, 1e-2)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_squash_moments_match_mc(seed: int) -> None:
+    m, s = _gaussian(3, seed, scale=0.8)
+    low = torch.tensor([-2.0, 0.0, 0.5], dtype=D64)
+    high = torch.tensor([2.0, 3.0, 0.7], dtype=D64)
+    M, S, C = squash_moments(m, s, low, high)
+    x = _samples(m, s, 10 + seed)
+    u = squash(x, low, high)
+    assert torch.all(u >= low - 1e-12) and torch.all(u <= high + 1e-12)
+    Mm, Sm, Cm = _mc(x, u)
+    half = (high - low) / 2
+    _close(M / half, Mm / half, 6e-3)
+    _close(S / torch.outer(half, half), Sm / torch.outer(half, half), 6e-3)
+    _close(C / half, Cm / half, 1e-2)
+
+
+def test_squash_batched_equals_loop() -> None:
+    ms, ss = zip(*[_gaussian(2, k) for k in range(4)], strict=True)
+    m, s = torch.stack(ms), torch.stack(ss)
+    low, high = -torch.ones(2, dtype=D64), 2 * torch.ones(2, dtype=D64)
+    Mb, Sb, Cb = squash_moments(m.view(2, 2, 2), s.view(2, 2, 2, 2), low, high)
+    for k in range(4):
+        M, S, C = squash_moments(m[k], s[k], low, high)
+        i, j = divmod(k, 2)
+        _close(Mb[i, j], M, 1e-14)
+        _close(Sb[i, j], S, 1e-14)
+        _close(Cb[i, j], C, 1e-14)
+
+
+def test_trig_features_match_mc() -> None:
+    f = TrigFeatures(4, angle_indices=(1, 3))
+    m, s = _gaussian(4, 3, scale=0.6)
+    fm, fs, G = f.moments(m, s)
+    assert f.dim == 6 and fm.shape == (6,) and fs.shape == (6, 6) and G.shape == (4, 6)
+    x = _samples(m, s, 4)
+    Mm, Sm, Cm = _mc(x, f.point(x))
+    _close(fm, Mm, 5e-3)
+    _close(fs, Sm, 5e-3)
+    _close(s @ G, Cm, 1e-2)
+    assert torch.linalg.eigvalsh(fs).min() > -1e-12
+
+
+# --------------------------------------------------------------------------------------------------
+STATE = StateSpace(("roll_rate", "roll", "depth"), ("rad/s", "rad", "m"), angle_indices=(1,))
+
+
+def test_loss_rates_only_is_exact_vs_mc() -> None:
+    """Without weighted angles the loss features are the state itself: the expectation is exact."""
+    loss = SaturatingLoss(STATE, target=[1.0, 0.0, 2.0], weights=[1.0, 0.0, 0.5], width=0.7)
+    m, s = _gaussian(3, 5, scale=0.6)
+    E, V = loss.moments(m, s, variance=True)
+    lv = loss.point(_samples(m, s, 6))
+    assert abs(float(E) - float(lv.mean())) < 4e-3
+    assert abs(float(V) - float(lv.var())) < 4e-3
+
+
+@pytest.mark.parametrize("angle_sd", [0.05, 0.3])
+def test_loss_with_angle_target_vs_mc(angle_sd: float) -> None:
+    """Angle targets go through (sin, cos), moment-matched as Gaussian (pilco lossSat): close to MC.
+
+    The Gaussian treatment of (sin, cos) is an approximation; its error grows with the angle's variance,
+    hence the wider tolerance at 0.3 rad.
+    """
+    loss = SaturatingLoss(STATE, target=[0.5, np.pi, 0.0], weights=[0.3, 1.0, 0.0], width=0.5)
+    m = torch.tensor([0.2, 2.6, 5.0], dtype=D64)
+    s = torch.diag(torch.tensor([0.2, angle_sd, 0.1], dtype=D64) ** 2)
+    s[0, 1] = s[1, 0] = 0.5 * 0.2 * angle_sd
+    E, V = loss.moments(m, s, variance=True)
+    lv = loss.point(_samples(m, s, 7))
+    tol = 3e-3 if angle_sd < 0.1 else 2e-2
+    assert abs(float(E) - float(lv.mean())) < tol
+    assert abs(float(V) - float(lv.var())) < tol
+
+
+def test_loss_point_values_and_zero_cov_limit() -> None:
+    loss = SaturatingLoss(STATE, target=[0.0, np.pi, 0.0], weights=[0.0, 1.0, 0.0], width=0.5)
+    # at the target (up to 2 pi wraps) the loss is 0; hanging down (angle 0) it is 1 - exp(-0.5 * 4 / 0.25)
+    x = torch.tensor(
+        [[3.0, np.pi, 9.0], [0.0, -np.pi, 0.0], [0.0, 3 * np.pi, 1.0], [0.0, 0.0, 0.0]], dtype=D64
+    )
+    _close(loss.point(x), torch.tensor([0.0, 0.0, 0.0, 1 - np.exp(-8.0)], dtype=D64), 1e-12)
+    m = torch.tensor([0.1, 2.0, 0.0], dtype=D64)
+    E, _ = loss.moments(m, torch.zeros(3, 3, dtype=D64))
+    _close(E, loss.point(m), 1e-12)
+    states = np.array([[0.0, 0.0, 0.0], [0.0, np.pi, 0.0], [0.0, 0.0, 0.0]])
+    assert loss.episode_cost(states) == pytest.approx(1 - np.exp(-8.0), abs=1e-12)
+
+
+def test_loss_from_task_and_validation() -> None:
+    class Task:
+        width = 0.4
+
+        def loss_target(self, ss: StateSpace) -> np.ndarray:
+            return np.array([0.0, 1.0, 0.0])
+
+        def loss_weights(self, ss: StateSpace) -> np.ndarray:
+            return np.array([0.0, 1.0, 2.0])
+
+    loss = SaturatingLoss.from_task(Task(), STATE)
+    assert loss.width == 0.4 and loss.features.dim == 3  # depth + sin/cos(roll); roll_rate ignored
+    with pytest.raises(ValueError, match=r"needs \(3,\)"):
+        SaturatingLoss(STATE, [0.0, 1.0], [1.0, 1.0], 0.5)
+    with pytest.raises(ValueError, match="width"):
+        SaturatingLoss(STATE, [0.0, 1.0, 0.0], [1.0, 1.0, 1.0], 0.0)
+    with pytest.raises(ValueError, match="at least one"):
+        SaturatingLoss(STATE, [0.0, 1.0, 0.0], [0.0, 0.0, 0.0], 1.0)
+    with pytest.raises(ValueError, match="expected"):
+        loss.episode_cost(np.zeros((4, 2)))
+
+
+# --------------------------------------------------------------------------------------------------
+CMD = CommandSpace(("a", "b"), low=np.array([-1.0, 0.0]), high=np.array([1.0, 2.5]))
+
+
+def test_rbf_pre_moments_exact_vs_mc() -> None:
+    """The RBF network under a Gaussian input (feature space): mean-only moment matching is exact."""
+    pol = RBFPolicy.random(STATE, CMD, 6, seed=0, init_state_std=[0.5, 0.8, 0.5])
+    D = pol.feature_dim
+    m, s = _gaussian(D, 8, scale=0.4)
+    with torch.no_grad():
+        M, S, V = pol.pre_moments(m, s)
+        x = _samples(m, s, 9)
+        Mm, Sm, Cm = _mc(x, pol.pre_command(x))
+    _close(M, Mm, 5e-3)
+    _close(S, Sm, 5e-3)  # includes pilco gp2's 1e-6 diagonal jitter
+    _close(s @ V, Cm, 5e-3)
+
+
+def test_linear_policy_without_angles_is_exact_vs_mc() -> None:
+    """No angles and a linear pre-command: the state-to-command chain is exact (Gaussian then gSat)."""
+    state = StateSpace(("p", "q", "r"), ("m", "m", "m"))
+    pol = LinearPolicy.random(state, CMD, seed=1, scale=0.8)
+    m, s = _gaussian(3, 11, scale=0.5)
+    with torch.no_grad():
+        M, S, C = pol.moments(m, s)
+        x = _samples(m, s, 12)
+        Mm, Sm, Cm = _mc(x, pol.command(x))
+    _close(M, Mm, 6e-3)
+    _close(S, Sm, 6e-3)
+    _close(C, Cm, 1e-2)
+
+
+@pytest.mark.parametrize("kind", ["rbf", "linear"])
+def test_policy_moments_close_to_mc_with_angles(kind: str) -> None:
+    """Full chain state -> sin/cos -> pre-command -> squash: moment-matched, close to MC at small spread."""
+    if kind == "rbf":
+        pol = RBFPolicy.random(STATE, CMD, 8, seed=2, init_state_std=[0.5, 0.5, 0.5])
+    else:
+        pol = LinearPolicy.random(STATE, CMD, seed=2, scale=1.0)
+    m = torch.tensor([0.1, 0.3, -0.2], dtype=D64)
+    s = torch.tensor([[0.04, 0.01, 0.0], [0.01, 0.03, 0.005], [0.0, 0.005, 0.02]], dtype=D64)
+    with torch.no_grad():
+        M, S, C = pol.moments(m, s)
+        x = _samples(m, s, 13)
+        Mm, Sm, Cm = _mc(x, pol.command(x))
+    _close(M, Mm, 1e-2)
+    _close(S, Sm, 1e-2)
+    _close(C, Cm, 5e-3)
+    assert torch.linalg.eigvalsh(S).min() > 0
+
+
+def test_loss_agrees_with_task_definitions() -> None:
+    """Point losses equal ``sim.tasks.Task.loss`` for every paper task on the swimmer state."""
+    from sim.tasks import TASKS
+
+    ss = StateSpace(
+        ("roll_rate", "pitch_rate", "yaw_rate", "roll", "pitch", "yaw", "depth"),
+        ("rad/s",) * 3 + ("rad",) * 3 + ("m",),
+        angle_indices=(3, 4, 5),
+    )
+    x = np.random.default_rng(0).normal(0.0, 2.0, size=(50, 7))
+    for task in TASKS:
+        loss = SaturatingLoss.from_task(task, ss)
+        assert np.allclose(loss.point(torch.as_tensor(x)).numpy(), task.loss(x, ss), atol=1e-13), task.name
+
+
+def test_squash_moments_finite_for_huge_variance() -> None:
+    """Wild optimiser trial points give huge pre-command variances: moments stay finite and correct."""
+    low, high = -torch.ones(2, dtype=D64), torch.ones(2, dtype=D64)
+    m = torch.tensor([3.0, -1.0], dtype=D64, requires_grad=True)
+    s = torch.tensor([[1e4, 3e3], [3e3, 2e3]], dtype=D64).requires_grad_(True)
+    M, S, C = squash_moments(m, s, low, high)
+    (M.sum() + S.sum() + C.sum()).backward()
+    assert all(bool(torch.isfinite(t).all()) for t in (M, S, C, m.grad, s.grad))
+    # the angle is spread over many periods: E[u] ~ 0 and Var[u] -> (81 + 1) / 64 / 2 (sum of two sines)
+    assert torch.allclose(M, torch.zeros(2, dtype=D64), atol=1e-12)
+    assert torch.allclose(torch.diagonal(S), torch.full((2,), 82 / 128, dtype=D64), atol=1e-9)

@@ -1,0 +1,473 @@
+"""The episodic PILCO learner: bootstrap, then fit → optimise → run → record, with save/resume.
+
+One iteration (``PILCOLearner.iterate``):
+
+1. fit the GP dynamics model (``dynamics_models.GPDynamicsModel``) on all experience so far;
+2. optimise the policy (starting from the current one) on the analytic ``T``-step prediction
+   ``J = sum_{t=1..T} E[L(x_t)]`` from the initial-state distribution;
+3. run one episode of the new policy on the robot and add it to the experience;
+4. record an :class:`IterationRecord` (actual cumulative loss, predicted ``J``, timings, parameters).
+
+Randomness has one way in: ``seed``. It seeds three independent streams (robot: episode seeds and random
+bootstrap commands; policy: the random initial policy and optimiser restarts; model: GP fitting), whose
+states are saved, so a run resumed from :meth:`PILCOLearner.save` reproduces an uninterrupted run with the
+same seed exactly, provided the optimiser's iteration budget (not its wall-clock budget) ends each search.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from sim.errors import ConfigError, DataError
+from sim.interface import Episode, Robot, as_episodes, random_policy, run_episode
+from transfer.pilco._loss import SaturatingLoss
+from transfer.pilco._optimise import OptimiseResult, optimise_policy
+from transfer.pilco._policy import BasePolicy, LinearPolicy, RBFPolicy, _space_from_dict, _space_to_dict
+from transfer.pilco._propagate import Rollout, rollout
+
+log = logging.getLogger(__name__)
+
+_FORMAT = "swimgait.pilco_learner"
+_VERSION = 1
+
+
+class LearnerConfig(BaseModel):
+    """Settings of a :class:`PILCOLearner` (defaults follow pilcoV0.9 / the paper where they say).
+
+    Unknown keys are rejected (``extra="forbid"``), so a misspelt setting fails instead of being ignored.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    horizon: int = Field(20, gt=0, description="T: control periods per episode and prediction horizon")
+    n_bootstrap: int = Field(5, ge=0, description="J: random-command episodes run by bootstrap()")
+    policy: Literal["rbf", "linear"] = Field("rbf", description="policy family for the random initial policy")
+    n_basis: int = Field(10, gt=0, description="RBF basis functions (pilcoV0.9 cart-pole: 10)")
+    policy_centre_std: float | None = Field(
+        1.0, gt=0, description="random RBF centres are the features of states drawn from N(initial mean, "
+        "this² I) (state units; pilco's pendulum uses unit spread); None: the initial state's own spread")
+    policy_target_scale: float = Field(
+        1.0, gt=0, description="random RBF targets are uniform in ±this many pre-command units")
+    max_iterations: int = Field(100, gt=0, description="L-BFGS iterations per optimiser start")
+    restarts: int = Field(0, ge=0, description="extra optimiser starts from fresh random policies")
+    max_seconds: float = Field(600.0, gt=0, description="wall-clock budget of one policy optimisation, s")
+    gp_options: dict[str, Any] = Field(
+        default_factory=dict,
+        description="keyword arguments for dynamics_models.GPDynamicsModel (e.g. max_exact_points, "
+        "n_inducing, noise_floor); seed and prior_mean come from the learner")
+
+    @field_validator("gp_options")
+    @classmethod
+    def _no_seed_or_prior(cls, value: dict[str, Any]) -> dict[str, Any]:
+        reserved = sorted({"seed", "prior_mean"} & set(value))
+        if reserved:
+            raise ValueError(f"gp_options may not set {reserved}: pass seed / prior_mean to PILCOLearner")
+        return value
+    init_var_floor: float = Field(
+        1e-4, ge=0, description="variance added to an initial-state covariance estimated from experience")
+
+
+@dataclass
+class IterationRecord:
+    """What one learning iteration produced.
+
+    Args:
+        iteration: 0 for the initial policy as given, then 1, 2, ...
+        episode_loss: actual cumulative loss of the episode run, ``sum_{t=1..T} L(x_t)``.
+        predicted_loss: the optimised ``J`` under the fitted model (None for iteration 0).
+        n_data: transitions the model was fitted on (0 for iteration 0).
+        fit_seconds: wall-clock time of the GP fit, s.
+        optimise_seconds: wall-clock time of the policy optimisation, s.
+        policy_params: the flat parameters of the policy that ran.
+        episode: the episode run.
+        optimiser: diagnostics of the search (evaluations, best start, whether the clock stopped it).
+    """
+
+    iteration: int
+    episode_loss: float
+    predicted_loss: float | None
+    n_data: int
+    fit_seconds: float
+    optimise_seconds: float
+    policy_params: list[float]
+    episode: Episode
+    optimiser: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """The record without the episode and parameters (for tables and logs)."""
+        return {
+            "iteration": self.iteration,
+            "episode_loss": self.episode_loss,
+            "predicted_loss": self.predicted_loss,
+            "n_data": self.n_data,
+            "fit_seconds": self.fit_seconds,
+            "optimise_seconds": self.optimise_seconds,
+        }
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (set, tuple)):
+        return list(value)
+    return str(value)
+
+
+def _episode_to_dict(ep: Episode) -> dict[str, Any]:
+    return {"states": ep.states.tolist(), "commands": ep.commands.tolist(), "metadata": ep.metadata,
+            "sensors": ep.sensors}
+
+
+def _episode_from_dict(data: dict[str, Any]) -> Episode:
+    return Episode(
+        np.asarray(data["states"], dtype=np.float64),
+        np.asarray(data["commands"], dtype=np.float64),
+        dict(data["metadata"]),
+        data["sensors"],
+    )
+
+
+def _finite_or_none(v: float | None) -> float | None:
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+class PILCOLearner:
+    """Episodic PILCO on a :class:`~sim.interface.Robot`.
+
+    Args:
+        robot: the system to learn on (simulator, perturbed target or real robot).
+        loss: the task loss (e.g. ``SaturatingLoss.from_task(task, robot.state_space)``).
+        config: learner settings; None means ``LearnerConfig()`` defaults.
+        seed: the one source of randomness (episode seeds, random commands, initial policy, restarts, GP).
+        initial_experience: episodes to learn from before any of this learner's own (e.g. simulator
+            experience for transfer); None means none. Validated: NaN/inf or mismatched dimensions raise
+            :class:`~sim.errors.DataError` naming the episode and step.
+        initial_policy: the policy to start from (e.g. one learned in simulation); None means a random RBF
+            (the paper's POLI-RAND) or linear policy drawn from ``seed`` around the initial-state
+            distribution, created when first needed.
+        prior_mean: passed to ``GPDynamicsModel`` as its prior mean (e.g. a simulator model); None means a
+            zero-mean GP. It is not saved: pass it again to :meth:`load`.
+
+    Raises:
+        ConfigError: if the loss, policy or experience do not fit the robot's state and command spaces.
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        loss: SaturatingLoss,
+        *,
+        config: LearnerConfig | None = None,
+        seed: int = 0,
+        initial_experience: list[Episode] | None = None,
+        initial_policy: BasePolicy | None = None,
+        prior_mean: Any = None,
+    ) -> None:
+        self.robot = robot
+        self.loss = loss
+        self.config = config or LearnerConfig()
+        self.seed = int(seed)
+        self.prior_mean = prior_mean
+        S, F = robot.state_space.dim, robot.command_space.dim
+        if loss.state_space.dim != S:
+            raise ConfigError(
+                f"loss is for a {loss.state_space.dim}-entry state {loss.state_space.names}; the robot's "
+                f"state has {S} entries {robot.state_space.names}"
+            )
+        if initial_policy is not None:
+            self._check_policy(initial_policy)
+        streams = np.random.SeedSequence(self.seed).spawn(3)
+        self._rng = {name: np.random.default_rng(s) for name, s in zip(("robot", "policy", "model"), streams,
+                                                                        strict=True)}
+        self.experience: list[Episode] = []
+        if initial_experience:
+            eps = as_episodes(initial_experience)
+            for i, ep in enumerate(eps):
+                if ep.states.shape[1] != S or ep.commands.shape[1] != F:
+                    raise DataError(
+                        f"initial_experience episode {i} has states {ep.states.shape} and commands "
+                        f"{ep.commands.shape}; the robot needs (T+1, {S}) and (T, {F})"
+                    )
+            self.experience = list(eps)
+        self.records: list[IterationRecord] = []
+        self._policy = initial_policy
+        self.model: Any = None
+        self.last_optimisation: OptimiseResult | None = None
+
+    # ---------------------------------------------------------------------------------------------------
+    def _check_policy(self, policy: BasePolicy) -> None:
+        rs, rc = self.robot.state_space, self.robot.command_space
+        if policy.state_space.dim != rs.dim or policy.command_space.dim != rc.dim:
+            raise ConfigError(
+                f"initial_policy maps {policy.state_space.dim} states to {policy.command_space.dim} "
+                f"commands; the robot has {rs.dim} states {rs.names} and {rc.dim} commands {rc.names}"
+            )
+        if tuple(policy.state_space.angle_indices) != tuple(rs.angle_indices):
+            raise ConfigError(
+                f"initial_policy treats state entries {policy.state_space.angle_indices} as angles; the "
+                f"robot's angles are {rs.angle_indices}"
+            )
+
+    @property
+    def policy(self) -> BasePolicy:
+        """The current policy (the random initial one is drawn on first access)."""
+        if self._policy is None:
+            self._policy = self._random_policy()
+        return self._policy
+
+    def _random_policy(self, like: BasePolicy | None = None) -> BasePolicy:
+        """A random policy of the configured family, or of the family and size of ``like`` (restarts)."""
+        rng = self._rng["policy"]
+        ss, cs = self.robot.state_space, self.robot.command_space
+        kind = self.config.policy if like is None else like.kind
+        if kind == "linear":
+            return LinearPolicy.random(ss, cs, seed=rng)
+        n_basis = like.n_basis if isinstance(like, RBFPolicy) else self.config.n_basis
+        mean, cov = self.initial_state_distribution()
+        spread = self.config.policy_centre_std
+        std = np.sqrt(np.clip(np.diag(cov), 0.0, None)) if spread is None else np.full(len(mean), spread)
+        return RBFPolicy.random(
+            ss, cs, n_basis, seed=rng, init_state_mean=mean, init_state_std=std,
+            target_scale=self.config.policy_target_scale,
+        )
+
+    def initial_state_distribution(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean `S` and covariance `S x S` of the episode start state.
+
+        The robot's ``initial_state_distribution()`` when it has one (and it is not None); otherwise the
+        sample mean and covariance of the first state of every experience episode plus
+        ``config.init_var_floor`` on the diagonal.
+
+        Raises:
+            ConfigError: if the robot gives none and there is no experience yet.
+        """
+        S = self.robot.state_space.dim
+        getter = getattr(self.robot, "initial_state_distribution", None)
+        dist = getter() if callable(getter) else None
+        if dist is not None:
+            mean = np.asarray(dist[0], dtype=np.float64).reshape(-1)
+            cov = np.asarray(dist[1], dtype=np.float64)
+            if mean.shape != (S,) or cov.shape != (S, S):
+                raise ConfigError(
+                    f"robot.initial_state_distribution() gave mean {mean.shape} and cov {cov.shape}; "
+                    f"expected ({S},) and ({S}, {S})"
+                )
+            return mean, 0.5 * (cov + cov.T)
+        if not self.experience:
+            raise ConfigError(
+                f"robot {self.robot.name!r} has no initial_state_distribution(); run bootstrap() or pass "
+                "initial_experience so it can be estimated from the episodes' first states"
+            )
+        x0 = np.stack([ep.states[0] for ep in self.experience])
+        mean = x0.mean(0)
+        cov = np.cov(x0.T, bias=True).reshape(S, S) if len(x0) > 1 else np.zeros((S, S))
+        return mean, cov + self.config.init_var_floor * np.eye(S)
+
+    # ---------------------------------------------------------------------------------------------------
+    def _episode_seed(self) -> int:
+        return int(self._rng["robot"].integers(2**31 - 1))
+
+    def bootstrap(self, n_episodes: int | None = None) -> list[Episode]:
+        """Run random-command episodes (``sim.interface.random_policy``) and add them to the experience.
+
+        Args:
+            n_episodes: how many; None means ``config.n_bootstrap``.
+
+        Returns:
+            The new episodes (their metadata holds ``kind="bootstrap"`` and the actual ``loss``).
+        """
+        n = self.config.n_bootstrap if n_episodes is None else int(n_episodes)
+        out = []
+        for i in range(n):
+            seed = self._episode_seed()
+            pol = random_policy(self.robot.command_space, self._rng["robot"])
+            ep = run_episode(self.robot, pol, self.config.horizon, seed=seed,
+                             metadata={"kind": "bootstrap", "index": i})
+            ep.check_finite(len(self.experience))
+            ep.metadata["loss"] = self.loss.episode_cost(ep.states)
+            self.experience.append(ep)
+            out.append(ep)
+        return out
+
+    def _run(self, iteration: int) -> tuple[Episode, float]:
+        ep = run_episode(self.robot, self.policy, self.config.horizon, seed=self._episode_seed(),
+                         metadata={"kind": "policy", "iteration": iteration, "policy": self.policy.kind})
+        ep.check_finite(len(self.experience))
+        cost = self.loss.episode_cost(ep.states)
+        ep.metadata["loss"] = cost
+        self.experience.append(ep)
+        return ep, cost
+
+    def run_initial_policy(self) -> IterationRecord:
+        """Run the current (initial) policy as it is and record it as iteration 0.
+
+        Raises:
+            ConfigError: if iterations have already been recorded.
+        """
+        if self.records:
+            raise ConfigError("run_initial_policy() records iteration 0 and must come before iterate()")
+        params = self.policy.get_params().tolist()
+        ep, cost = self._run(0)
+        rec = IterationRecord(0, cost, None, 0, 0.0, 0.0, params, ep)
+        self.records.append(rec)
+        return rec
+
+    def fit_model(self) -> Any:
+        """Fit a fresh GP dynamics model on all experience; returns it (also kept as ``self.model``)."""
+        from dynamics_models import GPDynamicsModel
+
+        if not self.experience:
+            raise ConfigError("no experience to fit a model on: run bootstrap() or pass initial_experience")
+        options = dict(self.config.gp_options)
+        model = GPDynamicsModel(
+            self.robot.state_space, self.robot.command_space.dim, **options,
+            seed=int(self._rng["model"].integers(2**31 - 1)), prior_mean=self.prior_mean,
+        )
+        model.fit(self.experience)
+        self.model = model
+        return model
+
+    def predict(self, policy: BasePolicy | None = None, horizon: int | None = None) -> Rollout:
+        """The analytic rollout of ``policy`` (default the current one) under the last fitted model."""
+        if self.model is None:
+            raise ConfigError("no fitted model: call fit_model() or iterate() first")
+        m0, s0 = (torch.as_tensor(a) for a in self.initial_state_distribution())
+        with torch.no_grad():
+            T = horizon or self.config.horizon
+            return rollout(policy or self.policy, self.model, self.loss, m0, s0, T)
+
+    def iterate(self) -> IterationRecord:
+        """One learning iteration: fit → optimise (from the current policy) → run one episode → record.
+
+        Returns:
+            The new :class:`IterationRecord` (also appended to ``records``).
+
+        Raises:
+            ConfigError: when there is no experience yet.
+        """
+        iteration = self.records[-1].iteration + 1 if self.records else 1
+        policy = self.policy
+        n_data = sum(ep.length for ep in self.experience)
+        t0 = time.perf_counter()
+        model = self.fit_model()
+        fit_s = time.perf_counter() - t0
+
+        m0, s0 = (torch.as_tensor(a) for a in self.initial_state_distribution())
+        T = self.config.horizon
+
+        def objective() -> torch.Tensor:
+            return rollout(policy, model, self.loss, m0, s0, T).objective
+
+        def restart(k: int) -> np.ndarray:
+            return self._random_policy(like=policy).get_params()
+
+        result = optimise_policy(
+            policy, objective, max_iterations=self.config.max_iterations, restarts=self.config.restarts,
+            max_seconds=self.config.max_seconds, restart_params=restart,
+        )
+        self.last_optimisation = result
+        params = policy.get_params().tolist()
+        ep, cost = self._run(iteration)
+        rec = IterationRecord(
+            iteration, cost, _finite_or_none(result.objective), n_data, fit_s, result.seconds, params, ep,
+            optimiser={"n_evaluations": result.n_evaluations, "best_start": result.best_start,
+                       "initial_objective": _finite_or_none(result.initial_objective),
+                       "start_objectives": [_finite_or_none(v) for v in result.start_objectives],
+                       "stopped_by_clock": result.stopped_by_clock, "n_bad_trials": result.n_bad_trials},
+        )
+        self.records.append(rec)
+        log.info("iteration %d: loss %.4g (predicted %.4g), %d points, fit %.1f s, optimise %.1f s",
+                 iteration, cost, result.objective, n_data, fit_s, result.seconds)
+        return rec
+
+    def learn(self, n_iterations: int) -> list[IterationRecord]:
+        """Run ``n_iterations`` of :meth:`iterate` (bootstrapping first if there is no experience)."""
+        if not self.experience:
+            self.bootstrap()
+        return [self.iterate() for _ in range(n_iterations)]
+
+    # ---------------------------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume: config, seed, loss, spaces, policy, experience, records, RNGs."""
+        index = {id(ep): i for i, ep in enumerate(self.experience)}
+        records = []
+        for r in self.records:
+            d = {**r.summary(), "policy_params": r.policy_params, "optimiser": r.optimiser,
+                 "experience_index": index[id(r.episode)]}
+            records.append(d)
+        return {
+            "format": _FORMAT,
+            "version": _VERSION,
+            "config": self.config.model_dump(),
+            "seed": self.seed,
+            "loss": self.loss.to_dict(),
+            **_space_to_dict(self.robot.state_space, self.robot.command_space),
+            "policy": None if self._policy is None else self._policy.to_dict(),
+            "experience": [_episode_to_dict(ep) for ep in self.experience],
+            "records": records,
+            "rng": {k: g.bit_generator.state for k, g in self._rng.items()},
+        }
+
+    def save(self, path: str | Path) -> Path:
+        """Write :meth:`state_dict` as JSON (floats round-trip exactly); returns the path."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(self.state_dict(), default=_json_default))
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, robot: Robot, *, prior_mean: Any = None) -> PILCOLearner:
+        """Resume a learner saved by :meth:`save` on ``robot`` (which must have the same spaces).
+
+        Args:
+            path: the JSON file.
+            robot: the robot to continue on.
+            prior_mean: the GP prior mean, if the saved run used one (it is not saved).
+
+        Raises:
+            ConfigError: if the file is not a learner save or the robot's spaces differ from the saved ones.
+        """
+        data = json.loads(Path(path).read_text())
+        if data.get("format") != _FORMAT:
+            raise ConfigError(f"{path} is not a PILCO learner save (format {data.get('format')!r})")
+        if data.get("version") != _VERSION:
+            raise ConfigError(
+                f"{path} has learner save version {data.get('version')}; this code reads {_VERSION}"
+            )
+        state_space, command_space = _space_from_dict(data)
+        if (state_space.names != robot.state_space.names
+                or tuple(state_space.angle_indices) != tuple(robot.state_space.angle_indices)
+                or command_space.names != robot.command_space.names):
+            raise ConfigError(
+                f"{path} was saved for states {state_space.names} and commands {command_space.names}; the "
+                f"robot has {robot.state_space.names} and {robot.command_space.names}"
+            )
+        loss = SaturatingLoss.from_dict(data["loss"], robot.state_space)
+        policy = None if data["policy"] is None else BasePolicy.from_dict(data["policy"])
+        self = cls(robot, loss, config=LearnerConfig(**data["config"]), seed=data["seed"],
+                   initial_policy=policy, prior_mean=prior_mean)
+        self.experience = [_episode_from_dict(e) for e in data["experience"]]
+        for r in data["records"]:
+            self.records.append(IterationRecord(
+                iteration=r["iteration"], episode_loss=r["episode_loss"], predicted_loss=r["predicted_loss"],
+                n_data=r["n_data"], fit_seconds=r["fit_seconds"], optimise_seconds=r["optimise_seconds"],
+                policy_params=r["policy_params"], episode=self.experience[r["experience_index"]],
+                optimiser=r["optimiser"],
+            ))
+        for k, state in data["rng"].items():
+            self._rng[k].bit_generator.state = state
+        return self

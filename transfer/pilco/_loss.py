@@ -1,0 +1,148 @@
+"""The saturating loss of PILCO and its exact expectation under a Gaussian state.
+
+``L(x) = 1 - exp(-1/2 (y(x) - z)^T W (y(x) - z))`` where ``y`` are the loss features of the state: rate
+and other non-angle entries as they are, angle entries as ``(sin, cos)`` pairs, so an angle's distance
+to its target is the chord in the (sin, cos) plane (pilcoV0.9 ``lossSat`` with angle dims), which equals
+the angle error to second order. ``W = diag(weights) / width^2``, with each angle's weight on both its
+sine and cosine. Entries with zero weight are ignored. This is the loss ``sim.tasks.Task.loss`` defines.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from sim.errors import ConfigError
+from sim.interface import StateSpace
+from transfer.pilco._features import TrigFeatures
+
+
+class SaturatingLoss:
+    """Saturating loss on a robot's state (values in ``[0, 1]``; 0 at the target).
+
+    Args:
+        state_space: the robot's state layout (its ``angle_indices`` pick the angles).
+        target: `S` target state (radians for angles, state units otherwise).
+        weights: `S` non-negative diagonal weights, 1/unit² (1/rad² on an angle's squared chord); zero
+            ignores that entry.
+        width: loss width, dimensionless, > 0: the quadratic form is divided by ``width²`` (with unit
+            weight the loss reaches ``1 - exp(-1/2)`` at a distance of ``width`` units).
+
+    Raises:
+        ConfigError: on wrong shapes, negative or all-zero weights, or a non-positive width.
+    """
+
+    def __init__(self, state_space: StateSpace, target: Any, weights: Any, width: float) -> None:
+        S = state_space.dim
+        target = np.asarray(target, dtype=np.float64).reshape(-1)
+        weights = np.asarray(weights, dtype=np.float64).reshape(-1)
+        if target.shape != (S,) or weights.shape != (S,):
+            raise ConfigError(
+                f"loss target has shape {target.shape} and weights {weights.shape}; the state "
+                f"{state_space.names} needs ({S},) for both"
+            )
+        if not (np.all(np.isfinite(target)) and np.all(np.isfinite(weights))):
+            raise ConfigError("loss target and weights must be finite")
+        if np.any(weights < 0) or not np.any(weights > 0):
+            raise ConfigError(f"loss weights must be >= 0 with at least one > 0; got {weights.tolist()}")
+        if not (np.isfinite(width) and width > 0):
+            raise ConfigError(f"loss width must be a positive number, got {width}")
+        self.state_space = state_space
+        self.target = target
+        self.weights = weights
+        self.width = float(width)
+        dims = [int(i) for i in np.flatnonzero(weights > 0)]
+        self.features = TrigFeatures(S, state_space.angle_indices, dims)
+        f = self.features
+        z = torch.as_tensor(target, dtype=torch.float64).unsqueeze(0)
+        self._z = f.point(z)[0]  # D~
+        w = [weights[d] for d in f.linear_dims] + [weights[d] for d in f.angle_dims for _ in (0, 1)]
+        self._w = torch.tensor(w, dtype=torch.float64) / self.width**2  # diag of W, D~
+
+    @classmethod
+    def from_task(cls, task: Any, state_space: StateSpace) -> SaturatingLoss:
+        """Build the loss of a task (anything with ``loss_target``, ``loss_weights`` and ``width``)."""
+        return cls(state_space, task.loss_target(state_space), task.loss_weights(state_space), task.width)
+
+    # ---------------------------------------------------------------------------------------------------
+    def point(self, states: Tensor) -> Tensor:
+        """Loss at exact states.
+
+        Args:
+            states: `... x S` states.
+
+        Returns:
+            `...` losses in ``[0, 1]``.
+        """
+        d = self.features.point(states) - self._z.to(states)
+        return -torch.expm1(-0.5 * (d * d * self._w.to(states)).sum(-1))
+
+    def moments(self, mean: Tensor, cov: Tensor, *, variance: bool = False) -> tuple[Tensor, Tensor | None]:
+        """Exact expectation (and optionally variance) of the loss under ``x ~ N(mean, cov)``.
+
+        The loss features are moment-matched exactly (sin/cos of Gaussian angles) and treated as Gaussian,
+        as in pilco ``lossSat``; for a state without weighted angles the result is exact.
+
+        Args:
+            mean: `... x S` state mean.
+            cov: `... x S x S` state covariance.
+            variance: also return ``Var[L]``.
+
+        Returns:
+            ``(E[L] `...`, Var[L] `...` or None)``.
+        """
+        m, s, _ = self.features.moments(mean, cov)
+        w = self._w.to(mean)
+        r = w.sqrt()
+        d = (m - self._z.to(mean)) * r  # W^1/2 (m - z)
+        eye = torch.eye(len(w), dtype=mean.dtype, device=mean.device)
+        rs = r.unsqueeze(-1) * s * r.unsqueeze(-2)  # W^1/2 s W^1/2
+
+        def q(scale: float) -> Tensor:
+            B = eye + scale * rs
+            L = torch.linalg.cholesky(B)
+            y = torch.cholesky_solve(d.unsqueeze(-1), L).squeeze(-1)
+            logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+            return torch.exp(-0.5 * logdet - 0.5 * scale * (d * y).sum(-1))
+
+        q1 = q(1.0)
+        expected = 1.0 - q1
+        if not variance:
+            return expected, None
+        return expected, (q(2.0) - q1 * q1).clamp_min(0.0)
+
+    def expected(self, mean: Tensor, cov: Tensor) -> Tensor:
+        """``E[L(x)]`` for ``x ~ N(mean, cov)``: `... x S`, `... x S x S` → `...`."""
+        return self.moments(mean, cov)[0]
+
+    def episode_cost(self, states: Any) -> float:
+        """Actual cumulative loss of an episode, ``sum_{t=1..T} L(x_t)`` (the reset state is excluded).
+
+        Args:
+            states: `(T + 1) x S` states of one episode.
+        """
+        x = torch.as_tensor(np.asarray(states, dtype=np.float64))
+        if x.ndim != 2 or x.shape[1] != self.state_space.dim:
+            raise ConfigError(
+                f"episode states have shape {tuple(x.shape)}; expected (T+1, {self.state_space.dim})"
+            )
+        return float(self.point(x[1:]).sum())
+
+    # ---------------------------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready description (target, weights, width; the state space is stored by the caller)."""
+        return {"target": self.target.tolist(), "weights": self.weights.tolist(), "width": self.width}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], state_space: StateSpace) -> SaturatingLoss:
+        """Inverse of :meth:`to_dict`."""
+        return cls(state_space, data["target"], data["weights"], data["width"])
+
+    def __repr__(self) -> str:
+        return (
+            f"SaturatingLoss(target={self.target.tolist()}, weights={self.weights.tolist()}, "
+            f"width={self.width})"
+        )

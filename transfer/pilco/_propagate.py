@@ -1,0 +1,161 @@
+"""Analytic T-step rollout of a Gaussian state distribution (pilcoV0.9 ``propagate`` / ``value``).
+
+One step from ``x_t ~ N(m, s)``:
+
+1. the policy's moments give the joint Gaussian of ``z = (x_t, u_t)``: mean ``[m, M_u]``, covariance
+   ``[[s, C_xu], [C_xu^T, S_u]]``;
+2. the dynamics model's moments at ``z`` give ``Delta`` (mean ``M``, covariance ``S``) and
+   ``Cov[z, Delta]``, whose first ``S`` rows are ``C_xDelta = Cov[x_t, Delta]`` (the policy's path is in
+   the joint covariance);
+3. ``x_{t+1} = x_t + Delta``: mean ``m + M``, covariance ``s + S + C_xDelta + C_xDelta^T``.
+
+``J = sum_{t=1..T} E[L(x_t)]``. Everything is torch and differentiable; leading batch dimensions of the
+initial distribution carry through.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+from torch import Tensor
+
+
+class DynamicsModel(Protocol):
+    """What the rollout needs from a dynamics model (``dynamics_models.GPDynamicsModel`` provides it)."""
+
+    def predict_moments(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Moments of ``Delta = x_{t+1} - x_t`` at a Gaussian ``(x, u)``.
+
+        Args:
+            mean: `... x (S+F)`.
+            cov: `... x (S+F) x (S+F)`.
+
+        Returns:
+            mean `... x S`, covariance `... x S x S`, ``Cov[(x, u), Delta]`` `... x (S+F) x S`.
+        """
+        ...
+
+
+class PolicyMoments(Protocol):
+    """What the rollout needs from a policy (``RBFPolicy`` / ``LinearPolicy``)."""
+
+    def moments(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Command mean `... x F`, covariance `... x F x F`, ``Cov[x, u]`` `... x S x F`."""
+        ...
+
+
+class ExpectedLoss(Protocol):
+    """What the rollout needs from a loss (``SaturatingLoss``)."""
+
+    def expected(self, mean: Tensor, cov: Tensor) -> Tensor:
+        """``E[L(x)]`` `...` for ``x ~ N(mean, cov)``."""
+        ...
+
+
+@dataclass
+class Rollout:
+    """A predicted trajectory.
+
+    Args:
+        objective: `...` ``J = sum_{t=1..T} E[L(x_t)]``.
+        means: `(T + 1) x ... x S` state means (index 0 = the initial distribution).
+        covs: `(T + 1) x ... x S x S` state covariances.
+        losses: `T x ...` expected losses ``E[L(x_t)]``, ``t = 1..T``.
+    """
+
+    objective: Tensor
+    means: Tensor
+    covs: Tensor
+    losses: Tensor
+
+
+def step_moments(
+    policy: PolicyMoments, model: DynamicsModel, mean: Tensor, cov: Tensor
+) -> tuple[Tensor, Tensor]:
+    """One closed-loop step of the state distribution.
+
+    Args:
+        policy: gives command moments.
+        model: gives state-difference moments.
+        mean: `... x S` state mean.
+        cov: `... x S x S` state covariance.
+
+    Returns:
+        next mean `... x S` and covariance `... x S x S`.
+    """
+    S = mean.shape[-1]
+    mu, su, cxu = policy.moments(mean, cov)
+    mz = torch.cat([mean, mu], dim=-1)
+    sz = torch.cat([torch.cat([cov, cxu], dim=-1), torch.cat([cxu.transpose(-1, -2), su], dim=-1)], dim=-2)
+    sz = ensure_psd(0.5 * (sz + sz.transpose(-1, -2)))
+    md, sd, czd = model.predict_moments(mz, sz)
+    cxd = czd[..., :S, :]
+    new_mean = mean + md
+    new_cov = cov + sd + cxd + cxd.transpose(-1, -2)
+    return new_mean, ensure_psd(0.5 * (new_cov + new_cov.transpose(-1, -2)))
+
+
+PSD_FLOOR = 1e-9
+"""Smallest eigenvalue a propagated state covariance may have (state units squared)."""
+
+
+def ensure_psd(cov: Tensor, floor: float = PSD_FLOOR) -> Tensor:
+    """Lift a symmetric covariance so its smallest eigenvalue is at least ``floor``.
+
+    Moment matching approximates the joint of ``(x_t, Delta)`` (the sin/cos features and the policy are
+    chained linearly through their cross-covariances), so ``s + S + C + C^T`` can come out slightly
+    indefinite, most often with little data. The lift adds ``max(0, floor - lambda_min) I`` with the shift
+    computed outside the graph: gradients pass through ``cov`` unchanged (an eigen-decomposition in the
+    graph would give infinite gradients at repeated eigenvalues).
+
+    Args:
+        cov: `... x S x S` symmetric matrices.
+        floor: the eigenvalue floor.
+
+    Returns:
+        `... x S x S`, PSD with eigenvalues >= ``floor``.
+    """
+    with torch.no_grad():
+        lam = torch.linalg.eigvalsh(cov)[..., 0]
+        shift = (floor - lam).clamp_min(0.0)
+        shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
+    if not bool((shift > 0).any()):
+        return cov
+    eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
+    return cov + shift[..., None, None] * eye
+
+
+def rollout(
+    policy: PolicyMoments,
+    model: DynamicsModel,
+    loss: ExpectedLoss,
+    init_mean: Tensor,
+    init_cov: Tensor,
+    horizon: int,
+) -> Rollout:
+    """Predict ``horizon`` steps from ``N(init_mean, init_cov)`` and sum the expected losses.
+
+    Args:
+        policy: the policy being evaluated.
+        model: the learned dynamics.
+        loss: the task loss.
+        init_mean: `... x S` initial-state mean.
+        init_cov: `... x S x S` initial-state covariance.
+        horizon: ``T`` control periods (> 0).
+
+    Returns:
+        :class:`Rollout` (its ``objective`` carries the graph for autograd).
+    """
+    if horizon <= 0:
+        raise ValueError(f"horizon must be a positive number of control periods, got {horizon}")
+    m, s = init_mean, init_cov
+    means, covs, losses = [m], [s], []
+    for _ in range(horizon):
+        m, s = step_moments(policy, model, m, s)
+        means.append(m)
+        covs.append(s)
+        losses.append(loss.expected(m, s))
+    lt = torch.stack(losses)
+    return Rollout(lt.sum(0), torch.stack(means), torch.stack(covs), lt)
