@@ -1,12 +1,16 @@
 """Benchmark one step of PILCO moment-matching propagation (forward + backward) on the CPU.
 
-Run: ``python bench/bench_propagation.py [--threads N] [--repeats R] [--sizes 100 300 600]``.
+Run: ``python bench/bench_propagation.py [--threads N] [--repeats R] [--sizes 100 300 600]
+[--configs issue swimmer] [--baseline path/to/other/moment_match.py]``.
 
-Setup: ``E = 10`` outputs (state dims), ``F = 8`` commands, ``D = 18`` raw GP inputs (no angles), a
-random Gaussian state-command input with a full covariance, and a GP whose hyperparameters are fixed
-(as during policy search). One "step" is :class:`dynamics_models.GPMomentMatcher` evaluated at
-``(mean, cov)`` followed by ``backward()`` of a scalar of all outputs to ``mean`` and ``cov`` (the cost
-inside L-BFGS policy optimisation). Exact GP at ``n`` points, and FITC with ``m`` pseudo-inputs.
+Setups (``--configs``): ``issue``: ``E = 10`` outputs (state dims), ``F = 8`` commands, ``D = 18`` raw GP
+inputs; ``swimmer``: the swimmer's own sizes, ``E = 7`` outputs and ``D = 18`` GP inputs (4 non-angle state
+dims + 6 sin/cos features + 8 commands). A random Gaussian input with a full covariance, and a GP whose
+hyperparameters are fixed (as during policy search). One "step" is :class:`dynamics_models.GPMomentMatcher`
+evaluated at ``(mean, cov)`` followed by ``backward()`` of a scalar of all outputs to ``mean`` and ``cov``
+(the cost inside L-BFGS policy optimisation). Exact GP at ``n`` points, and FITC with ``m`` pseudo-inputs.
+``--baseline`` times another implementation (a file defining ``GPMomentMatcher``, e.g. an older
+``moment_match.py``) on the same problems in the same process, for before/after ratios under equal load.
 
 Useful FLOPs (forward), counted per step for ``c`` centres (``n`` exact, ``m`` sparse) and
 ``p = E (E + 1) / 2`` output pairs; a multiply-add is 2 flops, ``exp``/``expm1`` 1 flop:
@@ -19,25 +23,32 @@ Useful FLOPs (forward), counted per step for ``c`` centres (``n`` exact, ``m`` s
 Forward + backward is counted as 3 x forward (backward of matmul-dominated code costs two forward
 passes). GFLOP/s = useful flops / measured seconds, compared with a float64 ``1024 x 1024`` matmul
 measured in the same run. When ``torchrl`` is importable, the same step through TorchRL's
-``GPWorldModel.uncertain_forward`` (given identical hyperparameters, ``beta`` and ``inv(K)``) is timed and
-checked against ours; its ``E x E x n x n x D`` intermediates limit it to sizes under ``--torchrl-mem-gb``.
+``GPWorldModel.uncertain_forward`` (given identical hyperparameters, ``beta`` and ``inv(K)``; its
+"observation" is the first ``E`` inputs, its "action" the other ``D - E``) is timed and checked against
+ours; its ``E x E x n x n x D`` intermediates limit it to sizes under ``--torchrl-mem-gb`` (default: half
+the available memory). Times are medians (``min`` in brackets when the machine is shared: the minimum is
+the better estimate of the uncontended cost).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import os
 import platform
 import statistics
+import sys
 import time
 
 import torch
 
 from dynamics_models import GPMomentMatcher
 
-E, F = 10, 8
-S_DIM = E
-D = S_DIM + F
 DT = torch.float64
+CONFIGS = {  # name: (E outputs, D inputs)
+    "issue": (10, 18),  # E = 10 state dims, F = 8 commands
+    "swimmer": (7, 18),  # 4 non-angle state dims + 6 sin/cos + 8 commands in, 7 state differences out
+}
 
 
 def cpu_model() -> str:
@@ -51,7 +62,18 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def useful_flops(c: int, sparse: bool) -> float:
+def available_gb() -> float:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable"):
+                    return int(line.split()[1]) / 1e6
+    except OSError:
+        pass
+    return 4.0
+
+
+def useful_flops(c: int, sparse: bool, E: int = 10, D: int = 18) -> float:
     """Forward useful flops of one propagation step with ``c`` centres (see module docstring)."""
     p = E * (E + 1) / 2
     mean = E * (2 * c * D**2 + 8 * c * D)
@@ -72,7 +94,7 @@ def matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
     return 2 * size**3 / min(times) / 1e9
 
 
-def make_problem(n: int, seed: int = 0):
+def make_problem(n: int, seed: int = 0, E: int = 10, D: int = 18):
     g = torch.Generator().manual_seed(seed)
     X = torch.randn(n, D, generator=g, dtype=DT)
     Y = torch.sin(X @ torch.randn(D, E, generator=g, dtype=DT) / D**0.5)
@@ -86,17 +108,18 @@ def make_problem(n: int, seed: int = 0):
     return X, Y, ell, sf2, sn2, mean, cov
 
 
-def time_step(fn, repeats: int) -> float:
+def time_step(fn, repeats: int) -> tuple[float, float]:
+    """Median and minimum seconds of ``fn()`` over ``repeats`` runs after one warm-up."""
     fn()  # warm-up
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return statistics.median(times), min(times)
 
 
-def ours_step(mm: GPMomentMatcher, mean: torch.Tensor, cov: torch.Tensor):
+def ours_step(mm, mean: torch.Tensor, cov: torch.Tensor):
     def run():
         m = mean.clone().requires_grad_(True)
         c = cov.clone().requires_grad_(True)
@@ -107,10 +130,10 @@ def ours_step(mm: GPMomentMatcher, mean: torch.Tensor, cov: torch.Tensor):
     return run
 
 
-def torchrl_setup(X, ell, sf2, sn2, mm: GPMomentMatcher, n: int):
+def torchrl_setup(X, ell, sf2, sn2, mm: GPMomentMatcher, E: int, D: int):
     from torchrl.modules import GPWorldModel
 
-    model = GPWorldModel(obs_dim=S_DIM, action_dim=F).to(DT)
+    model = GPWorldModel(obs_dim=E, action_dim=D - E).to(DT)
     model.X_tilde_train = X.clone()
     model.ell = ell.clone()
     model.alpha_sq = sf2[:, None].clone()
@@ -120,16 +143,16 @@ def torchrl_setup(X, ell, sf2, sn2, mm: GPMomentMatcher, n: int):
     return model
 
 
-def torchrl_step(model, mean: torch.Tensor, cov: torch.Tensor):
+def torchrl_step(model, mean: torch.Tensor, cov: torch.Tensor, E: int):
     from tensordict import TensorDict
 
     def run():
-        mx = mean[:S_DIM].clone().requires_grad_(True)
-        mu = mean[S_DIM:].clone().requires_grad_(True)
-        Sx = cov[:S_DIM, :S_DIM].clone().requires_grad_(True)
-        Su = cov[S_DIM:, S_DIM:].clone().requires_grad_(True)
+        mx = mean[:E].clone().requires_grad_(True)
+        mu = mean[E:].clone().requires_grad_(True)
+        Sx = cov[:E, :E].clone().requires_grad_(True)
+        Su = cov[E:, E:].clone().requires_grad_(True)
         # cov(x, u) = Sx @ C_xu  ->  C_xu = inv(Sx) cov(x, u)
-        Cxu = torch.linalg.solve(cov[:S_DIM, :S_DIM], cov[:S_DIM, S_DIM:]).requires_grad_(True)
+        Cxu = torch.linalg.solve(cov[:E, :E], cov[:E, E:]).requires_grad_(True)
         td = TensorDict(
             {
                 ("observation", "mean"): mx,
@@ -148,24 +171,38 @@ def torchrl_step(model, mean: torch.Tensor, cov: torch.Tensor):
     return run
 
 
+def load_baseline(path: str):
+    spec = importlib.util.spec_from_file_location("_baseline_moment_match", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod.GPMomentMatcher
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 300, 600])
+    ap.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     ap.add_argument("--inducing", type=int, default=100, help="FITC pseudo-inputs m")
-    ap.add_argument("--torchrl-mem-gb", type=float, default=3.0, help="skip TorchRL above this estimate")
+    ap.add_argument(
+        "--torchrl-mem-gb", type=float, default=None, help="skip TorchRL above this estimate (default: half "
+        "the available memory)"
+    )
+    ap.add_argument("--torchrl-repeats", type=int, default=2, help="timed TorchRL runs (each can take ~10 s)")
+    ap.add_argument("--no-torchrl", action="store_true", help="skip the TorchRL comparison")
+    ap.add_argument("--baseline", default=None, help="file with another GPMomentMatcher to time alongside")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    mem_gb = args.torchrl_mem_gb if args.torchrl_mem_gb is not None else 0.5 * available_gb()
 
     print(
         f"machine: {cpu_model()} | {platform.machine()} | torch {torch.__version__} | "
         f"threads {torch.get_num_threads()} | python {platform.python_version()}"
     )
     try:
-        import os
-
         print(
             f"load average (1 min): {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs "
             "(a shared machine skews timings)"
@@ -174,56 +211,68 @@ def main() -> None:
         pass
     ref = matmul_gflops()
     print(f"reference: float64 1024x1024 matmul {ref:.1f} GFLOP/s")
-    try:
-        import torchrl
+    have_torchrl = False
+    if not args.no_torchrl:
+        try:
+            import torchrl
 
-        have_torchrl = True
-        print(f"torchrl {torchrl.__version__} found: timing GPWorldModel.uncertain_forward too")
-    except ImportError as exc:
-        have_torchrl = False
-        print(f"torchrl not importable ({exc}); skipping the TorchRL comparison")
-    print(f"E = {E}, F = {F}, D = {D}; one step = moment matching + backward to (mean, cov)\n")
-    header = f"{'model':<14}{'n':>6}{'c':>6}{'ms/step':>10}{'GFLOP/s':>10}{'% matmul':>10}"
+            have_torchrl = True
+            print(f"torchrl {torchrl.__version__} found: timing GPWorldModel.uncertain_forward too "
+                  f"(up to an estimated {mem_gb:.1f} GB)")
+        except ImportError as exc:
+            print(f"torchrl not importable ({exc}); skipping the TorchRL comparison")
+    Base = load_baseline(args.baseline) if args.baseline else None
+    print("one step = moment matching + backward to (mean, cov); times: median [min] ms\n")
+    header = f"{'config':<9}{'model':<12}{'n':>5}{'c':>5}{'ms/step':>17}{'GFLOP/s':>9}{'% matmul':>9}"
     header += f"{'torchrl ms':>12}{'ratio':>8}"
+    if Base is not None:
+        header += f"{'base ms':>10}{'speedup':>9}"
     print(header)
     print("-" * len(header))
-    for n in args.sizes:
-        X, Y, ell, sf2, sn2, mean, cov = make_problem(n)
-        for sparse in (False, True):
-            if sparse and args.inducing >= n:
-                continue
-            Z = (
-                X[torch.randperm(n, generator=torch.Generator().manual_seed(1))[: args.inducing]]
-                if sparse
-                else None
-            )
-            mm = GPMomentMatcher(X, Y, ell, sf2, sn2, inducing=Z)
-            c = args.inducing if sparse else n
-            t = time_step(ours_step(mm, mean, cov), args.repeats)
-            gf = 3 * useful_flops(c, sparse) / t / 1e9
-            tr_ms, ratio = "", ""
-            if have_torchrl and not sparse:
-                need_gb = 4 * E * E * n * n * D * 8 / 1e9
-                if need_gb > args.torchrl_mem_gb:
-                    tr_ms, ratio = f"skip({need_gb:.0f}GB)", ""
-                else:
-                    model = torchrl_setup(X, ell, sf2, sn2, mm, n)
-                    run_tr = torchrl_step(model, mean, cov)
-                    t_tr = time_step(run_tr, args.repeats)
-                    m_t, s_t = run_tr()
-                    M, Sd, C = mm(mean, cov)
-                    ours_t = cov[:S_DIM, :S_DIM] + Sd + C[:S_DIM] + C[:S_DIM].T + torch.diag(sn2)
-                    ours_t = ours_t + 1e-8 * torch.eye(S_DIM, dtype=DT)
-                    err_m = float((m_t - (mean[:S_DIM] + M)).abs().max())
-                    err_s = float((s_t - ours_t).abs().max() / ours_t.abs().max())
-                    tr_ms, ratio = f"{t_tr * 1e3:.1f}", f"{t_tr / t:.1f}x"
-                    print(
-                        f"  (torchrl vs ours at n = {n}: max |mean diff| {err_m:.1e}, "
-                        f"max |cov diff| / max |cov| {err_s:.1e})"
-                    )
-            name = f"FITC m={args.inducing}" if sparse else "exact"
-            row = f"{name:<14}{n:>6}{c:>6}{t * 1e3:>10.1f}{gf:>10.2f}{100 * gf / ref:>10.1f}"
-            print(row + f"{tr_ms:>12}{ratio:>8}")
+    for cfg in args.configs:
+        E, D = CONFIGS[cfg]
+        for n in args.sizes:
+            X, Y, ell, sf2, sn2, mean, cov = make_problem(n, E=E, D=D)
+            for sparse in (False, True):
+                if sparse and args.inducing >= n:
+                    continue
+                perm = torch.randperm(n, generator=torch.Generator().manual_seed(1))
+                Z = X[perm[: args.inducing]] if sparse else None
+                mm = GPMomentMatcher(X, Y, ell, sf2, sn2, inducing=Z)
+                c = args.inducing if sparse else n
+                t, t_min = time_step(ours_step(mm, mean, cov), args.repeats)
+                gf = 3 * useful_flops(c, sparse, E, D) / t / 1e9
+                tr_ms, ratio = "", ""
+                if have_torchrl and not sparse:
+                    need_gb = 4 * E * E * n * n * D * 8 / 1e9
+                    if need_gb > mem_gb:
+                        tr_ms = f"skip({need_gb:.0f}GB)"
+                    else:
+                        model = torchrl_setup(X, ell, sf2, sn2, mm, E, D)
+                        run_tr = torchrl_step(model, mean, cov, E)
+                        t_tr, _ = time_step(run_tr, args.torchrl_repeats)
+                        m_t, s_t = run_tr()
+                        M, Sd, C = mm(mean, cov)
+                        ours_t = cov[:E, :E] + Sd + C[:E] + C[:E].T + torch.diag(sn2)
+                        ours_t = ours_t + 1e-8 * torch.eye(E, dtype=DT)
+                        err_m = float((m_t - (mean[:E] + M)).abs().max())
+                        err_s = float((s_t - ours_t).abs().max() / ours_t.abs().max())
+                        tr_ms, ratio = f"{t_tr * 1e3:.0f}", f"{t_tr / t:.0f}x"
+                        print(
+                            f"  ({cfg} n = {n}: torchrl vs ours max |mean diff| {err_m:.1e}, "
+                            f"max |cov diff| / max |cov| {err_s:.1e})"
+                        )
+                        del model, run_tr
+                name = f"FITC m={args.inducing}" if sparse else "exact"
+                ms = f"{t * 1e3:.1f} [{t_min * 1e3:.1f}]"
+                row = f"{cfg:<9}{name:<12}{n:>5}{c:>5}{ms:>17}{gf:>9.2f}{100 * gf / ref:>9.1f}"
+                row += f"{tr_ms:>12}{ratio:>8}"
+                if Base is not None:
+                    base = Base(X, Y, ell, sf2, sn2, inducing=Z)
+                    tb, _ = time_step(ours_step(base, mean, cov), args.repeats)
+                    t2, _ = time_step(ours_step(mm, mean, cov), args.repeats)  # again, same load
+                    row += f"{tb * 1e3:>10.1f}{tb / min(t, t2):>8.2f}x"
+                print(row, flush=True)
     print(
         "\nratio = TorchRL time / ours (> 1: ours faster). GFLOP/s counts useful flops (fwd + bwd = 3 x fwd)."
     )

@@ -26,8 +26,11 @@ inputs or FITC pseudo-inputs), ``Lambda_a = diag(ell_a**2)``, ``B_a = Lambda_a^-
     S_ab  = beta_a' Q_ab beta_b - M_a M_b + delta_ab (sf2_a - tr(iK_a Q_aa))   (model uncertainty)
 
 ``Q_ab`` is formed with the log-sum trick from the ``n x D`` scaled inputs and one ``D x D`` quadratic form
-per output pair (never an ``E x E x n x n x D`` array): memory is ``O(p n² + E n D)`` per input, ``p``
-the output pairs evaluated together (pairs are processed in chunks under a memory budget). ``R_ab^-1 cov`` is
+per output pair (never an ``E x E x n x n x D`` array), as one augmented matmul per pair, and contracted
+with ``beta`` and the ``iK`` trace in one custom autograd function whose backward pass recomputes the
+``n x n`` matrices instead of storing them: memory is ``O(p n² + E n D)`` per input for ``p`` the pairs
+of one cache-sized tile (at most a memory budget), ``O(E² n D)`` for the graph of a rollout step, and
+only the upper triangle ``a <= b`` of pairs is evaluated. ``R_ab^-1 cov`` is
 evaluated in the symmetric, well-conditioned form ``P^-1/2 (A + I)^-1 A P^-1/2`` with
 ``P = Lambda_a^-1 + Lambda_b^-1`` and ``A = P^1/2 cov P^1/2`` (so ``cov`` may be singular, even zero).
 
@@ -43,6 +46,7 @@ appears; the mean-only variant adds ``1e-6`` to every diagonal entry of ``S``.
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from collections.abc import Sequence
@@ -52,6 +56,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from sim.errors import DataError, ModelFittingError
 
@@ -73,6 +78,7 @@ MEAN_ONLY_JITTER = 1e-6
 _JITTER_START = 1e-9
 _JITTER_STOP = 1e-3
 _PAIR_BUDGET = 2**22  # float64 entries of one chunk of Q matrices (32 MiB)
+_TILE_ENTRIES = 2**17  # float64 entries of Q matrices processed together (1 MiB: stays in the L2 cache)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -232,22 +238,40 @@ def validate_gaussian(
 # ----------------------------------------------------------------------------------------------------------
 # the moment-matching core
 # ----------------------------------------------------------------------------------------------------------
-def _pair_groups(E: int) -> tuple[list[tuple[Tensor, Tensor]], Tensor]:
-    """Index pairs ``(a, b)``, ``a <= b``: the diagonal group first, then the off-diagonal one.
+@dataclass(frozen=True)
+class _Pairs:
+    """Output pairs ``(a, b)``, ``a <= b``, diagonal first (``k < E`` is ``(k, k)``), as device tensors.
 
-    Returns the groups and a `P x (E*E)` 0/1 scatter matrix writing pair ``k`` to ``(a, b)`` and ``(b, a)``.
+    Attributes:
+        ia, ib: `P` first / second output of each pair, ``P = E (E + 1) / 2``.
+        ia_off, ib_off: the off-diagonal part (``ia[E:]``, ``ib[E:]``).
+        sym: `E x E` pair index of ``(a, b)`` and ``(b, a)`` (a gather writes the symmetric ``S``).
     """
-    diag = torch.arange(E)
+
+    ia: Tensor
+    ib: Tensor
+    ia_off: Tensor
+    ib_off: Tensor
+    sym: Tensor
+
+
+@functools.lru_cache(maxsize=64)
+def _pairs(E: int, device: torch.device) -> _Pairs:
     iu = torch.triu_indices(E, E, offset=1)
-    groups = [(diag, diag)]
-    if iu.shape[1]:
-        groups.append((iu[0], iu[1]))
-    ia = torch.cat([g[0] for g in groups])
-    ib = torch.cat([g[1] for g in groups])
-    scatter = torch.zeros(len(ia), E * E, dtype=torch.float64)
-    scatter[torch.arange(len(ia)), ia * E + ib] = 1.0
-    scatter[torch.arange(len(ia)), ib * E + ia] = 1.0
-    return groups, scatter
+    diag = torch.arange(E)
+    ia = torch.cat([diag, iu[0]])
+    ib = torch.cat([diag, iu[1]])
+    sym = torch.empty(E, E, dtype=torch.long)
+    k = torch.arange(len(ia))
+    sym[ia, ib] = k
+    sym[ib, ia] = k
+    to = functools.partial(torch.Tensor.to, device=device)
+    return _Pairs(to(ia), to(ib), to(iu[0]), to(iu[1]), to(sym))
+
+
+@functools.lru_cache(maxsize=16)
+def _eye(D: int, device: torch.device) -> Tensor:
+    return torch.eye(D, dtype=torch.float64, device=device)
 
 
 @dataclass
@@ -267,11 +291,101 @@ class _Uncertainty:
     m: int
     iK: Tensor
     factors: list[tuple[Tensor, Tensor]]
+    outs: Tensor | None = None  # ``outputs`` as a device tensor (set by ``GPMomentMatcher._set_state``)
+    full: bool = False  # the group covers all outputs and all centres, in order (no indexing needed)
 
 
-def _logdet_i_plus(A: Tensor) -> Tensor:
-    """``log det(I + A)`` for symmetric PSD ``A`` (`... x D x D`), accurate also when ``A`` is tiny."""
-    return torch.log1p(torch.linalg.eigvalsh(A).clamp_min(-0.5)).sum(-1)
+def _logdet_i_plus(A: Tensor, L: Tensor) -> Tensor:
+    """``log det(I + A)`` for PSD ``A`` (`... x D x D`) from ``L = chol(I + A)``, accurate for tiny ``A``.
+
+    ``L_ii² = 1 + delta_i`` with ``delta_i = A_ii - sum_{k<i} L_ik²`` (the Schur complements, ``>= 0`` for PSD
+    ``A``); ``delta_i`` is formed from ``A`` and the off-diagonal of ``L`` (both of the scale of ``A``), never
+    as ``L_ii² - 1``, so ``sum log1p(delta_i)`` keeps full relative accuracy as ``A -> 0``, as the
+    eigenvalue form ``sum log1p(lambda_i)`` does, at the cost of one elementwise pass.
+    """
+    off = L.tril(-1)
+    delta = A.diagonal(dim1=-2, dim2=-1) - (off * off).sum(-1)
+    return torch.log1p(delta.clamp_min(-0.5)).sum(-1)
+
+
+def _pair_tiles(P: int, nd: int, per_tile: int) -> list[tuple[int, int]]:
+    """Ranges of pairs ``[s, e)`` with at most ``per_tile`` pairs, none straddling ``nd``."""
+    out = []
+    for lo, hi in ((0, nd), (nd, P)):
+        out += [(s, min(s + per_tile, hi)) for s in range(lo, hi, per_tile)]
+    return out
+
+
+class _QContract(torch.autograd.Function):
+    """``val_k = sum_ij W_k,ij expm1(X_k,ij)``, ``X_k = left_k right_k'`` (`m x m`), for the pairs ``k``.
+
+    ``W_k = wl_k wr_k'`` (rank one: the off-diagonal output pairs ``beta_a' (Q_ab - q_a q_b') beta_b`` with
+    ``wl = q_a beta_a``), and for ``k < nd`` (the diagonal pairs of a model with uncertainty)
+    ``W_k = (wl_k wr_k') ∘ Wc_k`` with ``Wc_a = beta_a beta_a' - iK_a`` and ``wl = wr = q_a``, which is
+    ``beta_a' (Q_aa - q q') beta_a - tr(iK_a (Q_aa - q q'))`` in one contraction.
+
+    The `m x m` matrices are formed one cache-sized tile of pairs at a time, so that each ``expm1`` and
+    contraction runs on cache-resident data, and none of them is kept: the backward pass recomputes ``X``
+    tile by tile (memory ``O(tile)`` instead of ``O(P m²)`` per step of a rollout, and no cache misses on
+    stored matrices). It needs only ``exp(X)``, the exact derivative of ``expm1(X)``, which is much cheaper
+    than ``expm1``; the accurate ``expm1``-based vectors ``H wr`` and ``H' wl`` (``H = expm1(X) ∘ W / (wl
+    wr')``), the gradients with respect to the weights, are formed in the forward pass alongside the value.
+
+    Args (forward):
+        left, right: `B x P x m x K`; wl, wr: `B x P x m`; Wc: `bm x nd x m x m` or None (``nd = 0``);
+        per_tile: pairs per tile.
+
+    Returns:
+        `B x P` values.
+    """
+
+    @staticmethod
+    def forward(ctx, left, right, wl, wr, Wc, per_tile):  # type: ignore[override]
+        P = left.shape[-3]
+        nd = 0 if Wc is None else Wc.shape[-3]
+        tiles = _pair_tiles(P, nd, per_tile)
+        grad = any(ctx.needs_input_grad)
+        hr, hl = [], []
+        wrc, wlr = wr[..., None], wl[..., None, :]
+        for s, e in tiles:
+            H = torch.matmul(left[..., s:e, :, :], right[..., s:e, :, :].transpose(-1, -2)).expm1_()
+            if s < nd:
+                H.mul_(Wc[..., s:e, :, :])
+            hr.append(torch.matmul(H, wrc[..., s:e, :, :]))  # B x p x m x 1
+            if grad:
+                hl.append(torch.matmul(wlr[..., s:e, :, :], H))  # B x p x 1 x m
+        hr = _cat(hr, -3).squeeze(-1)  # H wr, B x P x m
+        ctx.tiles, ctx.nd = tiles, nd
+        if grad:
+            ctx.save_for_backward(left, right, wl, wr, Wc, hr, _cat(hl, -3).squeeze(-2))
+        return (wl * hr).sum(-1)
+
+    @staticmethod
+    @once_differentiable  # first derivatives only (a double backward raises instead of being wrong)
+    def backward(ctx, gval):  # type: ignore[override]
+        left, right, wl, wr, Wc, hr, hl = ctx.saved_tensors
+        need_wc = Wc is not None and ctx.needs_input_grad[4]
+        bR = wr[..., None] * right  # B x P x m x K
+        aL = wl[..., None] * left
+        yl, yr, dwc = [], [], []
+        for s, e in ctx.tiles:
+            X = torch.matmul(left[..., s:e, :, :], right[..., s:e, :, :].transpose(-1, -2))
+            if need_wc and s < ctx.nd:
+                gt = gval[..., s:e, None, None]
+                dwc.append(gt * torch.expm1(X) * wl[..., s:e, :, None] * wr[..., s:e, None, :])
+            A = X.exp_()  # d expm1(X) / dX
+            if s < ctx.nd:
+                A.mul_(Wc[..., s:e, :, :])
+            yl.append(torch.matmul(A, bR[..., s:e, :, :]))
+            yr.append(torch.matmul(A.transpose(-1, -2), aL[..., s:e, :, :]))
+        g2 = gval[..., None]
+        ga, gb = (g2 * wl)[..., None], (g2 * wr)[..., None]
+        grad_wc = _cat(dwc, -3).sum_to_size(Wc.shape) if need_wc else None
+        return ga * _cat(yl, -3), gb * _cat(yr, -3), g2 * hr, g2 * hl, grad_wc, None
+
+
+def _cat(parts: list[Tensor], dim: int) -> Tensor:
+    return torch.cat(parts, dim=dim) if len(parts) > 1 else parts[0]
 
 
 def _moments_core(
@@ -283,19 +397,19 @@ def _moments_core(
     var_add: Tensor,
     mean: Tensor,
     cov: Tensor,
-    groups: list[tuple[Tensor, Tensor]],
-    scatter: Tensor,
+    Wc: Tensor | None,
     pair_budget: int = _PAIR_BUDGET,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Moments of ``f_a(x) = sf2_a sum_i beta_ai exp(-|(x - c_ai)/ell_a|²/2)`` plus optional GP variance.
 
     The output covariance is formed *centred*: with ``q_ai = E_x[k_a(x, c_i)]`` (so ``M_a = beta_a' q_a``),
     ``Q_ab - q_a q_b' = q_a q_b' * expm1(delta_ab)`` where the exponent ``delta_ab`` is assembled from terms
-    that are each proportional to ``cov`` (log-determinants via ``log1p`` of eigenvalues). This is the same
-    quantity as pilco's ``beta' Q beta - M²`` but without its cancellation, which for ill-conditioned ``K``
-    (large ``|beta|``) loses ``eps (sum |beta q|)²`` and can make ``S`` indefinite at small input variance.
-    Likewise ``sf2 - tr(iK Q) = (sf2 - q' iK q) - tr(iK (Q - q q'))`` with ``q' iK q`` from triangular
-    solves.
+    that are each proportional to ``cov`` (log-determinants via ``log1p`` of Schur complements). This is the
+    same quantity as pilco's ``beta' Q beta - M²`` but without its cancellation, which for ill-conditioned
+    ``K`` (large ``|beta|``) loses ``eps (sum |beta q|)²`` and can make ``S`` indefinite at small input
+    variance. Likewise ``sf2 - tr(iK Q) = (sf2 - q' iK q) - tr(iK (Q - q q'))`` with ``q' iK q`` from
+    triangular solves; the trace is contracted together with the ``beta`` term through
+    ``Wc = beta beta' - iK`` (see :class:`_QContract`).
 
     Args:
         centres: `bm x Ec x m x D` centres (``Ec`` is 1 when shared by all outputs, else ``E``).
@@ -305,7 +419,8 @@ def _moments_core(
         unc: model-uncertainty groups (empty for mean-only).
         var_add: `bm x E` added to the diagonal of ``S`` (the mean-only jitter; 0 for uncertain outputs).
         mean: `b x D`; cov: `b x D x D` (validated, symmetric).
-        groups, scatter: from :func:`_pair_groups`.
+        Wc: `bm x E x m x m` ``beta_a beta_a' - iK_a`` (zero-padded ``iK``) when ``unc``, else None.
+        pair_budget: float64 entries of `m x m` matrices formed at once (at most; tiles are cache-sized).
 
     Returns:
         ``M`` `B x E`, ``S`` `B x E x E`, ``C`` `B x D x E`, ``V = inv(cov) C`` `B x D x E` (computed without
@@ -314,7 +429,8 @@ def _moments_core(
     D = mean.shape[-1]
     E = beta.shape[-2]
     m = centres.shape[-2]
-    eye = torch.eye(D, dtype=mean.dtype, device=mean.device)
+    eye = _eye(D, mean.device)
+    pairs = _pairs(E, mean.device)
     iell = 1.0 / ell  # bm x E x D
     iell2 = iell * iell
 
@@ -325,7 +441,7 @@ def _moments_core(
     Amat = iell[..., :, :, None] * cov_ * iell[..., :, None, :]  # Lambda^-1/2 cov Lambda^-1/2, B x E x D x D
     Lb = torch.linalg.cholesky(Amat + eye)
     t = torch.cholesky_solve(inn.transpose(-1, -2), Lb).transpose(-1, -2)  # inn B^-1, B x E x m x D
-    logdet_b = _logdet_i_plus(Amat)  # B x E
+    logdet_b = _logdet_i_plus(Amat, Lb)  # B x E
     logc = torch.log(sf2) - 0.5 * logdet_b  # B x E
     q = torch.exp(logc[..., None] - 0.5 * (inn * t).sum(-1))  # E_x[k_a(x, c_i)], B x E x m
     w = q * beta  # B x E x m
@@ -336,65 +452,42 @@ def _moments_core(
     # g_ai = zeta_i' (Lambda^-1 - (cov + Lambda)^-1) zeta_i / 2 = t_i' A inn_i / 2, proportional to cov
     g = 0.5 * (t * (inn @ Amat)).sum(-1)  # B x E x m
 
-    # ---- output covariance: centred Q_ab via the log-sum trick -----------------------------------------
+    # ---- output covariance: centred Q_ab via the log-sum trick, all P = E(E+1)/2 pairs at once ----------
     u = inn * iell[..., :, None, :]  # zeta / ell², B x E x m x D
-    batch_numel = max(1, math.prod(torch.broadcast_shapes(u.shape[:-3], beta.shape[:-2])))
-    chunk = max(1, pair_budget // (batch_numel * m * m))
-    pair_vals = []
-    for gi, (ga, gb) in enumerate(groups):
-        is_diag = gi == 0
-        for s0 in range(0, len(ga), chunk):
-            ia, ib = ga[s0 : s0 + chunk].to(mean.device), gb[s0 : s0 + chunk].to(mean.device)
-            P = iell2[..., ia, :] + iell2[..., ib, :]  # bm x p x D
-            sq = torch.sqrt(P)
-            A2 = sq[..., :, None] * cov_ * sq[..., None, :]  # B x p x D x D
-            Lr = torch.linalg.cholesky(A2 + eye)
-            Tm = torch.cholesky_solve(A2, Lr)  # (A + I)^-1 A
-            Tm = 0.5 * (Tm + Tm.transpose(-1, -2))
-            T = Tm / (sq[..., :, None] * sq[..., None, :])  # R^-1 cov, B x p x D x D
-            const = 0.5 * (logdet_b[..., ia] + logdet_b[..., ib] - _logdet_i_plus(A2))  # B x p
-            ua = u[..., ia, :, :]
-            uaT = ua @ T
-            qa = 0.5 * (uaT * ua).sum(-1)
-            ea = qa - g[..., ia, :] + const[..., None]  # B x p x m
-            if is_diag:
-                ub, eb = ua, qa - g[..., ib, :]
-            else:
-                ub = u[..., ib, :, :]
-                eb = 0.5 * ((ub @ T) * ub).sum(-1) - g[..., ib, :]
-            # one matmul forms delta_ij = ea_i + eb_j + ua_i' T ub_j (augmented columns): B x p x m x m
-            one_a, one_b = torch.ones_like(ea)[..., None], torch.ones_like(eb)[..., None]
-            left = torch.cat([uaT, ea[..., None], one_a], dim=-1)
-            right = torch.cat([ub, one_b, eb[..., None]], dim=-1)
-            Ex = torch.expm1(left @ right.transpose(-1, -2))  # (Q - q q') / (q q')
-            wb = w[..., ib, :]
-            val = (w[..., ia, :] * (Ex @ wb[..., None]).squeeze(-1)).sum(-1)  # B x p
-            if is_diag:
-                for grp in unc:  # - tr(iK (Q - q q')) for this chunk's uncertain outputs
-                    sel = [(a - s0, j) for j, a in enumerate(grp.outputs) if s0 <= a < s0 + len(ia)]
-                    if not sel:
-                        continue
-                    ks = torch.tensor([s_[0] for s_ in sel], device=mean.device)
-                    js = torch.tensor([s_[1] for s_ in sel], device=mean.device)
-                    mu_ = grp.m
-                    qs = q[..., ks + s0, :mu_]
-                    tr = (
-                        ((grp.iK[..., js, :, :] * Ex[..., ks, :mu_, :mu_]) @ qs[..., None]).squeeze(-1) * qs
-                    ).sum(-1)
-                    val = val.index_add(-1, ks, -tr)
-            pair_vals.append(val)
-    S_pairs = torch.cat(pair_vals, dim=-1)  # B x P
-    S = (S_pairs @ scatter.to(S_pairs.device)).reshape(S_pairs.shape[:-1] + (E, E))
+    ia, ib = pairs.ia, pairs.ib
+    sq = torch.sqrt(iell2.index_select(-2, ia) + iell2.index_select(-2, ib))  # P^1/2, bm x P x D
+    A2 = sq[..., :, None] * cov_ * sq[..., None, :]  # B x P x D x D
+    Lr = torch.linalg.cholesky(A2 + eye)
+    Tm = torch.cholesky_solve(A2, Lr)  # (A + I)^-1 A
+    T = (Tm + Tm.transpose(-1, -2)) / (2.0 * sq[..., :, None] * sq[..., None, :])  # R^-1 cov, B x P x D x D
+    const = 0.5 * (logdet_b.index_select(-1, ia) + logdet_b.index_select(-1, ib) - _logdet_i_plus(A2, Lr))
+    ua, ub = u.index_select(-3, ia), u.index_select(-3, ib)  # B x P x m x D
+    uaT, ubT = ua @ T, ub @ T
+    ea = 0.5 * (uaT * ua).sum(-1) - g.index_select(-2, ia) + const[..., None]  # B x P x m
+    eb = 0.5 * (ubT * ub).sum(-1) - g.index_select(-2, ib)
+    # delta_ij = ea_i + eb_j + ua_i' T ub_j as one matmul of augmented columns: left_i' right_j
+    one = torch.ones((), dtype=ea.dtype, device=ea.device).expand(ea.shape)[..., None]
+    left = torch.cat([uaT, ea[..., None], one], dim=-1)
+    right = torch.cat([ub, one, eb[..., None]], dim=-1)
+    if Wc is not None:  # diagonal pairs: q' ((Q - q q') ∘ (beta beta' - iK)) q / (q q')
+        wl = torch.cat([q, w.index_select(-2, pairs.ia_off)], dim=-2)
+        wr = torch.cat([q, w.index_select(-2, pairs.ib_off)], dim=-2)
+    else:
+        wl, wr = w.index_select(-2, ia), w.index_select(-2, ib)
+    nb = max(1, math.prod(left.shape[:-3]))
+    per_tile = max(1, min(pair_budget, _TILE_ENTRIES) // (nb * m * m))
+    val = _QContract.apply(left, right, wl, wr, Wc, per_tile)  # B x P
+
     diag = var_add.expand(M.shape)
     for grp in unc:  # + sf2 - q' iK q (the GP's variance at the "mean kernel vector")
-        outs = torch.tensor(grp.outputs, device=mean.device)
-        qg = q[..., outs, : grp.m]
-        v0 = sf2[..., outs].expand(qg.shape[:-1])
+        qg = q if grp.full else q[..., grp.outs, : grp.m]
+        v0 = (sf2 if grp.full else sf2[..., grp.outs]).expand(qg.shape[:-1])
         for F, scale in grp.factors:
             z = torch.linalg.solve_triangular(F, qg[..., None], upper=False).squeeze(-1)
             v0 = v0 - scale * (z * z).sum(-1)
-        diag = diag.index_add(-1, outs, v0)
-    S = S + torch.diag_embed(diag)
+        diag = diag + v0 if grp.full else diag.index_add(-1, grp.outs, v0)
+    S_pairs = torch.cat([val[..., :E] + diag, val[..., E:]], dim=-1)
+    S = S_pairs.index_select(-1, pairs.sym.reshape(-1)).reshape(S_pairs.shape[:-1] + (E, E))
     return M, S, C, V.transpose(-1, -2)
 
 
@@ -653,8 +746,21 @@ class GPMomentMatcher:
     def _set_state(self, *, centres, beta, ell, sf2, unc, var_add, out_map) -> None:
         self._centres, self._beta, self._ell, self._sf2 = centres, beta, ell, sf2
         self._unc, self._var_add, self._out_map = unc, var_add, out_map
-        self._groups, self._scatter = _pair_groups(beta.shape[-2])
-        self._scatter = self._scatter.to(beta.device)
+        E, m = beta.shape[-2:]
+        for grp in unc:
+            grp.outs = torch.tensor(grp.outputs, dtype=torch.long, device=beta.device)
+            grp.full = grp.outputs == list(range(E)) and grp.m == m
+        self._Wc = None
+        if unc:  # beta_a beta_a' - iK_a (iK zero-padded to m x m, zero for outputs without uncertainty)
+            Wc = beta[..., :, None] * beta[..., None, :]
+            for grp in unc:
+                if grp.full:
+                    Wc = Wc - grp.iK
+                else:
+                    pad = m - grp.m
+                    iK = torch.nn.functional.pad(grp.iK, (0, pad, 0, pad))
+                    Wc = Wc.index_add(-3, grp.outs, -iK.expand(Wc.shape[:-3] + iK.shape[-3:]))
+            self._Wc = Wc
 
     # -- properties ----------------------------------------------------------------------------------------
     @property
@@ -701,7 +807,9 @@ class GPMomentMatcher:
             return_v: also return ``V = inv(cov) @ C`` `B x D x E` (pilco's convention), computed without
                 inverting ``cov`` (so also for singular ``cov``); chain rule for a larger state ``y``
                 containing ``x``: ``Cov[y, f(x)] = Cov[y, x] V``.
-            pair_budget: float64 entries of ``Q`` matrices formed at once (memory knob, default 4 Mi).
+            pair_budget: float64 entries of ``Q`` matrices formed at once (memory knob, default 4 Mi; they
+                are processed in cache-sized tiles of at most this size and recomputed by the backward pass,
+                never stored).
 
         Returns:
             ``M``: `B x E` mean; ``S``: `B x E x E` covariance; ``C``: `B x D x E` ``Cov[x, f(x)]`` (plain
@@ -722,8 +830,7 @@ class GPMomentMatcher:
             self._var_add,
             mean,
             cov,
-            self._groups,
-            self._scatter,
+            self._Wc,
             pair_budget,
         )
         if self._out_map is not None:
@@ -754,7 +861,7 @@ class GPMomentMatcher:
         mu = (k @ self._beta[..., None]).squeeze(-1)  # B x E x N
         var = torch.zeros_like(mu)
         for grp in self._unc:  # sf2 - k' iK k via triangular solves
-            outs = torch.tensor(grp.outputs, device=mu.device)
+            outs = grp.outs
             ko = k[..., outs, :, : grp.m].transpose(-1, -2)  # B x Eu x m x N
             v = self._sf2[..., outs, None].expand(ko.shape[:-2] + ko.shape[-1:])
             for F, scale in grp.factors:

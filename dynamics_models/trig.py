@@ -9,6 +9,7 @@ amplitude per angle, default 1). Their mean and covariance follow from
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -18,6 +19,15 @@ from torch import Tensor
 from dynamics_models.moment_match import _to_tensor, validate_gaussian
 
 __all__ = ["trig_moments"]
+
+
+@functools.lru_cache(maxsize=64)
+def _layout(idx: tuple[int, ...], D: int, device: torch.device) -> tuple[Tensor, Tensor]:
+    """Angle indices as a device tensor and the `D x 2A` 0/1 selector of the angle rows of ``V``."""
+    it = torch.tensor(idx, dtype=torch.long, device=device)
+    sel = torch.zeros(D, 2 * len(idx), dtype=torch.float64, device=device)
+    sel[it.repeat_interleave(2), torch.arange(2 * len(idx), device=device)] = 1.0
+    return it, sel
 
 
 def trig_moments(
@@ -64,7 +74,7 @@ def trig_moments(
     e = torch.ones(A, dtype=mean.dtype, device=mean.device) if scale is None else _to_tensor(scale, "scale")
     if e.shape != (A,):
         raise DataError(f"scale has shape {tuple(e.shape)}; expected ({A},) for {A} angles")
-    it = torch.tensor(idx, dtype=torch.long, device=mean.device)
+    it, sel = _layout(tuple(idx), D, mean.device)
     m = mean[..., it]  # ... x A
     s = cov[..., it[:, None], it[None, :]]  # ... x A x A
     v = torch.diagonal(s, dim1=-2, dim2=-1)  # ... x A
@@ -92,8 +102,6 @@ def trig_moments(
 
     # V = inv(cov) Cov[x, features]: row i_k holds (E[e cos], -E[e sin]) of angle k, zero elsewhere
     Vblock = torch.stack([ec, -es], dim=-1).flatten(-2)  # ... x 2A
-    sel = torch.zeros(D, 2 * A, dtype=mean.dtype, device=mean.device)
-    sel[it.repeat_interleave(2), torch.arange(2 * A, device=mean.device)] = 1.0
     V = sel * Vblock[..., None, :]  # ... x D x 2A
     C = cov @ V
     if return_v:

@@ -1,0 +1,119 @@
+"""Tests of the fast paths of ``dynamics_models.moment_match``: the custom ``Q`` contraction (gradcheck of its
+hand-written backward), the Cholesky log-determinant, tiling invariance and the memory of the backward."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from dynamics_models import GPMomentMatcher
+from dynamics_models.moment_match import _logdet_i_plus, _QContract
+
+DT = torch.float64
+
+
+def _contract_inputs(seed: int, batch: tuple[int, ...], P: int, nd: int, m: int, K: int, wc_grad: bool):
+    g = torch.Generator().manual_seed(seed)
+    left = 0.3 * torch.randn(*batch, P, m, K, generator=g, dtype=DT)
+    right = 0.3 * torch.randn(*batch, P, m, K, generator=g, dtype=DT)
+    wl = torch.randn(*batch, P, m, generator=g, dtype=DT)
+    wr = torch.randn(*batch, P, m, generator=g, dtype=DT)
+    Wc = None
+    if nd:
+        Wc = torch.randn(nd, m, m, generator=g, dtype=DT)
+        Wc = (0.5 * (Wc + Wc.mT)).requires_grad_(wc_grad)
+    return [t.requires_grad_(True) for t in (left, right, wl, wr)] + [Wc]
+
+
+def _reference_contract(left, right, wl, wr, Wc):
+    Ex = torch.expm1(left @ right.transpose(-1, -2))
+    W = wl[..., :, None] * wr[..., None, :]
+    if Wc is not None:
+        nd = Wc.shape[-3]
+        W = torch.cat([W[..., :nd, :, :] * Wc, W[..., nd:, :, :]], dim=-3)
+    return (W * Ex).sum((-1, -2))
+
+
+@pytest.mark.parametrize("per_tile", [1, 2, 5])
+@pytest.mark.parametrize("nd", [0, 2])
+def test_q_contract_matches_reference_and_gradcheck(per_tile, nd):
+    inputs = _contract_inputs(0, (2,), P=5, nd=nd, m=4, K=3, wc_grad=True)
+    val = _QContract.apply(*inputs, per_tile)
+    torch.testing.assert_close(val, _reference_contract(*inputs), rtol=1e-13, atol=1e-14)
+    assert torch.autograd.gradcheck(
+        lambda *a: _QContract.apply(*a, per_tile), tuple(inputs), eps=1e-6, atol=1e-8, rtol=1e-6
+    )
+
+
+def test_q_contract_broadcasts_model_batch_and_skips_fixed_wc():
+    inputs = _contract_inputs(1, (3, 2), P=4, nd=1, m=5, K=4, wc_grad=False)
+    assert torch.autograd.gradcheck(
+        lambda *a: _QContract.apply(*a, 2), tuple(inputs), eps=1e-6, atol=1e-8, rtol=1e-6
+    )
+    val = _QContract.apply(*inputs, 1)
+    torch.testing.assert_close(val, _reference_contract(*inputs), rtol=1e-13, atol=1e-14)
+
+
+def test_logdet_i_plus_is_exact_and_accurate_for_tiny_matrices():
+    g = torch.Generator().manual_seed(2)
+    B = torch.randn(4, 6, 6, generator=g, dtype=DT)
+    for scale in (1.0, 1e-6, 1e-13):
+        A = scale * B @ B.mT
+        L = torch.linalg.cholesky(A + torch.eye(6, dtype=DT))
+        ref = torch.log1p(torch.linalg.eigvalsh(A)).sum(-1)  # eigenvalues of tiny A: relative accuracy
+        torch.testing.assert_close(_logdet_i_plus(A, L), ref, rtol=1e-12, atol=0)
+    zero = torch.zeros(2, 3, 3, dtype=DT)
+    L0 = torch.linalg.cholesky(zero + torch.eye(3, dtype=DT))
+    assert float(_logdet_i_plus(zero, L0).abs().max()) == 0.0
+
+
+def _model(variant: str, n: int = 12, D: int = 3, E: int = 3, seed: int = 3):
+    g = torch.Generator().manual_seed(seed)
+    X = torch.randn(n, D, generator=g, dtype=DT)
+    Y = torch.sin(X @ torch.randn(D, E, generator=g, dtype=DT))
+    ell = 0.8 + torch.rand(E, D, generator=g, dtype=DT)
+    sf2 = 0.5 + torch.rand(E, generator=g, dtype=DT)
+    sn2 = 0.02 + 0.01 * torch.rand(E, generator=g, dtype=DT)
+    Z = X[::2] + 0.1 if variant == "sparse" else None
+    if variant == "sum":
+        prior = GPMomentMatcher(X[: n // 2], Y[: n // 2], ell, sf2, sn2, model_uncertainty=False)
+        return GPMomentMatcher.sum_of([prior, GPMomentMatcher(X, Y, ell, sf2, sn2, inducing=X[::3])])
+    return GPMomentMatcher(X, Y, ell, sf2, sn2, inducing=Z, model_uncertainty=variant != "mean_only")
+
+
+@pytest.mark.parametrize("variant", ["exact", "sparse", "mean_only", "sum"])
+def test_tiling_does_not_change_values_or_gradients(variant):
+    mm = _model(variant)
+    g = torch.Generator().manual_seed(4)
+    mean = torch.randn(2, 3, generator=g, dtype=DT)
+    A = torch.randn(2, 3, 3, generator=g, dtype=DT)
+    cov = 0.2 * A @ A.mT
+    out = []
+    for budget in (1, 300, 2**22):
+        m, c = mean.clone().requires_grad_(True), cov.clone().requires_grad_(True)
+        M, S, C = mm(m, c, validate=False, pair_budget=budget)
+        (M.sum() + (S * S).sum() + C.sum()).backward()
+        out.append([M, S, C, m.grad, c.grad])
+    for other in out[1:]:
+        for a, b in zip(out[0], other, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-15)
+
+
+def test_backward_keeps_no_pair_matrices():
+    """The ``m x m`` matrices of the pairs are recomputed by the backward pass, never saved."""
+    E, m = 4, 30
+    mm = _model("exact", n=m, E=E)
+    P = E * (E + 1) // 2
+    sizes = []
+
+    def pack(t):
+        sizes.append(t.numel())
+        return t
+
+    mean = torch.zeros(3, dtype=DT, requires_grad=True)
+    cov = (0.1 * torch.eye(3, dtype=DT)).requires_grad_(True)
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        M, S, C = mm(mean, cov, validate=False)
+    assert max(sizes) < P * m * m / 2  # the model's own E x m x m matrices are the largest saved
+    (S.sum() + M.sum()).backward()
+    assert torch.isfinite(cov.grad).all()
