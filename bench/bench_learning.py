@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 import torch
+from _machine import cpu_model
 
 from sim.interface import CommandSpace, Robot, StateSpace, random_policy, run_episode
 from transfer.pilco import LearnerConfig, PILCOLearner, SaturatingLoss
@@ -32,16 +33,6 @@ from transfer.pilco import LearnerConfig, PILCOLearner, SaturatingLoss
 SWIMMER_NAMES = ("roll_rate", "pitch_rate", "yaw_rate", "roll", "pitch", "yaw", "depth")
 
 
-def cpu_model() -> str:
-    """CPU model name from ``/proc/cpuinfo`` (or the platform's guess)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 class SyntheticSwimmer(Robot):

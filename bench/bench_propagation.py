@@ -41,6 +41,7 @@ import sys
 import time
 
 import torch
+from _machine import cpu_model
 
 from dynamics_models import GPMomentMatcher
 
@@ -51,15 +52,6 @@ CONFIGS = {  # name: (E outputs, D inputs)
 }
 
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def available_gb() -> float:

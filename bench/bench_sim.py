@@ -16,20 +16,10 @@ import time
 
 import mujoco
 import numpy as np
+from _machine import cpu_model
 
 from sim.hydro import FLIPPERS
 from sim.swimmer import SwimmerConfig, SwimmerRobot, step_batch
-
-
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def realtime_single(robot: SwimmerRobot, seconds: int, rng: np.random.Generator) -> float:
@@ -67,7 +57,7 @@ def main() -> None:
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     print(
-        f"machine: {cpu_name()}, {os.cpu_count()} cores, python {platform.python_version()}, "
+        f"machine: {cpu_model()}, {os.cpu_count()} cores, python {platform.python_version()}, "
         f"mujoco {mujoco.__version__}"
     )
     print(

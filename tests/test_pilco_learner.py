@@ -20,15 +20,6 @@ from transfer.pilco import (
     optimise_policy,
 )
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one thread is fastest, and the test machine's cores are shared."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 TINY = LearnerConfig(horizon=6, n_bootstrap=1, n_basis=3, max_iterations=4, gp_options={"max_iter": 50})
 
 

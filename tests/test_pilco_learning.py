@@ -6,19 +6,9 @@ import time
 
 import numpy as np
 import pytest
-import torch
 from pendulum import PendulumRobot, SwingUpTask
 
 from transfer.pilco import LearnerConfig, PILCOLearner, SaturatingLoss
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one thread is fastest, and the test machine's cores are shared."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _upright_error(states: np.ndarray) -> np.ndarray:

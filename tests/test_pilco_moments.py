@@ -11,15 +11,6 @@ from transfer.pilco import LinearPolicy, RBFPolicy, SaturatingLoss, squash, squa
 from transfer.pilco._features import TrigFeatures
 from transfer.pilco._squash import sin_moments
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one thread is fastest, and the test machine's cores are shared."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 N_MC = 200_000
 D64 = torch.float64
 

@@ -13,15 +13,6 @@ from sim.interface import CommandSpace, StateSpace
 from transfer.pilco import LinearPolicy, RBFPolicy, SaturatingLoss, rollout
 from transfer.pilco._propagate import step_moments
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one thread is fastest, and the test machine's cores are shared."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 D64 = torch.float64
 STATE = StateSpace(("angular_velocity", "angle"), ("rad/s", "rad"), angle_indices=(1,))
 CMD = CommandSpace(("torque",), low=np.array([-2.0]), high=np.array([2.0]))
