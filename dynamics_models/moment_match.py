@@ -316,6 +316,16 @@ def _pair_tiles(P: int, nd: int, per_tile: int) -> list[tuple[int, int]]:
     return out
 
 
+_EXPONENT_MAX = 500.0
+"""Cap on the exponent ``delta_ij`` of ``Q_ij = q_i q_j exp(delta_ij)``.
+
+Since ``Q_ij <= sf2 sqrt(q_i q_j)``, an exponent above the cap means ``Q_ij <= sf2² exp(-500)``: the pair
+contributes nothing, but its ``q_i q_j`` may have underflowed to 0 while ``expm1(delta)`` overflows, and
+``0 * inf`` would poison ``S`` with NaN (seen with short lengthscales and little data). Capping keeps the
+product 0.
+"""
+
+
 class _QContract(torch.autograd.Function):
     """``val_k = sum_ij W_k,ij expm1(X_k,ij)``, ``X_k = left_k right_k'`` (`m x m`), for the pairs ``k``.
 
@@ -348,7 +358,8 @@ class _QContract(torch.autograd.Function):
         hr, hl = [], []
         wrc, wlr = wr[..., None], wl[..., None, :]
         for s, e in tiles:
-            H = torch.matmul(left[..., s:e, :, :], right[..., s:e, :, :].transpose(-1, -2)).expm1_()
+            X = torch.matmul(left[..., s:e, :, :], right[..., s:e, :, :].transpose(-1, -2))
+            H = X.clamp_(max=_EXPONENT_MAX).expm1_()
             if s < nd:
                 H.mul_(Wc[..., s:e, :, :])
             hr.append(torch.matmul(H, wrc[..., s:e, :, :]))  # B x p x m x 1
@@ -370,10 +381,12 @@ class _QContract(torch.autograd.Function):
         yl, yr, dwc = [], [], []
         for s, e in ctx.tiles:
             X = torch.matmul(left[..., s:e, :, :], right[..., s:e, :, :].transpose(-1, -2))
+            capped = X > _EXPONENT_MAX
+            X.clamp_(max=_EXPONENT_MAX)
             if need_wc and s < ctx.nd:
                 gt = gval[..., s:e, None, None]
                 dwc.append(gt * torch.expm1(X) * wl[..., s:e, :, None] * wr[..., s:e, None, :])
-            A = X.exp_()  # d expm1(X) / dX
+            A = X.exp_().masked_fill_(capped, 0.0)  # d expm1(min(X, cap)) / dX
             if s < ctx.nd:
                 A.mul_(Wc[..., s:e, :, :])
             yl.append(torch.matmul(A, bR[..., s:e, :, :]))

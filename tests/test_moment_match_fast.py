@@ -117,3 +117,31 @@ def test_backward_keeps_no_pair_matrices():
     assert max(sizes) < P * m * m / 2  # the model's own E x m x m matrices are the largest saved
     (S.sum() + M.sum()).backward()
     assert torch.isfinite(cov.grad).all()
+
+
+def test_far_training_points_with_a_short_lengthscale_give_finite_moments():
+    # q_i = E[k(x, c_i)] underflows to 0 for the far points while expm1 of their Q exponents (~1250) would
+    # overflow: without the exponent cap the products were 0 * inf = NaN throughout S.
+    from dynamics_models import moment_match
+
+    g = torch.Generator().manual_seed(1)
+    X = torch.randn(12, 3, generator=g, dtype=torch.float64)
+    X[6:, 0] += 50.0
+    Y = torch.randn(12, 2, generator=g, dtype=torch.float64)
+    ell = torch.tensor([[0.05, 1.0, 1.0], [0.5, 1.0, 2.0]], dtype=torch.float64)
+    sf2 = torch.ones(2, dtype=torch.float64)
+    sn2 = torch.full((2,), 0.01, dtype=torch.float64)
+    M, S, C = moment_match(
+        X, Y, ell, sf2, sn2, torch.zeros(3, dtype=torch.float64), torch.eye(3, dtype=torch.float64)
+    )
+    assert torch.isfinite(M).all() and torch.isfinite(S).all() and torch.isfinite(C).all()
+    # against Monte Carlo of the exact posterior (mean and variance per output) at x ~ N(0, I)
+    x = torch.randn(200_000, 3, generator=g, dtype=torch.float64)
+    for a in range(2):
+        k = lambda p, q, a=a: torch.exp(-0.5 * (((p[:, None, :] - q[None, :, :]) / ell[a]) ** 2).sum(-1))  # noqa: E731
+        K = k(X, X) + sn2[a] * torch.eye(12, dtype=torch.float64)
+        ks = k(x, X)
+        mu = ks @ torch.linalg.solve(K, Y[:, a])
+        var = sf2[a] - (ks * torch.linalg.solve(K, ks.T).T).sum(-1)
+        assert float(M[a]) == pytest.approx(float(mu.mean()), abs=0.01)
+        assert float(S[a, a]) == pytest.approx(float(var.mean() + mu.var()), abs=0.02)
