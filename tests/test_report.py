@@ -1,0 +1,128 @@
+"""Table I statistics: exact on hand-made records, and end to end on a real smoke study."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from transfer.report import PAPER_TABLE1, bootstrap_ci, probability_of_improvement, table1
+
+TR = "REAL-RAND/RAND"
+SIM = "SIM-RAND/RAND"
+INFORMED = "REAL-RAND/SIM-FROM-SIM"
+
+
+def _records() -> pd.DataFrame:
+    """Two tasks, three seeds, three iterations; loss = base + task + seed - iteration (exact numbers)."""
+    rows = []
+    for setup, base in ((TR, 10.0), (SIM, 14.0), (INFORMED, 12.0)):
+        exp, pol = setup.split("/")
+        first_iter = 0 if pol != "RAND" else 1
+        for task in (1, 3):
+            for seed in (0, 1, 2):
+                for k in range(first_iter, 4):
+                    loss = base + task + seed - k + (5.0 if k == 0 else 0.0)
+                    rows.append(
+                        {
+                            "kind": "target",
+                            "setup": setup,
+                            "experience": exp,
+                            "policy": pol,
+                            "task": task,
+                            "seed": seed,
+                            "iteration": k,
+                            "episode_loss": loss,
+                        }
+                    )
+    # shared units' records must be ignored by the table
+    rows.append(
+        {
+            "kind": "sim-from-sim",
+            "setup": None,
+            "experience": None,
+            "policy": None,
+            "task": 1,
+            "seed": 0,
+            "iteration": 1,
+            "episode_loss": 999.0,
+        }
+    )
+    return pd.DataFrame(rows)
+
+
+def test_table1_statistics_are_exact() -> None:
+    tab = table1(_records(), n_boot=200)
+    s = tab.summary.set_index("setup")
+    # task-averaged curve of seed s: base + 2 + s - k, k = 1..3 -> first = base + 1 + s, min = base - 1 + s
+    # mean over seeds 0..2 adds 1
+    assert s.loc[TR, "first"] == pytest.approx(10 + 1 + 1)
+    assert s.loc[TR, "min"] == pytest.approx(10 - 1 + 1)
+    assert s.loc[TR, "mean"] == pytest.approx(10 + 0 + 1)
+    assert s.loc[TR, "max"] == pytest.approx(10 + 1 + 1)
+    assert s.loc[SIM, "mean"] == pytest.approx(15.0)
+    # iteration 0 is reported apart and does not enter the statistics
+    assert s.loc[INFORMED, "first"] == pytest.approx(12 + 2)
+    assert s.loc[INFORMED, "iteration0"] == pytest.approx(12 + 2 + 1 + 5)
+    assert np.isnan(s.loc[TR, "iteration0"])
+    # paper values and ranks
+    assert s.loc[SIM, "paper_first"] == PAPER_TABLE1[("SIM-RAND", "RAND")]["first"]
+    assert s.loc[TR, "rank"] == 1 and s.loc[SIM, "rank"] == 3
+    # every seed is reported
+    assert len(tab.per_seed) == 9
+    assert tab.per_seed.query("setup == @TR and seed == 2")["first"].item() == pytest.approx(10 + 1 + 2)
+    # tabula rasa wins every pair: others never beat it
+    assert s.loc[SIM, "p_improve"] == 0.0 and s.loc[INFORMED, "p_improve"] == 0.0
+    assert np.isnan(s.loc[TR, "p_improve"])
+    # the intervals contain the means
+    for setup in (TR, SIM, INFORMED):
+        assert s.loc[setup, "mean_lo"] <= s.loc[setup, "mean"] <= s.loc[setup, "mean_hi"]
+    assert tab.tasks == (1, 3)
+
+
+def test_markdown_and_files(tmp_path: Path) -> None:
+    tab = table1(_records(), n_boot=100)
+    md = tab.to_markdown()
+    assert "| 1 | REAL-RAND | RAND | 3 |" in md
+    assert "7.84" in md  # the paper's first-iteration loss of tabula rasa
+    paths = tab.write(tmp_path)
+    back = pd.read_csv(paths["csv"])
+    assert list(back["setup"]) == [TR, SIM, INFORMED]
+    assert paths["markdown"].read_text() == md
+
+
+def test_probability_of_improvement_is_paired() -> None:
+    scores = pd.DataFrame(
+        {
+            "setup": ["a"] * 4 + ["b"] * 4,
+            "task": [1, 1, 2, 2] * 2,
+            "seed": [0, 1, 0, 1] * 2,
+            "score": [1.0, 5.0, 3.0, 3.0, 2.0, 4.0, 3.0, 9.0],
+        }
+    )
+    out = probability_of_improvement(scores, "a", n_boot=100).set_index("setup")
+    # b vs a per (task, seed): 2>1 loss, 4<5 win, 3=3 tie, 9>3 loss -> (0 + 1 + 0.5 + 0) / 4
+    assert out.loc["b", "p_improve"] == pytest.approx(0.375)
+    assert out.loc["b", "n_pairs"] == 4
+
+
+def test_bootstrap_ci() -> None:
+    lo, hi = bootstrap_ci(np.array([1.0, 2.0, 3.0, 4.0]), n_boot=500)
+    assert 1.0 <= lo < 2.5 < hi <= 4.0
+    assert all(np.isnan(bootstrap_ci(np.array([1.0]))))
+
+
+def test_no_target_iterations_is_a_clear_error() -> None:
+    rec = _records()
+    with pytest.raises(ValueError, match="no target learning iterations"):
+        table1(rec[rec["kind"] != "target"])
+
+
+def test_setup_without_learning_iterations_yet() -> None:
+    rec = _records()
+    partial = rec[~((rec["setup"] == INFORMED) & (rec["iteration"] >= 1))]
+    s = table1(partial, n_boot=50).summary.set_index("setup")
+    assert s.loc[INFORMED, "n_seeds"] == 0 and np.isnan(s.loc[INFORMED, "mean"])
+    assert pd.isna(s.loc[INFORMED, "rank"]) and s.loc[TR, "rank"] == 1

@@ -1,0 +1,168 @@
+"""The study YAML: every shipped study loads; bad input fails naming file, line, field and valid values."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from sim.errors import ConfigError
+from transfer.study import PAPER_SETUPS, load_study, parse_override, plan_units, study_from_yaml
+
+STUDIES = sorted((Path(__file__).resolve().parents[1] / "studies").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", STUDIES, ids=[p.stem for p in STUDIES])
+def test_every_shipped_study_loads(path: Path) -> None:
+    study = load_study(path)
+    units = plan_units(study)
+    assert units, "a study must have work"
+    # resolved YAML loads back to the same study (and hash)
+    again = study_from_yaml(study.to_yaml())
+    assert again == study and again.hash() == study.hash()
+    # dependencies come before their users
+    seen: set[str] = set()
+    for unit in units:
+        assert set(unit.deps) <= seen, unit.id
+        seen.add(unit.id)
+
+
+def test_table1_is_the_papers_protocol() -> None:
+    study = load_study(STUDIES[0].parent / "table1.yaml")
+    assert study.tasks == (1, 3, 4, 6)
+    assert [(s.experience, s.policy) for s in study.setups] == list(PAPER_SETUPS)
+    assert len(study.seeds) >= 3
+    assert study.robot.active_flippers == ("back_left", "back_right")
+    assert study.robot.command_period == 1.0
+    assert study.learning.bootstrap_episodes == 5
+
+
+def test_defaults_and_short_forms() -> None:
+    study = study_from_yaml("tasks: [u_turn, 6]\nseeds: 2\nsetups: [1, SIM-ALL/SIM-FROM-SIM]")
+    assert study.tasks == (1, 6)
+    assert study.seeds == (0, 1)
+    assert [s.name for s in study.setups] == ["REAL-RAND/RAND", "SIM-ALL/SIM-FROM-SIM"]
+    assert study.target.profile is not None  # the default profile is written out
+    default = study_from_yaml("{}")
+    assert [(s.experience, s.policy) for s in default.setups] == list(PAPER_SETUPS)
+
+
+def test_shared_simulated_runs_are_planned_once() -> None:
+    study = study_from_yaml("tasks: [1, 3]\nseeds: 2")
+    units = plan_units(study)
+    ids = [u.id for u in units]
+    assert len(ids) == len(set(ids))
+    kinds = [u.kind for u in units]
+    for kind in ("target-rand", "source-rand", "sim-from-sim", "sim-from-real"):
+        assert kinds.count(kind) == 4  # one per (task, seed), shared by every setup
+    assert kinds.count("target") == 6 * 4
+    # paired seeds: every setup of one (task, seed) shares its learner seed
+    seeds = {u.learner_seed() for u in units if u.kind == "target" and u.task == 1 and u.seed == 0}
+    assert len(seeds) == 1
+
+
+def test_only_needed_shared_units() -> None:
+    study = study_from_yaml("tasks: [1]\nseeds: 1\nsetups: [REAL-RAND/RAND]")
+    assert [u.kind for u in plan_units(study)] == ["target-rand", "target"]
+    study = study_from_yaml("tasks: [1]\nseeds: 1\nsetups: [MIXED-ALL/SIM-FROM-REAL]")
+    assert [u.kind for u in plan_units(study)] == ["target-rand", "sim-from-real", "target"]
+
+
+def test_precedence_defaults_yaml_flags(tmp_path: Path) -> None:
+    path = tmp_path / "s.yaml"
+    path.write_text("learning:\n  target_iterations: 7\nexecutor:\n  workers: 3\n")
+    assert load_study(path).learning.sim_iterations == 10  # default
+    assert load_study(path).learning.target_iterations == 7  # YAML beats default
+    flags = dict([parse_override("learning.target_iterations=2"), parse_override("executor.kind=ray")])
+    study = load_study(path, overrides=flags)
+    assert study.learning.target_iterations == 2  # flag beats YAML
+    assert study.executor.kind == "ray" and study.executor.workers == 3
+
+
+def test_hash_ignores_how_and_where() -> None:
+    a = study_from_yaml("tasks: [1]\nexecutor: {workers: 1}\noutput: a")
+    b = study_from_yaml("tasks: [1]\nexecutor: {workers: 2, kind: ray}\noutput: b\nname: other")
+    c = study_from_yaml("tasks: [1]\nlearning: {target_iterations: 3}")
+    assert a.hash() == b.hash()
+    assert a.hash() != c.hash()
+
+
+def _error(text: str, **kw) -> str:
+    with pytest.raises(ConfigError) as info:
+        study_from_yaml(text, source="bad.yaml", **kw)
+    return str(info.value)
+
+
+def test_broken_yaml_names_the_line() -> None:
+    msg = _error("name: x\ntasks: [1, 3\nseeds: 2\n")
+    assert "bad.yaml:" in msg and "broken YAML" in msg
+
+
+def test_unknown_setup_lists_valid_values() -> None:
+    msg = _error("name: x\nsetups:\n  - REAL-RAND/RAND\n  - REAL-RANDOM/RAND\n")
+    assert "bad.yaml:4" in msg and "setups[1].experience" in msg
+    assert "'REAL-RAND', 'SIM-RAND', 'SIM-ALL' or 'MIXED-ALL'" in msg
+    msg = _error("setups: [7]")
+    assert "1..6" in msg
+
+
+def test_unknown_task_lists_valid_tasks() -> None:
+    msg = _error("name: x\ntasks: [1, barrel_roll]\n")
+    assert "bad.yaml:2" in msg and "barrel_roll" in msg and "u_turn" in msg
+
+
+def test_unknown_field_lists_valid_fields() -> None:
+    msg = _error("robot:\n  episode_lenght: 3\n")
+    assert "bad.yaml:2" in msg and "robot.episode_lenght" in msg and "episode_length" in msg
+    msg = _error("learning:\n  optimiser:\n    restart: 2\n")
+    assert "bad.yaml:3" in msg and "restarts" in msg
+
+
+def test_unknown_profile_and_hydro_names() -> None:
+    msg = _error("target:\n  profile: ocean\n")
+    assert "bad.yaml:2" in msg and "ocean" in msg and "real" in msg
+    msg = _error("source:\n  hydro:\n    thrust_gian: 0.3\n")
+    assert "thrust_gian" in msg and "thrust_gain" in msg
+    msg = _error("source:\n  hydro:\n    thrust_gain: 50\n")
+    assert "thrust_gain" in msg and "range" in msg
+
+
+def test_negative_counts() -> None:
+    msg = _error("name: x\nseeds: -1\n")
+    assert "bad.yaml:2" in msg and "seeds" in msg
+    msg = _error("learning:\n  bootstrap_episodes: -5\n")
+    assert "bad.yaml:2" in msg and "greater than 0" in msg
+    msg = _error("learning:\n  optimiser: {restarts: -1}\n")
+    assert "restarts" in msg
+
+
+def test_bad_flag_is_blamed_on_the_command_line() -> None:
+    msg = _error("tasks: [1]\n", overrides={"learning.target_iterations": -1})
+    assert "command line" in msg and "learning.target_iterations" in msg
+    with pytest.raises(ConfigError, match="key.path=value"):
+        parse_override("learning.target_iterations")
+
+
+def test_target_import_excludes_profile() -> None:
+    msg = _error("target:\n  import: 'mymod:make'\n  profile: real\n")
+    assert "either import" in msg
+    msg = _error("target:\n  import: mymod\n")
+    assert "module:factory" in msg
+    study = study_from_yaml("target:\n  import: 'mymod:make'\n  kwargs: {port: 3}\n")
+    assert study.target.is_single_robot  # a physical robot queues by default
+
+
+def test_not_a_mapping(tmp_path: Path) -> None:
+    assert "mapping" in _error("- 1\n- 2\n")
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_study(tmp_path / "missing.yaml")
+
+
+def test_learner_defaults_match_the_learner() -> None:
+    from transfer.pilco import LearnerConfig
+    from transfer.study._worker import learner_config
+
+    study = study_from_yaml("{}")
+    ours = learner_config(study).model_dump()
+    theirs = LearnerConfig().model_dump()
+    assert ours == theirs

@@ -1,0 +1,211 @@
+"""The study engine end to end on the smoke study (studies/smoke.yaml): real swimmer, real PILCO.
+
+One uninterrupted process-pool run is shared by the tests of this module; the others compare against it:
+a run killed mid-way and resumed, a Ray run, and a single-robot run must all give identical records.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from transfer.report import table1
+from transfer.study import (
+    ResultsError,
+    ResultsStore,
+    StudyError,
+    load_study,
+    plan_units,
+    resume_study,
+    run_study,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "studies" / "smoke.yaml"
+TIMING = ["fit_seconds", "optimise_seconds", "episode_seconds"]
+
+
+def smoke_results(tmp_path_factory: pytest.TempPathFactory, name: str = "smoke-full", **overrides) -> Path:
+    """Run (or find, already finished) the smoke study in the session's temporary folder."""
+    out = tmp_path_factory.getbasetemp() / name
+    study = load_study(SMOKE, overrides={"output": str(out), **overrides})
+    run_study(study, progress=False, report=True)
+    return out
+
+
+@pytest.fixture(scope="module")
+def full(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return smoke_results(tmp_path_factory)
+
+
+def _records(root: Path, like: Path | None = None) -> pd.DataFrame:
+    """A results directory's records without wall times (only the units of ``like``, if given)."""
+    rec = ResultsStore(root).records().drop(columns=TIMING)
+    if like is not None:
+        units = set(ResultsStore(like).records()["unit"])
+        rec = rec[rec["unit"].isin(units)].reset_index(drop=True)
+    return rec
+
+
+def test_smoke_study_records_every_setup(full: Path) -> None:
+    study = load_study(SMOKE)
+    store = ResultsStore(full)
+    units = plan_units(study)
+    assert all(store.is_done(u.id) for u in units)
+    rec = store.records()
+    target = rec[rec["kind"] == "target"]
+    n = study.learning.target_iterations
+    for setup in study.setups:
+        its = sorted(target.loc[target["setup"] == setup.name, "iteration"])
+        # iteration 0 only for a non-random initial policy, then 1..N
+        assert its == ([0] if setup.policy != "RAND" else []) + list(range(1, n + 1)), setup.name
+    # shared simulated runs ran once per (task, seed), with their own iterations
+    sims = rec[rec["kind"].isin(["sim-from-sim", "sim-from-real"])]
+    planned_sims = {u.kind for u in units if u.kind.startswith("sim-")}
+    assert set(sims["kind"]) == planned_sims
+    assert (sims.groupby("kind")["iteration"].max() == study.learning.sim_iterations).all()
+    assert (sims.groupby(["kind", "task", "seed"]).size() == study.learning.sim_iterations).all()
+    # the outputs promised: episode logs, policies, GP data, checkpoints, report
+    unit = store.unit_dir(units[-1].id)
+    for name in ("records.parquet", "experience.parquet", "learner.ckpt", "done.json"):
+        assert (unit / name).exists(), name
+    assert sorted(p.name for p in (unit / "episodes").iterdir())[-1] == f"iter_{n:03d}.parquet"
+    for sim in (u for u in units if u.kind.startswith("sim-")):
+        assert (store.unit_dir(sim.id) / "policy.json").exists()
+        assert (store.unit_dir(sim.id) / "gp").is_dir()
+    for name in ("table1.md", "table1.csv", "table1_per_seed.csv", "learning_curves.png"):
+        assert (full / "report" / name).exists(), name
+    assert (full / "run.log").read_text().count("finished") >= len(units)
+    assert target["episode_loss"].notna().all() and (target["episode_loss"] >= 0).all()
+
+
+def test_rerun_skips_finished_work(full: Path) -> None:
+    study = load_study(SMOKE, overrides={"output": str(full)})
+    before = (full / "records.parquet").read_bytes()
+    run = run_study(study, progress=False)
+    assert run.completed == [] and len(run.skipped) == len(plan_units(study))
+    assert _records(full).equals(pd.read_parquet(full / "records.parquet").drop(columns=TIMING))
+    assert (full / "records.parquet").read_bytes() == before
+
+
+def test_another_study_into_the_same_directory_is_refused(full: Path) -> None:
+    other = load_study(SMOKE, overrides={"output": str(full), "learning.target_iterations": 3})
+    before = {p: p.stat().st_mtime_ns for p in full.rglob("*") if p.is_file()}
+    with pytest.raises(ResultsError, match="holds another study"):
+        run_study(other, progress=False)
+    after = {p: p.stat().st_mtime_ns for p in full.rglob("*") if p.is_file()}
+    assert before == after
+
+
+def _wait_for_target_iteration(root: Path, proc: subprocess.Popen, timeout: float = 300.0) -> None:
+    """Wait until some target learning run has recorded an iteration but the study is not finished."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"the study finished (rc {proc.returncode}) before it could be killed")
+        for prog in (root / "units").glob("target_*/progress.json"):
+            try:
+                done = int(prog.read_text().split('"done":')[1].split(",")[0])
+            except (IndexError, ValueError, OSError):
+                continue
+            if done >= 1 and not (prog.parent / "done.json").exists():
+                return
+        time.sleep(0.05)
+    raise AssertionError("no target iteration appeared in time")
+
+
+@pytest.mark.slow
+def test_kill_and_resume_gives_the_same_table(full: Path, tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    cmd = [
+        sys.executable,
+        "-m",
+        "transfer.cli",
+        "run",
+        str(SMOKE),
+        "--output",
+        str(out),
+        "--no-progress",
+        "--no-report",
+    ]
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
+    try:
+        _wait_for_target_iteration(out, proc)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the engine and its workers, at once, mid-iteration
+        proc.wait()
+    study = load_study(SMOKE)
+    store = ResultsStore(out)
+    assert not all(store.is_done(u.id) for u in plan_units(study)), "the kill came too late"
+    run = resume_study(out, progress=False)
+    assert run.skipped, "finished units must not run again"
+    got, want = _records(out), _records(full)
+    pd.testing.assert_frame_equal(got, want)
+    pd.testing.assert_frame_equal(
+        table1(store.records()).summary, table1(ResultsStore(full).records()).summary
+    )
+
+
+@pytest.mark.slow
+def test_ray_gives_the_same_records_as_the_process_pool(full: Path, tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    # tabula rasa and MIXED-ALL/SIM-FROM-REAL: random, simulated and target units, and an iteration 0
+    out = tmp_path / "ray"
+    study = load_study(SMOKE, overrides={"output": str(out), "setups": [1, 6]})
+    run_study(study, executor="ray", workers=2, progress=False)
+    assert len(_records(out)) > 0
+    pd.testing.assert_frame_equal(_records(out), _records(full, like=out))
+
+
+@pytest.mark.slow
+def test_single_robot_mode_queues_target_episodes(full: Path, tmp_path: Path) -> None:
+    from transfer.report import robot_utilisation
+
+    out = tmp_path / "one-robot"
+    study = load_study(SMOKE, overrides={"output": str(out), "target.single_robot": True, "setups": [1, 4]})
+    run_study(study, progress=False)
+    pd.testing.assert_frame_equal(_records(out), _records(full, like=out))
+    log = pd.read_parquet(out / "robot.parquet")
+    n_target_episodes = int((ResultsStore(out).records()["domain"] == "target").sum())
+    assert len(log) == n_target_episodes
+    spans = log.sort_values("start")[["start", "end"]].to_numpy()
+    assert (spans[1:, 0] >= spans[:-1, 1]).all(), "the one robot ran two episodes at once"
+    util = robot_utilisation(out)
+    assert util is not None and 0 < util["utilisation"] <= 1 and util["episodes"] == n_target_episodes
+
+
+def test_failing_unit_is_reported_and_others_kept(tmp_path: Path) -> None:
+    out = tmp_path / "fail"
+    study = load_study(
+        SMOKE,
+        overrides={
+            "output": str(out),
+            "setups": ["REAL-RAND/RAND"],
+            "target.profile": "real",
+            "target.overrides": {"sensor_overrides": {"latency": 5.0}},
+        },
+    )
+    with pytest.raises(StudyError, match="failed") as info:
+        run_study(study, progress=False)
+    assert "target-rand_task1_seed0" in str(info.value)
+    assert "latency" in (out / "units" / "target-rand_task1_seed0" / "error.txt").read_text()
+    assert "skipped" in (out / "run.log").read_text()
+
+
+def test_missing_robot_factory_fails_before_writing(tmp_path: Path) -> None:
+    from sim.errors import ConfigError
+
+    out = tmp_path / "imp"
+    study = load_study(SMOKE, overrides={"output": str(out), "target": {"import": "no_such_module:make"}})
+    with pytest.raises(ConfigError, match="no_such_module"):
+        run_study(study, progress=False)
+    assert not out.exists()

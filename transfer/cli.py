@@ -1,0 +1,268 @@
+"""The ``swimgait`` command line.
+
+::
+
+    swimgait run studies/quickstart.yaml            # run (or continue) a study; writes table + figures
+    swimgait run --resume results/quickstart        # continue the study of a results directory
+    swimgait validate studies/table1.yaml           # check a study; print it resolved, with its units
+    swimgait status results/quickstart              # which units are finished
+    swimgait table results/quickstart               # Table I (Markdown + CSV under RESULTS/report)
+    swimgait plot results/quickstart                # learning curves and state trajectories
+    swimgait render results/quickstart --task 1 --setup REAL-RAND/RAND --iteration 5
+
+Precedence: built-in defaults < the study YAML < flags (``--output``, ``--executor``, ``--workers``,
+``--address``, and ``--set key.path=value`` for any field, e.g. ``--set learning.target_iterations=3``).
+
+Bad input exits with status 2 and a message naming the file, line and field; a study whose units failed
+exits with status 1.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(
+    name="swimgait",
+    help="Sim-to-real transfer studies of learned swimming gaits (Meger et al., ICRA 2015).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            typer.echo(f"swimgait {version('swimgait')}")
+        except PackageNotFoundError:
+            typer.echo("swimgait (not installed)")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")
+    ] = False,
+) -> None:
+    """Sim-to-real transfer studies of learned swimming gaits."""
+
+
+def _fail(exc: Exception, code: int = 2) -> typer.Exit:
+    typer.echo(f"error: {exc}", err=True)
+    return typer.Exit(code)
+
+
+def _overrides(sets: list[str] | None) -> dict:
+    from transfer.study import parse_override
+
+    return dict(parse_override(s) for s in (sets or []))
+
+
+@app.command()
+def run(
+    study_file: Annotated[
+        Path, typer.Argument(help="Study YAML, or with --resume a results directory.", show_default=False)
+    ],
+    output: Annotated[Path | None, typer.Option("--output", "-o", help="Results directory.")] = None,
+    executor: Annotated[
+        str | None, typer.Option("--executor", "-e", help="process (default), ray or serial.")
+    ] = None,
+    workers: Annotated[int | None, typer.Option("--workers", "-w", help="Units run at once.")] = None,
+    address: Annotated[str | None, typer.Option("--address", help="Ray cluster address.")] = None,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", "-s", help="Override a field: key.path=value (YAML value).")
+    ] = None,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="STUDY_FILE is a results directory: continue its study.")
+    ] = False,
+    report: Annotated[bool, typer.Option(help="Write Table I and the figures at the end.")] = True,
+    progress: Annotated[bool, typer.Option(help="Live progress display.")] = True,
+) -> None:
+    """Run a study (re-running, or --resume, skips finished work)."""
+    from sim.errors import ConfigError, SwimgaitError
+    from transfer.study import load_study, run_study, study_from_yaml
+    from transfer.study._store import ResultsStore
+
+    try:
+        overrides = _overrides(set_)
+        if resume:
+            if not study_file.is_dir():
+                raise ConfigError(f"--resume expects a results directory; {study_file} is not a directory")
+            store = ResultsStore(study_file)
+            study = study_from_yaml(
+                store.study_yaml(), source=str(study_file / "study.yaml"), overrides=overrides or None
+            )
+            output = output or study_file
+        else:
+            if study_file.is_dir():
+                raise ConfigError(f"{study_file} is a directory; to continue a study there use --resume")
+            study = load_study(study_file, overrides=overrides or None)
+        result = run_study(
+            study,
+            output=output,
+            executor=executor,
+            workers=workers,
+            address=address,
+            progress=progress,
+            report=report,
+        )
+    except ConfigError as exc:
+        raise _fail(exc, 2) from None
+    except SwimgaitError as exc:
+        raise _fail(exc, 1) from None
+    except KeyboardInterrupt:
+        typer.echo("interrupted; run the same command again to resume", err=True)
+        raise typer.Exit(130) from None
+    typer.echo(
+        f"study {result.study.name!r}: {len(result.completed)} unit(s) run, {len(result.skipped)} already "
+        f"finished, {result.seconds:.1f} s -> {result.results}"
+    )
+    if result.report:
+        typer.echo(f"table: {result.report['markdown']}")
+        if "robot" in result.report:
+            util = result.report["robot"]
+            typer.echo(
+                f"robot utilisation: {util['utilisation']:.0%} ({util['episodes']} episodes, "
+                f"mean wait {util['mean_wait_seconds']:.1f} s)"
+            )
+
+
+@app.command()
+def validate(
+    study_file: Annotated[Path, typer.Argument(help="Study YAML.", show_default=False)],
+    set_: Annotated[list[str] | None, typer.Option("--set", "-s", help="Override: key.path=value.")] = None,
+) -> None:
+    """Check a study; print it resolved (every default written out), its hash and its work units."""
+    from sim.errors import ConfigError
+    from transfer.study import load_study, plan_units
+
+    try:
+        study = load_study(study_file, overrides=_overrides(set_) or None)
+    except ConfigError as exc:
+        raise _fail(exc, 2) from None
+    units = plan_units(study)
+    kinds: dict[str, int] = {}
+    for u in units:
+        kinds[u.kind] = kinds.get(u.kind, 0) + 1
+    typer.echo(study.to_yaml().rstrip())
+    typer.echo(f"# hash: {study.hash()}")
+    typer.echo("# units: " + ", ".join(f"{k} x{n}" for k, n in kinds.items()) + f" ({len(units)} in all)")
+
+
+@app.command()
+def status(results: Annotated[Path, typer.Argument(help="Results directory.", show_default=False)]) -> None:
+    """Which work units of a results directory are finished."""
+    from sim.errors import ConfigError
+    from transfer.study import study_status
+
+    try:
+        frame = study_status(results)
+    except ConfigError as exc:
+        raise _fail(exc, 2) from None
+    done = int(frame["done"].sum())
+    typer.echo(frame.to_string(index=False))
+    typer.echo(f"{done}/{len(frame)} units finished")
+
+
+def _results_check(results: Path) -> None:
+    from transfer.study._store import ResultsError, ResultsStore
+
+    if not results.is_dir():
+        raise ResultsError(f"{results} is not a directory")
+    ResultsStore(results).study_yaml()
+
+
+@app.command()
+def table(
+    results: Annotated[Path, typer.Argument(help="Results directory.", show_default=False)],
+    confidence: Annotated[float, typer.Option(help="Level of the bootstrap intervals.")] = 0.95,
+    n_boot: Annotated[int, typer.Option(help="Bootstrap resamples.")] = 2000,
+) -> None:
+    """Table I: first, min, mean and max loss per setup, beside the paper's; Markdown + CSV written."""
+    from sim.errors import ConfigError
+    from transfer.report import write_report
+
+    try:
+        _results_check(results)
+        if not 0 < confidence < 1:
+            raise ConfigError(f"--confidence must be in (0, 1) (got {confidence})")
+        tab, paths = write_report(results, confidence=confidence, n_boot=n_boot)
+    except (ConfigError, ValueError) as exc:
+        raise _fail(exc, 2) from None
+    typer.echo(tab.to_markdown())
+    if "robot" in paths:
+        util = paths["robot"]
+        typer.echo(
+            f"robot utilisation: {util['utilisation']:.0%} of {util['span_seconds']:.0f} s "
+            f"({util['episodes']} episodes; mean wait {util['mean_wait_seconds']:.1f} s; "
+            f"longest queue {util['max_queue']})"
+        )
+    typer.echo(f"written: {paths['markdown']}, {paths['csv']}, {paths['per_seed']}")
+
+
+@app.command()
+def plot(
+    results: Annotated[Path, typer.Argument(help="Results directory.", show_default=False)],
+    setup: Annotated[str | None, typer.Option(help="Setup of the trajectory figures (EXP/POLICY).")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of the trajectory figures.")] = None,
+    iterations: Annotated[
+        str | None, typer.Option(help="Iterations of the trajectory figures, e.g. 1,5,10.")
+    ] = None,
+    output: Annotated[
+        Path | None, typer.Option("--output", "-o", help="Folder (default RESULTS/report).")
+    ] = None,
+) -> None:
+    """Figures: loss per iteration per setup, and per task the state trajectories against the target."""
+    from sim.errors import ConfigError
+    from transfer.plots import plot_study
+
+    try:
+        _results_check(results)
+        iters = None
+        if iterations:
+            try:
+                iters = [int(k) for k in iterations.split(",") if k.strip()]
+            except ValueError:
+                raise ConfigError(
+                    f"--iterations is a comma-separated list of integers (got {iterations!r})"
+                ) from None
+        paths = plot_study(results, setup=setup, seed=seed, iterations=iters, folder=output)
+    except (ConfigError, ValueError, FileNotFoundError) as exc:
+        raise _fail(exc, 2) from None
+    for p in paths:
+        typer.echo(f"written: {p}")
+
+
+@app.command()
+def render(
+    results: Annotated[Path, typer.Argument(help="Results directory.", show_default=False)],
+    task: Annotated[int, typer.Option("--task", "-t", help="Task number.")],
+    setup: Annotated[str, typer.Option("--setup", help="Setup, EXPERIENCE/POLICY.")],
+    iteration: Annotated[int, typer.Option("--iteration", "-k", help="Target iteration.")],
+    seed: Annotated[int, typer.Option(help="Seed of the run.")] = 0,
+    video: Annotated[bool, typer.Option(help="Also write an MP4 video.")] = False,
+    output: Annotated[Path | None, typer.Option("--output", "-o", help="Image file.")] = None,
+) -> None:
+    """A filmstrip (and optionally a video) of the target robot running one iteration's policy."""
+    from sim.errors import ConfigError
+    from transfer.study._render import render_iteration
+
+    try:
+        _results_check(results)
+        paths = render_iteration(
+            results, task=task, setup=setup, iteration=iteration, seed=seed, video=video, output=output
+        )
+    except (ConfigError, FileNotFoundError) as exc:
+        raise _fail(exc, 2) from None
+    for p in paths:
+        typer.echo(f"written: {p}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,401 @@
+"""Table I and its statistics, from a results directory's iteration records.
+
+How the numbers are made (the paper ran one seed; this reports every seed):
+
+1. For each target learning run (setup, task, seed) take the cumulative loss of each learning iteration
+   ``k = 1..N`` (iteration 1 is the first episode whose policy was optimised on the target model;
+   iteration 0, the initial policy run as is, is reported separately as ``iteration0``).
+2. Average over tasks, per iteration: the learning curve ``c_s(k)`` of the setup for seed ``s``.
+3. Per seed: ``first = c_s(1)``, ``min``, ``mean`` and ``max`` of ``c_s`` over ``k`` (the per-seed table).
+4. Per setup: the mean over seeds of each, with a percentile bootstrap confidence interval of that mean
+   (resampling seeds; undefined with one seed).
+5. Probability of improvement over tabula rasa (REAL-RAND/RAND): over every (task, seed) pair, the chance
+   that the setup's mean loss over iterations is lower than tabula rasa's on the same task and seed (ties
+   count one half), with a bootstrap interval over pairs (Agarwal et al. 2021).
+
+Absolute losses depend on the loss function, the episode length and the robots; the paper's values are
+printed beside ours for the ordering of the setups (``rank``), not for equality.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from transfer.study._config import PAPER_SETUPS, TABULA_RASA
+from transfer.study._store import ResultsStore, write_parquet, write_text
+
+PAPER_TABLE1: dict[tuple[str, str], dict[str, float]] = {
+    ("REAL-RAND", "RAND"): {"first": 7.84, "min": 5.11, "mean": 8.22, "max": 8.70},
+    ("SIM-RAND", "RAND"): {"first": 14.28, "min": 10.29, "mean": 12.42, "max": 14.50},
+    ("REAL-RAND", "SIM-FROM-SIM"): {"first": 13.61, "min": 10.26, "mean": 12.88, "max": 14.42},
+    ("REAL-RAND", "SIM-FROM-REAL"): {"first": 11.03, "min": 8.78, "mean": 11.35, "max": 13.53},
+    ("SIM-ALL", "SIM-FROM-SIM"): {"first": 13.72, "min": 11.35, "mean": 12.62, "max": 13.72},
+    ("MIXED-ALL", "SIM-FROM-REAL"): {"first": 11.78, "min": 8.50, "mean": 10.80, "max": 12.48},
+}
+"""Meger et al. 2015, Table I: cumulative loss per learning iteration averaged over tasks 1, 3, 4, 6."""
+
+STATS = ("first", "min", "mean", "max")
+
+
+@dataclass
+class Table1:
+    """Table I of a study, with per-seed values and comparisons.
+
+    Args:
+        summary: one row per setup: ``setup, experience, policy, paper_row, n_seeds, n_tasks``, then for
+            each statistic ``first, min, mean, max`` its value (mean over seeds) and ``*_lo``/``*_hi``
+            bootstrap bounds, ``paper_*`` values, ``rank``/``paper_rank`` (by mean loss), ``iteration0``,
+            and ``p_improve`` with ``p_improve_lo``/``p_improve_hi`` (probability of beating tabula rasa).
+        per_seed: one row per (setup, seed): ``first, min, mean, max`` of the task-averaged curve.
+        curves: one row per (setup, seed, iteration): ``loss`` averaged over tasks.
+        confidence: level of the intervals.
+        tasks: the tasks averaged over.
+    """
+
+    summary: pd.DataFrame
+    per_seed: pd.DataFrame
+    curves: pd.DataFrame
+    confidence: float
+    tasks: tuple[int, ...]
+
+    def to_markdown(self) -> str:
+        """The three tables as Markdown."""
+        pct = int(round(self.confidence * 100))
+        lines = [
+            "# Table I: cumulative loss per learning iteration, averaged over tasks "
+            + ", ".join(str(t) for t in self.tasks),
+            "",
+            f"Ours: mean over seeds [{pct}% bootstrap CI]; paper: Meger et al. 2015, Table I (one seed, the "
+            "real Aqua). Lower is better. `rank` orders setups by mean loss (1 = best).",
+            "",
+        ]
+        head = ["setup", "seed experience", "initial policy", "seeds"]
+        head += [f"{s} (ours)" for s in STATS] + [f"{s} (paper)" for s in STATS]
+        head += ["rank (ours / paper)", "iteration 0", "P(beats tabula rasa)"]
+        rows = []
+        for r in self.summary.itertuples(index=False):
+            row = [
+                str(r.paper_row) if not pd.isna(r.paper_row) else "-",
+                r.experience,
+                r.policy,
+                str(r.n_seeds),
+            ]
+            for s in STATS:
+                row.append(_with_ci(getattr(r, s), getattr(r, f"{s}_lo"), getattr(r, f"{s}_hi")))
+            for s in STATS:
+                row.append(_num(getattr(r, f"paper_{s}")))
+            row.append(f"{_int(r.rank)} / {_int(r.paper_rank)}")
+            row.append(_num(r.iteration0))
+            row.append(_with_ci(r.p_improve, r.p_improve_lo, r.p_improve_hi))
+            rows.append(row)
+        lines += _md_table(head, rows)
+        lines += ["", "## Per seed (task-averaged curve of each seed)", ""]
+        seed_rows = [
+            [r.setup, str(r.seed)] + [_num(getattr(r, s)) for s in STATS]
+            for r in self.per_seed.itertuples(index=False)
+        ]
+        lines += _md_table(["setup", "seed", *STATS], seed_rows)
+        return "\n".join(lines) + "\n"
+
+    def write(self, folder: str | Path) -> dict[str, Path]:
+        """Write ``table1.md``, ``table1.csv``, ``table1_per_seed.csv`` and ``curves.csv`` into ``folder``.
+
+        Returns:
+            Name → path of each file written.
+        """
+        folder = Path(folder)
+        out = {
+            "markdown": folder / "table1.md",
+            "csv": folder / "table1.csv",
+            "per_seed": folder / "table1_per_seed.csv",
+            "curves": folder / "curves.csv",
+        }
+        write_text(out["markdown"], self.to_markdown())
+        write_text(out["csv"], self.summary.to_csv(index=False))
+        write_text(out["per_seed"], self.per_seed.to_csv(index=False))
+        write_text(out["curves"], self.curves.to_csv(index=False))
+        return out
+
+
+def _num(value: Any) -> str:
+    return "-" if value is None or pd.isna(value) else f"{value:.2f}"
+
+
+def _int(value: Any) -> str:
+    return "-" if value is None or pd.isna(value) else str(int(value))
+
+
+def _with_ci(value: float, lo: float, hi: float) -> str:
+    if pd.isna(value):
+        return "-"
+    if pd.isna(lo) or pd.isna(hi):
+        return f"{value:.2f}"
+    return f"{value:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def _md_table(head: list[str], rows: list[list[str]]) -> list[str]:
+    out = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    out += ["| " + " | ".join(row) + " |" for row in rows]
+    return out
+
+
+def learning_records(records: pd.DataFrame) -> pd.DataFrame:
+    """The target learning iterations (``kind == "target"``, iteration >= 1) of a records table."""
+    _require(records, ["kind", "setup", "task", "seed", "iteration", "episode_loss"])
+    sel = records[(records["kind"] == "target") & (records["iteration"] >= 1)]
+    return sel.reset_index(drop=True)
+
+
+def _require(frame: pd.DataFrame, columns: list[str]) -> None:
+    missing = [c for c in columns if c not in frame.columns]
+    if missing:
+        raise ValueError(f"records lack columns {missing}; they have {list(frame.columns)}")
+
+
+def bootstrap_ci(
+    values: np.ndarray, *, confidence: float = 0.95, n_boot: int = 2000, seed: int = 0
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean of ``values``.
+
+    Args:
+        values: `n` samples (one per seed).
+        confidence: interval level.
+        n_boot: bootstrap resamples.
+        seed: resampling seed (the intervals are reproducible).
+
+    Returns:
+        ``(low, high)``; ``(nan, nan)`` with fewer than two values.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    values = values[np.isfinite(values)]
+    if values.size < 2:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, values.size, size=(n_boot, values.size))
+    means = values[idx].mean(axis=1)
+    alpha = (1.0 - confidence) / 2.0
+    return float(np.quantile(means, alpha)), float(np.quantile(means, 1.0 - alpha))
+
+
+def probability_of_improvement(
+    scores: pd.DataFrame,
+    baseline: str,
+    *,
+    confidence: float = 0.95,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """Probability that each setup has a lower score than ``baseline`` on the same (task, seed).
+
+    Args:
+        scores: columns ``setup, task, seed, score`` (lower is better).
+        baseline: the setup compared against.
+        confidence: interval level.
+        n_boot: bootstrap resamples of the (task, seed) pairs.
+        seed: resampling seed.
+
+    Returns:
+        One row per setup: ``setup, p_improve, p_improve_lo, p_improve_hi, n_pairs``; NaN where the
+        baseline or the setup has no paired run.
+    """
+    rows = []
+    base = scores[scores["setup"] == baseline].set_index(["task", "seed"])["score"]
+    for setup, grp in scores.groupby("setup", sort=False):
+        mine = grp.set_index(["task", "seed"])["score"]
+        joined = pd.concat([mine.rename("x"), base.rename("y")], axis=1, join="inner").dropna()
+        if joined.empty or base.empty:
+            rows.append(
+                {
+                    "setup": setup,
+                    "p_improve": np.nan,
+                    "p_improve_lo": np.nan,
+                    "p_improve_hi": np.nan,
+                    "n_pairs": 0,
+                }
+            )
+            continue
+        wins = (joined["x"] < joined["y"]).to_numpy(float) + 0.5 * (joined["x"] == joined["y"]).to_numpy(
+            float
+        )
+        lo, hi = bootstrap_ci(wins, confidence=confidence, n_boot=n_boot, seed=seed)
+        rows.append(
+            {
+                "setup": setup,
+                "p_improve": float(wins.mean()),
+                "p_improve_lo": lo,
+                "p_improve_hi": hi,
+                "n_pairs": int(wins.size),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def table1(
+    records: pd.DataFrame,
+    *,
+    confidence: float = 0.95,
+    n_boot: int = 2000,
+    seed: int = 0,
+    setups: list[str] | None = None,
+) -> Table1:
+    """Compute Table I from iteration records (see the module docstring for the method).
+
+    Args:
+        records: a study's records (``ResultsStore.records()``).
+        confidence: level of every interval.
+        n_boot: bootstrap resamples.
+        seed: bootstrap seed.
+        setups: the order of the rows (default: as they first appear in the records, the study's order).
+
+    Returns:
+        The :class:`Table1`.
+
+    Raises:
+        ValueError: the records hold no target learning iterations.
+    """
+    learn = learning_records(records)
+    if learn.empty:
+        raise ValueError("no target learning iterations in these records (has the study run?)")
+    order = setups or list(dict.fromkeys(records.loc[records["kind"] == "target", "setup"]))
+    tasks = tuple(sorted(int(t) for t in learn["task"].unique()))
+    curves = (
+        learn.groupby(["setup", "seed", "iteration"], sort=False)["episode_loss"]
+        .mean()
+        .rename("loss")
+        .reset_index()
+    )
+    per_seed_rows = []
+    for (setup, s), grp in curves.groupby(["setup", "seed"], sort=False):
+        grp = grp.sort_values("iteration")
+        c = grp["loss"].to_numpy()
+        per_seed_rows.append(
+            {
+                "setup": setup,
+                "seed": int(s),
+                "first": c[0],
+                "min": c.min(),
+                "mean": c.mean(),
+                "max": c.max(),
+                "iterations": int(len(c)),
+            }
+        )
+    per_seed = pd.DataFrame(per_seed_rows)
+    per_seed["setup"] = pd.Categorical(per_seed["setup"], categories=order, ordered=True)
+    per_seed = per_seed.sort_values(["setup", "seed"]).reset_index(drop=True)
+    per_seed["setup"] = per_seed["setup"].astype(str)
+
+    scores = learn.groupby(["setup", "task", "seed"], sort=False)["episode_loss"].mean().rename("score")
+    baseline = f"{TABULA_RASA[0]}/{TABULA_RASA[1]}"
+    p_imp = probability_of_improvement(
+        scores.reset_index(), baseline, confidence=confidence, n_boot=n_boot, seed=seed
+    ).set_index("setup")
+
+    init = records[(records["kind"] == "target") & (records["iteration"] == 0)]
+    init_mean = init.groupby("setup")["episode_loss"].mean() if not init.empty else pd.Series(dtype=float)
+
+    rows = []
+    for setup in order:
+        exp, pol = setup.split("/")
+        ps = per_seed[per_seed["setup"] == setup]
+        row: dict[str, Any] = {
+            "setup": setup,
+            "experience": exp,
+            "policy": pol,
+            "paper_row": PAPER_SETUPS.index((exp, pol)) + 1 if (exp, pol) in PAPER_SETUPS else np.nan,
+            "n_seeds": int(len(ps)),
+            "n_tasks": int(learn.loc[learn["setup"] == setup, "task"].nunique()),
+        }
+        for stat in STATS:
+            vals = ps[stat].to_numpy(float)
+            row[stat] = float(vals.mean()) if vals.size else np.nan
+            row[f"{stat}_lo"], row[f"{stat}_hi"] = bootstrap_ci(
+                vals, confidence=confidence, n_boot=n_boot, seed=seed
+            )
+        paper = PAPER_TABLE1.get((exp, pol), {})
+        for stat in STATS:
+            row[f"paper_{stat}"] = paper.get(stat, np.nan)
+        row["iteration0"] = float(init_mean.get(setup, np.nan))
+        for col in ("p_improve", "p_improve_lo", "p_improve_hi"):
+            known = setup in p_imp.index and setup != baseline
+            row[col] = float(p_imp[col].get(setup, np.nan)) if known else np.nan
+        rows.append(row)
+    summary = pd.DataFrame(rows)
+    summary["rank"] = summary["mean"].rank(method="min").astype("Int64")
+    summary["paper_rank"] = summary["paper_mean"].rank(method="min")
+    return Table1(summary=summary, per_seed=per_seed, curves=curves, confidence=confidence, tasks=tasks)
+
+
+def robot_utilisation(results: str | Path) -> dict[str, float] | None:
+    """Single-robot mode: how busy the one target robot was.
+
+    Args:
+        results: a results directory.
+
+    Returns:
+        ``None`` if the study did not run in single-robot mode; else ``episodes``, ``busy_seconds`` (time
+        spent running episodes), ``span_seconds`` (first episode start to last episode end),
+        ``utilisation`` (busy / span), ``mean_wait_seconds`` (queueing before an episode started) and
+        ``max_queue`` (most learning runs waiting for the robot at once).
+    """
+    path = Path(results) / "robot.parquet"
+    if not path.exists():
+        return None
+    log = pd.read_parquet(path)
+    if log.empty:
+        return None
+    busy = float((log["end"] - log["start"]).sum())
+    span = float(log["end"].max() - log["start"].min())
+    events = sorted([(t, 1) for t in log["requested"]] + [(t, -1) for t in log["start"]])
+    depth = max_depth = 0
+    for _, d in events:
+        depth += d
+        max_depth = max(max_depth, depth)
+    return {
+        "episodes": int(len(log)),
+        "busy_seconds": busy,
+        "span_seconds": span,
+        "utilisation": busy / span if span > 0 else float("nan"),
+        "mean_wait_seconds": float((log["start"] - log["requested"]).mean()),
+        "max_queue": int(max_depth),
+    }
+
+
+def load_records(results: str | Path) -> pd.DataFrame:
+    """The iteration records of a results directory (see :class:`transfer.study.ResultsStore`)."""
+    return ResultsStore(results).records()
+
+
+def write_report(results: str | Path, *, confidence: float = 0.95, n_boot: int = 2000) -> tuple[Table1, dict]:
+    """Compute Table I for a results directory and write it under ``RESULTS/report/``.
+
+    Args:
+        results: a results directory.
+        confidence: interval level.
+        n_boot: bootstrap resamples.
+
+    Returns:
+        The table and the paths written (plus ``robot.json`` data under ``"robot"`` when available).
+    """
+    from transfer.study._config import study_from_yaml
+
+    store = ResultsStore(results)
+    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"))
+    records = store.records()
+    table = table1(records, confidence=confidence, n_boot=n_boot, setups=[s.name for s in study.setups])
+    paths: dict[str, Any] = table.write(store.root / "report")
+    util = robot_utilisation(store.root)
+    if util is not None:
+        paths["robot"] = util
+        write_text(
+            store.root / "report" / "robot.md",
+            "# Target robot utilisation (single-robot mode)\n\n"
+            + "\n".join(f"- {k}: {v:.3g}" if isinstance(v, float) else f"- {k}: {v}" for k, v in util.items())
+            + "\n",
+        )
+    write_parquet(store.root / "report" / "table1.parquet", table.summary)
+    return table, paths

@@ -1,0 +1,709 @@
+"""The study schema: what a study YAML may say, validated with pydantic.
+
+Order of precedence (the one place it is stated): **built-in defaults < the study YAML < command-line
+flags** (``--output``, ``--executor``, ``--workers``, ``--address`` and ``--set key.path=value``). The
+Python equivalent of the flags is the ``overrides`` argument of :func:`load_study`.
+
+Every error names the file, the line and the field, and lists the valid values::
+
+    studies/bad.yaml:7: setups[1].experience: Input should be 'REAL-RAND', 'SIM-RAND', 'SIM-ALL' or
+    'MIXED-ALL' (got 'REAL')
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import fields as dataclass_fields
+from dataclasses import is_dataclass
+from pathlib import Path
+from typing import Any, Literal, get_args
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from sim.errors import ConfigError
+
+Experience = Literal["REAL-RAND", "SIM-RAND", "SIM-ALL", "MIXED-ALL"]
+"""Seed experience of a target learning run (paper Sec. IV-D, EXP-*)."""
+
+InitialPolicy = Literal["RAND", "SIM-FROM-SIM", "SIM-FROM-REAL"]
+"""Starting iterate of policy search on the target (paper Sec. IV-D, POLI-*)."""
+
+Flipper = Literal["front_left", "front_right", "middle_left", "middle_right", "back_left", "back_right"]
+
+EXPERIENCES: tuple[str, ...] = get_args(Experience)
+INITIAL_POLICIES: tuple[str, ...] = get_args(InitialPolicy)
+
+PAPER_SETUPS: tuple[tuple[str, str], ...] = (
+    ("REAL-RAND", "RAND"),
+    ("SIM-RAND", "RAND"),
+    ("REAL-RAND", "SIM-FROM-SIM"),
+    ("REAL-RAND", "SIM-FROM-REAL"),
+    ("SIM-ALL", "SIM-FROM-SIM"),
+    ("MIXED-ALL", "SIM-FROM-REAL"),
+)
+"""The paper's six transfer setups (Table I rows 1-6), the default ``setups``."""
+
+TABULA_RASA = ("REAL-RAND", "RAND")
+
+_FORBID = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+
+class Setup(BaseModel):
+    """One transfer setup: a (seed experience, initial policy) pair.
+
+    In YAML a setup is written ``"REAL-RAND/RAND"``, ``{experience: REAL-RAND, policy: RAND}``, or the
+    paper's row number ``1``-``6``.
+    """
+
+    model_config = _FORBID
+
+    experience: Experience = Field(description="seed experience: REAL-RAND, SIM-RAND, SIM-ALL or MIXED-ALL")
+    policy: InitialPolicy = Field(description="initial policy: RAND, SIM-FROM-SIM or SIM-FROM-REAL")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _parse_short_forms(cls, value: Any) -> Any:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, int):
+            if not 1 <= value <= len(PAPER_SETUPS):
+                raise ValueError(
+                    f"paper setup number must be 1..{len(PAPER_SETUPS)} (got {value}); or write "
+                    "'EXPERIENCE/POLICY', e.g. 'REAL-RAND/RAND'"
+                )
+            exp, pol = PAPER_SETUPS[value - 1]
+            return {"experience": exp, "policy": pol}
+        if isinstance(value, str):
+            parts = [p.strip() for p in value.split("/")]
+            if len(parts) != 2:
+                raise ValueError(
+                    f"a setup is written 'EXPERIENCE/POLICY' (got {value!r}); experiences: "
+                    f"{', '.join(EXPERIENCES)}; policies: {', '.join(INITIAL_POLICIES)}"
+                )
+            return {"experience": parts[0].upper(), "policy": parts[1].upper()}
+        return value
+
+    @property
+    def name(self) -> str:
+        """``"EXPERIENCE/POLICY"``, the setup's name in records and tables."""
+        return f"{self.experience}/{self.policy}"
+
+    @property
+    def slug(self) -> str:
+        """A file-name-safe form of :attr:`name`."""
+        return f"{self.experience}__{self.policy}"
+
+    @property
+    def paper_row(self) -> int | None:
+        """Row of the paper's Table I for this setup, or ``None``."""
+        key = (self.experience, self.policy)
+        return PAPER_SETUPS.index(key) + 1 if key in PAPER_SETUPS else None
+
+    @property
+    def needs(self) -> frozenset[str]:
+        """Shared inputs this setup consumes: ``target-rand``, ``source-rand``, ``sim-from-sim``,
+        ``sim-from-real``."""
+        need = {
+            "REAL-RAND": {"target-rand"},
+            "SIM-RAND": {"source-rand"},
+            "SIM-ALL": {"sim-from-sim"},
+            "MIXED-ALL": {"sim-from-real"},
+        }[self.experience]
+        need |= {"RAND": set(), "SIM-FROM-SIM": {"sim-from-sim"}, "SIM-FROM-REAL": {"sim-from-real"}}[
+            self.policy
+        ]
+        return frozenset(need)
+
+
+class RobotOptions(BaseModel):
+    """Options shared by the source simulator and the target robot."""
+
+    model_config = _FORBID
+
+    active_flippers: tuple[Flipper, ...] = Field(
+        ("back_left", "back_right"), description="flippers the policy drives; the others are held still"
+    )
+    episode_length: int = Field(20, gt=0, description="control periods per episode T")
+    command_period: float = Field(1.0, gt=0, description="seconds each periodic leg command is held")
+
+    @field_validator("active_flippers")
+    @classmethod
+    def _distinct(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        if not value:
+            raise ValueError("at least one active flipper is needed")
+        if len(set(value)) != len(value):
+            raise ValueError(f"active flippers repeat: {list(value)}")
+        return value
+
+
+class PolicyOptions(BaseModel):
+    """The policy of every learning run (``LearnerConfig`` policy fields)."""
+
+    model_config = _FORBID
+
+    kind: Literal["rbf", "linear"] = Field("rbf", description="policy family (the paper: rbf)")
+    n_basis: int = Field(10, gt=0, description="RBF basis functions")
+    target_scale: float = Field(
+        1.0, gt=0, description="random RBF targets are uniform in +-this many pre-command units"
+    )
+
+
+class OptimiserOptions(BaseModel):
+    """Policy search of every learning iteration (``LearnerConfig`` optimiser fields)."""
+
+    model_config = _FORBID
+
+    max_iterations: int = Field(100, gt=0, description="L-BFGS iterations per optimiser start")
+    restarts: int = Field(0, ge=0, description="extra optimiser starts from fresh random policies")
+    max_seconds: float = Field(
+        600.0,
+        gt=0,
+        description="wall-clock budget of one optimisation, seconds; keep it above what max_iterations "
+        "needs, or results stop being reproducible",
+    )
+
+
+class LearningOptions(BaseModel):
+    """PILCO options for every learning run (simulated and target)."""
+
+    model_config = _FORBID
+
+    bootstrap_episodes: int = Field(5, gt=0, description="random-command episodes J (REAL-RAND, SIM-RAND)")
+    target_iterations: int = Field(10, gt=0, description="learning iterations N on the target robot")
+    sim_iterations: int = Field(10, gt=0, description="learning iterations of each shared simulated run")
+    sim_policy: Literal["best", "final"] = Field(
+        "best",
+        description="which policy of a simulated run seeds the target: the one whose simulated episode "
+        "had the lowest loss, or the last one",
+    )
+    policy: PolicyOptions = Field(default_factory=PolicyOptions)
+    optimiser: OptimiserOptions = Field(default_factory=OptimiserOptions)
+    gp: dict[str, Any] = Field(
+        default_factory=dict, description="GP model options (dynamics_models.GPDynamicsModel arguments)"
+    )
+    init_var_floor: float = Field(
+        1e-4, ge=0, description="variance added to an initial-state covariance estimated from experience"
+    )
+
+    @field_validator("gp")
+    @classmethod
+    def _known_gp_options(cls, value: dict[str, Any]) -> dict[str, Any]:
+        valid = gp_option_names()
+        if valid is None:
+            return value
+        unknown = [k for k in value if k not in valid]
+        if unknown:
+            raise ValueError(f"unknown GP option(s) {unknown}; valid: {', '.join(sorted(valid))}")
+        return value
+
+    def learner_options(self) -> dict[str, Any]:
+        """The ``transfer.pilco.LearnerConfig`` fields these options set (all but horizon, n_bootstrap)."""
+        return {
+            "policy": self.policy.kind,
+            "n_basis": self.policy.n_basis,
+            "policy_target_scale": self.policy.target_scale,
+            "max_iterations": self.optimiser.max_iterations,
+            "restarts": self.optimiser.restarts,
+            "max_seconds": self.optimiser.max_seconds,
+            "gp_options": dict(self.gp),
+            "init_var_floor": self.init_var_floor,
+        }
+
+
+class SourceOptions(BaseModel):
+    """The source simulator (the robot of simulated learning runs)."""
+
+    model_config = _FORBID
+
+    hydro: dict[str, float] = Field(
+        default_factory=dict, description="HydroParams overrides of the source simulator (name: value)"
+    )
+    kwargs: dict[str, Any] = Field(default_factory=dict, description="extra make_source_robot arguments")
+
+    @field_validator("hydro")
+    @classmethod
+    def _hydro_names(cls, value: dict[str, float]) -> dict[str, float]:
+        return _check_hydro_names(value)
+
+
+class TargetOptions(BaseModel):
+    """The target robot: a named target profile with overrides, or a robot given by import path."""
+
+    model_config = _FORBID
+
+    profile: str | None = Field(
+        None, description="named target profile (omitted: sim.robots.DEFAULT_TARGET_PROFILE)"
+    )
+    hydro: dict[str, float] = Field(default_factory=dict, description="HydroParams overrides of the profile")
+    overrides: dict[str, Any] = Field(default_factory=dict, description="extra make_target_robot arguments")
+    import_: str | None = Field(
+        None,
+        alias="import",
+        description="'module:factory' returning a Robot (a real robot's hook); excludes profile/hydro",
+    )
+    kwargs: dict[str, Any] = Field(default_factory=dict, description="arguments of the import factory")
+    single_robot: bool | None = Field(
+        None,
+        description="one physical target: its episodes queue for it while learning runs in parallel "
+        "(None: true for an imported robot, false for a simulated profile)",
+    )
+    pace: float = Field(
+        0.0, ge=0, description="single-robot mode: wall seconds per robot second (1 = real time, 0 = no wait)"
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_profile(cls, value: Any) -> Any:
+        if isinstance(value, dict) and value.get("import") is None and value.get("profile") is None:
+            try:
+                robots = importlib.import_module("sim.robots")
+            except ImportError:
+                return value
+            default = getattr(robots, "DEFAULT_TARGET_PROFILE", None)
+            if default is not None:
+                value = {**value, "profile": default}
+        return value
+
+    @field_validator("profile")
+    @classmethod
+    def _known_profile(cls, value: str | None) -> str | None:
+        if value is None:
+            return value
+        try:
+            robots = importlib.import_module("sim.robots")
+        except ImportError:
+            return value
+        profiles = getattr(robots, "TARGET_PROFILES", None)
+        if profiles is not None and value not in profiles:
+            raise ValueError(f"unknown target profile {value!r}; valid profiles: {', '.join(profiles)}")
+        return value
+
+    @field_validator("hydro")
+    @classmethod
+    def _hydro_names(cls, value: dict[str, float]) -> dict[str, float]:
+        return _check_hydro_names(value)
+
+    @field_validator("import_")
+    @classmethod
+    def _import_form(cls, value: str | None) -> str | None:
+        if value is not None and (value.count(":") != 1 or not all(value.split(":"))):
+            raise ValueError(f"import must be 'package.module:factory' (got {value!r})")
+        return value
+
+    @model_validator(mode="after")
+    def _exclusive(self) -> TargetOptions:
+        if self.import_ is not None and (self.profile is not None or self.hydro or self.overrides):
+            raise ValueError("give either import (a robot factory) or profile/hydro/overrides, not both")
+        if self.import_ is None and self.kwargs:
+            raise ValueError("kwargs are arguments of an import factory; use overrides with a profile")
+        return self
+
+    @property
+    def is_single_robot(self) -> bool:
+        """Whether target episodes go through the one-robot queue."""
+        return self.single_robot if self.single_robot is not None else self.import_ is not None
+
+
+class ExecutorOptions(BaseModel):
+    """Where work units run. Not part of the study's identity: changing it never changes results."""
+
+    model_config = _FORBID
+
+    kind: Literal["process", "ray", "serial"] = Field(
+        "process", description="local process pool, Ray (local or --address), or in-process serial"
+    )
+    workers: int = Field(2, gt=0, description="work units run at once")
+    address: str | None = Field(None, description="Ray cluster address (None: start a local Ray)")
+    threads_per_worker: int = Field(1, gt=0, description="torch threads inside each worker")
+
+
+class Study(BaseModel):
+    """A resolved transfer study (the parsed, validated study YAML).
+
+    Args:
+        name: the study's name.
+        description: free text.
+        tasks: task numbers (names in YAML are resolved to numbers).
+        setups: transfer setups; default the paper's six.
+        seeds: seeds (``3`` in YAML means ``[0, 1, 2]``).
+        robot: options shared by source and target robots.
+        learning: PILCO options.
+        source: the source simulator.
+        target: the target robot.
+        executor: how the work runs (not part of the study hash).
+        output: results directory (not part of the study hash).
+    """
+
+    model_config = _FORBID
+
+    name: str = Field("study", description="name of the study")
+    description: str = Field("", description="free text")
+    tasks: tuple[int, ...] = Field((1, 3, 4, 6), description="task numbers or names (paper Sec. IV-A)")
+    setups: tuple[Setup, ...] = Field(
+        tuple(Setup(experience=e, policy=p) for e, p in PAPER_SETUPS),
+        description="transfer setups; 'paper' or omitted: the paper's six",
+    )
+    seeds: tuple[int, ...] = Field((0, 1, 2), description="seeds, or a count n meaning 0..n-1")
+    robot: RobotOptions = Field(default_factory=RobotOptions)
+    learning: LearningOptions = Field(default_factory=LearningOptions)
+    source: SourceOptions = Field(default_factory=SourceOptions)
+    target: TargetOptions = Field(default_factory=TargetOptions)
+    executor: ExecutorOptions = Field(default_factory=ExecutorOptions)
+    output: Path = Field(Path("results/study"), description="results directory")
+
+    @field_validator("tasks", mode="before")
+    @classmethod
+    def _resolve_tasks(cls, value: Any) -> Any:
+        if isinstance(value, (int, str)):
+            value = [value]
+        if not isinstance(value, Sequence) or not value:
+            raise ValueError("tasks must be a non-empty list of task numbers or names")
+        try:
+            tasks_mod = importlib.import_module("sim.tasks")
+        except ImportError:
+            tasks_mod = None
+        out: list[int] = []
+        for item in value:
+            if isinstance(item, bool) or not isinstance(item, (int, str)):
+                raise ValueError(f"a task is a number or a name (got {item!r})")
+            if tasks_mod is None:
+                if not isinstance(item, int):
+                    raise ValueError(f"task names need sim.tasks, which is not importable (got {item!r})")
+                out.append(item)
+                continue
+            try:
+                task = tasks_mod.get_task(item)
+            except (KeyError, ValueError, LookupError) as exc:
+                valid = ", ".join(f"{t.number} ({t.name})" for t in _all_tasks(tasks_mod))
+                raise ValueError(f"unknown task {item!r}; valid tasks: {valid}") from exc
+            out.append(int(task.number))
+        if len(set(out)) != len(out):
+            raise ValueError(f"tasks repeat: {out}")
+        return out
+
+    @field_validator("setups", mode="before")
+    @classmethod
+    def _paper_setups(cls, value: Any) -> Any:
+        if value is None or value == "paper":
+            return [{"experience": e, "policy": p} for e, p in PAPER_SETUPS]
+        if isinstance(value, (str, int)):
+            return [value]
+        return value
+
+    @field_validator("setups")
+    @classmethod
+    def _distinct_setups(cls, value: tuple[Setup, ...]) -> tuple[Setup, ...]:
+        if not value:
+            raise ValueError("setups must list at least one setup")
+        names = [s.name for s in value]
+        if len(set(names)) != len(names):
+            raise ValueError(f"setups repeat: {names}")
+        return value
+
+    @field_validator("seeds", mode="before")
+    @classmethod
+    def _seed_count(cls, value: Any) -> Any:
+        if isinstance(value, bool):
+            raise ValueError("seeds is a count or a list of non-negative integers")
+        if isinstance(value, int):
+            if value <= 0:
+                raise ValueError(f"seed count must be positive (got {value})")
+            return list(range(value))
+        return value
+
+    @field_validator("seeds")
+    @classmethod
+    def _valid_seeds(cls, value: tuple[int, ...]) -> tuple[int, ...]:
+        if not value:
+            raise ValueError("seeds must list at least one seed")
+        if any(s < 0 for s in value):
+            raise ValueError(f"seeds must be non-negative (got {list(value)})")
+        if len(set(value)) != len(value):
+            raise ValueError(f"seeds repeat: {list(value)}")
+        return value
+
+    # ------------------------------------------------------------------ identity
+
+    def identity(self) -> dict[str, Any]:
+        """Everything that determines the study's numbers: all but name, description, executor, output
+        and the single-robot scheduling (``target.single_robot``, ``target.pace``)."""
+        data = self.model_dump(mode="json", by_alias=True)
+        for key in ("name", "description", "executor", "output"):
+            data.pop(key)
+        # how target episodes are scheduled does not change them
+        data["target"].pop("single_robot")
+        data["target"].pop("pace")
+        return data
+
+    def hash(self) -> str:
+        """SHA-256 (hex, 16 characters) of :meth:`identity`: equal hashes mean the same results."""
+        text = json.dumps(self.identity(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def to_yaml(self) -> str:
+        """The resolved study as YAML (every default written out); loads back to an equal study."""
+        data = self.model_dump(mode="json", by_alias=True)
+        data["setups"] = [f"{s['experience']}/{s['policy']}" for s in data["setups"]]
+        return yaml.safe_dump(data, sort_keys=False)
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> Study:
+        """A copy with dotted-path overrides applied (``{"executor.workers": 4}``), validated again."""
+        data = self.model_dump(mode="json", by_alias=True)
+        _apply_overrides(data, overrides)
+        return _validate(data, source="<overrides>", marks={}, override_keys=set(overrides))
+
+    @property
+    def sim_runs_needed(self) -> frozenset[str]:
+        """Shared inputs any setup needs (see :attr:`Setup.needs`)."""
+        out: set[str] = set()
+        for s in self.setups:
+            out |= s.needs
+        return frozenset(out)
+
+
+# ---------------------------------------------------------------------- helpers for validators
+
+
+def _all_tasks(tasks_mod: Any) -> list[Any]:
+    tasks = getattr(tasks_mod, "TASKS", {})
+    return list(tasks.values()) if isinstance(tasks, Mapping) else list(tasks)
+
+
+def _check_hydro_names(value: dict[str, float]) -> dict[str, float]:
+    names = hydro_param_names()
+    if names is None:
+        return value
+    unknown = [k for k in value if k not in names]
+    if unknown:
+        raise ValueError(f"unknown HydroParams field(s) {unknown}; valid: {', '.join(names)}")
+    hydro = importlib.import_module("sim.hydro")
+    try:
+        hydro.HydroParams().replace(**value)
+    except ConfigError as exc:
+        raise ValueError(str(exc)) from None
+    return value
+
+
+def hydro_param_names() -> list[str] | None:
+    """Field names of ``sim.hydro.HydroParams``, or ``None`` when it is not importable."""
+    try:
+        hydro = importlib.import_module("sim.hydro")
+    except ImportError:
+        return None
+    cls = getattr(hydro, "HydroParams", None)
+    if cls is None:
+        return None
+    if is_dataclass(cls):
+        return [f.name for f in dataclass_fields(cls)]
+    if hasattr(cls, "model_fields"):
+        return list(cls.model_fields)
+    return None
+
+
+def gp_option_names() -> set[str] | None:
+    """Keyword arguments of ``dynamics_models.GPDynamicsModel``, or ``None`` when it is not importable."""
+    import inspect
+
+    try:
+        models = importlib.import_module("dynamics_models")
+    except ImportError:
+        return None
+    cls = getattr(models, "GPDynamicsModel", None)
+    if cls is None:
+        return None
+    params = inspect.signature(cls.__init__).parameters.values()
+    if any(p.kind is p.VAR_KEYWORD for p in params):
+        return None
+    names = {p.name for p in params if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)}
+    return names - {"self", "state_space", "command_dim", "prior_mean", "seed", "name"}
+
+
+# ---------------------------------------------------------------------- YAML loading with line numbers
+
+
+def _line_marks(node: yaml.Node, path: tuple[Any, ...] = (), out: dict | None = None) -> dict:
+    """Map each field path (tuple of keys / indices) to the 1-based line where it is written."""
+    out = {} if out is None else out
+    out.setdefault(path, node.start_mark.line + 1)
+    if isinstance(node, yaml.MappingNode):
+        for key_node, value_node in node.value:
+            key = key_node.value
+            out[(*path, key)] = key_node.start_mark.line + 1
+            _line_marks(value_node, (*path, key), out)
+            out[(*path, key)] = key_node.start_mark.line + 1
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _line_marks(item, (*path, i), out)
+    return out
+
+
+def _format_loc(loc: Sequence[Any]) -> str:
+    text = ""
+    for part in loc:
+        if isinstance(part, int):
+            text += f"[{part}]"
+        else:
+            text += ("." if text else "") + str(part)
+    return text or "(top level)"
+
+
+def _model_at(loc: Sequence[Any]) -> type[BaseModel] | None:
+    """The pydantic model that owns the field at ``loc`` (for listing valid field names)."""
+    model: type[BaseModel] = Study
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue
+        fld = model.model_fields.get(part)
+        if fld is None:
+            fld = next((f for f in model.model_fields.values() if f.alias == part), None)
+        if fld is None:
+            return None
+        ann = fld.annotation
+        inner = [a for a in (get_args(ann) or (ann,)) if isinstance(a, type) and issubclass(a, BaseModel)]
+        if not inner:
+            # tuple[Setup, ...] and similar
+            for arg in get_args(ann):
+                if isinstance(arg, type) and issubclass(arg, BaseModel):
+                    inner = [arg]
+        if not inner:
+            return None
+        model = inner[0]
+    return model
+
+
+def _field_names(model: type[BaseModel]) -> list[str]:
+    return [f.alias or name for name, f in model.model_fields.items()]
+
+
+def _strip_loc(loc: tuple[Any, ...]) -> tuple[Any, ...]:
+    """Drop pydantic's internal loc parts (validator names like ``function-before[...]``)."""
+    return tuple(p for p in loc if not (isinstance(p, str) and ("[" in p and "]" in p)))
+
+
+def _validation_message(
+    exc: ValidationError, source: str, marks: Mapping[tuple, int], override_keys: set[str]
+) -> str:
+    lines = []
+    for err in exc.errors():
+        loc = _strip_loc(tuple(err["loc"]))
+        dotted = _format_loc(loc)
+        msg = err["msg"]
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, ") :]
+        if err["type"] == "extra_forbidden":
+            model = _model_at(loc)
+            valid = ", ".join(_field_names(model)) if model else "?"
+            msg = f"unknown field {loc[-1]!r}; valid fields here: {valid}"
+        elif "input" in err and err["type"] not in ("missing",):
+            shown = err["input"]
+            if not isinstance(shown, (dict, list)) and "(got " not in msg:
+                msg = f"{msg} (got {shown!r})"
+        where = source
+        cut = loc
+        while cut and cut not in marks:
+            cut = cut[:-1]
+        if cut in marks:
+            where = f"{source}:{marks[cut]}"
+        if any(
+            dotted == k or dotted.startswith(k + ".") or dotted.startswith(k + "[") for k in override_keys
+        ):
+            where = "command line --set"
+        lines.append(f"{where}: {dotted}: {msg}")
+    return "invalid study:\n  " + "\n  ".join(lines)
+
+
+def _validate(
+    data: Any, *, source: str, marks: Mapping[tuple, int], override_keys: set[str] | None = None
+) -> Study:
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: a study is a YAML mapping of fields (got {type(data).__name__})")
+    try:
+        return Study.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_validation_message(exc, source, marks, override_keys or set())) from None
+
+
+def _apply_overrides(data: dict[str, Any], overrides: Mapping[str, Any]) -> None:
+    for dotted, value in overrides.items():
+        keys = dotted.split(".")
+        node = data
+        for key in keys[:-1]:
+            child = node.get(key)
+            if child is None:
+                child = node[key] = {}
+            if not isinstance(child, dict):
+                raise ConfigError(f"command line (--set {dotted}): {key!r} is not a section")
+            node = child
+        node[keys[-1]] = value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Parse one ``key.path=value`` flag; the value is read as YAML (``3``, ``[1, 4]``, ``ray``)."""
+    if "=" not in text:
+        raise ConfigError(
+            f"--set expects key.path=value (got {text!r}), e.g. --set learning.target_iterations=3"
+        )
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key:
+        raise ConfigError(f"--set expects key.path=value (got {text!r})")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"command line (--set {key}): value {raw!r} is not valid YAML: {exc}") from None
+    return key, value
+
+
+def load_study(path: str | Path, overrides: Mapping[str, Any] | None = None) -> Study:
+    """Load and validate a study YAML.
+
+    Args:
+        path: the study file.
+        overrides: dotted-path values that win over the file (``{"learning.target_iterations": 3}``),
+            what the command line's flags produce.
+
+    Returns:
+        The validated :class:`Study`.
+
+    Raises:
+        ConfigError: unreadable or broken YAML, or an invalid field; the message names the file, the
+            line, the field and the valid values.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read study file ({exc.strerror})") from None
+    return study_from_yaml(text, source=str(path), overrides=overrides)
+
+
+def study_from_yaml(
+    text: str, *, source: str = "<string>", overrides: Mapping[str, Any] | None = None
+) -> Study:
+    """Validate a study given as YAML text (see :func:`load_study`)."""
+    try:
+        node = yaml.compose(text)
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+        where = f"{source}:{mark.line + 1}" if mark is not None else source
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ConfigError(f"{where}: broken YAML: {problem}") from None
+    marks = _line_marks(node) if node is not None else {}
+    if data is not None and not isinstance(data, dict):
+        raise ConfigError(f"{source}: a study is a YAML mapping of fields (got {type(data).__name__})")
+    data = dict(data or {})
+    if overrides:
+        _apply_overrides(data, overrides)
+    return _validate(data, source=source, marks=marks, override_keys=set(overrides or {}))
+
+
+def study_from_dict(data: Mapping[str, Any], *, source: str = "<dict>") -> Study:
+    """Validate a study given as a Python mapping (see :func:`load_study`)."""
+    return _validate(dict(data), source=source, marks={})

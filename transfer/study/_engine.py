@@ -1,0 +1,353 @@
+"""The engine: plan a study's units, run them on an executor in dependency order, show progress.
+
+A unit starts when every unit it reads has finished; at most ``workers`` units run at once. Finished
+units (``done.json``) are never run again, so re-running a study, or ``swimgait run --resume RESULTS``,
+continues where it stopped. A unit that fails does not stop the others: units that need it are skipped,
+and the study ends with a :class:`StudyError` naming them (their tracebacks are in ``run.log`` and
+``units/<unit>/error.txt``); running the study again retries them.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from sim.errors import SwimgaitError
+from transfer.study._config import Study, study_from_yaml
+from transfer.study._executors import Executor, make_executor
+from transfer.study._store import ResultsStore, read_json, write_parquet
+from transfer.study._units import Unit, plan_units
+from transfer.study._worker import resolve_factory, run_unit
+
+log = logging.getLogger("swimgait.study")
+
+
+class StudyError(SwimgaitError, RuntimeError):
+    """Some work units of a study failed (the others finished and are kept)."""
+
+
+@dataclass
+class StudyRun:
+    """What :func:`run_study` did.
+
+    Args:
+        study: the study as run (after overrides).
+        results: the results directory.
+        completed: units finished in this run.
+        skipped: units already finished before it.
+        failed: unit id → error, for units that failed (or whose inputs failed).
+        seconds: wall time of the run.
+        report: paths written by the report (empty if no report was made).
+    """
+
+    study: Study
+    results: Path
+    completed: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    seconds: float = 0.0
+    report: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def records(self) -> pd.DataFrame:
+        """Every iteration record of the study."""
+        return ResultsStore(self.results).records()
+
+
+def _setup_log_file(path: Path) -> logging.Handler:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    return handler
+
+
+class _Display:
+    """A rich live display: units, iterations (with ETA), and one line per running unit."""
+
+    def __init__(self, enabled: bool, n_units: int, n_iterations: int) -> None:
+        self.enabled = enabled
+        if not enabled:
+            return
+        from rich.console import Console
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self.progress = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("ETA"),
+            TimeRemainingColumn(),
+            console=Console(stderr=True),
+        )
+        self.units = self.progress.add_task("units", total=n_units)
+        self.iters = self.progress.add_task("iterations", total=n_iterations)
+        self.rows: dict[str, Any] = {}
+        self.progress.start()
+
+    def update(self, units_done: int, iterations_done: int, running: dict[str, tuple[int, int]]) -> None:
+        if not self.enabled:
+            return
+        self.progress.update(self.units, completed=units_done)
+        self.progress.update(self.iters, completed=iterations_done)
+        for uid in list(self.rows):
+            if uid not in running:
+                self.progress.remove_task(self.rows.pop(uid))
+        for uid, (done, planned) in running.items():
+            if uid not in self.rows:
+                self.rows[uid] = self.progress.add_task(f"  {uid}", total=planned)
+            self.progress.update(self.rows[uid], completed=done)
+
+    def close(self) -> None:
+        if self.enabled:
+            self.progress.stop()
+
+
+def run_study(
+    study: Study,
+    *,
+    output: str | Path | None = None,
+    executor: str | Executor | None = None,
+    workers: int | None = None,
+    address: str | None = None,
+    progress: bool = True,
+    report: bool = False,
+    poll_seconds: float = 0.5,
+) -> StudyRun:
+    """Run (or continue) a study.
+
+    Args:
+        study: a :class:`Study` (from :func:`load_study`).
+        output: results directory; ``None`` uses ``study.output``.
+        executor: ``"process"``, ``"ray"``, ``"serial"`` or an :class:`Executor`; ``None`` uses
+            ``study.executor.kind``.
+        workers: units at once; ``None`` uses ``study.executor.workers``.
+        address: Ray cluster address; ``None`` uses ``study.executor.address`` (``None`` there: a local
+            Ray).
+        progress: show the live display (rich, on stderr).
+        report: when every unit has finished, write Table I and the figures under ``RESULTS/report``.
+        poll_seconds: how often the display and the scheduler look at the workers.
+
+    Returns:
+        A :class:`StudyRun`.
+
+    Raises:
+        ResultsError: ``output`` holds another study (nothing is written).
+        StudyError: some units failed; the finished ones are kept, and running again retries the rest.
+    """
+    overrides: dict[str, Any] = {}
+    if output is not None:
+        overrides["output"] = str(output)
+    if isinstance(executor, str):
+        overrides["executor.kind"] = executor
+    if workers is not None:
+        overrides["executor.workers"] = workers
+    if address is not None:
+        overrides["executor.address"] = address
+    if overrides:
+        study = study.with_overrides(overrides)
+    if study.target.import_ is not None:
+        resolve_factory(study.target.import_)  # fail before anything is written
+    store = ResultsStore(study.output)
+    resumed = store.claim(study.hash(), study.to_yaml(), study.name)
+    handler = _setup_log_file(store.root / "run.log")
+    started = time.time()
+    run = StudyRun(study=study, results=store.root)
+    try:
+        _run(study, store, executor, run, progress, poll_seconds, resumed)
+        run.seconds = time.time() - started
+        if run.failed:
+            names = ", ".join(sorted(run.failed))
+            raise StudyError(
+                f"{len(run.failed)} unit(s) failed: {names}. Tracebacks: {store.root / 'run.log'}. The "
+                f"finished units are kept; run the study again to retry."
+            )
+        if report:
+            run.report = make_report(store.root)
+        log.info("study %s finished in %.1f s", study.name, run.seconds)
+    finally:
+        log.removeHandler(handler)
+        handler.close()
+    return run
+
+
+def resume_study(results: str | Path, **kwargs: Any) -> StudyRun:
+    """Continue the study of a results directory (its ``study.yaml``); arguments as :func:`run_study`."""
+    store = ResultsStore(results)
+    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"))
+    kwargs.setdefault("output", store.root)
+    return run_study(study, **kwargs)
+
+
+def make_report(results: str | Path) -> dict[str, Any]:
+    """Write Table I and the figures of a finished study; returns the paths written."""
+    from transfer.plots import plot_study
+    from transfer.report import write_report
+
+    _, paths = write_report(results)
+    paths["figures"] = plot_study(results)
+    return paths
+
+
+def _run(
+    study: Study,
+    store: ResultsStore,
+    executor: str | Executor | None,
+    run: StudyRun,
+    progress: bool,
+    poll_seconds: float,
+    resumed: bool,
+) -> None:
+    units = plan_units(study)
+    done = {u.id for u in units if store.is_done(u.id)}
+    run.skipped = sorted(done)
+    pending = [u for u in units if u.id not in done]
+    planned = {u.id: u.planned_iterations(study) for u in units}
+    log.info(
+        "study %s (hash %s) into %s: %d units, %d finished before, %d to run%s",
+        study.name,
+        study.hash(),
+        store.root,
+        len(units),
+        len(done),
+        len(pending),
+        " (resumed)" if resumed else "",
+    )
+    if not pending:
+        store.write_records()
+        return
+    single = study.target.is_single_robot and any(u.uses_target for u in pending)
+    study_data = study.model_dump(mode="json", by_alias=True)
+    own_executor = not isinstance(executor, Executor)
+    ex = (
+        make_executor(
+            study.executor.kind,
+            study.executor.workers,
+            study.executor.threads_per_worker,
+            study.executor.address,
+        )
+        if own_executor
+        else executor
+    )
+    host = None
+    display = _Display(progress, len(units), sum(planned.values()))
+    running: dict[Future, Unit] = {}
+    interrupted = False
+    try:
+        channel = None
+        if single:
+            from transfer.study._robot import RobotHost
+
+            host = RobotHost(
+                study_data,
+                study.target.pace,
+                "ray" if ex.name == "ray" else "process",
+                max_clients=ex.workers,
+            )
+            channel = host.channel
+            log.info("single-robot mode: target episodes queue for one robot (pace %.2f)", study.target.pace)
+        seen_iters: dict[str, int] = {}
+        while pending or running:
+            for unit in list(pending):
+                if len(running) >= ex.workers:
+                    break
+                bad = [d for d in unit.deps if d in run.failed]
+                if bad:
+                    run.failed[unit.id] = f"skipped: input unit(s) {', '.join(bad)} failed"
+                    log.error("%s skipped: input unit(s) %s failed", unit.id, ", ".join(bad))
+                    pending.remove(unit)
+                    continue
+                if all(d in done for d in unit.deps):
+                    pending.remove(unit)
+                    log.info("%s started", unit.id)
+                    fut = ex.submit(run_unit, unit.to_dict(), study_data, str(store.root), channel)
+                    running[fut] = unit
+            if not running:
+                for unit in pending:  # cannot happen in a valid plan; never spin
+                    run.failed[unit.id] = "skipped: its inputs never finished"
+                break
+            finished, _ = wait(list(running), timeout=poll_seconds, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                unit = running.pop(fut)
+                try:
+                    summary = fut.result()
+                except BaseException as exc:  # noqa: BLE001 - a unit's failure is reported, not fatal
+                    error = store.unit_dir(unit.id) / "error.txt"
+                    detail = error.read_text() if error.exists() else repr(exc)
+                    run.failed[unit.id] = f"{type(exc).__name__}: {exc}"
+                    log.error("%s failed:\n%s", unit.id, detail)
+                    continue
+                done.add(unit.id)
+                run.completed.append(unit.id)
+                log.info(
+                    "%s finished in %.1f s: %s",
+                    unit.id,
+                    summary.get("seconds", 0.0),
+                    {k: v for k, v in summary.items() if k not in ("unit", "seconds")},
+                )
+            live = {}
+            for unit in running.values():
+                prog = store.progress(unit.id) or {}
+                k = int(prog.get("done", 0))
+                live[unit.id] = (k, planned[unit.id])
+                if k > seen_iters.get(unit.id, 0):
+                    seen_iters[unit.id] = k
+                    log.info("%s: %d/%d iterations", unit.id, k, planned[unit.id])
+            iters_done = sum(planned[u] for u in done) + sum(k for k, _ in live.values())
+            display.update(len(done), iters_done, live)
+    except KeyboardInterrupt:
+        interrupted = True
+        log.warning("interrupted: %d unit(s) in flight lose their unfinished iteration", len(running))
+        raise
+    finally:
+        display.close()
+        if host is not None:
+            _append_robot_log(store, host.log())
+            host.close()
+        if own_executor:
+            ex.shutdown(cancel=interrupted or bool(running))
+        store.write_records()
+
+
+def _append_robot_log(store: ResultsStore, rows: list[dict[str, Any]]) -> None:
+    if not rows:
+        return
+    path = store.root / "robot.parquet"
+    new = pd.DataFrame(rows)
+    frame = pd.concat([pd.read_parquet(path), new], ignore_index=True) if path.exists() else new
+    write_parquet(path, frame)
+
+
+def study_status(results: str | Path) -> pd.DataFrame:
+    """Per unit of a results directory: ``unit, done, iterations, planned``."""
+    store = ResultsStore(results)
+    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"))
+    rows = []
+    for unit in plan_units(study):
+        prog = store.progress(unit.id) or {}
+        summary = read_json(store.unit_dir(unit.id) / "done.json") if store.is_done(unit.id) else {}
+        rows.append(
+            {
+                "unit": unit.id,
+                "done": store.is_done(unit.id),
+                "iterations": prog.get("done", 0),
+                "planned": unit.planned_iterations(study),
+                "seconds": summary.get("seconds"),
+            }
+        )
+    return pd.DataFrame(rows)

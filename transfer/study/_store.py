@@ -1,0 +1,244 @@
+"""The results directory: everything a study writes, written atomically as it happens.
+
+Layout (``RESULTS`` is the study's ``output``)::
+
+    RESULTS/
+      study.yaml            the resolved study (every default written out)
+      manifest.json         study hash, name, format version, creation time
+      run.log               the engine's log
+      records.parquet       every iteration record of every unit (rebuilt when a study finishes)
+      robot.parquet         single-robot mode: one row per target episode (queue wait, start, end)
+      units/<unit>/         one folder per work unit (see transfer.study._units)
+        progress.json       iterations done / planned (polled for the live display)
+        records.parquet     the unit's iteration records
+        episodes.parquet    random units: the J random-command episodes (sim.logs schema)
+        experience.parquet  learning units: all experience at the end (the final GP's data)
+        episodes/iter_KKK.parquet  iteration K's episode (sim.logs schema)
+        policies/iter_KKK.json   the policy that produced iteration K's episode
+        gp/iter_KKK.json    the GP iteration K's policy was optimised on (data and hyperparameters)
+        policy.json         the policy a simulated run hands to the target (SIM-FROM-*)
+        handover.json       which iteration's policy policy.json is (``learning.sim_policy``)
+        learner.ckpt        the learner after its last finished iteration (resume point)
+        timing.json         wall seconds of each iteration's robot episode
+        unit.log            the learner's and the GP's log lines
+        error.txt           the traceback, if the unit failed (removed when it is retried)
+        done.json           written last: the unit is finished
+      report/               tables and figures (``swimgait table`` / ``swimgait plot``)
+
+Records (one row per episode of a unit): ``unit, kind, setup, experience, policy, task, seed, domain``
+(``target`` or ``source``), ``phase`` (``bootstrap`` for random episodes, ``initial`` for iteration 0,
+``learning``), ``iteration``, ``episode_loss`` (cumulative loss ``sum_{t=1..T} L(x_t)``),
+``predicted_loss`` (the optimised ``J``), ``n_data`` (transitions the GP was fitted on), ``fit_seconds``,
+``optimise_seconds``, ``episode_seconds``.
+
+Every file is written to a temporary name in its folder and moved into place with :func:`os.replace`,
+so a killed study never leaves a half-written file under a real name.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from sim.errors import ConfigError
+
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+STUDY_FILE = "study.yaml"
+
+
+class ResultsError(ConfigError):
+    """A results directory that cannot be used for this study (another study's, or not a results dir)."""
+
+
+def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """Write ``path`` atomically: ``write(tmp)`` fills a temporary file that then replaces ``path``.
+
+    Args:
+        path: the final file.
+        write: called with the temporary path to write to.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_text(path: Path, text: str) -> None:
+    """Atomically write a text file."""
+    atomic_write(path, lambda p: p.write_text(text))
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Atomically write JSON (sorted keys, indented)."""
+    write_text(path, json.dumps(data, indent=1, sort_keys=True, default=_json_default) + "\n")
+
+
+def read_json(path: Path) -> Any:
+    """Read a JSON file written by :func:`write_json`."""
+    return json.loads(Path(path).read_text())
+
+
+def write_parquet(path: Path, frame: pd.DataFrame) -> None:
+    """Atomically write a DataFrame as Parquet (no index)."""
+    atomic_write(path, lambda p: frame.to_parquet(p, index=False))
+
+
+def _json_default(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot write {type(value).__name__} as JSON")
+
+
+class ResultsStore:
+    """A study's results directory.
+
+    Args:
+        root: the directory (created on :meth:`claim`).
+    """
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    # ------------------------------------------------------------------ identity
+
+    @property
+    def manifest_path(self) -> Path:
+        """``RESULTS/manifest.json``."""
+        return self.root / MANIFEST
+
+    def manifest(self) -> dict[str, Any] | None:
+        """The manifest, or ``None`` if the directory holds none."""
+        return read_json(self.manifest_path) if self.manifest_path.exists() else None
+
+    def claim(self, study_hash: str, study_yaml: str, study_name: str) -> bool:
+        """Make this directory the home of a study, or check that it already is.
+
+        Args:
+            study_hash: :meth:`Study.hash` of the study to run.
+            study_yaml: the resolved study, written to ``study.yaml``.
+            study_name: for messages and the manifest.
+
+        Returns:
+            ``True`` if the directory already held this study (a resume), ``False`` if it was new.
+
+        Raises:
+            ResultsError: the directory holds another study, or files that are not a study's results;
+                nothing in it is touched.
+        """
+        manifest = self.manifest()
+        if manifest is not None:
+            if manifest.get("hash") != study_hash:
+                raise ResultsError(
+                    f"results directory {self.root} holds another study ({manifest.get('name')!r}, hash "
+                    f"{manifest.get('hash')}); this study ({study_name!r}) has hash {study_hash}. Nothing "
+                    "was written. Choose a fresh directory (--output DIR) or remove the old results."
+                )
+            return True
+        if self.root.exists() and any(self.root.iterdir()):
+            raise ResultsError(
+                f"{self.root} is not empty and holds no {MANIFEST}: it is not a swimgait results directory. "
+                "Nothing was written. Choose a fresh directory (--output DIR)."
+            )
+        self.root.mkdir(parents=True, exist_ok=True)
+        write_text(self.root / STUDY_FILE, study_yaml)
+        write_json(
+            self.manifest_path,
+            {"hash": study_hash, "name": study_name, "format": FORMAT_VERSION, "created": time.time()},
+        )
+        return False
+
+    def study_yaml(self) -> str:
+        """The resolved study text, raising a clear error if this is not a results directory."""
+        path = self.root / STUDY_FILE
+        if not path.exists():
+            raise ResultsError(f"{self.root} is not a swimgait results directory (no {STUDY_FILE})")
+        return path.read_text()
+
+    # ------------------------------------------------------------------ units
+
+    def unit_dir(self, unit_id: str) -> Path:
+        """The folder of one work unit."""
+        return self.root / "units" / unit_id
+
+    def is_done(self, unit_id: str) -> bool:
+        """Whether the unit finished (its ``done.json`` exists)."""
+        return (self.unit_dir(unit_id) / "done.json").exists()
+
+    def mark_done(self, unit_id: str, summary: dict[str, Any]) -> None:
+        """Write the unit's ``done.json`` (the last file a unit writes)."""
+        write_json(self.unit_dir(unit_id) / "done.json", summary)
+
+    def progress(self, unit_id: str) -> dict[str, Any] | None:
+        """The unit's ``progress.json`` (``{"done": k, "planned": n}``), or ``None``."""
+        path = self.unit_dir(unit_id) / "progress.json"
+        try:
+            return read_json(path)
+        except (OSError, ValueError):
+            return None
+
+    def write_progress(self, unit_id: str, done: int, planned: int, **extra: Any) -> None:
+        """Update the unit's ``progress.json``."""
+        write_json(self.unit_dir(unit_id) / "progress.json", {"done": done, "planned": planned, **extra})
+
+    def clear_unit(self, unit_id: str) -> None:
+        """Remove an unfinished unit's files (never a finished unit's)."""
+        if self.is_done(unit_id):
+            raise ResultsError(f"refusing to clear finished unit {unit_id}")
+        shutil.rmtree(self.unit_dir(unit_id), ignore_errors=True)
+
+    def unit_records(self, unit_id: str) -> pd.DataFrame | None:
+        """A unit's iteration records, or ``None`` if it has written none."""
+        path = self.unit_dir(unit_id) / "records.parquet"
+        return pd.read_parquet(path) if path.exists() else None
+
+    # ------------------------------------------------------------------ study-level tables
+
+    def records(self) -> pd.DataFrame:
+        """Every iteration record of the study (``records.parquet``; rebuilt from units if missing).
+
+        Raises:
+            ResultsError: the directory holds no records yet.
+        """
+        path = self.root / "records.parquet"
+        if path.exists():
+            return pd.read_parquet(path)
+        frame = self.collect_records()
+        if frame.empty:
+            raise ResultsError(f"{self.root} holds no iteration records yet; run the study first")
+        return frame
+
+    def collect_records(self) -> pd.DataFrame:
+        """Concatenate every unit's records (finished or not), sorted by unit and iteration."""
+        frames = []
+        units = self.root / "units"
+        if units.exists():
+            for path in sorted(units.glob("**/records.parquet")):
+                frames.append(pd.read_parquet(path))
+        if not frames:
+            return pd.DataFrame()
+        frame = pd.concat(frames, ignore_index=True)
+        return frame.sort_values(["unit", "iteration"], kind="stable").reset_index(drop=True)
+
+    def write_records(self) -> pd.DataFrame:
+        """Rebuild ``records.parquet`` from the units and return it."""
+        frame = self.collect_records()
+        if not frame.empty:
+            write_parquet(self.root / "records.parquet", frame)
+        return frame

@@ -1,0 +1,480 @@
+"""What a worker does with one work unit (see :mod:`transfer.study._units`).
+
+:func:`run_unit` is the function every executor runs. It reads the unit's inputs from the results
+directory (the outputs of the units it depends on), runs it, and writes its outputs there as it goes:
+after every iteration the learner is checkpointed (``learner.ckpt``) and the unit's records, the
+iteration's episode and policy are written, all atomically. A unit started again after a kill continues
+from its checkpoint, so a study loses at most the iterations in flight.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from sim.errors import ConfigError
+from sim.interface import Robot
+from transfer.study._config import Study, study_from_dict
+from transfer.study._store import ResultsStore, atomic_write, read_json, write_json, write_parquet, write_text
+from transfer.study._units import Unit
+
+RECORD_COLUMNS = (
+    "unit",
+    "kind",
+    "setup",
+    "experience",
+    "policy",
+    "task",
+    "seed",
+    "domain",
+    "phase",
+    "iteration",
+    "episode_loss",
+    "predicted_loss",
+    "n_data",
+    "fit_seconds",
+    "optimise_seconds",
+    "episode_seconds",
+)
+"""Columns of every records table (``units/<unit>/records.parquet`` and ``records.parquet``)."""
+
+
+# ---------------------------------------------------------------------- robots, losses, learners
+
+
+def build_source_robot(study: Study) -> Robot:
+    """The source simulator with the study's ``source`` options."""
+    from sim.robots import make_source_robot
+
+    return make_source_robot(
+        hydro_overrides=dict(study.source.hydro),
+        **_robot_fields(study),
+        **dict(study.source.kwargs),
+    )
+
+
+def build_target_robot(study: Study) -> Robot:
+    """The target robot: a named profile with overrides, or the ``import`` factory's robot."""
+    target = study.target
+    if target.import_ is not None:
+        robot = resolve_factory(target.import_)(**dict(target.kwargs))
+        if not isinstance(robot, Robot):
+            raise ConfigError(
+                f"target.import {target.import_!r} returned {type(robot).__name__}, not a sim.interface.Robot"
+            )
+        return robot
+    from sim.robots import DEFAULT_TARGET_PROFILE, make_target_robot
+
+    return make_target_robot(
+        target.profile or DEFAULT_TARGET_PROFILE,
+        hydro_overrides=dict(target.hydro),
+        source_overrides=dict(study.source.hydro),
+        **_robot_fields(study),
+        **dict(target.overrides),
+    )
+
+
+def resolve_factory(spec: str) -> Any:
+    """The callable named by ``"package.module:factory"``.
+
+    Raises:
+        ConfigError: the module cannot be imported or has no such attribute.
+    """
+    module_name, attr = spec.split(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ConfigError(
+            f"target.import {spec!r}: module {module_name!r} cannot be imported ({exc})"
+        ) from None
+    factory = getattr(module, attr, None)
+    if not callable(factory):
+        raise ConfigError(f"target.import {spec!r}: module {module_name!r} has no callable {attr!r}")
+    return factory
+
+
+def _robot_fields(study: Study) -> dict[str, Any]:
+    return {
+        "active_flippers": tuple(study.robot.active_flippers),
+        "control_period": study.robot.command_period,
+    }
+
+
+def learner_config(study: Study) -> Any:
+    """The ``LearnerConfig`` of every learning run of the study."""
+    from transfer.pilco import LearnerConfig
+
+    return LearnerConfig(
+        horizon=study.robot.episode_length,
+        n_bootstrap=study.learning.bootstrap_episodes,
+        **study.learning.learner_options(),
+    )
+
+
+def make_learner(robot: Robot, task: Any, study: Study, seed: int, **kwargs: Any) -> Any:
+    """A ``PILCOLearner`` for ``task`` on ``robot``."""
+    from transfer.pilco import PILCOLearner, SaturatingLoss
+
+    loss = SaturatingLoss.from_task(task, robot.state_space)
+    return PILCOLearner(robot, loss, config=learner_config(study), seed=seed, **kwargs)
+
+
+def load_learner(path: Path, robot: Robot) -> Any:
+    """A learner checkpoint (``learner.ckpt``) on ``robot``."""
+    from transfer.pilco import PILCOLearner
+
+    return PILCOLearner.load(path, robot)
+
+
+# ---------------------------------------------------------------------- episode logs
+
+
+def write_episodes(
+    path: Path, episodes: list[Any], robot: Robot, extra: dict[str, Any] | None = None
+) -> None:
+    """Write episodes as one ``sim.logs`` Parquet log (atomically)."""
+    import warnings
+
+    from sim.logs import episode_to_frame, write_log
+
+    frames = []
+    for i, ep in enumerate(episodes):
+        meta = dict(ep.metadata)
+        meta.setdefault("control_period", robot.control_period)
+        meta.setdefault("state_names", tuple(robot.state_space.names))
+        meta.setdefault("command_names", tuple(robot.command_space.names))
+        if extra:
+            meta.update(extra)
+        ep = type(ep)(ep.states, ep.commands, meta, ep.sensors)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # non-scalar metadata is dropped on purpose
+            frames.append(episode_to_frame(ep, i))
+    write_log(path, frames)
+
+
+def read_episodes(path: Path) -> list[Any]:
+    """Read a log written by :func:`write_episodes`."""
+    from sim.logs import read_episodes as _read
+
+    return _read(path)
+
+
+# ---------------------------------------------------------------------- the unit function
+
+
+def run_unit(unit_data: dict[str, Any], study_data: dict[str, Any], root: str, channel: Any = None) -> dict:
+    """Run one work unit to completion (or continue it from its checkpoint).
+
+    Args:
+        unit_data: :meth:`Unit.to_dict`.
+        study_data: the resolved study as a dict.
+        root: the results directory.
+        channel: single-robot mode: the channel to the shared target robot (else ``None``).
+
+    Returns:
+        The unit's summary (also written to ``done.json``).
+    """
+    study = study_from_dict(study_data, source="<study>")
+    unit = Unit.from_dict(unit_data)
+    store = ResultsStore(root)
+    if store.is_done(unit.id):
+        return read_json(store.unit_dir(unit.id) / "done.json")
+    folder = store.unit_dir(unit.id)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "error.txt").unlink(missing_ok=True)
+    for stale in folder.rglob(".*.tmp"):  # temporaries of writes a kill interrupted
+        stale.unlink(missing_ok=True)
+    started = time.time()
+    handler = _unit_log(folder / "unit.log")
+    try:
+        if unit.kind.endswith("-rand"):
+            summary = _random_unit(unit, study, store, channel)
+        else:
+            summary = _learning_unit(unit, study, store, channel)
+    except BaseException:
+        write_text(folder / "error.txt", traceback.format_exc())
+        raise
+    finally:
+        for name in _LOGGERS:
+            logging.getLogger(name).removeHandler(handler)
+        handler.close()
+    summary = {**summary, "unit": unit.id, "seconds": time.time() - started}
+    store.mark_done(unit.id, summary)
+    return summary
+
+
+_LOGGERS = ("transfer.pilco", "dynamics_models", "sim")
+
+
+def _unit_log(path: Path) -> logging.Handler:
+    """Send the learner's and the GP's log lines to the unit's ``unit.log`` while it runs."""
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
+    handler.setLevel(logging.INFO)
+    for name in _LOGGERS:
+        logger = logging.getLogger(name)
+        logger.addHandler(handler)
+        if logger.level == logging.NOTSET or logger.level > logging.INFO:
+            logger.setLevel(logging.INFO)
+    return handler
+
+
+def _robot_for(unit: Unit, study: Study, channel: Any) -> Robot:
+    if unit.kind in ("source-rand", "sim-from-sim", "sim-from-real"):
+        return build_source_robot(study)
+    if channel is not None:
+        from transfer.study._robot import QueuedRobot
+
+        return QueuedRobot(channel, study.robot.episode_length, unit.id)
+    return build_target_robot(study)
+
+
+def _extra(unit: Unit, **facts: Any) -> dict[str, Any]:
+    """Facts added to every logged episode of a unit (``task`` is the task's name, as sim.logs stores it)."""
+    from sim.tasks import get_task
+
+    out = {"unit": unit.id, "task": get_task(unit.task).name, **facts}
+    if unit.setup is not None:
+        out["setup"] = unit.setup.name
+    return out
+
+
+def _base_row(unit: Unit) -> dict[str, Any]:
+    return {
+        "unit": unit.id,
+        "kind": unit.kind,
+        "setup": unit.setup.name if unit.setup else None,
+        "experience": unit.setup.experience if unit.setup else None,
+        "policy": unit.setup.policy if unit.setup else None,
+        "task": unit.task,
+        "seed": unit.seed,
+        "domain": "target" if unit.kind in ("target-rand", "target") else "source",
+    }
+
+
+def _frame(rows: list[dict[str, Any]]) -> pd.DataFrame:
+    frame = pd.DataFrame(rows, columns=list(RECORD_COLUMNS))
+    for col in ("setup", "experience", "policy"):
+        frame[col] = frame[col].astype("string")
+    for col in ("task", "seed", "iteration", "n_data"):
+        frame[col] = frame[col].astype("Int64")
+    return frame
+
+
+def _random_unit(unit: Unit, study: Study, store: ResultsStore, channel: Any) -> dict:
+    """J random-command episodes (REAL-RAND on the target, SIM-RAND on the source)."""
+    from sim.tasks import get_task
+
+    task = get_task(unit.task)
+    robot = _robot_for(unit, study, channel)
+    folder = store.unit_dir(unit.id)
+    try:
+        learner = make_learner(robot, task, study, unit.learner_seed())
+        t0 = time.time()
+        learner.bootstrap()
+        seconds = (time.time() - t0) / max(1, len(learner.experience))
+        episodes = list(learner.experience)
+    finally:
+        robot.close()
+    rows = []
+    for i, ep in enumerate(episodes):
+        rows.append(
+            {
+                **_base_row(unit),
+                "phase": "bootstrap",
+                "iteration": i + 1,
+                "episode_loss": float(learner.loss.episode_cost(ep.states)),
+                "predicted_loss": np.nan,
+                "n_data": 0,
+                "fit_seconds": 0.0,
+                "optimise_seconds": 0.0,
+                "episode_seconds": seconds,
+            }
+        )
+    write_episodes(folder / "episodes.parquet", episodes, robot, _extra(unit, phase="bootstrap"))
+    write_parquet(folder / "records.parquet", _frame(rows))
+    store.write_progress(unit.id, len(episodes), len(episodes))
+    return {"episodes": len(episodes)}
+
+
+def _seed_experience(unit: Unit, store: ResultsStore) -> list[Any]:
+    """The seed experience a learning unit starts from (its dependencies' episodes)."""
+
+    def from_unit(kind: str, name: str) -> list[Any]:
+        dep = Unit(kind, unit.task, unit.seed)
+        path = store.unit_dir(dep.id) / name
+        if not path.exists():
+            raise ConfigError(f"{unit.id}: input {path} is missing (unit {dep.id} did not finish)")
+        return read_episodes(path)
+
+    if unit.kind == "sim-from-sim":
+        return from_unit("source-rand", "episodes.parquet")
+    if unit.kind == "sim-from-real":
+        return from_unit("target-rand", "episodes.parquet")
+    assert unit.setup is not None
+    return {
+        "REAL-RAND": lambda: from_unit("target-rand", "episodes.parquet"),
+        "SIM-RAND": lambda: from_unit("source-rand", "episodes.parquet"),
+        "SIM-ALL": lambda: from_unit("sim-from-sim", "experience.parquet"),
+        "MIXED-ALL": lambda: from_unit("sim-from-real", "experience.parquet"),
+    }[unit.setup.experience]()
+
+
+def _initial_policy(unit: Unit, store: ResultsStore) -> Any:
+    """The initial policy of a target unit (``None`` for RAND: the learner draws a random one)."""
+    if unit.kind != "target" or unit.setup is None or unit.setup.policy == "RAND":
+        return None
+    from transfer.pilco import BasePolicy
+
+    kind = {"SIM-FROM-SIM": "sim-from-sim", "SIM-FROM-REAL": "sim-from-real"}[unit.setup.policy]
+    path = store.unit_dir(Unit(kind, unit.task, unit.seed).id) / "policy.json"
+    if not path.exists():
+        raise ConfigError(f"{unit.id}: initial policy {path} is missing")
+    return BasePolicy.from_dict(read_json(path))
+
+
+def _record_row(unit: Unit, rec: Any, phase: str, episode_seconds: float) -> dict[str, Any]:
+    return {
+        **_base_row(unit),
+        "phase": phase,
+        "iteration": int(rec.iteration),
+        "episode_loss": float(rec.episode_loss),
+        "predicted_loss": float("nan") if rec.predicted_loss is None else float(rec.predicted_loss),
+        "n_data": int(rec.n_data),
+        "fit_seconds": float(rec.fit_seconds),
+        "optimise_seconds": float(rec.optimise_seconds),
+        "episode_seconds": float(episode_seconds),
+    }
+
+
+def _learning_unit(unit: Unit, study: Study, store: ResultsStore, channel: Any) -> dict:
+    """A learning run (simulated, or on the target for one setup), checkpointed after every iteration."""
+    from sim.tasks import get_task
+
+    task = get_task(unit.task)
+    folder = store.unit_dir(unit.id)
+    ckpt = folder / "learner.ckpt"
+    planned = unit.planned_iterations(study)
+    n_learn = study.learning.target_iterations if unit.kind == "target" else study.learning.sim_iterations
+    robot = _robot_for(unit, study, channel)
+    try:
+        meta_path = folder / "timing.json"
+        timing: dict[str, float] = read_json(meta_path) if meta_path.exists() and ckpt.exists() else {}
+        if ckpt.exists():
+            learner = load_learner(ckpt, robot)
+        else:
+            learner = make_learner(
+                robot,
+                task,
+                study,
+                unit.learner_seed(),
+                initial_experience=_seed_experience(unit, store),
+                initial_policy=_initial_policy(unit, store),
+            )
+            if unit.kind == "target" and unit.setup is not None and unit.setup.policy != "RAND":
+                t0 = time.time()
+                learner.run_initial_policy()
+                timing["0"] = time.time() - t0
+                _checkpoint(unit, learner, robot, store, timing, planned)
+        _write_iterations(unit, learner, robot, store, timing, planned)  # after a resume: rebuild outputs
+        while _learning_done(learner) < n_learn:
+            t0 = time.time()
+            rec = learner.iterate()
+            timing[str(int(rec.iteration))] = time.time() - t0 - rec.fit_seconds - rec.optimise_seconds
+            _checkpoint(unit, learner, robot, store, timing, planned)
+        if unit.kind.startswith("sim-"):
+            _hand_over_policy(unit, learner, store, study.learning.sim_policy)
+        write_episodes(
+            folder / "experience.parquet",
+            list(learner.experience),
+            robot,
+            _extra(unit, phase="experience"),
+        )
+    finally:
+        robot.close()
+    records = store.unit_records(unit.id)
+    learn = records[records["iteration"] >= 1]
+    return {
+        "iterations": int(len(learn)),
+        "final_loss": float(learn["episode_loss"].iloc[-1]) if len(learn) else None,
+        "best_loss": float(learn["episode_loss"].min()) if len(learn) else None,
+    }
+
+
+def _learning_done(learner: Any) -> int:
+    return sum(1 for r in learner.records if int(r.iteration) >= 1)
+
+
+def _checkpoint(
+    unit: Unit, learner: Any, robot: Robot, store: ResultsStore, timing: dict, planned: int
+) -> None:
+    """Save the learner (the resume point), then the newest iteration's outputs."""
+    folder = store.unit_dir(unit.id)
+    atomic_write(folder / "learner.ckpt", lambda p: learner.save(p))
+    write_json(folder / "timing.json", timing)
+    model = getattr(learner, "model", None)
+    if model is not None and learner.records and hasattr(model, "to_dict"):
+        # the GP this iteration's policy was optimised on: training data and hyperparameters
+        write_json(folder / "gp" / f"iter_{int(learner.records[-1].iteration):03d}.json", model.to_dict())
+    _write_iterations(unit, learner, robot, store, timing, planned, only_last=True)
+
+
+def _write_iterations(
+    unit: Unit,
+    learner: Any,
+    robot: Robot,
+    store: ResultsStore,
+    timing: dict,
+    planned: int,
+    only_last: bool = False,
+) -> None:
+    folder = store.unit_dir(unit.id)
+    records = list(learner.records)
+    rows = []
+    for rec in records:
+        phase = "initial" if int(rec.iteration) == 0 else "learning"
+        rows.append(_record_row(unit, rec, phase, timing.get(str(int(rec.iteration)), float("nan"))))
+    chosen = records[-1:] if only_last else records
+    for rec in chosen:
+        k = int(rec.iteration)
+        ep_path = folder / "episodes" / f"iter_{k:03d}.parquet"
+        if rec.episode is not None and (only_last or not ep_path.exists()):
+            write_episodes(ep_path, [rec.episode], robot, _extra(unit, iteration=k))
+        pol_path = folder / "policies" / f"iter_{k:03d}.json"
+        if only_last or not pol_path.exists():
+            write_json(pol_path, _policy_dict(learner, rec))
+    write_parquet(folder / "records.parquet", _frame(rows))
+    store.write_progress(unit.id, len(records), planned)
+
+
+def _policy_dict(learner: Any, rec: Any) -> dict[str, Any]:
+    """The policy that produced ``rec``'s episode, as ``BasePolicy.to_dict`` data."""
+    data = learner.policy.to_dict()
+    params = getattr(rec, "policy_params", None)
+    if params is not None:
+        from transfer.pilco import BasePolicy
+
+        policy = BasePolicy.from_dict(data)
+        policy.set_params(np.asarray(params, dtype=np.float64))
+        data = policy.to_dict()
+    return data
+
+
+def _hand_over_policy(unit: Unit, learner: Any, store: ResultsStore, which: str) -> None:
+    """Write ``policy.json``: the simulated run's best (lowest episode loss) or final policy."""
+    folder = store.unit_dir(unit.id)
+    learned = [r for r in learner.records if int(r.iteration) >= 1]
+    rec = min(learned, key=lambda r: float(r.episode_loss)) if which == "best" else learned[-1]
+    policy = read_json(folder / "policies" / f"iter_{int(rec.iteration):03d}.json")
+    write_json(folder / "policy.json", policy)
+    write_json(
+        folder / "handover.json",
+        {"which": which, "iteration": int(rec.iteration), "episode_loss": float(rec.episode_loss)},
+    )
