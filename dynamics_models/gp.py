@@ -9,16 +9,20 @@ moments (:func:`~dynamics_models.trig.trig_moments`) and moment-matches the GP
 
 Fitting (pilcoV0.9 ``train.m``, with botorch / gpytorch):
 
-1. hyperparameters by maximising the exact marginal likelihood of every output at once, with botorch's
-   batched independent L-BFGS-B (``fit_gpytorch_mll`` on a multi-output ``SingleTaskGP``, batch shape
-   ``(S,)``), on inputs standardised to zero mean / unit variance and targets divided by their standard
+1. hyperparameters by maximising the exact marginal likelihood of every output (independent outputs,
+   :func:`curbed_exact_nlml`: analytic gradients in log parameters, scipy L-BFGS-B per output; the
+   original botorch batched L-BFGS-B on gpytorch's ``ExactMarginalLogLikelihood`` of a multi-output
+   ``SingleTaskGP`` is kept as ``fitter="botorch"``, same objective, ~20-50x slower), on inputs
+   standardised to zero mean / unit variance and targets divided by their standard
    deviation (*not* centred: the GP keeps a zero prior mean on the raw targets, so the exported
    hyperparameters are exact for the raw data). The marginal likelihood carries pilco's ``hypCurb``
    penalty, ``sum(((log ell - log std(z)) / log(lengthscale_max))**30) +
    ((log sf - log sn) / log(snr_max))**30`` per output, which keeps lengthscales within
    ``[std/100, 100 std]`` and the signal-to-noise ratio ``sf / sn`` below ``1000``; the noise variance has a
    hard floor of ``noise_floor`` (default ``1e-4``) times the target's variance (a noise standard deviation
-   of at least 1 % of the target's), as a constraint. Retries start from seeded, resampled initial values
+   of at least 1 % of the target's), as a constraint. The first attempt starts from ``fit(init=...)`` (a
+   previous model's hyperparameters, as pilco's ``train.m`` continues from ``gp.hyp``) when given, else
+   from pilco's initialisation; retries start from seeded, resampled initial values
    (log-uniform around pilco's initialisation); after ``max_attempts`` failures
    :class:`~sim.errors.ModelFittingError` names the model and the data size.
 2. past ``max_exact_points`` training points: the FITC sparse GP (Snelson & Ghahramani 2006, pilco
@@ -35,6 +39,7 @@ FITC's absolute ``1e-6`` ridge on ``K_mm`` is relative to a unit signal variance
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import warnings
@@ -57,7 +62,7 @@ from dynamics_models.trig import trig_moments
 from sim.errors import ConfigError, DataError, ModelFittingError
 from sim.interface import Episode, StateSpace, as_episodes
 
-__all__ = ["GPDynamicsModel", "fitc_nlml"]
+__all__ = ["GPDynamicsModel", "curbed_exact_nlml", "fitc_nlml"]
 
 logger = logging.getLogger(__name__)
 DT = torch.float64
@@ -97,6 +102,94 @@ def fitc_nlml(X: Tensor, Y: Tensor, Z: Tensor, ell: Tensor, sf2: Tensor, sn2: Te
         + 0.5 * ((y * y).sum(-1) - (b * b).sum(-1)) / sn2
         + 0.5 * n * math.log(2 * math.pi)
     )
+
+
+_JITTERS = (0.0, 1e-8, 1e-7, 1e-6)  # gpytorch psd_safe_cholesky in float64: 1e-8, x10, 3 tries
+
+
+def curbed_exact_nlml(
+    zs: Tensor,
+    y: Tensor,
+    log_ell: Tensor,
+    log_sf2: Tensor,
+    log_sn2: Tensor,
+    *,
+    lengthscale_max: float = 100.0,
+    snr_max: float = 1000.0,
+    power: int = 30,
+    grad: bool = True,
+) -> tuple[Tensor, Tensor | None]:
+    """Exact negative log marginal likelihood plus ``hypCurb`` penalty, per point, with analytic gradients.
+
+    The objective of the hyperparameter fit (the negative of gpytorch's ``ExactMarginalLogLikelihood``
+    with the penalty subtracted, i.e. divided by ``n``) for a batch of independent zero-mean ARD SE GPs
+    on standardised inputs (``std(z) = 1``, so the penalty's lengthscale centre is ``log 1 = 0``).
+
+    Args:
+        zs: `n x D` (standardised) inputs, shared by the batch; y: `B x n` targets.
+        log_ell: `B x D` log lengthscales; log_sf2: `B` log signal variances;
+        log_sn2: `B` log noise variances.
+        lengthscale_max, snr_max, power: the penalty's limits and exponent.
+        grad: also return the gradient.
+
+    Returns:
+        `B` losses per point and the `B x (D + 2)` gradient with respect to ``(log_ell, log_sf2, log_sn2)``
+        (None when ``grad`` is False).
+
+    Raises:
+        RuntimeError: the Cholesky factorisation failed even with jitter up to ``1e-6``.
+    """
+    n, D = zs.shape
+    ell = torch.exp(log_ell)
+    sf2, sn2 = torch.exp(log_sf2), torch.exp(log_sn2)
+    u = zs[None] / ell[:, None, :]  # B x n x D
+    usq = (u * u).sum(-1)
+    eye = torch.eye(n, dtype=zs.dtype, device=zs.device)
+    sq = (usq[:, :, None] + usq[:, None, :] - 2.0 * (u @ u.transpose(-1, -2))).clamp_min(0.0) * (1 - eye)
+    Kf = sf2[:, None, None] * torch.exp(-0.5 * sq)  # B x n x n, noise-free (differentiable: for tests)
+    for jitter in _JITTERS:
+        K = Kf + (sn2[:, None, None] + jitter) * eye
+        L, info = torch.linalg.cholesky_ex(K)
+        if not bool(info.any()):
+            break
+    else:
+        raise RuntimeError(f"exact GP Cholesky failed with jitter up to {_JITTERS[-1]} (n = {n})")
+    alpha = torch.cholesky_solve(y[..., None], L).squeeze(-1)  # B x n
+    logdet_half = torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+    nlml = 0.5 * (y * alpha).sum(-1) + logdet_half + 0.5 * n * math.log(2 * math.pi)
+    c_ell, c_snr = math.log(lengthscale_max), math.log(snr_max)
+    r_ell = log_ell / c_ell
+    r_snr = 0.5 * (log_sf2 - log_sn2) / c_snr
+    pen = (r_ell**power).sum(-1) + r_snr**power
+    loss = (nlml + pen) / n
+    if not grad:
+        return loss, None
+    W = torch.cholesky_inverse(L).neg_()
+    W.add_(alpha[:, :, None] * alpha[:, None, :])  # alpha alpha' - inv(K)
+    tr_W = torch.diagonal(W, dim1=-2, dim2=-1).sum(-1)
+    M = W.mul_(Kf)  # (alpha alpha' - inv(K)) o Kf  (W no longer needed)
+    s = M.sum(-1)  # B x n
+    # d nlml / d log ell_d = -1/2 sum_ij M_ij (u_id - u_jd)^2 = -(s . u_d^2 - u_d' M u_d)
+    g_ell = -((s[:, :, None] * u * u).sum(-2) - (u * (M @ u)).sum(-2))
+    g_sf2 = -0.5 * s.sum(-1)
+    g_sn2 = -0.5 * sn2 * tr_W  # d K / d log sn2 = sn2 I
+    g_ell = g_ell + power * r_ell ** (power - 1) / c_ell
+    dpen_snr = power * r_snr ** (power - 1) * 0.5 / c_snr
+    g = torch.cat([g_ell, (g_sf2 + dpen_snr)[:, None], (g_sn2 - dpen_snr)[:, None]], dim=-1)
+    return loss, g / n
+
+
+@contextlib.contextmanager
+def _one_blas_thread():
+    """numpy / scipy BLAS on one thread: scipy's L-BFGS-B makes many tiny BLAS calls, and a multi-threaded
+    OpenBLAS spends ~10x their cost waking its threads (worse on busy shared cores). Torch is unaffected."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl ships with scikit-learn / scipy installs
+        yield
+        return
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 def _curbed_mll_class():
@@ -145,6 +238,11 @@ class GPDynamicsModel:
         max_iter: L-BFGS-B iterations per hyperparameter fit.
         inducing_iter: L-BFGS iterations for the pseudo-inputs.
         max_hyp_points: at most this many (seeded random) points are used to train hyperparameters.
+        warm_start: whether :meth:`fit` starts the first hyperparameter attempt from the ``init=`` it is
+            given (a previous model's hyperparameters, as pilco's ``train.m`` does); False ignores ``init``.
+        fitter: ``"direct"`` (default): scipy L-BFGS-B per output on :func:`curbed_exact_nlml` (analytic
+            gradients, log parameters, the noise floor as a bound); ``"botorch"``: the original botorch /
+            gpytorch batched fit (same objective and constraints; ~20-50x slower), kept for comparison.
         prior_mean: None (zero prior mean), a fitted :class:`GPDynamicsModel` (e.g. fitted to simulator
             data; its posterior mean is used as this model's prior mean, and :meth:`predict_moments` stays
             exact), or a callable ``prior(x (N, S), u (N, F)) -> (N, S)`` on float64 tensors (then only
@@ -171,6 +269,8 @@ class GPDynamicsModel:
         max_iter: int = 500,
         inducing_iter: int = 300,
         max_hyp_points: int = 1000,
+        warm_start: bool = True,
+        fitter: str = "direct",
         prior_mean: GPDynamicsModel | PriorMean | None = None,
         name: str = "dynamics GP",
     ) -> None:
@@ -188,6 +288,8 @@ class GPDynamicsModel:
             raise ConfigError(f"noise_floor is a variance fraction in (0, 1), got {noise_floor}")
         if snr_max <= 1 or lengthscale_max <= 1 or max_attempts < 1:
             raise ConfigError("snr_max and lengthscale_max must exceed 1 and max_attempts must be >= 1")
+        if fitter not in ("direct", "botorch"):
+            raise ConfigError(f"fitter must be 'direct' or 'botorch', got {fitter!r}")
         if not 0 <= restarts < max_attempts:
             raise ConfigError(f"restarts ({restarts}) must be in 0..max_attempts-1 ({max_attempts - 1})")
         if isinstance(prior_mean, GPDynamicsModel):
@@ -213,6 +315,8 @@ class GPDynamicsModel:
             "max_iter": int(max_iter),
             "inducing_iter": int(inducing_iter),
             "max_hyp_points": int(max_hyp_points),
+            "warm_start": bool(warm_start),
+            "fitter": str(fitter),
         }
         self.prior_mean = prior_mean
         self.name = name
@@ -222,6 +326,7 @@ class GPDynamicsModel:
         self._state: dict[str, Tensor | None] | None = None
         self._matcher: GPMomentMatcher | None = None
         self.fit_log: list[str] = []
+        self._last_evals: int | None = None
 
     # -- layout ----------------------------------------------------------------------------------------------
     @property
@@ -314,11 +419,19 @@ class GPDynamicsModel:
         }
 
     # -- fitting ---------------------------------------------------------------------------------------------
-    def fit(self, episodes: Sequence[Episode]) -> GPDynamicsModel:
+    def fit(
+        self, episodes: Sequence[Episode], *, init: GPDynamicsModel | dict[str, Any] | None = None
+    ) -> GPDynamicsModel:
         """Fit hyperparameters (and pseudo-inputs past the sparse threshold) to the episodes' transitions.
 
         Args:
             episodes: experience; every transition ``(x_t, u_t) -> x_{t+1}`` is a training point.
+            init: warm start (used unless the model was built with ``warm_start=False``): a fitted
+                :class:`GPDynamicsModel` of the same layout, or its :meth:`hyperparameters` dict (raw
+                units; tensors, arrays or lists). The first hyperparameter attempt starts there instead of
+                at pilco's initialisation (which becomes the second attempt). Refitting on a superset of
+                the previous data, this typically needs a fraction of the L-BFGS iterations. The result
+                is a deterministic function of the data, the seed and ``init``.
 
         Returns:
             ``self``, fitted.
@@ -326,7 +439,9 @@ class GPDynamicsModel:
         Raises:
             DataError: no transitions, wrong dimensions, NaN/inf (naming episode and step).
             ModelFittingError: every hyperparameter fit failed (names the model and data size).
+            ConfigError: ``init`` does not match this model's layout or holds invalid values.
         """
+        warm = self._warm_hyperparameters(init) if self.options["warm_start"] else None
         eps = as_episodes(episodes)
         if not eps:
             raise DataError(f"{self.name}: fit needs at least one episode")
@@ -346,8 +461,36 @@ class GPDynamicsModel:
         if not bool(torch.isfinite(y).all()):
             raise DataError(f"{self.name}: the prior mean returned non-finite values on the training data")
         z = self.gp_inputs(x, u)
-        self._fit_arrays(z, y)
+        self._fit_arrays(z, y, warm)
         return self
+
+    def _warm_hyperparameters(
+        self, init: GPDynamicsModel | dict[str, Any] | None
+    ) -> tuple[Tensor, Tensor, Tensor] | None:
+        """Validated raw-unit ``(lengthscales S x D_gp, signal_var S, noise_var S)`` from ``init``."""
+        if init is None:
+            return None
+        if isinstance(init, GPDynamicsModel):
+            if init.state_space != self.state_space or init.command_dim != self.command_dim:
+                raise ConfigError(
+                    f"{self.name}: init model {init.name!r} has a different state/command layout"
+                )
+            init = init.hyperparameters()
+        if not isinstance(init, dict) or not {"lengthscales", "signal_var", "noise_var"} <= set(init):
+            raise ConfigError(
+                f"{self.name}: init must be a fitted GPDynamicsModel or a dict with lengthscales, signal_var "
+                "and noise_var"
+            )
+        S, D = self.state_dim, self.gp_input_dim
+        out = []
+        for key, shape in (("lengthscales", (S, D)), ("signal_var", (S,)), ("noise_var", (S,))):
+            t = torch.as_tensor(np.asarray(init[key], dtype=np.float64), dtype=DT).clone()
+            if tuple(t.shape) != shape:
+                raise ConfigError(f"{self.name}: init {key} has shape {tuple(t.shape)}; expected {shape}")
+            if not bool(torch.isfinite(t).all()) or not bool((t > 0).all()):
+                raise ConfigError(f"{self.name}: init {key} must be finite and positive")
+            out.append(t)
+        return out[0], out[1], out[2]
 
     def _prior_at(self, x: Tensor, u: Tensor) -> Tensor:
         if self.prior_mean is None:
@@ -359,8 +502,10 @@ class GPDynamicsModel:
             raise DataError(f"prior_mean(x, u) returned shape {tuple(out.shape)}; expected {tuple(x.shape)}")
         return out
 
-    def _fit_arrays(self, z: Tensor, y: Tensor) -> None:
-        """Fit to GP inputs `n x D_gp` and targets `n x S` (raw units)."""
+    def _fit_arrays(
+        self, z: Tensor, y: Tensor, warm: tuple[Tensor, Tensor, Tensor] | None = None
+    ) -> None:
+        """Fit to GP inputs `n x D_gp` and targets `n x S` (raw units); ``warm``: raw-unit start values."""
         opts = self.options
         n, D = z.shape
         gen = torch.Generator().manual_seed(opts["seed"])
@@ -377,7 +522,10 @@ class GPDynamicsModel:
         hyp_idx = torch.arange(n)
         if n > opts["max_hyp_points"]:
             hyp_idx = torch.randperm(n, generator=gen)[: opts["max_hyp_points"]].sort().values
-        ell_s, sf2_s, sn2_s = self._fit_hyperparameters(zs[hyp_idx], ys[hyp_idx], ms_ratio, gen)
+        warm_s = None
+        if warm is not None:  # to the scaled units of this data
+            warm_s = (warm[0] / z_sd, warm[1] / y_sd**2, warm[2] / y_sd**2)
+        ell_s, sf2_s, sn2_s = self._fit_hyperparameters(zs[hyp_idx], ys[hyp_idx], ms_ratio, gen, warm_s)
         ell = ell_s * z_sd  # raw units
         inducing = None
         if n > opts["max_exact_points"]:
@@ -397,36 +545,37 @@ class GPDynamicsModel:
         self._build_matcher()
 
     def _fit_hyperparameters(
-        self, zs: Tensor, ys: Tensor, ms_ratio: Tensor, gen: torch.Generator
+        self,
+        zs: Tensor,
+        ys: Tensor,
+        ms_ratio: Tensor,
+        gen: torch.Generator,
+        warm: tuple[Tensor, Tensor, Tensor] | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Penalised type-II ML on scaled data; returns `E x D` lengthscales, `E` sf2, `E` sn2 (scaled units).
 
         ``ms_ratio`` `E` is each scaled target's mean square: the zero-mean GP's initial signal variance
         (pilco initialises ``sf`` at the targets' standard deviation, which under-covers a target with a
-        large mean and can leave the fit in a noise-explains-the-offset optimum).
+        large mean and can leave the fit in a noise-explains-the-offset optimum). ``warm`` (scaled
+        ``ell``, ``sf2``, ``sn2``), when given, is the first attempt's starting point (pilco ``train.m``
+        continues from the previous hyperparameters); pilco's initialisation then comes second.
         """
-        import gpytorch
-        from botorch.exceptions.errors import ModelFittingError as BotorchFittingError
-        from botorch.exceptions.warnings import InputDataWarning, OptimizationWarning
-        from botorch.fit import fit_gpytorch_mll
-        from botorch.models import SingleTaskGP
-        from gpytorch.constraints import GreaterThan
-        from gpytorch.kernels import RBFKernel, ScaleKernel
-        from gpytorch.likelihoods import GaussianLikelihood
-        from gpytorch.means import ZeroMean
-
         opts = self.options
         n, D = zs.shape
         E = ys.shape[1]
         floor = opts["noise_floor"]
-        CurbedMLL = _curbed_mll_class()
+        run = self._run_botorch if opts["fitter"] == "botorch" else self._run_direct
         best: tuple[float, Tensor, Tensor, Tensor] | None = None
         errors = []
+        n_fixed = 1 if warm is None else 2  # deterministic starts before the resampled ones
         for attempt in range(opts["max_attempts"]):
-            if attempt == 0:  # pilco train.m: ell = std(z), sn = std(y) / 10; sf² = mean(y²) (see above)
+            if warm is not None and attempt == 0:
+                ell0, sf0, sn0 = (t.clone() for t in warm)
+                sn0 = sn0.clamp_min(floor * (1 + 1e-6))
+            elif attempt < n_fixed:  # pilco train.m: ell = std(z), sn = std(y) / 10; sf² = mean(y²)
                 ell0 = torch.ones(E, D, dtype=DT)
                 sf0 = ms_ratio.clone()
-                sn0 = torch.full((E,), 0.01, dtype=DT)
+                sn0 = torch.full((E,), 0.01, dtype=DT).clamp_min(2 * floor)
             else:
                 ell0 = torch.exp(
                     torch.empty(E, D, dtype=DT).uniform_(math.log(0.3), math.log(5.0), generator=gen)
@@ -436,56 +585,17 @@ class GPDynamicsModel:
                 )
                 sn0 = torch.exp(
                     torch.empty(E, dtype=DT).uniform_(math.log(1e-3), math.log(0.3), generator=gen)
-                )
-            sn0 = sn0.clamp_min(2 * floor)
-            lik = GaussianLikelihood(batch_shape=torch.Size([E]), noise_constraint=GreaterThan(floor))
-            # gpytorch stores the bound in the default dtype (float32 rounds 1e-4 down): set it in float64
-            lik.noise_covar.raw_noise_constraint.lower_bound = torch.tensor(floor, dtype=DT)
-            kern = ScaleKernel(
-                RBFKernel(ard_num_dims=D, batch_shape=torch.Size([E])), batch_shape=torch.Size([E])
-            )
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", InputDataWarning)
-                model = SingleTaskGP(
-                    zs,
-                    ys,
-                    likelihood=lik,
-                    covar_module=kern,
-                    mean_module=ZeroMean(batch_shape=torch.Size([E])),
-                    outcome_transform=None,
-                )
-            model = model.to(DT)
-            kern.base_kernel.lengthscale = ell0[:, None, :]
-            kern.outputscale = sf0
-            lik.noise = sn0[:, None]
-            mll = CurbedMLL(lik, model, opts["lengthscale_max"], opts["snr_max"])
+                ).clamp_min(2 * floor)
             try:
-                with (
-                    warnings.catch_warnings(record=True) as caught,
-                    gpytorch.settings.max_cholesky_size(10**6),
-                ):
-                    warnings.simplefilter("always", OptimizationWarning)
-                    warnings.simplefilter("ignore", InputDataWarning)
-                    fit_gpytorch_mll(
-                        mll,
-                        optimizer_kwargs={"options": {"maxiter": opts["max_iter"]}},
-                        max_attempts=1,
-                        warning_handler=lambda w: True,  # judged below, on the result
-                    )
-                    mll.train()
-                    with torch.no_grad():
-                        loss = -mll(model(*model.train_inputs), model.train_targets)  # E, per point
-                for w in caught:
-                    logger.debug("%s attempt %d: %s", self.name, attempt, w.message)
-            except (BotorchFittingError, RuntimeError, ValueError) as exc:
+                ell, sf2, sn2, loss = run(zs, ys, ell0, sf0, sn0, attempt)
+            except (ModelFittingError, RuntimeError, ValueError) as exc:
                 errors.append(f"attempt {attempt + 1}: {type(exc).__name__}: {exc}")
                 continue
-            ell = kern.base_kernel.lengthscale.detach().reshape(E, D).clone()
-            sf2 = kern.outputscale.detach().reshape(E).clone()
-            sn2 = lik.noise.detach().reshape(E).clone()
             total = float(loss.sum())
             ok = all(bool(torch.isfinite(t).all()) for t in (ell, sf2, sn2)) and math.isfinite(total)
             msg = f"{self.name} hyperparameter attempt {attempt + 1}: loss/point {total:.4g}"
+            if self._last_evals is not None:
+                msg += f" ({self._last_evals} evaluations)"
             self.fit_log.append(msg)
             logger.info(msg)
             if not ok:
@@ -506,6 +616,120 @@ class GPDynamicsModel:
                 f"n = {n} points with D = {D} inputs and E = {E} outputs: " + "; ".join(errors[-3:])
             )
         return best[1], best[2], best[3]
+
+    def _run_direct(
+        self, zs: Tensor, ys: Tensor, ell0: Tensor, sf0: Tensor, sn0: Tensor, attempt: int
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """One fit: scipy L-BFGS-B per output on :func:`curbed_exact_nlml` (log parameters, analytic
+        gradients, ``log sn2 >= log noise_floor`` as a bound).
+
+        Returns ``ell``, ``sf2``, ``sn2`` and the `E` losses per point (scaled units)."""
+        from scipy.optimize import minimize
+
+        opts = self.options
+        n, D = zs.shape
+        E = ys.shape[1]
+        lo = math.log(opts["noise_floor"])
+        bounds = [(None, None)] * (D + 1) + [(lo, None)]
+        kw = {"lengthscale_max": opts["lengthscale_max"], "snr_max": opts["snr_max"]}
+        theta0 = torch.cat([ell0.log(), sf0.log()[:, None], sn0.log()[:, None]], dim=-1)
+        yt = ys.T.contiguous()
+        out = torch.empty(E, D + 2, dtype=DT)
+        losses = torch.empty(E, dtype=DT)
+        n_evals = 0
+        with _one_blas_thread():
+            for e in range(E):
+                ye = yt[e : e + 1]
+
+                def fun(th: np.ndarray, ye: Tensor = ye) -> tuple[float, np.ndarray]:
+                    t = torch.from_numpy(th)[None]
+                    loss, g = curbed_exact_nlml(zs, ye, t[:, :D], t[:, D], t[:, D + 1], **kw)
+                    return float(loss[0]), g[0].numpy()
+
+                res = minimize(
+                    fun, theta0[e].numpy(), jac=True, method="L-BFGS-B", bounds=bounds,
+                    options={"maxiter": opts["max_iter"]},
+                )
+                n_evals += int(res.nfev)
+                if not res.success:
+                    logger.debug("%s attempt %d output %d: %s", self.name, attempt, e, res.message)
+                th = torch.as_tensor(res.x, dtype=DT)
+                th[D + 1] = th[D + 1].clamp_min(lo)
+                out[e] = th
+                losses[e] = curbed_exact_nlml(
+                    zs, ye, th[None, :D], th[None, D], th[None, D + 1], grad=False, **kw
+                )[0][0]
+        self._last_evals = n_evals
+        # the noise bound is on log sn2: keep the floor exact after exp()
+        sn2 = torch.exp(out[:, D + 1]).clamp_min(opts["noise_floor"])
+        return torch.exp(out[:, :D]), torch.exp(out[:, D]), sn2, losses
+
+    def _run_botorch(
+        self, zs: Tensor, ys: Tensor, ell0: Tensor, sf0: Tensor, sn0: Tensor, attempt: int
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """One fit with botorch's batched L-BFGS-B on gpytorch's ExactMarginalLogLikelihood plus the penalty
+        (the original implementation, kept selectable with ``fitter="botorch"`` for comparison)."""
+        import gpytorch
+        from botorch.exceptions.errors import ModelFittingError as BotorchFittingError
+        from botorch.exceptions.warnings import InputDataWarning, OptimizationWarning
+        from botorch.fit import fit_gpytorch_mll
+        from botorch.models import SingleTaskGP
+        from gpytorch.constraints import GreaterThan
+        from gpytorch.kernels import RBFKernel, ScaleKernel
+        from gpytorch.likelihoods import GaussianLikelihood
+        from gpytorch.means import ZeroMean
+
+        opts = self.options
+        n, D = zs.shape
+        E = ys.shape[1]
+        floor = opts["noise_floor"]
+        CurbedMLL = _curbed_mll_class()
+        lik = GaussianLikelihood(batch_shape=torch.Size([E]), noise_constraint=GreaterThan(floor))
+        # gpytorch stores the bound in the default dtype (float32 rounds 1e-4 down): set it in float64
+        lik.noise_covar.raw_noise_constraint.lower_bound = torch.tensor(floor, dtype=DT)
+        kern = ScaleKernel(
+            RBFKernel(ard_num_dims=D, batch_shape=torch.Size([E])), batch_shape=torch.Size([E])
+        )
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", InputDataWarning)
+            model = SingleTaskGP(
+                zs,
+                ys,
+                likelihood=lik,
+                covar_module=kern,
+                mean_module=ZeroMean(batch_shape=torch.Size([E])),
+                outcome_transform=None,
+            )
+        model = model.to(DT)
+        kern.base_kernel.lengthscale = ell0[:, None, :]
+        kern.outputscale = sf0
+        lik.noise = sn0[:, None]
+        mll = CurbedMLL(lik, model, opts["lengthscale_max"], opts["snr_max"])
+        self._last_evals = None
+        try:
+            with (
+                warnings.catch_warnings(record=True) as caught,
+                gpytorch.settings.max_cholesky_size(10**6),
+            ):
+                warnings.simplefilter("always", OptimizationWarning)
+                warnings.simplefilter("ignore", InputDataWarning)
+                fit_gpytorch_mll(
+                    mll,
+                    optimizer_kwargs={"options": {"maxiter": opts["max_iter"]}},
+                    max_attempts=1,
+                    warning_handler=lambda w: True,  # judged by the caller, on the result
+                )
+                mll.train()
+                with torch.no_grad():
+                    loss = -mll(model(*model.train_inputs), model.train_targets)  # E, per point
+        except BotorchFittingError as exc:
+            raise ModelFittingError(str(exc)) from exc
+        for w in caught:
+            logger.debug("%s attempt %d: %s", self.name, attempt, w.message)
+        ell = kern.base_kernel.lengthscale.detach().reshape(E, D).clone()
+        sf2 = kern.outputscale.detach().reshape(E).clone()
+        sn2 = lik.noise.detach().reshape(E).clone()
+        return ell, sf2, sn2, loss.detach().reshape(E)
 
     def _fit_inducing(
         self, zs: Tensor, ys: Tensor, Z0: Tensor, ell: Tensor, sf2: Tensor, sn2: Tensor

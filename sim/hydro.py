@@ -55,7 +55,7 @@ class HydroParams:
     linear_damping_heave: float = _p(1.0, "N*s/m", 0.0, 10.0, "linear damping along body z")
     rot_damping_roll: float = _p(0.3, "N*m*s/rad", 0.0, 2.0, "linear rotational damping about body x")
     rot_damping_pitch: float = _p(0.5, "N*m*s/rad", 0.0, 2.0, "linear rotational damping about body y")
-    rot_damping_yaw: float = _p(0.3, "N*m*s/rad", 0.0, 2.0, "linear rotational damping about body z")
+    rot_damping_yaw: float = _p(0.05, "N*m*s/rad", 0.0, 2.0, "linear rotational damping about body z")
     # Added mass and inertia (Georgiades 2005).
     added_mass_surge: float = _p(6.98, "kg", 0.7, 7.0, "added mass along body x")
     added_mass_sway: float = _p(14.5, "kg", 4.0, 15.0, "added mass along body y")

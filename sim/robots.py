@@ -61,7 +61,7 @@ TARGET_PROFILES: dict[str, TargetProfile] = {
                 "drag_coef_heave": 1.45,
                 "linear_damping_surge": 3.0,
                 "rot_damping_roll": 0.45,
-                "rot_damping_yaw": 0.45,
+                "rot_damping_yaw": 0.15,
                 "added_inertia_roll": 0.3,
                 "added_inertia_yaw": 0.45,
                 "buoyancy_height": 0.0015,

@@ -1,15 +1,12 @@
-"""Shared test settings."""
+"""Shared test settings.
+
+One torch thread for the whole session: the tensors are small, the test machine's two cores are shared,
+and results that must match exactly (save/load round trips) then come from the same thread count as the
+module-level fixtures that built them.
+"""
 
 from __future__ import annotations
 
-import pytest
 import torch
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one torch thread is fastest, and the test machine's two cores are shared."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+torch.set_num_threads(1)

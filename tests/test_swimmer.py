@@ -226,15 +226,14 @@ def test_euler_round_trip():
         np.testing.assert_allclose(quat_to_euler(euler_to_quat(*angles)), angles, atol=1e-12)
 
 
-def test_implicitfast_integrator_agrees_with_euler():
+def test_both_integrators_converge_to_the_fine_step_solution():
+    # Euler (the default) and implicitfast at the 1 ms step against Euler at a quarter of the step.
     command = pair((0.8, 2.5, 0, 0.3), (0.4, 2.5, 0, -0.3))
-    a = swim(quiet_robot(), command, 5)
-    b = swim(
-        quiet_robot(SwimmerConfig(integrator="implicitfast", initial_attitude_std=0, initial_rate_std=0)),
-        command,
-        5,
-    )
-    np.testing.assert_allclose(a, b, atol=0.03)
+    still = dict(initial_attitude_std=0, initial_rate_std=0)
+    fine = swim(quiet_robot(SwimmerConfig(timestep=0.00025, **still)), command, 5)
+    for integrator in ("euler", "implicitfast"):
+        coarse = swim(quiet_robot(SwimmerConfig(integrator=integrator, **still)), command, 5)
+        np.testing.assert_allclose(coarse, fine, atol=0.03, err_msg=integrator)
 
 
 # ------------------------------------------------------------------------------------------ bad input

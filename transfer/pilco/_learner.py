@@ -204,6 +204,8 @@ class PILCOLearner:
         self.records: list[IterationRecord] = []
         self._policy = initial_policy
         self.model: Any = None
+        # the last fit's hyperparameters (raw units): the next fit's warm start; saved, so resuming reproduces
+        self._model_hyperparameters: dict[str, torch.Tensor] | None = None
         self.last_optimisation: OptimiseResult | None = None
 
     # ---------------------------------------------------------------------------------------------------
@@ -325,7 +327,11 @@ class PILCOLearner:
         return rec
 
     def fit_model(self) -> Any:
-        """Fit a fresh GP dynamics model on all experience; returns it (also kept as ``self.model``)."""
+        """Fit a fresh GP dynamics model on all experience; returns it (also kept as ``self.model``).
+
+        The hyperparameter search starts from the previous fit's hyperparameters when there is one
+        (``GPDynamicsModel.fit(init=...)``; ``gp_options={"warm_start": False}`` turns it off).
+        """
         from dynamics_models import GPDynamicsModel
 
         if not self.experience:
@@ -335,8 +341,9 @@ class PILCOLearner:
             self.robot.state_space, self.robot.command_space.dim, **options,
             seed=int(self._rng["model"].integers(2**31 - 1)), prior_mean=self.prior_mean,
         )
-        model.fit(self.experience)
+        model.fit(self.experience, init=self._model_hyperparameters)
         self.model = model
+        self._model_hyperparameters = {k: v.detach().clone() for k, v in model.hyperparameters().items()}
         return model
 
     def predict(self, policy: BasePolicy | None = None, horizon: int | None = None) -> Rollout:
@@ -418,6 +425,8 @@ class PILCOLearner:
             "experience": [_episode_to_dict(ep) for ep in self.experience],
             "records": records,
             "rng": {k: g.bit_generator.state for k, g in self._rng.items()},
+            "model_hyperparameters": None if self._model_hyperparameters is None else {
+                k: v.tolist() for k, v in self._model_hyperparameters.items()},
         }
 
     def save(self, path: str | Path) -> Path:
@@ -470,4 +479,7 @@ class PILCOLearner:
             ))
         for k, state in data["rng"].items():
             self._rng[k].bit_generator.state = state
+        hyp = data.get("model_hyperparameters")  # absent in older saves: the next fit starts cold
+        if hyp is not None:
+            self._model_hyperparameters = {k: torch.tensor(v, dtype=torch.float64) for k, v in hyp.items()}
         return self
