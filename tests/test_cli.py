@@ -121,8 +121,6 @@ def test_render(results: Path, tmp_path: Path) -> None:
             str(image),
         ],
     )
-    if res.exit_code != 0 and res.exception is not None and "GL" in repr(res.exception):
-        pytest.skip(f"no headless OpenGL here: {res.exception!r}")
     assert res.exit_code == 0, res.output
     assert image.stat().st_size > 1000
     res = runner.invoke(
