@@ -21,10 +21,10 @@ robot:
   command_period: 1.0
 learning:
   bootstrap_episodes: 4
-  target_iterations: 8
-  sim_iterations: 5
+  target_iterations: 5
+  sim_iterations: 4
   policy: {n_basis: 10}
-  optimiser: {max_iterations: 30, max_seconds: 1200}
+  optimiser: {max_iterations: 25, max_seconds: 60}
 target:
   profile: real
 executor:
