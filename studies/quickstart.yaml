@@ -20,11 +20,11 @@ robot:
   episode_length: 20     # control periods at 1 Hz: a U-turn fits in 20 s
   command_period: 1.0
 learning:
-  bootstrap_episodes: 4
-  target_iterations: 5
-  sim_iterations: 4
+  bootstrap_episodes: 5
+  target_iterations: 8
+  sim_iterations: 6
   policy: {n_basis: 10}
-  optimiser: {max_iterations: 25, max_seconds: 60}
+  optimiser: {max_iterations: 40, max_seconds: 60}
 target:
   profile: real
 executor:
