@@ -134,6 +134,13 @@ class Robot(abc.ABC):
         """Latest raw sensor readings (name → value) for logs; by default none beyond the state."""
         return {}
 
+    def initial_state_distribution(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Mean `S` and covariance `S x S` of the state ``reset`` returns, if the robot knows them.
+
+        None (the default, e.g. a physical robot) lets a learner estimate them from its episodes.
+        """
+        return None
+
     def metadata(self) -> dict[str, Any]:
         """Facts about this robot recorded in episode logs (name, profile, parameters)."""
         return {"robot": self.name, "control_period": self.control_period}
