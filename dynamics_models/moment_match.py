@@ -357,16 +357,17 @@ class _QContract(torch.autograd.Function):
         grad = any(ctx.needs_input_grad)
         hr, hl = [], []
         wrc, wlr = wr[..., None], wl[..., None, :]
-        for s, e in tiles:
+        capping = _tiles_reaching_cap(left, right, tiles)
+        for (s, e), cap in zip(tiles, capping, strict=True):
             X = torch.matmul(left[..., s:e, :, :], right[..., s:e, :, :].transpose(-1, -2))
-            H = X.clamp_(max=_EXPONENT_MAX).expm1_()
+            H = (X.clamp_(max=_EXPONENT_MAX) if cap else X).expm1_()
             if s < nd:
                 H.mul_(Wc[..., s:e, :, :])
             hr.append(torch.matmul(H, wrc[..., s:e, :, :]))  # B x p x m x 1
             if grad:
                 hl.append(torch.matmul(wlr[..., s:e, :, :], H))  # B x p x 1 x m
         hr = _cat(hr, -3).squeeze(-1)  # H wr, B x P x m
-        ctx.tiles, ctx.nd = tiles, nd
+        ctx.tiles, ctx.nd, ctx.capping = tiles, nd, capping
         if grad:
             ctx.save_for_backward(left, right, wl, wr, Wc, hr, _cat(hl, -3).squeeze(-2))
         return (wl * hr).sum(-1)
@@ -379,14 +380,18 @@ class _QContract(torch.autograd.Function):
         bR = wr[..., None] * right  # B x P x m x K
         aL = wl[..., None] * left
         yl, yr, dwc = [], [], []
-        for s, e in ctx.tiles:
+        for (s, e), cap in zip(ctx.tiles, ctx.capping, strict=True):
             X = torch.matmul(left[..., s:e, :, :], right[..., s:e, :, :].transpose(-1, -2))
-            capped = X > _EXPONENT_MAX
-            X.clamp_(max=_EXPONENT_MAX)
+            capped = None
+            if cap:
+                capped = X > _EXPONENT_MAX
+                X.clamp_(max=_EXPONENT_MAX)
             if need_wc and s < ctx.nd:
                 gt = gval[..., s:e, None, None]
                 dwc.append(gt * torch.expm1(X) * wl[..., s:e, :, None] * wr[..., s:e, None, :])
-            A = X.exp_().masked_fill_(capped, 0.0)  # d expm1(min(X, cap)) / dX
+            A = X.exp_()  # d expm1(min(X, cap)) / dX
+            if capped is not None:
+                A.masked_fill_(capped, 0.0)
             if s < ctx.nd:
                 A.mul_(Wc[..., s:e, :, :])
             yl.append(torch.matmul(A, bR[..., s:e, :, :]))
@@ -395,6 +400,18 @@ class _QContract(torch.autograd.Function):
         ga, gb = (g2 * wl)[..., None], (g2 * wr)[..., None]
         grad_wc = _cat(dwc, -3).sum_to_size(Wc.shape) if need_wc else None
         return ga * _cat(yl, -3), gb * _cat(yr, -3), g2 * hr, g2 * hl, grad_wc, None
+
+
+def _tiles_reaching_cap(left: Tensor, right: Tensor, tiles: list[tuple[int, int]]) -> list[bool]:
+    """Per tile, whether any exponent ``X_ij = left_i' right_j`` may exceed :data:`_EXPONENT_MAX`.
+
+    By Cauchy-Schwarz ``X_ij <= |left_i| |right_j|``; only tiles whose bound passes the cap pay for the
+    clamp and the mask (one small reduction and one synchronisation instead of passes over every entry).
+    """
+    with torch.no_grad():
+        bound = left.norm(dim=-1).amax(-1) * right.norm(dim=-1).amax(-1)  # B x P
+        over = (bound > _EXPONENT_MAX).reshape(-1, bound.shape[-1]).any(0).tolist()
+    return [any(over[s:e]) for s, e in tiles]
 
 
 def _cat(parts: list[Tensor], dim: int) -> Tensor:

@@ -145,3 +145,31 @@ def test_far_training_points_with_a_short_lengthscale_give_finite_moments():
         var = sf2[a] - (ks * torch.linalg.solve(K, ks.T).T).sum(-1)
         assert float(M[a]) == pytest.approx(float(mu.mean()), abs=0.01)
         assert float(S[a, a]) == pytest.approx(float(var.mean() + mu.var()), abs=0.02)
+
+
+def test_q_contract_caps_only_the_tiles_that_reach_the_exponent_cap():
+    """Exponents past the cap (pair 1 only) are clamped with a zero derivative; other tiles are not."""
+    from dynamics_models.moment_match import _EXPONENT_MAX, _tiles_reaching_cap
+
+    left, right, wl, wr, Wc = _contract_inputs(5, (2,), P=4, nd=2, m=6, K=3, wc_grad=False)
+    with torch.no_grad():
+        left[0, 1, 2, :] = torch.tensor([40.0, 0.0, 0.0], dtype=DT)  # X = 800 and 600 in pair 1
+        right[0, 1, :3, 0] = torch.tensor([20.0, -1.0, 15.0], dtype=DT)
+        wl[0, 1, 2] = 1e-250  # keeps the capped products finite
+    assert _tiles_reaching_cap(left, right, [(0, 1), (1, 2), (2, 3), (3, 4)]) == [False, True, False, False]
+    args = (left, right, wl, wr)
+    X = (left @ right.transpose(-1, -2)).detach()
+    assert float(X.max()) > _EXPONENT_MAX
+    val = _QContract.apply(*args, Wc, 1)
+    Ex = torch.expm1(X.clamp(max=_EXPONENT_MAX))
+    W = wl[..., :, None] * wr[..., None, :]
+    W = torch.cat([W[..., :2, :, :] * Wc, W[..., 2:, :, :]], dim=-3)
+    torch.testing.assert_close(val, (W * Ex).sum((-1, -2)), rtol=1e-13, atol=1e-14)
+    val.sum().backward()
+    # row 2 of pair 1 meets the cap at columns 0 and 2: they drop out of its gradient, the others count
+    x = X[0, 1, 2]
+    keep = x <= _EXPONENT_MAX
+    assert keep.tolist() == [False, True, False, True, True, True]
+    g = torch.where(keep, torch.exp(x.clamp(max=_EXPONENT_MAX)), 0.0) * Wc[1, 2] * wr[0, 1]
+    expected = wl[0, 1, 2] * (g[:, None] * right[0, 1]).sum(0)
+    torch.testing.assert_close(left.grad[0, 1, 2], expected.detach(), rtol=1e-12, atol=0)
