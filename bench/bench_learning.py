@@ -1,7 +1,8 @@
 """Benchmark one full PILCO learning iteration (GP fit + policy optimisation) at swimmer sizes.
 
 Run: ``python bench/bench_learning.py [--points 300] [--horizon 20] [--source auto|swimmer|synthetic]
-[--max-iterations 100] [--threads N] [--task 1] [--seed 0]``.
+[--max-iterations 100] [--threads N] [--task 1] [--seed 0] [--max-exact-points 300] [--n-inducing M]
+[--inducing-iter K]``.
 
 Setup: the swimmer learner state (``S = 7``: three rates, three angles, depth; the angles enter the GP
 and the policy as sin/cos, so the GP has ``7 + 3 + 8 = 18`` inputs) and ``F = 8`` commands (two back
@@ -9,7 +10,8 @@ flippers' PLC parameters). Experience: ``points / horizon`` random-command episo
 control periods from the MuJoCo source simulator (``sim.robots.make_source_robot``) or, when that cannot
 be built (``--source auto``) or on request, from a synthetic robot with random smooth dynamics of the same
 sizes (the output says which). One iteration is :meth:`transfer.pilco.PILCOLearner.iterate`: fit the
-dynamics GP on all ``points`` transitions (exact GP: the default sparse threshold is 300 points), optimise
+dynamics GP on all ``points`` transitions (exact GP: the default sparse threshold is 300 points;
+``--max-exact-points 100 --n-inducing 100`` measures the FITC sparse GP with 100 pseudo-inputs), optimise
 a 10-basis RBF policy with L-BFGS on the ``horizon``-step analytic rollout, then run one episode.
 Reported: fit seconds, optimisation seconds, L-BFGS evaluations, seconds per objective evaluation
 (rollout forward + backward), and the machine.
@@ -123,7 +125,13 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     ap.add_argument("--task", type=int, default=1, help="paper task number for the loss")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-exact-points", type=int, default=None, help="GP: FITC above this many points")
+    ap.add_argument("--n-inducing", type=int, default=None, help="GP: FITC pseudo-inputs")
+    ap.add_argument("--inducing-iter", type=int, default=None, help="GP: L-BFGS iterations, pseudo-inputs")
     args = ap.parse_args()
+    gp_options = {k: v for k, v in (("max_exact_points", args.max_exact_points),
+                                    ("n_inducing", args.n_inducing),
+                                    ("inducing_iter", args.inducing_iter)) if v is not None}
     if args.threads:
         torch.set_num_threads(args.threads)
 
@@ -148,7 +156,7 @@ def main() -> None:
           f"{args.n_basis} RBF basis functions")
 
     config = LearnerConfig(horizon=args.horizon, n_basis=args.n_basis, max_iterations=args.max_iterations,
-                           max_seconds=args.max_seconds)
+                           max_seconds=args.max_seconds, gp_options=gp_options)
     learner = PILCOLearner(robot, task_loss(robot, args.task), config=config, seed=args.seed,
                            initial_experience=episodes)
     t0 = time.perf_counter()
@@ -157,7 +165,8 @@ def main() -> None:
     opt = rec.optimiser
     per_eval = rec.optimise_seconds / max(1, opt["n_evaluations"])
     sparse = learner.model.sparse
-    print(f"GP: {'FITC sparse' if sparse else 'exact'} on {rec.n_data} points")
+    m = learner.model.inducing.shape[0] if sparse else rec.n_data
+    print(f"GP: {f'FITC sparse, m = {m} pseudo-inputs' if sparse else 'exact'} on {rec.n_data} points")
     print(f"fit        {rec.fit_seconds:8.2f} s")
     print(f"optimise   {rec.optimise_seconds:8.2f} s  ({opt['n_evaluations']} objective evaluations, "
           f"{per_eval:.3f} s each = T-step rollout forward + backward; stopped by clock: "
@@ -169,7 +178,7 @@ def main() -> None:
         "source": "synthetic" if isinstance(robot, SyntheticSwimmer) else "swimmer",
         "n": rec.n_data, "T": args.horizon, "threads": torch.get_num_threads(), "fit_s": rec.fit_seconds,
         "optimise_s": rec.optimise_seconds, "evaluations": opt["n_evaluations"], "per_eval_s": per_eval,
-        "iteration_s": total, "sparse": sparse,
+        "iteration_s": total, "sparse": sparse, "centres": m,
     }))
 
 

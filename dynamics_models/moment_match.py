@@ -79,6 +79,7 @@ _JITTER_START = 1e-9
 _JITTER_STOP = 1e-3
 _PAIR_BUDGET = 2**22  # float64 entries of one chunk of Q matrices (32 MiB)
 _TILE_ENTRIES = 2**17  # float64 entries of Q matrices processed together (1 MiB: stays in the L2 cache)
+_CAP_CHECK_ENTRIES = 2**15  # below this many Q entries in all, every tile is clamped (no bound check)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -407,7 +408,11 @@ def _tiles_reaching_cap(left: Tensor, right: Tensor, tiles: list[tuple[int, int]
 
     By Cauchy-Schwarz ``X_ij <= |left_i| |right_j|``; only tiles whose bound passes the cap pay for the
     clamp and the mask (one small reduction and one synchronisation instead of passes over every entry).
+    Small problems (fewer than :data:`_CAP_CHECK_ENTRIES` entries in all) clamp every tile: there the
+    passes cost less than the check.
     """
+    if math.prod(left.shape[:-1]) * left.shape[-2] < _CAP_CHECK_ENTRIES:
+        return [True] * len(tiles)
     with torch.no_grad():
         bound = left.norm(dim=-1).amax(-1) * right.norm(dim=-1).amax(-1)  # B x P
         over = (bound > _EXPONENT_MAX).reshape(-1, bound.shape[-1]).any(0).tolist()

@@ -147,16 +147,22 @@ def test_far_training_points_with_a_short_lengthscale_give_finite_moments():
         assert float(S[a, a]) == pytest.approx(float(var.mean() + mu.var()), abs=0.02)
 
 
-def test_q_contract_caps_only_the_tiles_that_reach_the_exponent_cap():
-    """Exponents past the cap (pair 1 only) are clamped with a zero derivative; other tiles are not."""
+@pytest.mark.parametrize("check_below", [0, 2**15])  # bound check always / small problems clamp all tiles
+def test_q_contract_caps_only_the_tiles_that_reach_the_exponent_cap(monkeypatch, check_below):
+    """Exponents past the cap (pair 1 only) are clamped with a zero derivative; other tiles need not be."""
+    import sys
+
     from dynamics_models.moment_match import _EXPONENT_MAX, _tiles_reaching_cap
+
+    monkeypatch.setattr(sys.modules["dynamics_models.moment_match"], "_CAP_CHECK_ENTRIES", check_below)
 
     left, right, wl, wr, Wc = _contract_inputs(5, (2,), P=4, nd=2, m=6, K=3, wc_grad=False)
     with torch.no_grad():
         left[0, 1, 2, :] = torch.tensor([40.0, 0.0, 0.0], dtype=DT)  # X = 800 and 600 in pair 1
         right[0, 1, :3, 0] = torch.tensor([20.0, -1.0, 15.0], dtype=DT)
         wl[0, 1, 2] = 1e-250  # keeps the capped products finite
-    assert _tiles_reaching_cap(left, right, [(0, 1), (1, 2), (2, 3), (3, 4)]) == [False, True, False, False]
+    capping = _tiles_reaching_cap(left, right, [(0, 1), (1, 2), (2, 3), (3, 4)])
+    assert capping == ([False, True, False, False] if check_below == 0 else [True] * 4)
     args = (left, right, wl, wr)
     X = (left @ right.transpose(-1, -2)).detach()
     assert float(X.max()) > _EXPONENT_MAX
