@@ -1,6 +1,7 @@
 """Tabula rasa PILCO on the swimmer: does task 1 (U-turn) get learned with two flippers?
 
-Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1] [--out runs/learn]``.
+Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1] [--out runs/learn]
+[--gp JSON]``.
 For each seed: J random bootstrap episodes on the source simulator, then N learning iterations. Prints the
 learning curve (cumulative loss per episode, predicted loss, data size, fit/optimise seconds), the final
 yaw against the target, and the issue-3 criterion: mean loss of the last three iterations at most half
@@ -33,6 +34,8 @@ def main() -> None:
     parser.add_argument("--max-seconds", type=float, default=120.0, help="time budget per optimisation")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default="runs/learn")
+    parser.add_argument("--gp", default="{}", help='GP options as JSON, e.g. \'{"max_exact_points": 100, '
+                        '"n_inducing": 100, "inducing_iter": 50}\' (FITC, m = 100, past 100 points)')
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     task = get_task(args.task)
@@ -48,6 +51,7 @@ def main() -> None:
             n_basis=args.n_basis,
             max_iterations=args.max_iterations,
             max_seconds=args.max_seconds,
+            gp_options=json.loads(args.gp),
         )
         learner = PILCOLearner(robot, loss, config=config, seed=seed)
         t0 = time.perf_counter()

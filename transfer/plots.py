@@ -94,17 +94,19 @@ def plot_learning_curves(
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         if include_initial:
             ax.axvline(0.5, color="0.7", lw=0.8, ls=":")
-    for ax in list(axes.flat)[len(panels) :]:
+    spare = list(axes.flat)[len(panels) :]
+    for ax in spare:
         ax.set_visible(False)
-    if axes.flat[0].get_legend() is not None:
-        sns.move_legend(
-            axes.flat[0],
-            "upper left",
-            bbox_to_anchor=(0, -0.25),
-            ncol=2,
-            fontsize="small",
-            title="setup (seed experience / initial policy)",
-        )
+    if axes.flat[0].get_legend() is not None:  # in a spare panel, else below the figure
+        handles, labels = axes.flat[0].get_legend_handles_labels()
+        axes.flat[0].get_legend().remove()
+        legend = {"fontsize": "small", "title": "setup (seed experience / initial policy)"}
+        if spare:
+            spare[0].set_visible(True)
+            spare[0].axis("off")
+            spare[0].legend(handles, labels, loc="center", **legend)
+        else:
+            fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=2, **legend)
     title = "Target learning curves" + (" (iteration 0: initial policy as is)" if include_initial else "")
     fig.suptitle(title, y=1.0 + 0.08 / nrow)
     out = _save(fig, Path(path))

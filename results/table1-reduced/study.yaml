@@ -23,18 +23,20 @@ robot:
   command_period: 1.0
 learning:
   bootstrap_episodes: 5
-  target_iterations: 3
-  sim_iterations: 3
+  target_iterations: 10
+  sim_iterations: 8
   sim_policy: best
   policy:
     kind: rbf
     n_basis: 10
     target_scale: 1.0
   optimiser:
-    max_iterations: 25
+    max_iterations: 30
     restarts: 0
-    max_seconds: 45.0
-  gp: {}
+    max_seconds: 30.0
+  gp:
+    n_inducing: 200
+    inducing_iter: 50
   init_var_floor: 0.0001
 source:
   hydro: {}
@@ -52,4 +54,4 @@ executor:
   workers: 2
   address: null
   threads_per_worker: 1
-output: /tmp/table1-small
+output: runs/table1
