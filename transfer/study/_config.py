@@ -13,18 +13,21 @@ Every error names the file, the line and the field, and lists the valid values::
 from __future__ import annotations
 
 import hashlib
-import importlib
+import inspect
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import fields as dataclass_fields
-from dataclasses import is_dataclass
 from pathlib import Path
 from typing import Any, Literal, get_args
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from dynamics_models import GPDynamicsModel
 from sim.errors import ConfigError
+from sim.hydro import HydroParams
+from sim.robots import DEFAULT_TARGET_PROFILE, TARGET_PROFILES
+from sim.tasks import TASKS, get_task
 
 Experience = Literal["REAL-RAND", "SIM-RAND", "SIM-ALL", "MIXED-ALL"]
 """Seed experience of a target learning run (paper Sec. IV-D, EXP-*)."""
@@ -193,8 +196,6 @@ class LearningOptions(BaseModel):
     @classmethod
     def _known_gp_options(cls, value: dict[str, Any]) -> dict[str, Any]:
         valid = gp_option_names()
-        if valid is None:
-            return value
         unknown = [k for k in value if k not in valid]
         if unknown:
             raise ValueError(f"unknown GP option(s) {unknown}; valid: {', '.join(sorted(valid))}")
@@ -259,27 +260,15 @@ class TargetOptions(BaseModel):
     @classmethod
     def _default_profile(cls, value: Any) -> Any:
         if isinstance(value, dict) and value.get("import") is None and value.get("profile") is None:
-            try:
-                robots = importlib.import_module("sim.robots")
-            except ImportError:
-                return value
-            default = getattr(robots, "DEFAULT_TARGET_PROFILE", None)
-            if default is not None:
-                value = {**value, "profile": default}
+            value = {**value, "profile": DEFAULT_TARGET_PROFILE}
         return value
 
     @field_validator("profile")
     @classmethod
     def _known_profile(cls, value: str | None) -> str | None:
-        if value is None:
-            return value
-        try:
-            robots = importlib.import_module("sim.robots")
-        except ImportError:
-            return value
-        profiles = getattr(robots, "TARGET_PROFILES", None)
-        if profiles is not None and value not in profiles:
-            raise ValueError(f"unknown target profile {value!r}; valid profiles: {', '.join(profiles)}")
+        if value is not None and value not in TARGET_PROFILES:
+            valid = ", ".join(TARGET_PROFILES)
+            raise ValueError(f"unknown target profile {value!r}; valid profiles: {valid}")
         return value
 
     @field_validator("hydro")
@@ -362,23 +351,14 @@ class Study(BaseModel):
             value = [value]
         if not isinstance(value, Sequence) or not value:
             raise ValueError("tasks must be a non-empty list of task numbers or names")
-        try:
-            tasks_mod = importlib.import_module("sim.tasks")
-        except ImportError:
-            tasks_mod = None
         out: list[int] = []
         for item in value:
             if isinstance(item, bool) or not isinstance(item, (int, str)):
                 raise ValueError(f"a task is a number or a name (got {item!r})")
-            if tasks_mod is None:
-                if not isinstance(item, int):
-                    raise ValueError(f"task names need sim.tasks, which is not importable (got {item!r})")
-                out.append(item)
-                continue
             try:
-                task = tasks_mod.get_task(item)
+                task = get_task(item)
             except (KeyError, ValueError, LookupError) as exc:
-                valid = ", ".join(f"{t.number} ({t.name})" for t in _all_tasks(tasks_mod))
+                valid = ", ".join(f"{t.number} ({t.name})" for t in TASKS)
                 raise ValueError(f"unknown task {item!r}; valid tasks: {valid}") from exc
             out.append(int(task.number))
         if len(set(out)) != len(out):
@@ -468,56 +448,26 @@ class Study(BaseModel):
 # ---------------------------------------------------------------------- helpers for validators
 
 
-def _all_tasks(tasks_mod: Any) -> list[Any]:
-    tasks = getattr(tasks_mod, "TASKS", {})
-    return list(tasks.values()) if isinstance(tasks, Mapping) else list(tasks)
-
-
 def _check_hydro_names(value: dict[str, float]) -> dict[str, float]:
     names = hydro_param_names()
-    if names is None:
-        return value
     unknown = [k for k in value if k not in names]
     if unknown:
         raise ValueError(f"unknown HydroParams field(s) {unknown}; valid: {', '.join(names)}")
-    hydro = importlib.import_module("sim.hydro")
     try:
-        hydro.HydroParams().replace(**value)
+        HydroParams().replace(**value)
     except ConfigError as exc:
         raise ValueError(str(exc)) from None
     return value
 
 
-def hydro_param_names() -> list[str] | None:
-    """Field names of ``sim.hydro.HydroParams``, or ``None`` when it is not importable."""
-    try:
-        hydro = importlib.import_module("sim.hydro")
-    except ImportError:
-        return None
-    cls = getattr(hydro, "HydroParams", None)
-    if cls is None:
-        return None
-    if is_dataclass(cls):
-        return [f.name for f in dataclass_fields(cls)]
-    if hasattr(cls, "model_fields"):
-        return list(cls.model_fields)
-    return None
+def hydro_param_names() -> list[str]:
+    """Field names of ``sim.hydro.HydroParams``."""
+    return [f.name for f in dataclass_fields(HydroParams)]
 
 
-def gp_option_names() -> set[str] | None:
-    """Keyword arguments of ``dynamics_models.GPDynamicsModel``, or ``None`` when it is not importable."""
-    import inspect
-
-    try:
-        models = importlib.import_module("dynamics_models")
-    except ImportError:
-        return None
-    cls = getattr(models, "GPDynamicsModel", None)
-    if cls is None:
-        return None
-    params = inspect.signature(cls.__init__).parameters.values()
-    if any(p.kind is p.VAR_KEYWORD for p in params):
-        return None
+def gp_option_names() -> set[str]:
+    """Keyword arguments of ``dynamics_models.GPDynamicsModel`` that a study may set."""
+    params = inspect.signature(GPDynamicsModel.__init__).parameters.values()
     names = {p.name for p in params if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)}
     return names - {"self", "state_space", "command_dim", "prior_mean", "seed", "name"}
 
