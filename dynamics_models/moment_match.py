@@ -58,6 +58,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from dynamics_models import _fused
 from sim.errors import DataError, ModelFittingError
 
 __all__ = [
@@ -354,8 +355,19 @@ class _QContract(torch.autograd.Function):
     def forward(ctx, left, right, wl, wr, Wc, per_tile):  # type: ignore[override]
         P = left.shape[-3]
         nd = 0 if Wc is None else Wc.shape[-3]
-        tiles = _pair_tiles(P, nd, per_tile)
         grad = any(ctx.needs_input_grad)
+        ctx.nd, ctx.per_tile = nd, per_tile
+        fused = _fused_args(left, right, wl, wr, Wc)
+        ctx.fused = fused is not None
+        if fused is not None:
+            kern, args = fused
+            val, hr, hl = kern.forward(*args, nd, _EXPONENT_MAX)
+            shape = left.shape[:-2]
+            val, hr, hl = val.reshape(shape), hr.reshape(shape + (-1,)), hl.reshape(shape + (-1,))
+            if grad:
+                ctx.save_for_backward(left, right, wl, wr, Wc, hr, hl)
+            return val
+        tiles = _pair_tiles(P, nd, per_tile)
         hr, hl = [], []
         wrc, wlr = wr[..., None], wl[..., None, :]
         capping = _tiles_reaching_cap(left, right, tiles)
@@ -368,7 +380,6 @@ class _QContract(torch.autograd.Function):
             if grad:
                 hl.append(torch.matmul(wlr[..., s:e, :, :], H))  # B x p x 1 x m
         hr = _cat(hr, -3).squeeze(-1)  # H wr, B x P x m
-        ctx.tiles, ctx.nd, ctx.capping = tiles, nd, capping
         if grad:
             ctx.save_for_backward(left, right, wl, wr, Wc, hr, _cat(hl, -3).squeeze(-2))
         return (wl * hr).sum(-1)
@@ -378,10 +389,19 @@ class _QContract(torch.autograd.Function):
     def backward(ctx, gval):  # type: ignore[override]
         left, right, wl, wr, Wc, hr, hl = ctx.saved_tensors
         need_wc = Wc is not None and ctx.needs_input_grad[4]
+        g2 = gval[..., None]
+        grad_wl, grad_wr = g2 * hr, g2 * hl
+        fused = None if need_wc or not ctx.fused else _fused_args(left, right, wl, wr, Wc)
+        if fused is not None:
+            kern, args = fused
+            g = gval.expand(left.shape[:-2]).reshape(-1, left.shape[-3])
+            dleft, dright = kern.backward(*args, ctx.nd, _EXPONENT_MAX, g)
+            return dleft.view(left.shape), dright.view(right.shape), grad_wl, grad_wr, None, None
+        tiles = _pair_tiles(left.shape[-3], ctx.nd, ctx.per_tile)
         bR = wr[..., None] * right  # B x P x m x K
         aL = wl[..., None] * left
         yl, yr, dwc = [], [], []
-        for (s, e), cap in zip(ctx.tiles, ctx.capping, strict=True):
+        for (s, e), cap in zip(tiles, _tiles_reaching_cap(left, right, tiles), strict=True):
             X = torch.matmul(left[..., s:e, :, :], right[..., s:e, :, :].transpose(-1, -2))
             capped = None
             if cap:
@@ -397,10 +417,35 @@ class _QContract(torch.autograd.Function):
                 A.mul_(Wc[..., s:e, :, :])
             yl.append(torch.matmul(A, bR[..., s:e, :, :]))
             yr.append(torch.matmul(A.transpose(-1, -2), aL[..., s:e, :, :]))
-        g2 = gval[..., None]
         ga, gb = (g2 * wl)[..., None], (g2 * wr)[..., None]
         grad_wc = _cat(dwc, -3).sum_to_size(Wc.shape) if need_wc else None
-        return ga * _cat(yl, -3), gb * _cat(yr, -3), g2 * hr, g2 * hl, grad_wc, None
+        return ga * _cat(yl, -3), gb * _cat(yr, -3), grad_wl, grad_wr, grad_wc, None
+
+
+def _fused_args(left: Tensor, right: Tensor, wl: Tensor, wr: Tensor, Wc: Tensor | None):
+    """``(kernel, flattened contiguous arguments)`` when the fused C kernel can run this contraction."""
+    if left.device.type != "cpu" or left.dtype != torch.float64 or left.shape[-1] > _fused.MAX_K:
+        return None
+    kern = _fused.kernel()
+    if kern is None:
+        return None
+    P, m, K = left.shape[-3:]
+    batch = left.shape[:-3]
+    flat = (-1, P, m)
+    args = [
+        left.reshape(-1, P, m, K).contiguous(),
+        right.expand(left.shape).reshape(-1, P, m, K).contiguous(),
+        wl.expand(left.shape[:-1]).reshape(flat).contiguous(),
+        wr.expand(left.shape[:-1]).reshape(flat).contiguous(),
+    ]
+    if Wc is not None:
+        if Wc.dtype != torch.float64 or Wc.device.type != "cpu":
+            return None
+        nw = math.prod(Wc.shape[:-3])
+        if nw != 1 and Wc.shape[:-3] != batch:
+            Wc = Wc.expand(batch + Wc.shape[-3:])
+        Wc = Wc.reshape(-1, *Wc.shape[-3:]).contiguous()
+    return kern, (*args, Wc)
 
 
 def _tiles_reaching_cap(left: Tensor, right: Tensor, tiles: list[tuple[int, int]]) -> list[bool]:

@@ -6,10 +6,22 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dynamics_models import GPMomentMatcher
+from dynamics_models import GPMomentMatcher, _fused
 from dynamics_models.moment_match import _logdet_i_plus, _QContract
 
 DT = torch.float64
+
+
+@pytest.fixture(params=["fused", "torch"])
+def contract_path(request, monkeypatch):
+    """Runs a test through the fused C kernel and through the torch implementation of the contraction."""
+    if request.param == "torch":
+        monkeypatch.setattr(_fused, "kernel", lambda: None)
+    elif _fused.kernel() is None:
+        if _fused._compiler() is not None:
+            pytest.fail("a C compiler is present but the fused kernel did not build (see the log)")
+        pytest.skip("no C compiler: the fused kernel cannot be built here")
+    return request.param
 
 
 def _contract_inputs(seed: int, batch: tuple[int, ...], P: int, nd: int, m: int, K: int, wc_grad: bool):
@@ -36,7 +48,7 @@ def _reference_contract(left, right, wl, wr, Wc):
 
 @pytest.mark.parametrize("per_tile", [1, 2, 5])
 @pytest.mark.parametrize("nd", [0, 2])
-def test_q_contract_matches_reference_and_gradcheck(per_tile, nd):
+def test_q_contract_matches_reference_and_gradcheck(per_tile, nd, contract_path):
     inputs = _contract_inputs(0, (2,), P=5, nd=nd, m=4, K=3, wc_grad=True)
     val = _QContract.apply(*inputs, per_tile)
     torch.testing.assert_close(val, _reference_contract(*inputs), rtol=1e-13, atol=1e-14)
@@ -45,7 +57,7 @@ def test_q_contract_matches_reference_and_gradcheck(per_tile, nd):
     )
 
 
-def test_q_contract_broadcasts_model_batch_and_skips_fixed_wc():
+def test_q_contract_broadcasts_model_batch_and_skips_fixed_wc(contract_path):
     inputs = _contract_inputs(1, (3, 2), P=4, nd=1, m=5, K=4, wc_grad=False)
     assert torch.autograd.gradcheck(
         lambda *a: _QContract.apply(*a, 2), tuple(inputs), eps=1e-6, atol=1e-8, rtol=1e-6
@@ -82,7 +94,7 @@ def _model(variant: str, n: int = 12, D: int = 3, E: int = 3, seed: int = 3):
 
 
 @pytest.mark.parametrize("variant", ["exact", "sparse", "mean_only", "sum"])
-def test_tiling_does_not_change_values_or_gradients(variant):
+def test_tiling_does_not_change_values_or_gradients(variant, contract_path):
     mm = _model(variant)
     g = torch.Generator().manual_seed(4)
     mean = torch.randn(2, 3, generator=g, dtype=DT)
@@ -119,7 +131,7 @@ def test_backward_keeps_no_pair_matrices():
     assert torch.isfinite(cov.grad).all()
 
 
-def test_far_training_points_with_a_short_lengthscale_give_finite_moments():
+def test_far_training_points_with_a_short_lengthscale_give_finite_moments(contract_path):
     # q_i = E[k(x, c_i)] underflows to 0 for the far points while expm1 of their Q exponents (~1250) would
     # overflow: without the exponent cap the products were 0 * inf = NaN throughout S.
     from dynamics_models import moment_match
@@ -148,7 +160,7 @@ def test_far_training_points_with_a_short_lengthscale_give_finite_moments():
 
 
 @pytest.mark.parametrize("check_below", [0, 2**15])  # bound check always / small problems clamp all tiles
-def test_q_contract_caps_only_the_tiles_that_reach_the_exponent_cap(monkeypatch, check_below):
+def test_q_contract_caps_only_the_tiles_that_reach_the_exponent_cap(monkeypatch, check_below, contract_path):
     """Exponents past the cap (pair 1 only) are clamped with a zero derivative; other tiles need not be."""
     import sys
 

@@ -1,0 +1,170 @@
+"""The fused Q-contraction kernel (``_qcontract.c``): build, load, and call it from torch.
+
+The exact moment-matching step spends most of its time on the ``P`` output pairs' ``m x m`` exponent
+matrices (see :class:`dynamics_models.moment_match._QContract`). Through torch ops each matrix makes
+several passes through memory (a matmul, ``expm1``, two matrix-vector products; in the backward pass a
+recomputed matmul, ``exp`` and two more matmuls); the C kernel forms a few rows at a time in registers and
+the L1 cache and does all of it in one pass, with a vectorised ``expm1``. Same values to round-off.
+
+The kernel is compiled on first use with the system C compiler (``$CC``, else ``cc``/``gcc``/``clang``,
+flags ``-O3 -march=native``) into a per-user cache (``$SWIMGAIT_CACHE`` or ``~/.cache/swimgait``), keyed by
+the source, the compiler and the CPU; later processes load the cached library. Without a compiler, or with
+``SWIMGAIT_FUSED=0`` in the environment, :func:`kernel` returns ``None`` and moment matching uses the torch
+implementation (same results, slower; the reason is logged once). Pairs are shared among OpenMP threads:
+loaded into a torch process the library binds to torch's own ``libgomp.so.1``, so it uses torch's thread
+pool and ``torch.set_num_threads`` (a second pool would compete with torch's spinning workers).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+log = logging.getLogger(__name__)
+
+_SOURCE = Path(__file__).with_name("_qcontract.c")
+_FLAGS = ["-O3", "-march=native", "-std=gnu11", "-fPIC", "-shared", "-fno-math-errno"]
+_OPENMP = "-fopenmp"  # dropped (one thread) when the compiler cannot link OpenMP
+MAX_K = 32
+"""Largest augmented input width ``K = D + 2`` the backward kernel handles (larger: the torch path)."""
+
+_D = ctypes.c_void_p
+_I = ctypes.c_int64
+
+
+def _compiler() -> str | None:
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _cpu_id() -> str:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+        flags = next((ln for ln in text.splitlines() if ln.startswith(("flags", "Features"))), "")
+        model = next((ln for ln in text.splitlines() if ln.startswith("model name")), "")
+        return model + flags
+    except OSError:
+        return platform.processor()
+
+
+def cache_dir() -> Path:
+    """Where compiled kernels are kept (``$SWIMGAIT_CACHE`` or ``~/.cache/swimgait``)."""
+    root = os.environ.get("SWIMGAIT_CACHE")
+    return Path(root) if root else Path.home() / ".cache" / "swimgait"
+
+
+def build(force: bool = False) -> Path:
+    """Compile the kernel for this machine (or find it in the cache); returns the shared library's path.
+
+    Raises:
+        RuntimeError: no C compiler, or the compilation failed (with the compiler's message).
+    """
+    cc = _compiler()
+    if cc is None:
+        raise RuntimeError("no C compiler found ($CC, cc, gcc or clang): the fused kernel cannot be built")
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
+    key = hashlib.sha256(
+        _SOURCE.read_bytes() + " ".join([*_FLAGS, _OPENMP]).encode() + version.encode() + _cpu_id().encode()
+    ).hexdigest()[:16]
+    out = cache_dir() / f"qcontract-{key}.so"
+    if out.exists() and not force:
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    os.close(fd)
+    try:
+        res = subprocess.run([cc, *_FLAGS, _OPENMP, str(_SOURCE), "-o", tmp], capture_output=True, text=True)
+        if res.returncode != 0:
+            log.warning("compiling %s with OpenMP failed, building it single-threaded:\n%s", _SOURCE.name,
+                        res.stderr.strip())
+            res = subprocess.run([cc, *_FLAGS, str(_SOURCE), "-o", tmp], capture_output=True, text=True)
+        if res.returncode != 0:
+            raise RuntimeError(f"compiling {_SOURCE.name} with {cc} failed:\n{res.stderr.strip()}")
+        os.replace(tmp, out)  # atomic: concurrent builders each write their own file
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
+
+
+class Kernel:
+    """The loaded library: :meth:`forward` and :meth:`backward` over all pairs, on several threads."""
+
+    def __init__(self, path: Path) -> None:
+        lib = ctypes.CDLL(str(path))
+        sig = [_I, _I, _I, _I, _I, _D, _D, _D, _D, _D, _I, ctypes.c_double, _D, _D, _D]
+        for name in ("qc_forward", "qc_backward"):
+            fn = getattr(lib, name)
+            fn.argtypes, fn.restype = sig, ctypes.c_int
+        lib.qc_vec_fn.argtypes, lib.qc_vec_fn.restype = [_I, _D, _D, _I], None
+        self._lib, self.path = lib, path
+
+    @staticmethod
+    def _check(code: int) -> None:
+        if code != 0:
+            why = {-1: "out of memory", -2: f"input width above {MAX_K}"}.get(code, "unknown")
+            raise MemoryError(f"fused Q-contraction kernel failed (code {code}: {why})")
+
+    def forward(self, left: Tensor, right: Tensor, wl: Tensor, wr: Tensor, Wc: Tensor | None, nd: int,
+                cap: float) -> tuple[Tensor, Tensor, Tensor]:
+        """``val`` `N x P`, ``hr`` and ``hl`` `N x P x m` for contiguous `N x P x m x K` ``left``/``right``,
+        `N x P x m` ``wl``/``wr`` and ``Wc`` `Nw x nd x m x m` (``Nw`` 1 or ``N``) or None."""
+        N, P, m, K = left.shape
+        val = left.new_empty(N, P)
+        hr, hl = left.new_empty(N, P, m), left.new_empty(N, P, m)
+        wc_ptr, wc_stride = _wc_args(Wc, nd, m)
+        args = (P, nd, m, K, left.data_ptr(), right.data_ptr(), wl.data_ptr(), wr.data_ptr(), wc_ptr,
+                wc_stride, cap, val.data_ptr(), hr.data_ptr(), hl.data_ptr())
+        self._check(self._lib.qc_forward(N * P, *args))
+        return val, hr, hl
+
+    def backward(self, left: Tensor, right: Tensor, wl: Tensor, wr: Tensor, Wc: Tensor | None, nd: int,
+                 cap: float, g: Tensor) -> tuple[Tensor, Tensor]:
+        """Gradients with respect to ``left`` and ``right`` (`N x P x m x K`) for incoming ``g`` `N x P`."""
+        N, P, m, K = left.shape
+        dleft, dright = torch.empty_like(left), torch.empty_like(right)
+        g = g.contiguous()
+        wc_ptr, wc_stride = _wc_args(Wc, nd, m)
+        args = (P, nd, m, K, left.data_ptr(), right.data_ptr(), wl.data_ptr(), wr.data_ptr(), wc_ptr,
+                wc_stride, cap, g.data_ptr(), dleft.data_ptr(), dright.data_ptr())
+        self._check(self._lib.qc_backward(N * P, *args))
+        return dleft, dright
+
+    def elementwise(self, x: Tensor, which: str) -> Tensor:
+        """The kernel's own ``expm1`` or ``exp`` (arguments clamped to [-700, 700]), for testing."""
+        x = x.detach().to(torch.float64).contiguous()
+        y = torch.empty_like(x)
+        self._lib.qc_vec_fn(x.numel(), x.data_ptr(), y.data_ptr(), {"expm1": 0, "exp": 1}[which])
+        return y
+
+
+def _wc_args(Wc: Tensor | None, nd: int, m: int) -> tuple[int | None, int]:
+    if Wc is None or nd == 0:
+        return None, 0
+    return Wc.data_ptr(), (0 if Wc.shape[0] == 1 else nd * m * m)
+
+
+@functools.cache
+def kernel() -> Kernel | None:
+    """The fused kernel, built on first use; None when disabled (``SWIMGAIT_FUSED=0``) or not buildable."""
+    if os.environ.get("SWIMGAIT_FUSED", "1").strip().lower() in ("0", "false", "no", "off"):
+        log.info("fused Q-contraction kernel disabled by SWIMGAIT_FUSED")
+        return None
+    try:
+        return Kernel(build())
+    except (RuntimeError, OSError) as exc:
+        log.warning("fused Q-contraction kernel unavailable, using the torch implementation: %s", exc)
+        return None

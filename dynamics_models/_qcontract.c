@@ -1,0 +1,323 @@
+/* Fused Q-contraction kernels for dynamics_models.moment_match (see _fused.py for the Python side).
+ *
+ * For each output pair k (one of B*P, pairs p < nd are "diagonal" and carry a weight matrix Wc):
+ *
+ *     X_ij = left_i . right_j                  (m x m, left/right: m x K rows)
+ *     H_ij = expm1(min(X_ij, cap)) [* Wc_ij]
+ *     hr_i = sum_j H_ij wr_j,  hl_j = sum_i wl_i H_ij,  val = sum_i wl_i hr_i          (forward)
+ *
+ *     A_ij = [X_ij <= cap] exp(X_ij) [* Wc_ij]                                          (backward)
+ *     dleft_i  = g wl_i sum_j A_ij wr_j right_j,  dright_j = g wr_j sum_i A_ij wl_i left_i
+ *
+ * The m x m matrices are never stored: each block of RB rows is formed in a small L1-resident buffer by a
+ * register-blocked micro-kernel, transformed and contracted at once. Plain C with GCC vector extensions
+ * (compiled for the host CPU: AVX-512, AVX2 or NEON); pairs are shared among OpenMP threads.
+ * expm1/exp: Cody-Waite reduction by ln 2 and a degree-13
+ * Taylor polynomial on |r| <= ln2/2 (a few ulp; checked against torch.expm1 in the tests).
+ */
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+typedef double v8 __attribute__((vector_size(64), aligned(8)));
+typedef int64_t v8i __attribute__((vector_size(64), aligned(8)));
+
+#define RB 8      /* rows per block */
+#define VW 8      /* doubles per vector */
+#define CW 16     /* columns per micro tile: two vectors */
+#define EXP_MIN (-700.0)
+#define PARALLEL_ENTRIES 65536 /* fewer m x m entries in a call: one thread (forking costs more) */
+
+static inline v8 bc(double x) { return (v8){x, x, x, x, x, x, x, x}; }
+static inline v8 ld(const double *p) { return *(const v8 *)p; }
+static inline void st(double *p, v8 v) { *(v8 *)p = v; }
+static inline double hsum(v8 v) {
+    return ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7]));
+}
+static inline v8 sel(v8i mask, v8 a, v8 b) { return (v8)(((v8i)a & mask) | ((v8i)b & ~mask)); }
+static inline v8 vmin(v8 a, v8 b) { return sel(a < b, a, b); }
+static inline v8 vmax(v8 a, v8 b) { return sel(a > b, a, b); }
+
+/* x = k ln2 + r, |r| <= ln2/2; returns r, sets *s = 2^k (x must lie in [EXP_MIN, 710]). */
+static inline v8 reduce(v8 x, v8 *s) {
+    const v8 shifter = bc(6755399441055744.0); /* 1.5 * 2^52: adding it rounds to an integer */
+    v8 kf = x * bc(1.4426950408889634074) + shifter;
+    kf = kf - shifter;
+    v8 r = x - kf * bc(6.93147180369123816490e-01);
+    r = r - kf * bc(1.90821492927058770002e-10);
+    v8i ki = __builtin_convertvector(kf, v8i);
+    *s = (v8)((ki + 1023) << 52);
+    return r;
+}
+
+/* expm1(r) for |r| <= ln2/2: Taylor to degree 13 (truncation < 1e-17 relative). */
+static inline v8 expm1_small(v8 r) {
+    v8 p = bc(1.0 / 6227020800.0);
+    p = p * r + bc(1.0 / 479001600.0);
+    p = p * r + bc(1.0 / 39916800.0);
+    p = p * r + bc(1.0 / 3628800.0);
+    p = p * r + bc(1.0 / 362880.0);
+    p = p * r + bc(1.0 / 40320.0);
+    p = p * r + bc(1.0 / 5040.0);
+    p = p * r + bc(1.0 / 720.0);
+    p = p * r + bc(1.0 / 120.0);
+    p = p * r + bc(1.0 / 24.0);
+    p = p * r + bc(1.0 / 6.0);
+    p = p * r + bc(0.5);
+    p = p * r + bc(1.0);
+    return p * r;
+}
+
+static inline v8 v_expm1(v8 x) {
+    v8 s;
+    v8 r = reduce(x, &s);
+    v8 p = expm1_small(r);
+    return s * p + (s - bc(1.0));
+}
+
+static inline v8 v_exp(v8 x) {
+    v8 s;
+    v8 r = reduce(x, &s);
+    v8 p = expm1_small(r);
+    return s * p + s;
+}
+
+/* Exported for the accuracy test: y[i] = expm1(clamp(x[i])) (which = 0) or exp (which = 1). */
+void qc_vec_fn(int64_t n, const double *x, double *y, int64_t which) {
+    double buf[VW];
+    for (int64_t i = 0; i < n; i += VW) {
+        int64_t w = n - i < VW ? n - i : VW;
+        memset(buf, 0, sizeof buf);
+        memcpy(buf, x + i, (size_t)w * sizeof(double));
+        v8 v = vmax(vmin(ld(buf), bc(700.0)), bc(EXP_MIN));
+        st(buf, which ? v_exp(v) : v_expm1(v));
+        memcpy(y + i, buf, (size_t)w * sizeof(double));
+    }
+}
+
+/* Xt (RB x mp) = Lp[i0 : i0 + RB] (RB x K) @ RT (K x mp). */
+static inline void form_block(const double *Lp, const double *RT, double *Xt, int64_t i0, int64_t K,
+                              int64_t mp) {
+    for (int64_t j = 0; j < mp; j += CW) {
+        v8 acc[RB][2];
+#pragma GCC unroll 8
+        for (int r = 0; r < RB; r++) acc[r][0] = acc[r][1] = bc(0.0);
+        for (int64_t c = 0; c < K; c++) {
+            v8 b0 = ld(RT + c * mp + j), b1 = ld(RT + c * mp + j + VW);
+#pragma GCC unroll 8
+            for (int r = 0; r < RB; r++) {
+                v8 a = bc(Lp[(i0 + r) * K + c]);
+                acc[r][0] += a * b0;
+                acc[r][1] += a * b1;
+            }
+        }
+#pragma GCC unroll 8
+        for (int r = 0; r < RB; r++) {
+            st(Xt + r * mp + j, acc[r][0]);
+            st(Xt + r * mp + j + VW, acc[r][1]);
+        }
+    }
+}
+
+/* Loads 8 entries of Wc's row i at column j (row length m); zeros past the row's end. */
+static inline v8 ld_wc(const double *wc, int64_t i, int64_t j, int64_t m) {
+    if (j + VW <= m) return ld(wc + i * m + j);
+    double buf[VW] = {0};
+    if (j < m) memcpy(buf, wc + i * m + j, (size_t)(m - j) * sizeof(double));
+    return ld(buf);
+}
+
+typedef struct {
+    int64_t m, mp, K, Kp;
+    double *Lp, *RT, *Xt, *wlp, *wrp, *hl, *bR, *aL, *yr;
+} work_t;
+
+static int work_alloc(work_t *w, int64_t m, int64_t K, int backward) {
+    memset(w, 0, sizeof *w);
+    w->m = m;
+    w->K = K;
+    w->mp = (m + CW - 1) / CW * CW;
+    w->Kp = (K + VW - 1) / VW * VW;
+    int64_t mp = w->mp;
+    size_t sz[9] = {mp * K, K * mp, RB * mp, mp, mp, mp, backward ? mp * w->Kp : 0,
+                    backward ? mp * w->Kp : 0, backward ? mp * w->Kp : 0};
+    double **ptr[9] = {&w->Lp, &w->RT, &w->Xt, &w->wlp, &w->wrp, &w->hl, &w->bR, &w->aL, &w->yr};
+    for (int q = 0; q < 9; q++) {
+        size_t bytes = (sz[q] * sizeof(double) + 63) / 64 * 64;
+        if (bytes == 0) continue;
+        *ptr[q] = aligned_alloc(64, bytes);
+        if (!*ptr[q]) return -1;
+        memset(*ptr[q], 0, bytes);
+    }
+    return 0;
+}
+
+static void work_free(work_t *w) {
+    double *ptr[9] = {w->Lp, w->RT, w->Xt, w->wlp, w->wrp, w->hl, w->bR, w->aL, w->yr};
+    for (int q = 0; q < 9; q++) free(ptr[q]);
+}
+
+/* Copies pair k's left (zero-padded rows), right transposed (zero-padded columns), wl, wr. */
+static void load_pair(work_t *w, const double *left, const double *right, const double *wl,
+                      const double *wr) {
+    int64_t m = w->m, K = w->K, mp = w->mp;
+    memcpy(w->Lp, left, (size_t)(m * K) * sizeof(double));
+    for (int64_t j = 0; j < m; j++)
+        for (int64_t c = 0; c < K; c++) w->RT[c * mp + j] = right[j * K + c];
+    memcpy(w->wlp, wl, (size_t)m * sizeof(double));
+    memcpy(w->wrp, wr, (size_t)m * sizeof(double));
+}
+
+/* Forward for all n_pairs pairs of B*P: val[k], hr[k] (m), hl[k] (m). Wc of pair k = b*P + p (p < nd) is
+ * wc + b*wc_bstride + p*m*m. Pairs are shared among the OpenMP threads (torch's own runtime when loaded
+ * into a torch process: the same libgomp.so.1). Returns 0, or -1 when memory ran out. */
+int qc_forward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, const double *left,
+               const double *right, const double *wl, const double *wr, const double *wc,
+               int64_t wc_bstride, double cap, double *val, double *hr, double *hl) {
+    int failed = 0;
+#pragma omp parallel if (n_pairs * m * m >= PARALLEL_ENTRIES && n_pairs > 1) reduction(| : failed)
+    {
+    work_t w;
+    int ok = work_alloc(&w, m, K, 0) == 0;
+    failed |= !ok;
+    int64_t mp = w.mp;
+    const v8 vcap = bc(cap), vlo = bc(EXP_MIN);
+#pragma omp for schedule(static)
+    for (int64_t k = 0; k < n_pairs; k++) {
+        if (!ok) continue;
+        int64_t b = k / P, p = k % P;
+        const double *W = (wc && p < nd) ? wc + b * wc_bstride + p * m * m : NULL;
+        load_pair(&w, left + k * m * K, right + k * m * K, wl + k * m, wr + k * m);
+        memset(w.hl, 0, (size_t)mp * sizeof(double));
+        double total = 0.0;
+        for (int64_t i0 = 0; i0 < m; i0 += RB) {
+            form_block(w.Lp, w.RT, w.Xt, i0, K, mp);
+            int rows = m - i0 < RB ? (int)(m - i0) : RB;
+            for (int r = 0; r < rows; r++) {
+                int64_t i = i0 + r;
+                const double *x = w.Xt + r * mp;
+                v8 acc = bc(0.0), a = bc(w.wlp[i]);
+                for (int64_t j = 0; j < mp; j += VW) {
+                    v8 h = v_expm1(vmax(vmin(ld(x + j), vcap), vlo));
+                    if (W) h *= ld_wc(W, i, j, m);
+                    acc += h * ld(w.wrp + j);
+                    st(w.hl + j, ld(w.hl + j) + a * h);
+                }
+                double hri = hsum(acc);
+                hr[k * m + i] = hri;
+                total += w.wlp[i] * hri;
+            }
+        }
+        memcpy(hl + k * m, w.hl, (size_t)m * sizeof(double));
+        val[k] = total;
+    }
+    work_free(&w);
+    }
+    return failed ? -1 : 0;
+}
+
+/* yl (RB x KV*8) = A_block (RB x mp) @ bR (mp x Kp); yr (mp x Kp) += A_block' @ aL_block (RB x Kp). */
+#define DEFINE_CONTRACT(KV)                                                                              \
+    static void contract_##KV(const double *Xt, const double *bR, const double *aL, double *yr,          \
+                              double *yl, int64_t mp) {                                                  \
+        const int64_t Kp = KV * VW;                                                                      \
+        v8 acc[RB][KV];                                                                                  \
+        _Pragma("GCC unroll 8") for (int r = 0; r < RB; r++) for (int v = 0; v < KV; v++) acc[r][v] =    \
+            bc(0.0);                                                                                     \
+        for (int64_t j = 0; j < mp; j++) {                                                               \
+            v8 bj[KV];                                                                                   \
+            for (int v = 0; v < KV; v++) bj[v] = ld(bR + j * Kp + v * VW);                               \
+            _Pragma("GCC unroll 8") for (int r = 0; r < RB; r++) {                                       \
+                v8 a = bc(Xt[r * mp + j]);                                                               \
+                for (int v = 0; v < KV; v++) acc[r][v] += a * bj[v];                                     \
+            }                                                                                            \
+        }                                                                                                \
+        for (int r = 0; r < RB; r++)                                                                     \
+            for (int v = 0; v < KV; v++) st(yl + r * Kp + v * VW, acc[r][v]);                            \
+        v8 al[RB][KV];                                                                                   \
+        _Pragma("GCC unroll 8") for (int r = 0; r < RB; r++) for (int v = 0; v < KV; v++) al[r][v] =     \
+            ld(aL + r * Kp + v * VW);                                                                    \
+        for (int64_t j = 0; j < mp; j++) {                                                               \
+            v8 y[KV];                                                                                    \
+            for (int v = 0; v < KV; v++) y[v] = ld(yr + j * Kp + v * VW);                                \
+            _Pragma("GCC unroll 8") for (int r = 0; r < RB; r++) {                                       \
+                v8 a = bc(Xt[r * mp + j]);                                                               \
+                for (int v = 0; v < KV; v++) y[v] += a * al[r][v];                                       \
+            }                                                                                            \
+            for (int v = 0; v < KV; v++) st(yr + j * Kp + v * VW, y[v]);                                 \
+        }                                                                                                \
+    }
+DEFINE_CONTRACT(1)
+DEFINE_CONTRACT(2)
+DEFINE_CONTRACT(3)
+DEFINE_CONTRACT(4)
+
+/* Backward for all n_pairs pairs: dleft[k], dright[k] (m x K each) for the incoming gradients g[k].
+ * K must be at most 32. Returns 0, -1 when memory ran out, -2 for K > 32. */
+int qc_backward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, const double *left,
+                const double *right, const double *wl, const double *wr, const double *wc,
+                int64_t wc_bstride, double cap, const double *g, double *dleft, double *dright) {
+    if (K > 4 * VW) return -2;
+    int failed = 0;
+#pragma omp parallel if (n_pairs * m * m >= PARALLEL_ENTRIES && n_pairs > 1) reduction(| : failed)
+    {
+    work_t w;
+    int ok = work_alloc(&w, m, K, 1) == 0;
+    failed |= !ok;
+    int64_t mp = w.mp, Kp = w.Kp, KV = Kp / VW;
+    const v8 vcap = bc(cap), vlo = bc(EXP_MIN);
+    double yl[RB * 4 * VW] __attribute__((aligned(64)));
+#pragma omp for schedule(static)
+    for (int64_t k = 0; k < n_pairs; k++) {
+        if (!ok) continue;
+        double gk = g[k];
+        if (gk == 0.0) {
+            memset(dleft + k * m * K, 0, (size_t)(m * K) * sizeof(double));
+            memset(dright + k * m * K, 0, (size_t)(m * K) * sizeof(double));
+            continue;
+        }
+        int64_t b = k / P, p = k % P;
+        const double *W = (wc && p < nd) ? wc + b * wc_bstride + p * m * m : NULL;
+        const double *Lk = left + k * m * K, *Rk = right + k * m * K;
+        load_pair(&w, Lk, Rk, wl + k * m, wr + k * m);
+        for (int64_t j = 0; j < m; j++)
+            for (int64_t c = 0; c < K; c++) {
+                w.bR[j * Kp + c] = w.wrp[j] * Rk[j * K + c];
+                w.aL[j * Kp + c] = w.wlp[j] * Lk[j * K + c];
+            }
+        memset(w.yr, 0, (size_t)(mp * Kp) * sizeof(double));
+        for (int64_t i0 = 0; i0 < m; i0 += RB) {
+            form_block(w.Lp, w.RT, w.Xt, i0, K, mp);
+            for (int r = 0; r < RB; r++) {
+                double *x = w.Xt + r * mp;
+                int64_t i = i0 + r;
+                for (int64_t j = 0; j < mp; j += VW) {
+                    v8 xv = ld(x + j);
+                    v8 e = v_exp(vmax(vmin(xv, vcap), vlo));
+                    e = (v8)((v8i)e & (xv <= vcap)); /* zero slope where the exponent is capped */
+                    if (W) e *= (i < m) ? ld_wc(W, i, j, m) : bc(0.0);
+                    st(x + j, e);
+                }
+            }
+            const double *aLb = w.aL + i0 * Kp;
+            switch (KV) {
+                case 1: contract_1(w.Xt, w.bR, aLb, w.yr, yl, mp); break;
+                case 2: contract_2(w.Xt, w.bR, aLb, w.yr, yl, mp); break;
+                case 3: contract_3(w.Xt, w.bR, aLb, w.yr, yl, mp); break;
+                default: contract_4(w.Xt, w.bR, aLb, w.yr, yl, mp); break;
+            }
+            int rows = m - i0 < RB ? (int)(m - i0) : RB;
+            for (int r = 0; r < rows; r++) {
+                double s = gk * w.wlp[i0 + r];
+                for (int64_t c = 0; c < K; c++) dleft[k * m * K + (i0 + r) * K + c] = s * yl[r * Kp + c];
+            }
+        }
+        for (int64_t j = 0; j < m; j++) {
+            double s = gk * w.wrp[j];
+            for (int64_t c = 0; c < K; c++) dright[k * m * K + j * K + c] = s * w.yr[j * Kp + c];
+        }
+    }
+    work_free(&w);
+    }
+    return failed ? -1 : 0;
+}

@@ -1,0 +1,156 @@
+"""The fused C kernel of the Q contraction (``dynamics_models/_qcontract.c``) against the torch path.
+
+Same values and gradients to round-off at realistic and awkward sizes (``m`` not a multiple of the
+kernel's blocks, every supported input width, batches, broadcast weights, capped exponents), its own
+``expm1``/``exp`` to a few ulp, results independent of the thread count, and the torch fallback past the
+widest supported input.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from dynamics_models import GPMomentMatcher, _fused
+from dynamics_models.moment_match import _EXPONENT_MAX, _QContract
+
+DT = torch.float64
+EPS = torch.finfo(DT).eps
+
+
+@pytest.fixture(scope="module")
+def kern():
+    k = _fused.kernel()
+    if k is None:
+        if _fused._compiler() is not None:
+            pytest.fail("a C compiler is present but the fused kernel did not build (see the log)")
+        pytest.skip("no C compiler: the fused kernel cannot be built here")
+    return k
+
+
+def test_kernel_expm1_and_exp_are_accurate_to_a_few_ulp(kern):
+    x = torch.cat([
+        torch.linspace(-720.0, 710.0, 400_001, dtype=DT),
+        torch.linspace(-2.0, 2.0, 100_001, dtype=DT),
+        torch.logspace(-300, 0, 2_000, dtype=DT),
+        -torch.logspace(-300, 0, 2_000, dtype=DT),
+        torch.tensor([0.0, -0.0, 0.5 * 0.6931471805599453, -0.5 * 0.6931471805599453], dtype=DT),
+    ])
+    xc = x.clamp(-700.0, 700.0)
+    for which, ref in (("expm1", torch.expm1(xc)), ("exp", torch.exp(xc))):
+        y = kern.elementwise(x, which)
+        rel = (y - ref).abs() / ref.abs().clamp_min(1e-300)
+        assert float(rel.max()) < 4 * EPS, which
+    assert float(kern.elementwise(torch.tensor([0.0], dtype=DT), "expm1")[0]) == 0.0
+
+
+def _contract_args(seed, batch, P, nd, m, K, wc_batch=()):
+    g = torch.Generator().manual_seed(seed)
+    left = 0.3 * torch.randn(*batch, P, m, K, generator=g, dtype=DT)
+    right = 0.3 * torch.randn(*batch, P, m, K, generator=g, dtype=DT)
+    wl = torch.randn(*batch, P, m, generator=g, dtype=DT)
+    wr = torch.randn(*batch, P, m, generator=g, dtype=DT)
+    Wc = torch.randn(*wc_batch, nd, m, m, generator=g, dtype=DT) if nd else None
+    return left, right, wl, wr, Wc
+
+
+def _value_and_grads(args, per_tile=3):
+    left, right, wl, wr, Wc = (None if t is None else t.detach().clone() for t in args)
+    for t in (left, right, wl, wr):
+        t.requires_grad_(True)
+    val = _QContract.apply(left, right, wl, wr, Wc, per_tile)
+    gw = torch.linspace(0.5, 1.5, val.numel(), dtype=DT).reshape(val.shape)
+    (val * gw).sum().backward()
+    return [val.detach(), left.grad, right.grad, wl.grad, wr.grad]
+
+
+def _assert_same(a, b, rtol=1e-12):
+    for x, y in zip(a, b, strict=True):
+        scale = float(y.abs().max())
+        assert float((x - y).abs().max()) <= rtol * max(scale, 1e-300), (float((x - y).abs().max()), scale)
+
+
+@pytest.mark.parametrize(
+    ("batch", "P", "nd", "m", "K", "wc_batch"),
+    [
+        ((), 6, 3, 37, 20, ()),  # m not a multiple of 8 or 16
+        ((2,), 10, 4, 16, 8, ()),  # exact multiples
+        ((3,), 3, 0, 9, 1, ()),  # no diagonal weights, one input column
+        ((2, 2), 5, 2, 23, 17, (2, 2)),  # weights per batch element
+        ((2,), 4, 2, 40, 32, (1,)),  # widest supported input, broadcast weights
+        ((), 3, 1, 1, 5, ()),  # a single centre
+    ],
+)
+def test_fused_contraction_equals_the_torch_path(kern, monkeypatch, batch, P, nd, m, K, wc_batch):
+    args = _contract_args(0, batch, P, nd, m, K, wc_batch)
+    fused = _value_and_grads(args)
+    monkeypatch.setattr(_fused, "kernel", lambda: None)
+    _assert_same(fused, _value_and_grads(args))
+
+
+def test_fused_contraction_caps_exponents_like_the_torch_path(kern, monkeypatch):
+    left, right, wl, wr, Wc = _contract_args(1, (2,), 4, 2, 19, 6)
+    with torch.no_grad():
+        left[1, 0, 3, 0], right[1, 0, :5, 0] = 60.0, torch.tensor([12.0, -3.0, 9.0, 0.5, 20.0], dtype=DT)
+        wl[1, 0, 3] = 1e-300  # keeps the capped products finite
+    assert float((left @ right.mT).max()) > _EXPONENT_MAX
+    args = (left, right, wl, wr, Wc)
+    fused = _value_and_grads(args)
+    assert all(bool(torch.isfinite(t).all()) for t in fused)
+    monkeypatch.setattr(_fused, "kernel", lambda: None)
+    _assert_same(fused, _value_and_grads(args))
+
+
+def test_fused_results_do_not_depend_on_the_thread_count(kern):
+    args = _contract_args(2, (2,), 15, 5, 70, 20)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = _value_and_grads(args)
+        torch.set_num_threads(2)
+        two = _value_and_grads(args)
+    finally:
+        torch.set_num_threads(before)
+    for a, b in zip(one, two, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_moment_matching_through_the_kernel_equals_the_torch_path(kern, monkeypatch):
+    g = torch.Generator().manual_seed(3)
+    n, D, E = 45, 18, 4
+    X = torch.randn(n, D, generator=g, dtype=DT)
+    Y = torch.sin(X @ torch.randn(D, E, generator=g, dtype=DT) / 4)
+    ell = 1.5 + torch.rand(E, D, generator=g, dtype=DT)
+    sf2, sn2 = 0.5 + torch.rand(E, generator=g, dtype=DT), torch.full((E,), 0.01, dtype=DT)
+    mm = GPMomentMatcher(X, Y, ell, sf2, sn2)
+    A = torch.randn(D, D, generator=g, dtype=DT)
+    mean0 = 0.1 * torch.randn(3, D, generator=g, dtype=DT)
+    cov0 = (0.05 * A @ A.T / D + 0.01 * torch.eye(D, dtype=DT)).expand(3, D, D)
+
+    def run():
+        mean, cov = mean0.clone().requires_grad_(True), cov0.clone().requires_grad_(True)
+        M, S, C = mm(mean, cov)
+        (M.sum() + (S * S).sum() + C.sum()).backward()
+        return [M.detach(), S.detach(), C.detach(), mean.grad, cov.grad]
+
+    fused = run()
+    monkeypatch.setattr(_fused, "kernel", lambda: None)
+    _assert_same(fused, run(), rtol=1e-11)
+
+
+def test_inputs_wider_than_the_kernel_fall_back_to_torch(kern):
+    left, right, wl, wr, Wc = _contract_args(4, (), 3, 1, 11, _fused.MAX_K + 1)
+    val = _value_and_grads((left, right, wl, wr, Wc))[0]
+    W = wl[..., :, None] * wr[..., None, :]
+    W = torch.cat([W[:1] * Wc, W[1:]])
+    torch.testing.assert_close(val, (W * torch.expm1(left @ right.mT)).sum((-1, -2)), rtol=1e-13, atol=1e-14)
+
+
+def test_disabled_by_the_environment(monkeypatch):
+    monkeypatch.setenv("SWIMGAIT_FUSED", "0")
+    _fused.kernel.cache_clear()
+    try:
+        assert _fused.kernel() is None
+    finally:
+        monkeypatch.delenv("SWIMGAIT_FUSED")
+        _fused.kernel.cache_clear()
