@@ -1,7 +1,7 @@
 """Benchmark one step of PILCO moment-matching propagation (forward + backward) on the CPU.
 
 Run: ``python bench/bench_propagation.py [--threads N] [--repeats R] [--sizes 100 300 600]
-[--configs issue swimmer] [--baseline path/to/other/moment_match.py]``.
+[--configs issue swimmer] [--baseline path/to/other/moment_match.py] [--no-torch-path]``.
 
 Setups (``--configs``): ``issue``: ``E = 10`` outputs (state dims), ``F = 8`` commands, ``D = 18`` raw GP
 inputs; ``swimmer``: the swimmer's own sizes, ``E = 7`` outputs and ``D = 18`` GP inputs (4 non-angle state
@@ -9,8 +9,11 @@ dims + 6 sin/cos features + 8 commands). A random Gaussian input with a full cov
 hyperparameters are fixed (as during policy search). One "step" is :class:`dynamics_models.GPMomentMatcher`
 evaluated at ``(mean, cov)`` followed by ``backward()`` of a scalar of all outputs to ``mean`` and ``cov``
 (the cost inside L-BFGS policy optimisation). Exact GP at ``n`` points, and FITC with ``m`` pseudo-inputs.
-``--baseline`` times another implementation (a file defining ``GPMomentMatcher``, e.g. an older
-``moment_match.py``) on the same problems in the same process, for before/after ratios under equal load.
+The ``m x m`` pair contractions run in the fused C kernel (``dynamics_models/_fused.py``) when it builds;
+the "torch path" column times the same step with the kernel switched off (the pure torch implementation,
+the fallback without a C compiler), in the same process. ``--baseline`` times another implementation (a
+file defining ``GPMomentMatcher``, e.g. an older ``moment_match.py``) on the same problems in the same
+process, for before/after ratios under equal load.
 
 Useful FLOPs (forward), counted per step for ``c`` centres (``n`` exact, ``m`` sparse) and
 ``p = E (E + 1) / 2`` output pairs; a multiply-add is 2 flops, ``exp``/``expm1`` 1 flop:
@@ -43,7 +46,7 @@ import time
 import torch
 from _machine import cpu_model
 
-from dynamics_models import GPMomentMatcher
+from dynamics_models import GPMomentMatcher, _fused
 
 DT = torch.float64
 CONFIGS = {  # name: (E outputs, D inputs)
@@ -185,6 +188,7 @@ def main() -> None:
     ap.add_argument("--torchrl-repeats", type=int, default=2, help="timed TorchRL runs (each can take ~10 s)")
     ap.add_argument("--no-torchrl", action="store_true", help="skip the TorchRL comparison")
     ap.add_argument("--baseline", default=None, help="file with another GPMomentMatcher to time alongside")
+    ap.add_argument("--no-torch-path", action="store_true", help="skip timing the pure torch contraction")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -214,9 +218,15 @@ def main() -> None:
         except ImportError as exc:
             print(f"torchrl not importable ({exc}); skipping the TorchRL comparison")
     Base = load_baseline(args.baseline) if args.baseline else None
+    kernel_fn = _fused.kernel
+    kern = kernel_fn()
+    print(f"fused Q-contraction kernel: {kern.path if kern else 'unavailable (torch path only)'}")
+    torch_path = kern is not None and not args.no_torch_path
     print("one step = moment matching + backward to (mean, cov); times: median [min] ms\n")
     header = f"{'config':<9}{'model':<12}{'n':>5}{'c':>5}{'ms/step':>17}{'GFLOP/s':>9}{'% matmul':>9}"
     header += f"{'torchrl ms':>12}{'ratio':>8}"
+    if torch_path:
+        header += f"{'torch-path ms':>15}{'fused x':>9}"
     if Base is not None:
         header += f"{'base ms':>10}{'speedup':>9}"
     print(header)
@@ -259,6 +269,13 @@ def main() -> None:
                 ms = f"{t * 1e3:.1f} [{t_min * 1e3:.1f}]"
                 row = f"{cfg:<9}{name:<12}{n:>5}{c:>5}{ms:>17}{gf:>9.2f}{100 * gf / ref:>9.1f}"
                 row += f"{tr_ms:>12}{ratio:>8}"
+                if torch_path:
+                    _fused.kernel = lambda: None  # the pure torch contraction, same process and load
+                    try:
+                        tp, _ = time_step(ours_step(mm, mean, cov), args.repeats)
+                    finally:
+                        _fused.kernel = kernel_fn
+                    row += f"{tp * 1e3:>15.1f}{tp / t:>8.2f}x"
                 if Base is not None:
                     base = Base(X, Y, ell, sf2, sn2, inducing=Z)
                     tb, _ = time_step(ours_step(base, mean, cov), args.repeats)

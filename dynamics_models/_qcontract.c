@@ -182,7 +182,7 @@ int qc_forward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, con
     failed |= !ok;
     int64_t mp = w.mp;
     const v8 vcap = bc(cap), vlo = bc(EXP_MIN);
-#pragma omp for schedule(static)
+#pragma omp for schedule(dynamic, 1) /* diagonal pairs (with Wc) cost more */
     for (int64_t k = 0; k < n_pairs; k++) {
         if (!ok) continue;
         int64_t b = k / P, p = k % P;
@@ -267,7 +267,7 @@ int qc_backward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, co
     int64_t mp = w.mp, Kp = w.Kp, KV = Kp / VW;
     const v8 vcap = bc(cap), vlo = bc(EXP_MIN);
     double yl[RB * 4 * VW] __attribute__((aligned(64)));
-#pragma omp for schedule(static)
+#pragma omp for schedule(dynamic, 1) /* diagonal pairs (with Wc) cost more */
     for (int64_t k = 0; k < n_pairs; k++) {
         if (!ok) continue;
         double gk = g[k];
