@@ -1,7 +1,7 @@
 """Tabula rasa PILCO on the swimmer: does task 1 (U-turn) get learned with two flippers?
 
 Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1] [--out runs/learn]
-[--gp JSON]``.
+[--gp JSON] [--restarts R] [--max-iterations N] [--max-seconds S]``.
 For each seed: J random bootstrap episodes on the source simulator, then N learning iterations. Prints the
 learning curve (cumulative loss per episode, predicted loss, data size, fit/optimise seconds), the final
 yaw against the target, and the issue-3 criterion: mean loss of the last three iterations at most half
@@ -32,6 +32,7 @@ def main() -> None:
     parser.add_argument("--n-basis", type=int, default=20)
     parser.add_argument("--max-iterations", type=int, default=60, help="L-BFGS iterations per optimisation")
     parser.add_argument("--max-seconds", type=float, default=120.0, help="time budget per optimisation")
+    parser.add_argument("--restarts", type=int, default=0, help="extra optimiser starts from random policies")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default="runs/learn")
     parser.add_argument("--gp", default="{}", help='GP options as JSON, e.g. \'{"max_exact_points": 100, '
@@ -51,6 +52,7 @@ def main() -> None:
             n_basis=args.n_basis,
             max_iterations=args.max_iterations,
             max_seconds=args.max_seconds,
+            restarts=args.restarts,
             gp_options=json.loads(args.gp),
         )
         learner = PILCOLearner(robot, loss, config=config, seed=seed)

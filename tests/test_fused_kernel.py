@@ -154,3 +154,19 @@ def test_disabled_by_the_environment(monkeypatch):
     finally:
         monkeypatch.delenv("SWIMGAIT_FUSED")
         _fused.kernel.cache_clear()
+
+
+def test_a_failing_compiler_gives_a_clear_error_and_the_torch_path(monkeypatch, tmp_path, caplog):
+    monkeypatch.setenv("SWIMGAIT_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
+    with pytest.raises(RuntimeError, match="compiling _qcontract.c with .*false failed"):
+        _fused.build(force=True)
+    assert list(tmp_path.iterdir()) == []  # no half-written library left behind
+    _fused.kernel.cache_clear()
+    try:
+        assert _fused.kernel() is None
+        assert "using the torch implementation" in caplog.text
+        args = _contract_args(5, (), 3, 1, 7, 4)
+        assert torch.isfinite(_value_and_grads(args)[0]).all()
+    finally:
+        _fused.kernel.cache_clear()

@@ -191,3 +191,50 @@ def test_q_contract_caps_only_the_tiles_that_reach_the_exponent_cap(monkeypatch,
     g = torch.where(keep, torch.exp(x.clamp(max=_EXPONENT_MAX)), 0.0) * Wc[1, 2] * wr[0, 1]
     expected = wl[0, 1, 2] * (g[:, None] * right[0, 1]).sum(0)
     torch.testing.assert_close(left.grad[0, 1, 2], expected.detach(), rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("batch", [(), (3,)])
+@pytest.mark.parametrize("scale", [1.0, 1e-7, 0.0])  # ordinary, tiny and zero input covariance
+def test_shared_rbf_moments_equal_the_general_matcher_and_gradcheck(batch, scale):
+    from dynamics_models import shared_rbf_moments
+
+    g = torch.Generator().manual_seed(7)
+    m, D, F = 6, 4, 3
+    centres = torch.randn(m, D, generator=g, dtype=DT)
+    w = torch.randn(m, F, generator=g, dtype=DT)
+    ell = 0.6 + torch.rand(D, generator=g, dtype=DT)
+    mean = 0.5 * torch.randn(*batch, D, generator=g, dtype=DT)
+    A = torch.randn(*batch, D, D, generator=g, dtype=DT)
+    cov = scale * 0.3 * A @ A.mT
+    M, S, V = shared_rbf_moments(centres, w, ell, mean, cov)
+    ref = GPMomentMatcher.from_beta(centres, w, ell.expand(F, D), torch.ones(F, dtype=DT))
+    M0, S0, _, V0 = ref(mean, cov, validate=False, return_v=True)
+    torch.testing.assert_close(M, M0, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(S, S0, rtol=1e-10, atol=1e-16)  # S - jitter is O(scale): relative accuracy
+    torch.testing.assert_close(V, V0, rtol=1e-12, atol=1e-14)
+    assert torch.equal(S, S.mT)
+    if scale == 1.0:
+        args = tuple(t.clone().requires_grad_(True) for t in (centres, w, ell, mean, cov))
+        def f(c, w_, ls, mu, cv):  # a symmetric covariance (the Cholesky reads one triangle)
+            return shared_rbf_moments(c, w_, ls, mu, 0.5 * (cv + cv.mT))
+
+        assert torch.autograd.gradcheck(f, args, eps=1e-6, atol=1e-8, rtol=1e-6)
+
+
+def test_shared_rbf_moments_cap_far_centres_like_the_general_matcher():
+    # far centres with a short width: their q underflows to 0 while expm1 of their exponents would overflow
+    from dynamics_models import shared_rbf_moments
+
+    g = torch.Generator().manual_seed(8)
+    m, D, F = 8, 3, 2
+    centres = torch.randn(m, D, generator=g, dtype=DT)
+    centres[4:, 0] += 50.0
+    w = torch.randn(m, F, generator=g, dtype=DT)
+    ell = torch.tensor([0.05, 1.0, 1.0], dtype=DT)
+    mean, cov = torch.zeros(D, dtype=DT), torch.eye(D, dtype=DT)
+    M, S, V = shared_rbf_moments(centres, w, ell, mean, cov)
+    assert torch.isfinite(S).all()
+    ref = GPMomentMatcher.from_beta(centres, w, ell.expand(F, D), torch.ones(F, dtype=DT))
+    M0, S0, _, V0 = ref(mean, cov, validate=False, return_v=True)
+    for a, b in ((M, M0), (S, S0), (V, V0)):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)

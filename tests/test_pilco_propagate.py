@@ -131,3 +131,38 @@ def test_one_step_matches_mc_of_closed_loop() -> None:
         x1 = x + model.mean_function(z)
     assert torch.allclose(m1, x1.mean(0), atol=1e-3)  # the step moves the mean by about 0.04
     assert torch.allclose(s1, torch.cov(x1.T), atol=5e-4, rtol=0)  # ... and the covariance by about 0.01
+
+
+def test_one_step_with_a_noisy_policy_input_matches_mc() -> None:
+    """pilco's noisy measurement: the policy acts on ``x + e``, the model on ``x``."""
+    policy = RBFPolicy.random(STATE, CMD, 5, seed=4, init_state_std=[0.5, 0.5])
+    model = RawGP(n=30, seed=4, model_uncertainty=False)
+    m = torch.tensor([0.3, 0.4], dtype=D64)
+    s = torch.tensor([[0.02, 0.005], [0.005, 0.01]], dtype=D64)
+    noise = torch.tensor([0.03, 0.02], dtype=D64)
+    with torch.no_grad():
+        m1, s1 = step_moments(policy, model, m, s, policy_noise=noise)
+        m0, s0 = step_moments(policy, model, m, s)
+        g = torch.Generator().manual_seed(6)
+        x = m + torch.randn(200_000, 2, generator=g, dtype=D64) @ torch.linalg.cholesky(s).T
+        y = x + torch.randn(200_000, 2, generator=g, dtype=D64) * noise.sqrt()
+        x1 = x + model.mean_function(torch.cat([x, policy.command(y)], dim=-1))
+    assert torch.allclose(m1, x1.mean(0), atol=5e-4)
+    assert torch.allclose(s1, torch.cov(x1.T), atol=5e-4, rtol=0)
+    # the noise matters at this size (the noise-free step misses the MC mean): the test can fail
+    assert float((m0 - x1.mean(0)).abs().max()) > 2e-3
+
+
+def test_objective_gradient_gradcheck_with_policy_noise() -> None:
+    policy = RBFPolicy.random(STATE, CMD, 3, seed=0, init_state_std=[0.5, 0.5])
+    model, loss = RawGP(n=15), _loss()
+    s0 = torch.diag(torch.tensor([0.05, 0.05], dtype=D64))
+    flat0 = torch.as_tensor(policy.get_params()).requires_grad_(True)
+    noise = torch.tensor([0.01, 0.02], dtype=D64)
+
+    def J(flat: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+        pol = _functional(policy, flat)
+        return rollout(pol, model, loss, mean, s0, horizon=3, policy_noise=noise).objective
+
+    inputs = (flat0, torch.tensor([0.1, 0.2], dtype=D64, requires_grad=True))
+    assert torch.autograd.gradcheck(J, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)

@@ -73,6 +73,9 @@ class LearnerConfig(BaseModel):
         if reserved:
             raise ValueError(f"gp_options may not set {reserved}: pass seed / prior_mean to PILCOLearner")
         return value
+    noisy_policy_input: bool = Field(
+        True, description="in the predicted rollouts the policy sees the state through measurement noise of "
+        "half the dynamics GP's noise variances (pilcoV0.9 propagate.m); False: the noise-free state")
     init_var_floor: float = Field(
         1e-4, ge=0, description="variance added to an initial-state covariance estimated from experience")
 
@@ -346,6 +349,12 @@ class PILCOLearner:
         self._model_hyperparameters = {k: v.detach().clone() for k, v in model.hyperparameters().items()}
         return model
 
+    def _policy_noise(self) -> torch.Tensor | None:
+        """`S` noise variances of the state the policy sees in a rollout (None if the config says none)."""
+        if not self.config.noisy_policy_input:
+            return None
+        return 0.5 * self.model.hyperparameters()["noise_var"].detach()
+
     def predict(self, policy: BasePolicy | None = None, horizon: int | None = None) -> Rollout:
         """The analytic rollout of ``policy`` (default the current one) under the last fitted model."""
         if self.model is None:
@@ -353,7 +362,7 @@ class PILCOLearner:
         m0, s0 = (torch.as_tensor(a) for a in self.initial_state_distribution())
         with torch.no_grad():
             T = horizon or self.config.horizon
-            return rollout(policy or self.policy, self.model, self.loss, m0, s0, T)
+            return rollout(policy or self.policy, self.model, self.loss, m0, s0, T, self._policy_noise())
 
     def iterate(self) -> IterationRecord:
         """One learning iteration: fit → optimise (from the current policy) → run one episode → record.
@@ -374,8 +383,10 @@ class PILCOLearner:
         m0, s0 = (torch.as_tensor(a) for a in self.initial_state_distribution())
         T = self.config.horizon
 
+        noise = self._policy_noise()
+
         def objective() -> torch.Tensor:
-            return rollout(policy, model, self.loss, m0, s0, T).objective
+            return rollout(policy, model, self.loss, m0, s0, T, noise).objective
 
         def restart(k: int) -> np.ndarray:
             return self._random_policy(like=policy).get_params()

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from dynamics_models import GPMomentMatcher
+from dynamics_models import shared_rbf_moments
 from sim.errors import ConfigError
 from sim.interface import CommandSpace, StateSpace
 from transfer.pilco._features import TrigFeatures
@@ -183,16 +183,13 @@ class BasePolicy(nn.Module):
 def _rbf_moments(
     centres: Tensor, beta: Tensor, lengthscales: Tensor, mean: Tensor, cov: Tensor
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Mean-only moment matching of the RBF network (``dynamics_models.GPMomentMatcher.from_beta``).
+    """Mean-only moment matching of the RBF network (``dynamics_models.shared_rbf_moments``: the outputs share
+    the basis functions, so the pair matrix is formed once).
 
     Returns mean `... x F`, covariance `... x F x F` (with pilco ``gp2``'s ``1e-6`` diagonal jitter) and
     the gain ``V`` `... x D~ x F` with ``Cov[x~, p] = cov @ V`` (computed without inverting ``cov``).
     """
-    F = beta.shape[-1]
-    ls = lengthscales.expand(F, -1)
-    ones = torch.ones(F, dtype=beta.dtype, device=beta.device)
-    M, S, _, V = GPMomentMatcher.from_beta(centres, beta, ls, ones)(mean, cov, validate=False, return_v=True)
-    return M, S, V
+    return shared_rbf_moments(centres, beta, lengthscales, mean, cov)
 
 
 class RBFPolicy(BasePolicy):

@@ -3,7 +3,10 @@
 One step from ``x_t ~ N(m, s)``:
 
 1. the policy's moments give the joint Gaussian of ``z = (x_t, u_t)``: mean ``[m, M_u]``, covariance
-   ``[[s, C_xu], [C_xu^T, S_u]]``;
+   ``[[s, C_xu], [C_xu^T, S_u]]``. With ``policy_noise`` (pilcoV0.9 ``propagate.m``: half the dynamics
+   GP's noise variances, the noise of one measurement of a state whose differences the GP saw) the policy
+   acts on a noisy measurement ``y = x_t + e``, ``e ~ N(0, diag(policy_noise))``: its moments are taken at
+   ``N(m, s + diag(policy_noise))`` and ``C_xu = s (s + diag(policy_noise))^-1 Cov[y, u]``;
 2. the dynamics model's moments at ``z`` give ``Delta`` (mean ``M``, covariance ``S``) and
    ``Cov[z, Delta]``, whose first ``S`` rows are ``C_xDelta = Cov[x_t, Delta]`` (the policy's path is in
    the joint covariance);
@@ -72,7 +75,8 @@ class Rollout:
 
 
 def step_moments(
-    policy: PolicyMoments, model: DynamicsModel, mean: Tensor, cov: Tensor
+    policy: PolicyMoments, model: DynamicsModel, mean: Tensor, cov: Tensor,
+    policy_noise: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """One closed-loop step of the state distribution.
 
@@ -81,12 +85,19 @@ def step_moments(
         model: gives state-difference moments.
         mean: `... x S` state mean.
         cov: `... x S x S` state covariance.
+        policy_noise: `S` variances of the noise on the state the policy sees (state units squared), > 0;
+            None: the policy sees the state itself.
 
     Returns:
         next mean `... x S` and covariance `... x S x S`.
     """
     S = mean.shape[-1]
-    mu, su, cxu = policy.moments(mean, cov)
+    if policy_noise is None:
+        mu, su, cxu = policy.moments(mean, cov)
+    else:
+        seen = cov + torch.diag_embed(policy_noise.to(cov.dtype).expand(mean.shape))
+        mu, su, cyu = policy.moments(mean, seen)
+        cxu = cov @ torch.linalg.solve(seen, cyu)  # Cov[x, u] = Cov[x, y] Var[y]^-1 Cov[y, u]
     mz = torch.cat([mean, mu], dim=-1)
     sz = torch.cat([torch.cat([cov, cxu], dim=-1), torch.cat([cxu.transpose(-1, -2), su], dim=-1)], dim=-2)
     sz = ensure_psd(0.5 * (sz + sz.transpose(-1, -2)))
@@ -134,6 +145,7 @@ def rollout(
     init_mean: Tensor,
     init_cov: Tensor,
     horizon: int,
+    policy_noise: Tensor | None = None,
 ) -> Rollout:
     """Predict ``horizon`` steps from ``N(init_mean, init_cov)`` and sum the expected losses.
 
@@ -144,6 +156,8 @@ def rollout(
         init_mean: `... x S` initial-state mean.
         init_cov: `... x S x S` initial-state covariance.
         horizon: ``T`` control periods (> 0).
+        policy_noise: `S` measurement-noise variances of the state the policy sees (see
+            :func:`step_moments`); None: none.
 
     Returns:
         :class:`Rollout` (its ``objective`` carries the graph for autograd).
@@ -153,7 +167,7 @@ def rollout(
     m, s = init_mean, init_cov
     means, covs, losses = [m], [s], []
     for _ in range(horizon):
-        m, s = step_moments(policy, model, m, s)
+        m, s = step_moments(policy, model, m, s, policy_noise)
         means.append(m)
         covs.append(s)
         losses.append(loss.expected(m, s))
