@@ -33,6 +33,7 @@ def main() -> None:
     parser.add_argument("--max-iterations", type=int, default=60, help="L-BFGS iterations per optimisation")
     parser.add_argument("--max-seconds", type=float, default=120.0, help="time budget per optimisation")
     parser.add_argument("--restarts", type=int, default=0, help="extra optimiser starts from random policies")
+    parser.add_argument("--process-noise", action="store_true", help="LearnerConfig.process_noise")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default="runs/learn")
     parser.add_argument("--gp", default="{}", help='GP options as JSON, e.g. \'{"max_exact_points": 100, '
@@ -53,6 +54,7 @@ def main() -> None:
             max_iterations=args.max_iterations,
             max_seconds=args.max_seconds,
             restarts=args.restarts,
+            process_noise=args.process_noise,
             gp_options=json.loads(args.gp),
         )
         learner = PILCOLearner(robot, loss, config=config, seed=seed)

@@ -1,4 +1,5 @@
-# A small transfer study: about ten minutes on two cores, and it still shows the paper's effect.
+# A small transfer study: about five minutes on two cores. One seed: its ranking is one draw of a noisy
+# learner (results/README.md).
 #
 #   swimgait run studies/quickstart.yaml
 #

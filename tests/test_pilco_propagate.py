@@ -166,3 +166,18 @@ def test_objective_gradient_gradcheck_with_policy_noise() -> None:
 
     inputs = (flat0, torch.tensor([0.1, 0.2], dtype=D64, requires_grad=True))
     assert torch.autograd.gradcheck(J, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_process_noise_adds_to_every_step_and_leaves_the_mean() -> None:
+    policy = RBFPolicy.random(STATE, CMD, 4, seed=2, init_state_std=[0.5, 0.5])
+    model, loss = RawGP(n=20, seed=3), _loss()
+    m0 = torch.tensor([0.2, -0.1], dtype=D64)
+    s0 = torch.diag(torch.tensor([0.02, 0.03], dtype=D64))
+    noise = torch.tensor([0.004, 0.001], dtype=D64)
+    with torch.no_grad():
+        m1, s1 = step_moments(policy, model, m0, s0, process_noise=noise)
+        m_, s_ = step_moments(policy, model, m0, s0)
+        r, r_ = (rollout(policy, model, loss, m0, s0, 4, process_noise=p) for p in (noise, None))
+    torch.testing.assert_close(m1, m_, rtol=0, atol=0)
+    torch.testing.assert_close(s1 - s_, torch.diag(noise), rtol=0, atol=1e-15)
+    assert bool((torch.linalg.eigvalsh(r.covs[-1] - r_.covs[-1]) > 0).all())  # the spread accumulates

@@ -76,6 +76,9 @@ class LearnerConfig(BaseModel):
     noisy_policy_input: bool = Field(
         True, description="in the predicted rollouts the policy sees the state through measurement noise of "
         "half the dynamics GP's noise variances (pilcoV0.9 propagate.m); False: the noise-free state")
+    process_noise: bool = Field(
+        False, description="predicted rollouts add the dynamics GP's noise variances to every step's state "
+        "difference (unexplained variation treated as process noise; pilcoV0.9 adds none)")
     init_var_floor: float = Field(
         1e-4, ge=0, description="variance added to an initial-state covariance estimated from experience")
 
@@ -349,11 +352,12 @@ class PILCOLearner:
         self._model_hyperparameters = {k: v.detach().clone() for k, v in model.hyperparameters().items()}
         return model
 
-    def _policy_noise(self) -> torch.Tensor | None:
-        """`S` noise variances of the state the policy sees in a rollout (None if the config says none)."""
-        if not self.config.noisy_policy_input:
-            return None
-        return 0.5 * self.model.hyperparameters()["noise_var"].detach()
+    def _noises(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """`S` variances of the policy's measurement noise and of the process noise in a rollout (None:
+        none, as the config says)."""
+        sn2 = self.model.hyperparameters()["noise_var"].detach()
+        return (0.5 * sn2 if self.config.noisy_policy_input else None,
+                sn2 if self.config.process_noise else None)
 
     def predict(self, policy: BasePolicy | None = None, horizon: int | None = None) -> Rollout:
         """The analytic rollout of ``policy`` (default the current one) under the last fitted model."""
@@ -362,7 +366,7 @@ class PILCOLearner:
         m0, s0 = (torch.as_tensor(a) for a in self.initial_state_distribution())
         with torch.no_grad():
             T = horizon or self.config.horizon
-            return rollout(policy or self.policy, self.model, self.loss, m0, s0, T, self._policy_noise())
+            return rollout(policy or self.policy, self.model, self.loss, m0, s0, T, *self._noises())
 
     def iterate(self) -> IterationRecord:
         """One learning iteration: fit → optimise (from the current policy) → run one episode → record.
@@ -383,10 +387,10 @@ class PILCOLearner:
         m0, s0 = (torch.as_tensor(a) for a in self.initial_state_distribution())
         T = self.config.horizon
 
-        noise = self._policy_noise()
+        noises = self._noises()
 
         def objective() -> torch.Tensor:
-            return rollout(policy, model, self.loss, m0, s0, T, noise).objective
+            return rollout(policy, model, self.loss, m0, s0, T, *noises).objective
 
         def restart(k: int) -> np.ndarray:
             return self._random_policy(like=policy).get_params()

@@ -76,7 +76,7 @@ class Rollout:
 
 def step_moments(
     policy: PolicyMoments, model: DynamicsModel, mean: Tensor, cov: Tensor,
-    policy_noise: Tensor | None = None,
+    policy_noise: Tensor | None = None, process_noise: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """One closed-loop step of the state distribution.
 
@@ -87,6 +87,8 @@ def step_moments(
         cov: `... x S x S` state covariance.
         policy_noise: `S` variances of the noise on the state the policy sees (state units squared), > 0;
             None: the policy sees the state itself.
+        process_noise: `S` variances added to each step's state difference (state units squared); None:
+            the GP's own uncertainty only (pilcoV0.9).
 
     Returns:
         next mean `... x S` and covariance `... x S x S`.
@@ -105,6 +107,8 @@ def step_moments(
     cxd = czd[..., :S, :]
     new_mean = mean + md
     new_cov = cov + sd + cxd + cxd.transpose(-1, -2)
+    if process_noise is not None:
+        new_cov = new_cov + torch.diag_embed(process_noise.to(cov.dtype).expand(mean.shape))
     return new_mean, ensure_psd(0.5 * (new_cov + new_cov.transpose(-1, -2)))
 
 
@@ -146,6 +150,7 @@ def rollout(
     init_cov: Tensor,
     horizon: int,
     policy_noise: Tensor | None = None,
+    process_noise: Tensor | None = None,
 ) -> Rollout:
     """Predict ``horizon`` steps from ``N(init_mean, init_cov)`` and sum the expected losses.
 
@@ -158,6 +163,7 @@ def rollout(
         horizon: ``T`` control periods (> 0).
         policy_noise: `S` measurement-noise variances of the state the policy sees (see
             :func:`step_moments`); None: none.
+        process_noise: `S` variances added to every predicted state difference (see :func:`step_moments`).
 
     Returns:
         :class:`Rollout` (its ``objective`` carries the graph for autograd).
@@ -165,11 +171,11 @@ def rollout(
     if horizon <= 0:
         raise ValueError(f"horizon must be a positive number of control periods, got {horizon}")
     m, s = init_mean, init_cov
-    means, covs, losses = [m], [s], []
+    means, covs = [m], [s]
     for _ in range(horizon):
-        m, s = step_moments(policy, model, m, s, policy_noise)
+        m, s = step_moments(policy, model, m, s, policy_noise, process_noise)
         means.append(m)
         covs.append(s)
-        losses.append(loss.expected(m, s))
-    lt = torch.stack(losses)
-    return Rollout(lt.sum(0), torch.stack(means), torch.stack(covs), lt)
+    means_t, covs_t = torch.stack(means), torch.stack(covs)
+    lt = loss.expected(means_t[1:], covs_t[1:])  # all T steps in one batched call
+    return Rollout(lt.sum(0), means_t, covs_t, lt)
