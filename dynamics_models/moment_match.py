@@ -357,15 +357,17 @@ class _QContract(torch.autograd.Function):
         nd = 0 if Wc is None else Wc.shape[-3]
         grad = any(ctx.needs_input_grad)
         ctx.nd, ctx.per_tile = nd, per_tile
-        fused = _fused_args(left, right, wl, wr, Wc)
-        ctx.fused = fused is not None
+        # a gradient for Wc (the model's hyperparameters being differentiated) needs the torch path
+        fused = None if Wc is not None and ctx.needs_input_grad[4] else _fused_args(left, right, wl, wr, Wc)
+        ctx.kernel = None if fused is None else fused[0]
         if fused is not None:
             kern, args = fused
             val, hr, hl = kern.forward(*args, nd, _EXPONENT_MAX)
             shape = left.shape[:-2]
             val, hr, hl = val.reshape(shape), hr.reshape(shape + (-1,)), hl.reshape(shape + (-1,))
-            if grad:
-                ctx.save_for_backward(left, right, wl, wr, Wc, hr, hl)
+            if grad:  # the kernel's flattened arguments, so the backward pass does not prepare them again
+                ctx.shape = left.shape
+                ctx.save_for_backward(*args, hr, hl)
             return val
         tiles = _pair_tiles(P, nd, per_tile)
         hr, hl = [], []
@@ -388,15 +390,13 @@ class _QContract(torch.autograd.Function):
     @once_differentiable  # first derivatives only (a double backward raises instead of being wrong)
     def backward(ctx, gval):  # type: ignore[override]
         left, right, wl, wr, Wc, hr, hl = ctx.saved_tensors
-        need_wc = Wc is not None and ctx.needs_input_grad[4]
         g2 = gval[..., None]
         grad_wl, grad_wr = g2 * hr, g2 * hl
-        fused = None if need_wc or not ctx.fused else _fused_args(left, right, wl, wr, Wc)
-        if fused is not None:
-            kern, args = fused
-            g = gval.expand(left.shape[:-2]).reshape(-1, left.shape[-3])
-            dleft, dright = kern.backward(*args, ctx.nd, _EXPONENT_MAX, g)
-            return dleft.view(left.shape), dright.view(right.shape), grad_wl, grad_wr, None, None
+        if ctx.kernel is not None:  # saved: the flattened `N x P x m x K` arguments of the kernel
+            g = gval.expand(ctx.shape[:-2]).reshape(-1, left.shape[-3])
+            dleft, dright = ctx.kernel.backward(left, right, wl, wr, Wc, ctx.nd, _EXPONENT_MAX, g)
+            return dleft.view(ctx.shape), dright.view(ctx.shape), grad_wl, grad_wr, None, None
+        need_wc = Wc is not None and ctx.needs_input_grad[4]
         tiles = _pair_tiles(left.shape[-3], ctx.nd, ctx.per_tile)
         bR = wr[..., None] * right  # B x P x m x K
         aL = wl[..., None] * left
