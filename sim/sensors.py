@@ -4,7 +4,9 @@ Sensors (as on Aqua): an IMU giving orientation (roll, pitch, yaw) and body-fram
 pressure sensor giving depth, and flipper encoders. Each reading gets Gaussian noise and the whole
 observation a latency, both configurable in :class:`SensorConfig`.
 
-The learner's state (:data:`SWIMMER_STATE`), in order:
+The learner's state (:func:`swimmer_state_space`) is the body state :data:`BODY_STATE`, then one encoder
+angle per active flipper, as in the paper ("an IMU, a pressure sensor ... and motor encoders to determine leg
+positions. The data from these sensors forms the state-space"):
 
 ====  ============  ======  ==========================================================
  idx  name          unit    meaning
@@ -16,16 +18,23 @@ The learner's state (:data:`SWIMMER_STATE`), in order:
  4    pitch         rad     angle, ZYX Euler
  5    yaw           rad     angle, ZYX Euler, unwrapped, 0 at reset
  6    depth         m       below the surface, from pressure
+ 7..  <f>_encoder   rad     flipper f's hinge angle, one per active flipper, model order
 ====  ============  ======  ==========================================================
 
 Entries 3, 4, 5 are angles (a learner feeds them to its models as sin/cos). Roll and yaw are unwrapped
 using every physics step of the period, so a 180 degree target is not split by a wrap-around and a
-corkscrew's roll grows continuously. Encoder angles are logged but not part of the learner's state:
-sampled once per period they only show the phase of the oscillation.
+corkscrew's roll grows continuously.
+
+The encoders matter to the dynamics: each command's sinusoid starts afresh (``sim.plc``), so the servo
+first swings each flipper from where the previous period left it, and that swing's reaction turns the body.
+Without the encoders that is hidden state: on random-command episodes a GP fitted without them leaves
+about twice the held-out error in the rate and angle changes (roughly 0.3-0.8 against 0.2-0.45 of each
+difference's spread at 300 points). ``SwimmerConfig(encoders_in_state=False)`` gives the body state only.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,12 +42,38 @@ import numpy as np
 from sim.errors import ConfigError
 from sim.interface import StateSpace
 
-SWIMMER_STATE = StateSpace(
+BODY_STATE = StateSpace(
     names=("roll_rate", "pitch_rate", "yaw_rate", "roll", "pitch", "yaw", "depth"),
     units=("rad/s", "rad/s", "rad/s", "rad", "rad", "rad", "m"),
     angle_indices=(3, 4, 5),
 )
-"""The learner's state vector of the swimmer (see the module docstring)."""
+"""The body part of the swimmer's learner state, entries 0-6 (see the module docstring)."""
+
+
+def encoder_name(flipper: str) -> str:
+    """State and sensor entry name of a flipper's encoder angle (``"back_left_encoder"``)."""
+    return f"{flipper}_encoder"
+
+
+def swimmer_state_space(flippers: Sequence[str], *, encoders: bool = True) -> StateSpace:
+    """The learner's state of a swimmer whose commands drive ``flippers`` (in model order).
+
+    Args:
+        flippers: the active flippers, in model order.
+        encoders: append one encoder angle per active flipper (rad, not an angle entry: a hinge angle
+            within ±(pi/2 + 1) never wraps); False: :data:`BODY_STATE` alone.
+
+    Returns:
+        ``BODY_STATE`` (7 entries), then ``<flipper>_encoder`` for each flipper when ``encoders``.
+    """
+    if not encoders:
+        return BODY_STATE
+    extra = tuple(encoder_name(f) for f in flippers)
+    return StateSpace(
+        names=BODY_STATE.names + extra,
+        units=BODY_STATE.units + ("rad",) * len(extra),
+        angle_indices=BODY_STATE.angle_indices,
+    )
 
 
 @dataclass(frozen=True)
@@ -65,10 +100,14 @@ class SensorConfig:
             if not np.isfinite(value) or value < 0:
                 raise ConfigError(f"SensorConfig.{name} = {value!r}; it must be finite and >= 0")
 
-    def state_noise(self) -> np.ndarray:
-        """Per-entry noise standard deviation of :data:`SWIMMER_STATE`, shape `7`."""
+    def state_noise(self, n_encoders: int = 0) -> np.ndarray:
+        """Per-entry noise standard deviation of the learner's state, shape `7 + n_encoders`.
+
+        Args:
+            n_encoders: encoder entries after :data:`BODY_STATE` (0: the body state alone).
+        """
         g, o = self.gyro_noise, self.orientation_noise
-        return np.array([g, g, g, o, o, o, self.depth_noise])
+        return np.array([g, g, g, o, o, o, self.depth_noise] + [self.encoder_noise] * int(n_encoders))
 
 
 def quat_to_euler(quat: np.ndarray) -> np.ndarray:

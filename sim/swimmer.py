@@ -54,7 +54,14 @@ from sim.errors import ConfigError, SimulationDivergedError
 from sim.hydro import FLIPPERS, HydroParams
 from sim.interface import CommandSpace, Robot, StateSpace
 from sim.plc import check_command, plc_command_space, servo_targets, validate_flippers
-from sim.sensors import SWIMMER_STATE, SensorConfig, euler_to_quat, quat_to_euler, unwrap_continuing
+from sim.sensors import (
+    SensorConfig,
+    encoder_name,
+    euler_to_quat,
+    quat_to_euler,
+    swimmer_state_space,
+    unwrap_continuing,
+)
 from sim.tasks import START_DEPTH
 
 MODEL_DIR = Path(__file__).parent / "models" / "aqua"
@@ -108,6 +115,8 @@ class SwimmerConfig:
         start_depth: depth of every episode's start, metres.
         initial_attitude_std: standard deviation of the initial roll and pitch, radians (yaw starts at 0).
         initial_rate_std: standard deviation of the initial angular rates, rad/s.
+        encoders_in_state: the learner's state ends with the active flippers' encoder angles (the paper's
+            state, ``sim.sensors.swimmer_state_space``); False: roll/pitch/yaw rates, angles and depth only.
     """
 
     active_flippers: tuple[str, ...] = ("back_left", "back_right")
@@ -118,6 +127,7 @@ class SwimmerConfig:
     start_depth: float = START_DEPTH
     initial_attitude_std: float = 0.02
     initial_rate_std: float = 0.02
+    encoders_in_state: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "active_flippers", validate_flippers(self.active_flippers))
@@ -424,7 +434,9 @@ class SwimmerRobot(Robot):
         self.data = mujoco.MjData(self.model)
         self.flippers = self.config.active_flippers
         self._idx = _indices(self.model, self.flippers)
-        self.state_space: StateSpace = SWIMMER_STATE
+        encoders = self.config.encoders_in_state
+        self.state_space: StateSpace = swimmer_state_space(self.flippers, encoders=encoders)
+        self._n_enc = self.state_space.dim - 7
         self.command_space: CommandSpace = plc_command_space(self.flippers)
         self.control_period = self.config.control_period
         self._nstep = self.config.steps_per_period
@@ -436,7 +448,7 @@ class SwimmerRobot(Robot):
         self._angles: np.ndarray | None = None  # unwrapped true (roll, pitch, yaw)
         self._yaw0 = 0.0
         self._sensors: dict[str, float] = {}
-        self._obs = np.zeros(SWIMMER_STATE.dim)
+        self._obs = np.zeros(self.state_space.dim)
         self._time = 0.0
         self._steps_taken = 0
 
@@ -497,11 +509,14 @@ class SwimmerRobot(Robot):
         return meta
 
     def initial_state_distribution(self) -> tuple[np.ndarray, np.ndarray]:
-        """Mean `7` and covariance `7 x 7` of the state returned by :meth:`reset` (noise included)."""
+        """Mean `S` and covariance `S x S` of the state returned by :meth:`reset` (noise included).
+
+        Flippers start at 0 rad, so the encoder entries have mean 0 and the encoder noise's variance.
+        """
         cfg = self.config
-        mean = np.zeros(SWIMMER_STATE.dim)
+        mean = np.zeros(self.state_space.dim)
         mean[6] = cfg.start_depth
-        var = self.sensor_config.state_noise() ** 2
+        var = self.sensor_config.state_noise(self._n_enc) ** 2
         var[0:3] += cfg.initial_rate_std**2
         var[3:5] += cfg.initial_attitude_std**2
         return mean, np.diag(var)
@@ -586,13 +601,14 @@ class SwimmerRobot(Robot):
         true = np.concatenate(
             [sensordata[k, idx.sensor_gyro], unwrapped[k], [-sensordata[k, idx.sensor_pos][2]]]
         )
-        noise = self._rng.normal(0.0, 1.0, SWIMMER_STATE.dim) * self.sensor_config.state_noise()
-        self._obs = true + noise
+        noise = self._rng.normal(0.0, 1.0, 7) * self.sensor_config.state_noise()
+        body = true + noise
         enc = sensordata[k, idx.sensor_encoders] + self._rng.normal(
             0.0, self.sensor_config.encoder_noise, len(self.flippers)
         )
-        self._sensors = dict(zip(SWIMMER_STATE.names, self._obs.tolist(), strict=True))
-        self._sensors.update({f"{f}_encoder": float(v) for f, v in zip(self.flippers, enc, strict=True)})
+        self._obs = np.concatenate([body, enc]) if self._n_enc else body
+        self._sensors = dict(zip(self.state_space.names[:7], body.tolist(), strict=True))
+        self._sensors.update({encoder_name(f): float(v) for f, v in zip(self.flippers, enc, strict=True)})
 
 
 def step_batch(robots: Sequence[SwimmerRobot], commands: Sequence[np.ndarray]) -> list[np.ndarray]:

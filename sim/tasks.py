@@ -1,7 +1,7 @@
 """The paper's seven fixed-depth swimming tasks (Meger et al., ICRA 2015, Sec. IV-A) as declarative data.
 
 A :class:`Task` names target values and loss weights for entries of the swimmer's learner state
-(``sim.sensors.SWIMMER_STATE``: ``roll_rate, pitch_rate, yaw_rate`` in radians per second, body frame;
+(``sim.sensors.swimmer_state_space``: ``roll_rate, pitch_rate, yaw_rate`` in radians per second, body frame;
 ``roll, pitch, yaw`` in radians, unwrapped over the episode, yaw zero at reset; ``depth`` in metres,
 positive down). A learner turns a task into a PILCO saturating loss (pilcoV0.9 ``lossSat``)
 

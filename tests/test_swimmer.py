@@ -12,7 +12,7 @@ from sim import CommandError, ConfigError, run_episode
 from sim.hydro import FLIPPERS, HydroParams
 from sim.plc import PLC_HIGH, PLC_LOW, PeriodicLegCommand, commands_from_mapping
 from sim.robots import TARGET_PROFILES, make_source_robot, make_target_robot
-from sim.sensors import SWIMMER_STATE, SensorConfig, euler_to_quat, quat_to_euler
+from sim.sensors import BODY_STATE, SensorConfig, euler_to_quat, quat_to_euler, swimmer_state_space
 from sim.swimmer import MODEL_DIR, SwimmerConfig, SwimmerRobot, step_batch, thrust_magnitude
 
 QUIET = SensorConfig(orientation_noise=0, gyro_noise=0, depth_noise=0, encoder_noise=0)
@@ -179,12 +179,38 @@ def test_same_seed_same_trajectory_and_different_seeds_differ():
 def test_state_vector_is_defined_once_and_observations_are_finite_and_vary():
     robot = make_source_robot()
     episode = run_episode(robot, lambda x, t: robot.command_space.sample(np.random.default_rng(t)), 4, seed=0)
-    assert episode.states.shape == (5, SWIMMER_STATE.dim)
-    assert robot.state_space is SWIMMER_STATE
-    assert SWIMMER_STATE.angle_indices == (3, 4, 5)
+    names = BODY_STATE.names + ("back_left_encoder", "back_right_encoder")
+    assert robot.state_space == swimmer_state_space(("back_left", "back_right"))
+    assert robot.state_space.names == names
+    assert episode.states.shape == (5, 9)
+    assert robot.state_space.angle_indices == BODY_STATE.angle_indices == (3, 4, 5)
     assert np.all(np.isfinite(episode.states))
     assert np.all(np.std(episode.states, axis=0) > 0)
     assert set(episode.sensors[-1]) >= {"back_left_encoder", "back_right_encoder", "yaw", "depth"}
+    # the state's encoder entries are the encoder readings, and every state entry is in the sensors
+    last = episode.sensors[-1]
+    np.testing.assert_array_equal(episode.states[-1], [last[n] for n in names])
+
+
+def test_encoder_entries_follow_the_servo_and_can_be_left_out():
+    u = np.array([0.6, 1.25, 0.4, 0.3, 0.0, 0.0, 0.0, -0.5])  # left flapping, right held at -0.5 rad
+    full = make_source_robot()
+    body = make_source_robot(config=SwimmerConfig(encoders_in_state=False))
+    assert body.state_space is BODY_STATE
+    runs = []
+    for robot in (full, body):
+        x = [robot.reset(7)] + [robot.step(u) for _ in range(3)]
+        runs.append(np.array(x))
+    # the body entries do not depend on whether the encoders are in the state (same noise stream)
+    np.testing.assert_array_equal(runs[0][:, :7], runs[1])
+    # at the end of each 1 s period the flipper is near the PLC target A sin(2 pi f + phi) + b
+    left, right = runs[0][1:, 7], runs[0][1:, 8]
+    target = 0.6 * np.sin(2 * np.pi * 1.25 + 0.4) + 0.3
+    assert np.all(np.abs(left - target) < 0.25), (left, target)
+    assert np.all(np.abs(right + 0.5) < 0.05), right
+    mean, cov = full.initial_state_distribution()
+    assert mean.shape == (9,) and cov.shape == (9, 9)
+    np.testing.assert_allclose(np.diag(cov)[7:], SensorConfig().encoder_noise ** 2)
 
 
 def test_step_batch_equals_individual_steps():
@@ -304,4 +330,4 @@ def test_gymnasium_wrapper_drives_the_swimmer():
     check_env(env, skip_render_check=True)
     obs, _ = env.reset(seed=0)
     obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
-    assert obs.shape == (7,) and -1.0 <= reward <= 0.0 and not terminated and not truncated
+    assert obs.shape == (9,) and -1.0 <= reward <= 0.0 and not terminated and not truncated

@@ -13,7 +13,7 @@ from sim.errors import ConfigError
 from sim.interface import StateSpace
 from sim.tasks import DEPTH_WEIGHT, START_DEPTH, TASKS, Task, get_task
 
-# The swimmer learner state from docs/CONTRACTS.md (sim.sensors.SWIMMER_STATE, not importable yet).
+# The body part of the swimmer's learner state (sim.sensors.BODY_STATE), spelt out independently.
 NAMES = ("roll_rate", "pitch_rate", "yaw_rate", "roll", "pitch", "yaw", "depth")
 SPACE = StateSpace(NAMES, ("rad/s",) * 3 + ("rad",) * 3 + ("m",), angle_indices=(3, 4, 5))
 EXPECTED_NAMES = (
