@@ -1,16 +1,18 @@
 """Tabula rasa PILCO on the swimmer: does task 1 (U-turn) get learned with two flippers?
 
 Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1] [--out runs/learn]
-[--gp JSON] [--restarts R] [--max-iterations N] [--max-seconds S]``.
+[--gp JSON] [--restarts R] [--max-iterations N] [--max-seconds S] [--body-state] [--rate-weight W]``.
 For each seed: J random bootstrap episodes on the source simulator, then N learning iterations. Prints the
 learning curve (cumulative loss per episode, predicted loss, data size, fit/optimise seconds), the final
 yaw against the target, and the issue-3 criterion: mean loss of the last three iterations at most half
-the bootstrap episodes' mean, and final yaw within 20 degrees of the target. Writes one CSV per seed.
+the bootstrap episodes' mean, and final yaw within 20 degrees of the target. Writes one CSV per seed (the
+learning curve) and one of the learned episodes' states.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -35,17 +37,29 @@ def main() -> None:
     parser.add_argument("--restarts", type=int, default=0, help="extra optimiser starts from random policies")
     parser.add_argument("--process-noise", action="store_true", help="LearnerConfig.process_noise")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--body-state", action="store_true",
+                        help="learner state without the flipper encoders (encoders_in_state=False)")
+    parser.add_argument("--rate-weight", type=float, default=0.0,
+                        help="add zero-rate targets with this weight (1/(rad/s)^2) on the rates the task "
+                        "leaves untargeted (an experiment on the loss; 0: the task as defined)")
     parser.add_argument("--out", default="runs/learn")
     parser.add_argument("--gp", default="{}", help='GP options as JSON, e.g. \'{"max_exact_points": 100, '
                         '"n_inducing": 100, "inducing_iter": 50}\' (FITC, m = 100, past 100 points)')
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     task = get_task(args.task)
+    if args.rate_weight > 0:
+        rates = [r for r in ("roll_rate", "pitch_rate", "yaw_rate") if r not in task.target]
+        task = dataclasses.replace(
+            task,
+            target={**task.target, **{r: 0.0 for r in rates}},
+            weights={**task.weights, **{r: args.rate_weight for r in rates}},
+        )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summary = []
     for seed in args.seeds:
-        robot = make_source_robot()
+        robot = make_source_robot(encoders_in_state=not args.body_state)
         loss = SaturatingLoss.from_task(task, robot.state_space)
         config = LearnerConfig(
             horizon=20,
@@ -69,8 +83,14 @@ def main() -> None:
             f"seed {seed}: bootstrap losses {np.round(boot_losses, 2).tolist()} "
             f"(mean {np.mean(boot_losses):.2f})"
         )
+        states: list[dict] = []
         for _ in range(args.iterations):
             rec = learner.iterate()
+            names = robot.state_space.names
+            states.extend(
+                dict(iteration=rec.iteration, t=t, **dict(zip(names, x.tolist(), strict=True)))
+                for t, x in enumerate(rec.episode.states)
+            )
             yaw = float(np.degrees(rec.episode.states[-1, 5]))
             rows.append(
                 dict(
@@ -110,6 +130,7 @@ def main() -> None:
         import pandas as pd
 
         pd.DataFrame(rows).to_csv(out / f"task{task.number}_seed{seed}.csv", index=False)
+        pd.DataFrame(states).to_csv(out / f"task{task.number}_seed{seed}_states.csv", index=False)
     print("summary:", json.dumps(summary))
 
 

@@ -4,7 +4,10 @@ The exact moment-matching step spends most of its time on the ``P`` output pairs
 matrices (see :class:`dynamics_models.moment_match._QContract`). Through torch ops each matrix makes
 several passes through memory (a matmul, ``expm1``, two matrix-vector products; in the backward pass a
 recomputed matmul, ``exp`` and two more matmuls); the C kernel forms a few rows at a time in registers and
-the L1 cache and does all of it in one pass, with a vectorised ``expm1``. Same values to round-off.
+the L1 cache and does all of it in one pass, with a vectorised ``expm1``. Same values to round-off. The
+library also forms the contraction's operands (``left``/``right``, `P x m x (D + 2)` per step, from the
+`E x m x D` scaled centres and each pair's `D x D` matrix) and their gradients in one pass each, which through
+torch ops takes some fifteen passes and as many autograd nodes.
 
 The kernel is compiled on first use with the system C compiler (``$CC``, else ``cc``/``gcc``/``clang``,
 flags ``-O3 -march=native``) into a per-user cache (``$SWIMGAIT_CACHE`` or ``~/.cache/swimgait``), keyed by
@@ -110,6 +113,8 @@ class Kernel:
             fn = getattr(lib, name)
             fn.argtypes, fn.restype = sig, ctypes.c_int
         lib.qc_vec_fn.argtypes, lib.qc_vec_fn.restype = [_I, _D, _D, _I], None
+        lib.po_forward.argtypes, lib.po_forward.restype = [_I] * 5 + [_D] * 8, None
+        lib.po_backward.argtypes, lib.po_backward.restype = [_I] * 5 + [_D] * 11, None
         self._lib, self.path = lib, path
 
     @staticmethod
@@ -142,6 +147,31 @@ class Kernel:
                 wc_stride, cap, g.data_ptr(), dleft.data_ptr(), dright.data_ptr())
         self._check(self._lib.qc_backward(N * P, *args))
         return dleft, dright
+
+    def pair_operands(self, u: Tensor, T: Tensor, g: Tensor, cst: Tensor, ia: Tensor, ib: Tensor
+                      ) -> tuple[Tensor, Tensor]:
+        """``left``, ``right`` `N x P x m x (D + 2)` of the pair exponents (see ``po_forward`` in the source)
+        for contiguous ``u`` `N x E x m x D`, ``T`` `N x P x D x D`, ``g`` `N x E x m`, ``cst`` `N x P` and
+        int64 pair indices ``ia``, ``ib`` `P`."""
+        N, E, m, D = u.shape
+        P = ia.shape[0]
+        left, right = u.new_empty(N, P, m, D + 2), u.new_empty(N, P, m, D + 2)
+        self._lib.po_forward(N, E, P, m, D, u.data_ptr(), T.data_ptr(), g.data_ptr(), cst.data_ptr(),
+                             ia.data_ptr(), ib.data_ptr(), left.data_ptr(), right.data_ptr())
+        return left, right
+
+    def pair_operands_backward(self, u: Tensor, T: Tensor, ia: Tensor, ib: Tensor, left: Tensor,
+                               dleft: Tensor, dright: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Gradients ``(du, dT, dg, dcst)`` of :meth:`pair_operands` for incoming ``dleft``, ``dright``."""
+        N, E, m, D = u.shape
+        P = ia.shape[0]
+        du, dT = torch.empty_like(u), torch.empty_like(T)
+        dg, dcst = u.new_empty(N, E, m), u.new_empty(N, P)
+        dleft, dright = dleft.contiguous(), dright.contiguous()
+        self._lib.po_backward(N, E, P, m, D, u.data_ptr(), T.data_ptr(), ia.data_ptr(), ib.data_ptr(),
+                              left.data_ptr(), dleft.data_ptr(), dright.data_ptr(), du.data_ptr(),
+                              dT.data_ptr(), dg.data_ptr(), dcst.data_ptr())
+        return du, dT, dg, dcst
 
     def elementwise(self, x: Tensor, which: str) -> Tensor:
         """The kernel's own ``expm1`` or ``exp`` (arguments clamped to [-700, 700]), for testing."""

@@ -14,6 +14,9 @@
  * (compiled for the host CPU: AVX-512, AVX2 or NEON); pairs are shared among OpenMP threads.
  * expm1/exp: Cody-Waite reduction by ln 2 and a degree-13
  * Taylor polynomial on |r| <= ln2/2 (a few ulp; checked against torch.expm1 in the tests).
+ *
+ * po_forward / po_backward (at the end) form left and right themselves from the per-output scaled centres
+ * and each pair's D x D matrix, and give their gradients, one pass each (moment_match._PairOperands).
  */
 #include <stdint.h>
 #include <stdlib.h>
@@ -320,4 +323,123 @@ int qc_backward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, co
     work_free(&w);
     }
     return failed ? -1 : 0;
+}
+
+/* ---- pair operands (moment_match._PairOperands) ------------------------------------------------------
+ * For each of N*P pairs k = (n, p) with outputs a = ia[p], b = ib[p] and rows i < m:
+ *
+ *     left_i  = [ua_i' T_k,  ea_i,  1],   ea_i = ua_i' T_k ua_i / 2 - g[n,a,i] + cst[k]
+ *     right_i = [ub_i,       1,  eb_i],   eb_i = ub_i' T_k ub_i / 2 - g[n,b,i]
+ *
+ * with ua_i = u[n,a,i,:], ub_i = u[n,b,i,:] (D entries), T_k D x D, so that left_i . right_j is the
+ * exponent ea_i + eb_j + ua_i' T_k ub_j. Shapes (contiguous, row-major): u N x E x m x D, T N x P x D x D,
+ * g N x E x m, cst N x P, left/right N x P x m x (D + 2). */
+void po_forward(int64_t N, int64_t E, int64_t P, int64_t m, int64_t D, const double *u, const double *T,
+                const double *g, const double *cst, const int64_t *ia, const int64_t *ib, double *left,
+                double *right) {
+    const int64_t K = D + 2;
+#pragma omp parallel for schedule(static) if (N * P * m * D * D >= PARALLEL_ENTRIES * 8)
+    for (int64_t k = 0; k < N * P; k++) {
+        int64_t n = k / P, p = k % P;
+        const double *Tk = T + k * D * D;
+        const double *ua = u + (n * E + ia[p]) * m * D, *ub = u + (n * E + ib[p]) * m * D;
+        const double *ga = g + (n * E + ia[p]) * m, *gb = g + (n * E + ib[p]) * m;
+        double *L = left + k * m * K, *R = right + k * m * K;
+        double s[64];
+        for (int64_t i = 0; i < m; i++) {
+            const double *x = ua + i * D, *y = ub + i * D;
+            double *l = L + i * K, *r = R + i * K;
+            for (int64_t j = 0; j < D; j++) s[j] = 0.0;
+            for (int64_t c = 0; c < D; c++)
+                for (int64_t j = 0; j < D; j++) s[j] += x[c] * Tk[c * D + j];
+            double e = 0.0;
+            for (int64_t j = 0; j < D; j++) { l[j] = s[j]; e += s[j] * x[j]; }
+            l[D] = 0.5 * e - ga[i] + cst[k];
+            l[D + 1] = 1.0;
+            for (int64_t j = 0; j < D; j++) s[j] = 0.0;
+            for (int64_t c = 0; c < D; c++)
+                for (int64_t j = 0; j < D; j++) s[j] += y[c] * Tk[c * D + j];
+            e = 0.0;
+            for (int64_t j = 0; j < D; j++) { r[j] = y[j]; e += s[j] * y[j]; }
+            r[D] = 1.0;
+            r[D + 1] = 0.5 * e - gb[i];
+        }
+    }
+}
+
+/* Backward of po_forward for incoming dL, dR (N x P x m x K). ``left`` is po_forward's output (its first D
+ * columns are ua_i' T_k). Writes dT (N x P x D x D), dcst (N x P), du (N x E x m x D), dg (N x E x m); the
+ * pairs are shared among threads for dT / dcst, and the outputs for du / dg (no two threads write one
+ * entry). The gradient rows of one pair side:
+ *     left  (a):  t_i = dL_i[:D] + ea'_i ua_i / 2;   du_a,i += ea'_i (ua_i' T) / 2 + T t_i;   dT += ua_i t_i'
+ *     right (b):  t_i = eb'_i ub_i / 2;   du_b,i += dR_i[:D] + eb'_i (ub_i' T) / 2 + T t_i;  dT += ub_i t_i'
+ * with ea'_i = dL_i[D], eb'_i = dR_i[D + 1]; dg_a,i -= ea'_i, dg_b,i -= eb'_i, dcst += sum_i ea'_i. */
+void po_backward(int64_t N, int64_t E, int64_t P, int64_t m, int64_t D, const double *u, const double *T,
+                 const int64_t *ia, const int64_t *ib, const double *left, const double *dL, const double *dR,
+                 double *du, double *dT, double *dg, double *dcst) {
+    const int64_t K = D + 2;
+    const int par = N * P * m * D * D >= PARALLEL_ENTRIES * 8;
+#pragma omp parallel for schedule(static) if (par)
+    for (int64_t k = 0; k < N * P; k++) {
+        int64_t n = k / P, p = k % P;
+        const double *ua = u + (n * E + ia[p]) * m * D, *ub = u + (n * E + ib[p]) * m * D;
+        const double *dLk = dL + k * m * K, *dRk = dR + k * m * K;
+        double *dTk = dT + k * D * D;
+        double t[64], acc = 0.0;
+        for (int64_t c = 0; c < D * D; c++) dTk[c] = 0.0;
+        for (int64_t i = 0; i < m; i++) {
+            const double *x = ua + i * D, *y = ub + i * D, *dl = dLk + i * K, *dr = dRk + i * K;
+            double ea = dl[D], eb = dr[D + 1];
+            acc += ea;
+            for (int64_t j = 0; j < D; j++) t[j] = dl[j] + 0.5 * ea * x[j];
+            for (int64_t c = 0; c < D; c++)
+                for (int64_t j = 0; j < D; j++) dTk[c * D + j] += x[c] * t[j];
+            for (int64_t c = 0; c < D; c++)
+                for (int64_t j = 0; j < D; j++) dTk[c * D + j] += 0.5 * eb * y[c] * y[j];
+        }
+        dcst[k] = acc;
+    }
+#pragma omp parallel for schedule(static) if (par)
+    for (int64_t ne = 0; ne < N * E; ne++) {
+        int64_t n = ne / E, e = ne % E;
+        const double *ue = u + ne * m * D;
+        double *due = du + ne * m * D, *dge = dg + ne * m;
+        double t[64], Tt[64 * 64];
+        for (int64_t c = 0; c < m * D; c++) due[c] = 0.0;
+        for (int64_t c = 0; c < m; c++) dge[c] = 0.0;
+        for (int64_t p = 0; p < P; p++) {
+            int side_l = ia[p] == e, side_r = ib[p] == e;
+            if (!side_l && !side_r) continue;
+            int64_t k = n * P + p;
+            const double *Tk = T + k * D * D, *Lk = left + k * m * K;
+            const double *dLk = dL + k * m * K, *dRk = dR + k * m * K;
+            for (int64_t c = 0; c < D; c++) /* Tt = T': the products T v below become axpy loops */
+                for (int64_t j = 0; j < D; j++) Tt[j * D + c] = Tk[c * D + j];
+            for (int64_t i = 0; i < m; i++) {
+                const double *x = ue + i * D;
+                double *d = due + i * D;
+                if (side_l) {
+                    const double *dl = dLk + i * K, *xT = Lk + i * K;
+                    double ea = dl[D];
+                    for (int64_t j = 0; j < D; j++) { t[j] = dl[j] + 0.5 * ea * x[j]; d[j] += 0.5 * ea * xT[j]; }
+                    for (int64_t j = 0; j < D; j++) {
+                        const double tj = t[j], *row = Tt + j * D;
+                        for (int64_t c = 0; c < D; c++) d[c] += row[c] * tj;
+                    }
+                    dge[i] -= ea;
+                }
+                if (side_r) {
+                    const double *dr = dRk + i * K;
+                    double eb = 0.5 * dr[D + 1];
+                    /* d/dx of eb x'Tx/2 is eb (T + T') x / 2 */
+                    for (int64_t j = 0; j < D; j++) d[j] += dr[j];
+                    for (int64_t j = 0; j < D; j++) {
+                        const double xj = eb * x[j], *row = Tk + j * D, *rowt = Tt + j * D;
+                        for (int64_t c = 0; c < D; c++) d[c] += (row[c] + rowt[c]) * xj;
+                    }
+                    dge[i] -= dr[D + 1];
+                }
+            }
+        }
+    }
 }

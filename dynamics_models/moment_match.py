@@ -448,6 +448,71 @@ def _fused_args(left: Tensor, right: Tensor, wl: Tensor, wr: Tensor, Wc: Tensor 
     return kern, (*args, Wc)
 
 
+class _PairOperands(torch.autograd.Function):
+    """``left``, ``right`` of the pair exponents, formed by the C kernel (forward and backward in one pass).
+
+    For pair ``p = (a, b)``: ``left_i = [ua_i' T_p, ea_i, 1]``, ``right_i = [ub_i, 1, eb_i]`` with
+    ``ea_i = ua_i' T_p ua_i / 2 - g_a,i + const_p`` and ``eb_i = ub_i' T_p ub_i / 2 - g_b,i``, so that
+    ``left_i' right_j`` is the exponent of ``Q_ab,ij``. The same values as :func:`_pair_operands_torch`,
+    which makes about fifteen passes over `P x m x D` tensors each way where this makes one.
+
+    Args (forward): u `N x E x m x D`, T `N x P x D x D`, g `N x E x m`, const `N x P` (contiguous), ia,
+    ib `P` int64 output indices, kern the loaded kernel. Returns left, right `N x P x m x (D + 2)`.
+    """
+
+    @staticmethod
+    def forward(ctx, u, T, g, const, ia, ib, kern):  # type: ignore[override]
+        left, right = kern.pair_operands(u, T, g, const, ia, ib)
+        ctx.kern = kern
+        ctx.save_for_backward(u, T, ia, ib, left)
+        ctx.mark_non_differentiable()
+        return left, right
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dleft, dright):  # type: ignore[override]
+        u, T, ia, ib, left = ctx.saved_tensors
+        if dleft is None:
+            dleft = torch.zeros_like(left)
+        if dright is None:
+            dright = torch.zeros_like(left)
+        du, dT, dg, dcst = ctx.kern.pair_operands_backward(u, T, ia, ib, left, dleft, dright)
+        return du, dT, dg, dcst, None, None, None
+
+
+def _pair_operands_torch(u: Tensor, T: Tensor, g: Tensor, const: Tensor, ia: Tensor, ib: Tensor
+                         ) -> tuple[Tensor, Tensor]:
+    """``left``, ``right`` `B x P x m x (D + 2)` of the pair exponents through torch ops (see
+    :class:`_PairOperands`): u `B x E x m x D`, T `B x P x D x D`, g `B x E x m`, const `B x P`."""
+    ua, ub = u.index_select(-3, ia), u.index_select(-3, ib)  # B x P x m x D
+    uaT, ubT = ua @ T, ub @ T
+    ea = 0.5 * (uaT * ua).sum(-1) - g.index_select(-2, ia) + const[..., None]  # B x P x m
+    eb = 0.5 * (ubT * ub).sum(-1) - g.index_select(-2, ib)
+    one = torch.ones((), dtype=ea.dtype, device=ea.device).expand(ea.shape)[..., None]
+    left = torch.cat([uaT, ea[..., None], one], dim=-1)
+    return left, torch.cat([ub.expand(ubT.shape), one, eb[..., None]], dim=-1)
+
+
+def _pair_operands(u: Tensor, T: Tensor, g: Tensor, const: Tensor, pairs: _Pairs) -> tuple[Tensor, Tensor]:
+    """``left``, ``right`` of the pair exponents: the C kernel where it runs, else torch ops."""
+    D = u.shape[-1]
+    kern = None
+    if u.device.type == "cpu" and u.dtype == torch.float64 and D + 2 <= _fused.MAX_K:
+        kern = _fused.kernel()
+    if kern is None:
+        return _pair_operands_torch(u, T, g, const, pairs.ia, pairs.ib)
+    batch = torch.broadcast_shapes(u.shape[:-3], T.shape[:-3], g.shape[:-2], const.shape[:-1])
+    E, m, P = u.shape[-3], u.shape[-2], T.shape[-3]
+
+    def flat(t: Tensor, tail: tuple[int, ...]) -> Tensor:
+        return t.expand(batch + tail).reshape((-1,) + tail).contiguous()
+
+    left, right = _PairOperands.apply(
+        flat(u, (E, m, D)), flat(T, (P, D, D)), flat(g, (E, m)), flat(const, (P,)), pairs.ia, pairs.ib, kern
+    )
+    return left.view(batch + left.shape[1:]), right.view(batch + right.shape[1:])
+
+
 def _tiles_reaching_cap(left: Tensor, right: Tensor, tiles: list[tuple[int, int]]) -> list[bool]:
     """Per tile, whether any exponent ``X_ij = left_i' right_j`` may exceed :data:`_EXPONENT_MAX`.
 
@@ -541,14 +606,9 @@ def _moments_core(
     Tm = torch.cholesky_solve(A2, Lr)  # (A + I)^-1 A
     T = (Tm + Tm.transpose(-1, -2)) / (2.0 * sq[..., :, None] * sq[..., None, :])  # R^-1 cov, B x P x D x D
     const = 0.5 * (logdet_b.index_select(-1, ia) + logdet_b.index_select(-1, ib) - _logdet_i_plus(A2, Lr))
-    ua, ub = u.index_select(-3, ia), u.index_select(-3, ib)  # B x P x m x D
-    uaT, ubT = ua @ T, ub @ T
-    ea = 0.5 * (uaT * ua).sum(-1) - g.index_select(-2, ia) + const[..., None]  # B x P x m
-    eb = 0.5 * (ubT * ub).sum(-1) - g.index_select(-2, ib)
-    # delta_ij = ea_i + eb_j + ua_i' T ub_j as one matmul of augmented columns: left_i' right_j
-    one = torch.ones((), dtype=ea.dtype, device=ea.device).expand(ea.shape)[..., None]
-    left = torch.cat([uaT, ea[..., None], one], dim=-1)
-    right = torch.cat([ub, one, eb[..., None]], dim=-1)
+    # delta_ij = ea_i + eb_j + ua_i' T ub_j as one matmul of augmented columns: left_i' right_j, with
+    # ua = u_a, ea_i = ua_i' T ua_i / 2 - g_a,i + const (likewise eb without const)
+    left, right = _pair_operands(u, T, g, const, pairs)
     if Wc is not None:  # diagonal pairs: q' ((Q - q q') ∘ (beta beta' - iK)) q / (q q')
         wl = torch.cat([q, w.index_select(-2, pairs.ia_off)], dim=-2)
         wr = torch.cat([q, w.index_select(-2, pairs.ib_off)], dim=-2)

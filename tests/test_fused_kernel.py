@@ -12,7 +12,13 @@ import pytest
 import torch
 
 from dynamics_models import GPMomentMatcher, _fused
-from dynamics_models.moment_match import _EXPONENT_MAX, _QContract
+from dynamics_models.moment_match import (
+    _EXPONENT_MAX,
+    _pair_operands,
+    _pair_operands_torch,
+    _pairs,
+    _QContract,
+)
 
 DT = torch.float64
 EPS = torch.finfo(DT).eps
@@ -113,6 +119,29 @@ def test_fused_results_do_not_depend_on_the_thread_count(kern):
         torch.set_num_threads(before)
     for a, b in zip(one, two, strict=True):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize(("ub", "tb", "E", "m", "D"), [
+    ((), (), 1, 1, 1), ((), (), 3, 5, 4), ((2,), (2,), 4, 9, 7), ((1,), (3,), 2, 6, 30), ((3,), (), 3, 4, 5),
+])
+def test_pair_operands_in_c_equal_the_torch_ops_and_gradcheck(kern, ub, tb, E, m, D):
+    g = torch.Generator().manual_seed(E * 100 + m + D)
+    pairs = _pairs(E, torch.device("cpu"))
+    P = len(pairs.ia)
+    # a general (non-symmetric) T, so the gradient formulas are checked in full
+    args = [torch.randn(*shape, generator=g, dtype=DT).requires_grad_(True)
+            for shape in ((*ub, E, m, D), (*tb, P, D, D), (*ub, E, m), (*tb, P))]
+    left, right = _pair_operands(*args, pairs)
+    ref_left, ref_right = _pair_operands_torch(*args, pairs.ia, pairs.ib)
+    torch.testing.assert_close(left, ref_left, rtol=1e-13, atol=1e-13)
+    torch.testing.assert_close(right, ref_right, rtol=1e-13, atol=1e-13)
+    if m * D <= 60:
+        fn = lambda *a: _pair_operands(*a, pairs)  # noqa: E731
+        assert torch.autograd.gradcheck(fn, tuple(args), eps=1e-6, atol=1e-8)
+    w = [torch.randn(ref_left.shape, generator=g, dtype=DT) for _ in range(2)]
+    grads = torch.autograd.grad((left * w[0]).sum() + (right * w[1]).sum(), args)
+    ref = torch.autograd.grad((ref_left * w[0]).sum() + (ref_right * w[1]).sum(), args)
+    _assert_same(list(grads), list(ref), rtol=1e-12)
 
 
 def test_moment_matching_through_the_kernel_equals_the_torch_path(kern, monkeypatch):
