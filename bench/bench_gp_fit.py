@@ -3,7 +3,8 @@
 Run: ``python bench/bench_gp_fit.py [--sizes 100 300 600] [--source auto|swimmer|synthetic] [--threads 1]
 [--botorch-max 300] [--seed 0]``.
 
-Swimmer sizes (``S = 7`` with 3 angles, ``F = 8``: 18 GP inputs, 7 outputs), random-command episodes of
+Swimmer sizes (``S = 9``: 7 body entries with 3 angles, 2 flipper encoders; ``F = 8``: 20 GP inputs,
+9 outputs), random-command episodes of
 ``--horizon`` periods (the MuJoCo source simulator, or the synthetic stand-in of ``bench_learning.py``).
 For each ``n``, in one process (ratios are comparable even on busy shared cores):
 

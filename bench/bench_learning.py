@@ -4,9 +4,10 @@ Run: ``python bench/bench_learning.py [--points 300] [--horizon 20] [--source au
 [--max-iterations 100] [--threads N] [--task 1] [--seed 0] [--max-exact-points 300] [--n-inducing M]
 [--inducing-iter K]``.
 
-Setup: the swimmer learner state (``S = 7``: three rates, three angles, depth; the angles enter the GP
-and the policy as sin/cos, so the GP has ``7 + 3 + 8 = 18`` inputs) and ``F = 8`` commands (two back
-flippers' PLC parameters). Experience: ``points / horizon`` random-command episodes of ``horizon``
+Setup: the swimmer learner state (``S = 9``: three rates, three angles, depth, two flipper encoders; the
+angles enter the GP and the policy as sin/cos, so the GP has ``9 + 3 + 8 = 20`` inputs) and ``F = 8``
+commands (two back flippers' PLC parameters); the synthetic stand-in has the body state only (``S = 7``).
+Experience: ``points / horizon`` random-command episodes of ``horizon``
 control periods from the MuJoCo source simulator (``sim.robots.make_source_robot``) or, when that cannot
 be built (``--source auto``) or on request, from a synthetic robot with random smooth dynamics of the same
 sizes (the output says which). One iteration is :meth:`transfer.pilco.PILCOLearner.iterate`: fit the

@@ -4,8 +4,9 @@ Run: ``python bench/bench_propagation.py [--threads N] [--repeats R] [--sizes 10
 [--configs issue swimmer] [--baseline path/to/other/moment_match.py] [--no-torch-path]``.
 
 Setups (``--configs``): ``issue``: ``E = 10`` outputs (state dims), ``F = 8`` commands, ``D = 18`` raw GP
-inputs; ``swimmer``: the swimmer's own sizes, ``E = 7`` outputs and ``D = 18`` GP inputs (4 non-angle state
-dims + 6 sin/cos features + 8 commands). A random Gaussian input with a full covariance, and a GP whose
+inputs; ``swimmer``: the swimmer's own sizes, ``E = 9`` outputs and ``D = 20`` GP inputs (6 non-angle state
+dims, among them the two flipper encoders, + 6 sin/cos features + 8 commands). A random Gaussian input
+with a full covariance, and a GP whose
 hyperparameters are fixed (as during policy search). One "step" is :class:`dynamics_models.GPMomentMatcher`
 evaluated at ``(mean, cov)`` followed by ``backward()`` of a scalar of all outputs to ``mean`` and ``cov``
 (the cost inside L-BFGS policy optimisation). Exact GP at ``n`` points, and FITC with ``m`` pseudo-inputs.
@@ -51,7 +52,7 @@ from dynamics_models import GPMomentMatcher, _fused
 DT = torch.float64
 CONFIGS = {  # name: (E outputs, D inputs)
     "issue": (10, 18),  # E = 10 state dims, F = 8 commands
-    "swimmer": (7, 18),  # 4 non-angle state dims + 6 sin/cos + 8 commands in, 7 state differences out
+    "swimmer": (9, 20),  # 6 non-angle state dims + 6 sin/cos + 8 commands in, 9 state differences out
 }
 
 
