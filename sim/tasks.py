@@ -21,20 +21,14 @@ Targets and weights (our choices; the paper gives the manoeuvres, not numbers):
 =====  ======================  =====  ======================================  =====================
  no.   name                    kind   target                                  weights
 =====  ======================  =====  ======================================  =====================
- 1     ``u_turn``              angle  yaw pi, roll 0, pitch 0, rates 0        angles 1, rates 0.5
- 2     ``knife_edge``          angle  roll pi/2, pitch 0, yaw 0, rates 0      angles 1, rates 0.5
- 3     ``belly_up``            angle  roll pi, pitch 0, yaw 0, rates 0        angles 1, rates 0.5
+ 1     ``u_turn``              angle  yaw pi, roll 0, pitch 0                 angles 1
+ 2     ``knife_edge``          angle  roll pi/2, pitch 0, yaw 0               angles 1
+ 3     ``belly_up``            angle  roll pi, pitch 0, yaw 0                 angles 1
  4     ``fast_corkscrew``      rate   roll_rate +0.5 rad/s, pitch 0, yaw 0    roll_rate 8.0, angles 1
  5     ``slow_corkscrew``      rate   roll_rate -0.2 rad/s, pitch 0, yaw 0    roll_rate 50.0, angles 1
- 6     ``u_turn_knife_edge``   angle  yaw pi, roll pi/2, pitch 0, rates 0     angles 1, rates 0.5
- 7     ``u_turn_belly_up``     angle  yaw pi, roll pi, pitch 0, rates 0       angles 1, rates 0.5
+ 6     ``u_turn_knife_edge``   angle  yaw pi, roll pi/2, pitch 0              angles 1
+ 7     ``u_turn_belly_up``     angle  yaw pi, roll pi, pitch 0                angles 1
 =====  ======================  =====  ======================================  =====================
-
-The angle tasks ask the robot to reach an attitude and *stably hold* it (paper Sec. III-A), so they also
-target zero angular rates, with the weak weight :data:`HOLD_RATE_WEIGHT` (0.5 per (rad/s)²: turning at
-0.5 rad/s costs as much as a 0.35 rad angle error). Far from the target the angle term saturates the loss and
-the rate term changes little; near it, arriving slowly beats sweeping through. Without it, learned U-turns
-often overshoot and do not settle (with two flippers, 4 of 6 seeds missed the final yaw by 35-60°).
 
 Every task also holds the start depth (``depth`` target :data:`START_DEPTH`, weight 0.1 per m², a weak
 term: a 1 m depth error costs as much as a 0.32 rad angle error).
@@ -65,7 +59,6 @@ from sim.interface import StateSpace
 __all__ = [
     "ANGLE_WEIGHT",
     "DEPTH_WEIGHT",
-    "HOLD_RATE_WEIGHT",
     "FAST_ROLL_RATE",
     "SLOW_ROLL_RATE",
     "START_DEPTH",
@@ -83,9 +76,6 @@ ANGLE_WEIGHT = 1.0
 
 DEPTH_WEIGHT = 0.1
 """Loss weight on the depth error, 1/m²: weak next to the angles."""
-
-HOLD_RATE_WEIGHT = 0.5
-"""Loss weight on each angular rate (target 0) in the angle tasks, 1/(rad/s)²: hold the attitude still."""
 
 FAST_ROLL_RATE = 0.5
 """Task 4 roll-rate target, radians per second (positive = clockwise seen from behind); about 12.6 s per
@@ -264,25 +254,16 @@ def _normalise_name(name: str) -> str:
     return name.strip().lower().replace("-", "_").replace(" ", "_")
 
 
-_RATES = ("roll_rate", "pitch_rate", "yaw_rate")
-
-
 def _hold(**angles: float) -> dict[str, float]:
-    """Targets of an angle task: the three attitude angles (unset ones 0), zero rates, the start depth."""
+    """Targets for the three attitude angles (unset ones 0) plus the start depth."""
     out = {"roll": 0.0, "pitch": 0.0, "yaw": 0.0}
     out.update(angles)
-    out.update({r: 0.0 for r in _RATES})
     out["depth"] = START_DEPTH
     return out
 
 
 def _angle_weights(*names: str) -> dict[str, float]:
     return {**{n: ANGLE_WEIGHT for n in names}, "depth": DEPTH_WEIGHT}
-
-
-def _hold_weights() -> dict[str, float]:
-    """Weights of an angle task: the three angles, the rates (:data:`HOLD_RATE_WEIGHT`), the depth."""
-    return {**_angle_weights(*_ATTITUDE), **{r: HOLD_RATE_WEIGHT for r in _RATES}}
 
 
 def _rate_task(number: int, name: str, description: str, rate: float) -> Task:
@@ -300,11 +281,11 @@ _ATTITUDE = ("roll", "pitch", "yaw")
 
 TASKS: tuple[Task, ...] = (
     Task(1, "u_turn", "flat 180 degree yaw (U-turn) at fixed depth", "angle",
-         _hold(yaw=math.pi), _hold_weights()),
+         _hold(yaw=math.pi), _angle_weights(*_ATTITUDE)),
     Task(2, "knife_edge", "straight-ahead 90 degree roll (knife-edge) at fixed depth", "angle",
-         _hold(roll=math.pi / 2), _hold_weights()),
+         _hold(roll=math.pi / 2), _angle_weights(*_ATTITUDE)),
     Task(3, "belly_up", "straight-ahead 180 degree roll (belly-up) at fixed depth", "angle",
-         _hold(roll=math.pi), _hold_weights()),
+         _hold(roll=math.pi), _angle_weights(*_ATTITUDE)),
     _rate_task(4, "fast_corkscrew",
                "straight-ahead clockwise (seen from behind) rapid roll change (fast corkscrew) at fixed "
                "depth",
@@ -313,9 +294,9 @@ TASKS: tuple[Task, ...] = (
                "straight-ahead anti-clockwise (seen from behind) slow roll change (slow corkscrew) at fixed "
                "depth", SLOW_ROLL_RATE),
     Task(6, "u_turn_knife_edge", "180 degree yaw and 90 degree roll (knife-edge plus U-turn) at fixed depth",
-         "angle", _hold(yaw=math.pi, roll=math.pi / 2), _hold_weights()),
+         "angle", _hold(yaw=math.pi, roll=math.pi / 2), _angle_weights(*_ATTITUDE)),
     Task(7, "u_turn_belly_up", "180 degree yaw and 180 degree roll (belly-up plus U-turn) at fixed depth",
-         "angle", _hold(yaw=math.pi, roll=math.pi), _hold_weights()),
+         "angle", _hold(yaw=math.pi, roll=math.pi), _angle_weights(*_ATTITUDE)),
 )
 """The paper's seven tasks, in paper order (``TASKS[i].number == i + 1``)."""
 

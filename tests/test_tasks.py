@@ -11,7 +11,7 @@ import pytest
 
 from sim.errors import ConfigError
 from sim.interface import StateSpace
-from sim.tasks import DEPTH_WEIGHT, HOLD_RATE_WEIGHT, START_DEPTH, TASKS, Task, get_task
+from sim.tasks import DEPTH_WEIGHT, START_DEPTH, TASKS, Task, get_task
 
 # The body part of the swimmer's learner state (sim.sensors.BODY_STATE), spelt out independently.
 NAMES = ("roll_rate", "pitch_rate", "yaw_rate", "roll", "pitch", "yaw", "depth")
@@ -52,13 +52,13 @@ def test_unknown_task_lists_valid_numbers_and_names(bad):
 
 # target (S,) and weights (S,) over NAMES, written out by hand from the module docstring
 EXPECTED = {
-    1: ([0, 0, 0, 0, 0, PI, 2], [0.5, 0.5, 0.5, 1, 1, 1, 0.1]),
-    2: ([0, 0, 0, PI / 2, 0, 0, 2], [0.5, 0.5, 0.5, 1, 1, 1, 0.1]),
-    3: ([0, 0, 0, PI, 0, 0, 2], [0.5, 0.5, 0.5, 1, 1, 1, 0.1]),
+    1: ([0, 0, 0, 0, 0, PI, 2], [0, 0, 0, 1, 1, 1, 0.1]),
+    2: ([0, 0, 0, PI / 2, 0, 0, 2], [0, 0, 0, 1, 1, 1, 0.1]),
+    3: ([0, 0, 0, PI, 0, 0, 2], [0, 0, 0, 1, 1, 1, 0.1]),
     4: ([0.5, 0, 0, 0, 0, 0, 2], [2 / 0.5**2, 0, 0, 0, 1, 1, 0.1]),
     5: ([-0.2, 0, 0, 0, 0, 0, 2], [2 / 0.2**2, 0, 0, 0, 1, 1, 0.1]),
-    6: ([0, 0, 0, PI / 2, 0, PI, 2], [0.5, 0.5, 0.5, 1, 1, 1, 0.1]),
-    7: ([0, 0, 0, PI, 0, PI, 2], [0.5, 0.5, 0.5, 1, 1, 1, 0.1]),
+    6: ([0, 0, 0, PI / 2, 0, PI, 2], [0, 0, 0, 1, 1, 1, 0.1]),
+    7: ([0, 0, 0, PI, 0, PI, 2], [0, 0, 0, 1, 1, 1, 0.1]),
 }
 
 
@@ -81,12 +81,9 @@ def test_every_task_holds_start_depth_weakly_and_angles_dominate():
     for t in TASKS:
         assert t.target["depth"] == START_DEPTH
         assert t.weights["depth"] == DEPTH_WEIGHT
-        angles = [w for n, w in t.weights.items() if n in ("roll", "pitch", "yaw")]
-        assert min(angles) > 5 * DEPTH_WEIGHT
+        others = [w for n, w in t.weights.items() if n != "depth"]
+        assert min(others) > 5 * DEPTH_WEIGHT
         assert t.width == 1.0
-        if t.kind == "angle":  # hold still: every rate targeted at 0, weakly next to the angles
-            for r in ("roll_rate", "pitch_rate", "yaw_rate"):
-                assert t.target[r] == 0.0 and t.weights[r] == HOLD_RATE_WEIGHT < min(angles)
 
 
 def test_corkscrew_signs_clockwise_positive():
@@ -112,7 +109,7 @@ def test_point_loss_matches_independent_formula():
     rng = np.random.default_rng(0)
     x = rng.normal(size=(5, 3, 7)) * 2
     z = np.array([0, 0, 0, PI / 2, 0, PI, START_DEPTH])
-    w = np.array([HOLD_RATE_WEIGHT] * 3 + [1, 1, 1, DEPTH_WEIGHT])
+    w = np.array([0, 0, 0, 1, 1, 1, DEPTH_WEIGHT])
     quad = np.zeros(x.shape[:-1])
     for i in range(7):
         if i in (3, 4, 5):  # (sin, cos) embedding, weight on both coordinates
