@@ -144,6 +144,31 @@ def test_pair_operands_in_c_equal_the_torch_ops_and_gradcheck(kern, ub, tb, E, m
     _assert_same(list(grads), list(ref), rtol=1e-12)
 
 
+def test_pair_operands_do_not_depend_on_the_thread_count(kern):
+    g = torch.Generator().manual_seed(5)
+    E, m, D = 4, 300, 16  # above the kernel's threshold for running on several threads
+    pairs = _pairs(E, torch.device("cpu"))
+    args = [torch.randn(*shape, generator=g, dtype=DT).requires_grad_(True)
+            for shape in ((E, m, D), (len(pairs.ia), D, D), (E, m), (len(pairs.ia),))]
+    w = torch.randn(len(pairs.ia), m, D + 2, generator=g, dtype=DT)
+
+    def run():
+        left, right = _pair_operands(*args, pairs)
+        grads = torch.autograd.grad((left * w).sum() + (right * w).sum(), args)
+        return [left.detach(), right.detach(), *grads]
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = run()
+        torch.set_num_threads(2)
+        two = run()
+    finally:
+        torch.set_num_threads(before)
+    for a, b in zip(one, two, strict=True):
+        assert torch.equal(a, b)
+
+
 def test_moment_matching_through_the_kernel_equals_the_torch_path(kern, monkeypatch):
     g = torch.Generator().manual_seed(3)
     n, D, E = 45, 18, 4
