@@ -27,9 +27,10 @@ corkscrew's roll grows continuously.
 
 The encoders matter to the dynamics: each command's sinusoid starts afresh (``sim.plc``), so the servo
 first swings each flipper from where the previous period left it, and that swing's reaction turns the body.
-Without the encoders that is hidden state: on random-command episodes a GP fitted without them leaves
-about twice the held-out error in the rate and angle changes (roughly 0.3-0.8 against 0.2-0.45 of each
-difference's spread at 300 points). ``SwimmerConfig(encoders_in_state=False)`` gives the body state only.
+Without the encoders that is hidden state: on random-command episodes a GP fitted to 300 transitions
+without them leaves about twice the held-out error in the rate and angle changes (RMSE 0.31-0.77 of each
+rate difference's spread against 0.17-0.31 with them, 0.57-0.71 against 0.36-0.50 for the angles;
+``python bench/model_error.py``). ``SwimmerConfig(encoders_in_state=False)`` gives the body state only.
 """
 
 from __future__ import annotations
