@@ -465,7 +465,6 @@ class _PairOperands(torch.autograd.Function):
         left, right = kern.pair_operands(u, T, g, const, ia, ib)
         ctx.kern = kern
         ctx.save_for_backward(u, T, ia, ib, left)
-        ctx.mark_non_differentiable()
         return left, right
 
     @staticmethod

@@ -55,6 +55,7 @@ from sim.hydro import FLIPPERS, HydroParams
 from sim.interface import CommandSpace, Robot, StateSpace
 from sim.plc import check_command, plc_command_space, servo_targets, validate_flippers
 from sim.sensors import (
+    BODY_STATE,
     SensorConfig,
     encoder_name,
     euler_to_quat,
@@ -436,7 +437,7 @@ class SwimmerRobot(Robot):
         self._idx = _indices(self.model, self.flippers)
         encoders = self.config.encoders_in_state
         self.state_space: StateSpace = swimmer_state_space(self.flippers, encoders=encoders)
-        self._n_enc = self.state_space.dim - 7
+        self._n_enc = self.state_space.dim - BODY_STATE.dim
         self.command_space: CommandSpace = plc_command_space(self.flippers)
         self.control_period = self.config.control_period
         self._nstep = self.config.steps_per_period
@@ -601,13 +602,13 @@ class SwimmerRobot(Robot):
         true = np.concatenate(
             [sensordata[k, idx.sensor_gyro], unwrapped[k], [-sensordata[k, idx.sensor_pos][2]]]
         )
-        noise = self._rng.normal(0.0, 1.0, 7) * self.sensor_config.state_noise()
+        noise = self._rng.normal(0.0, 1.0, BODY_STATE.dim) * self.sensor_config.state_noise()
         body = true + noise
         enc = sensordata[k, idx.sensor_encoders] + self._rng.normal(
             0.0, self.sensor_config.encoder_noise, len(self.flippers)
         )
         self._obs = np.concatenate([body, enc]) if self._n_enc else body
-        self._sensors = dict(zip(self.state_space.names[:7], body.tolist(), strict=True))
+        self._sensors = dict(zip(BODY_STATE.names, body.tolist(), strict=True))
         self._sensors.update({encoder_name(f): float(v) for f, v in zip(self.flippers, enc, strict=True)})
 
 
