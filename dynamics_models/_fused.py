@@ -109,12 +109,12 @@ class Kernel:
     def __init__(self, path: Path) -> None:
         lib = ctypes.CDLL(str(path))
         sig = [_I, _I, _I, _I, _I, _D, _D, _D, _D, _D, _I, ctypes.c_double, _D, _D, _D]
-        for name in ("qc_forward", "qc_backward"):
-            fn = getattr(lib, name)
-            fn.argtypes, fn.restype = sig, ctypes.c_int
+        lib.qc_forward.argtypes, lib.qc_forward.restype = [*sig, _D, _D], ctypes.c_int
+        lib.qc_backward.argtypes, lib.qc_backward.restype = sig, ctypes.c_int
         lib.qc_vec_fn.argtypes, lib.qc_vec_fn.restype = [_I, _D, _D, _I], None
         lib.po_forward.argtypes, lib.po_forward.restype = [_I] * 5 + [_D] * 8, None
         lib.po_backward.argtypes, lib.po_backward.restype = [_I] * 5 + [_D] * 11, None
+        lib.pc_parts.argtypes, lib.pc_parts.restype = [_I] * 5 + [_D] * 12, None
         self._lib, self.path = lib, path
 
     @staticmethod
@@ -124,17 +124,24 @@ class Kernel:
             raise MemoryError(f"fused Q-contraction kernel failed (code {code}: {why})")
 
     def forward(self, left: Tensor, right: Tensor, wl: Tensor, wr: Tensor, Wc: Tensor | None, nd: int,
-                cap: float) -> tuple[Tensor, Tensor, Tensor]:
+                cap: float, *, gradient_parts: bool = False) -> tuple[Tensor, ...]:
         """``val`` `N x P`, ``hr`` and ``hl`` `N x P x m` for contiguous `N x P x m x K` ``left``/``right``,
-        `N x P x m` ``wl``/``wr`` and ``Wc`` `Nw x nd x m x m` (``Nw`` 1 or ``N``) or None."""
+        `N x P x m` ``wl``/``wr`` and ``Wc`` `Nw x nd x m x m` (``Nw`` 1 or ``N``) or None.
+
+        With ``gradient_parts`` also ``yl`` `N x P x m x K` (``yl_i = sum_j A_ij wr_j right_j``) and ``ca``
+        `N x P x m` (``ca_j = sum_i wl_i A_ij``), ``A`` the derivative of the weighted ``expm1(X)`` (see the
+        source), from the same pass."""
         N, P, m, K = left.shape
         val = left.new_empty(N, P)
         hr, hl = left.new_empty(N, P, m), left.new_empty(N, P, m)
+        yl = left.new_empty(N, P, m, K) if gradient_parts else None
+        ca = left.new_empty(N, P, m) if gradient_parts else None
         wc_ptr, wc_stride = _wc_args(Wc, nd, m)
         args = (P, nd, m, K, left.data_ptr(), right.data_ptr(), wl.data_ptr(), wr.data_ptr(), wc_ptr,
-                wc_stride, cap, val.data_ptr(), hr.data_ptr(), hl.data_ptr())
+                wc_stride, cap, val.data_ptr(), hr.data_ptr(), hl.data_ptr(),
+                None if yl is None else yl.data_ptr(), None if ca is None else ca.data_ptr())
         self._check(self._lib.qc_forward(N * P, *args))
-        return val, hr, hl
+        return (val, hr, hl, yl, ca) if gradient_parts else (val, hr, hl)
 
     def backward(self, left: Tensor, right: Tensor, wl: Tensor, wr: Tensor, Wc: Tensor | None, nd: int,
                  cap: float, g: Tensor) -> tuple[Tensor, Tensor]:
@@ -172,6 +179,21 @@ class Kernel:
                               left.data_ptr(), dleft.data_ptr(), dright.data_ptr(), du.data_ptr(),
                               dT.data_ptr(), dg.data_ptr(), dcst.data_ptr())
         return du, dT, dg, dcst
+
+    def pair_gradient_parts(self, u: Tensor, ia: Tensor, ib: Tensor, wl: Tensor, wr: Tensor, yl: Tensor,
+                            ca: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """``(r, c, NT, uar, ubc)`` of the pairs' gradient (see ``pc_parts`` in the source) from
+        :meth:`forward`'s ``yl`` `N x P x m x (D + 2)` and ``ca`` `N x P x m`, for contiguous ``u``
+        `N x E x m x D` and ``wl``, ``wr`` `N x P x m`: ``r``, ``c`` `N x P x m`, ``NT`` `N x P x D x D`,
+        ``uar``, ``ubc`` `N x P x D`."""
+        N, E, m, D = u.shape
+        P = ia.shape[0]
+        r, c = u.new_empty(N, P, m), u.new_empty(N, P, m)
+        NT, uar, ubc = u.new_empty(N, P, D, D), u.new_empty(N, P, D), u.new_empty(N, P, D)
+        self._lib.pc_parts(N, E, P, m, D, u.data_ptr(), ia.data_ptr(), ib.data_ptr(), wl.data_ptr(),
+                           wr.data_ptr(), yl.data_ptr(), ca.data_ptr(), r.data_ptr(), c.data_ptr(),
+                           NT.data_ptr(), uar.data_ptr(), ubc.data_ptr())
+        return r, c, NT, uar, ubc
 
     def elementwise(self, x: Tensor, which: str) -> Tensor:
         """The kernel's own ``expm1`` or ``exp`` (arguments clamped to [-700, 700]), for testing."""

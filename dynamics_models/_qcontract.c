@@ -9,6 +9,11 @@
  *     A_ij = [X_ij <= cap] exp(X_ij) [* Wc_ij]                                          (backward)
  *     dleft_i  = g wl_i sum_j A_ij wr_j right_j,  dright_j = g wr_j sum_i A_ij wl_i left_i
  *
+ * qc_forward can also return, in the same pass, yl_i = sum_j A_ij wr_j right_j (m x K) and
+ * ca_j = sum_i wl_i A_ij (m): the pieces of the gradient that do not depend on g. A caller whose operands
+ * depend on few parameters (the dynamics GP during policy search: only the input distribution) forms its
+ * gradient from them and needs no backward pass over the m x m matrices (moment_match._PairContract).
+ *
  * The m x m matrices are never stored: each block of RB rows is formed in a small L1-resident buffer by a
  * register-blocked micro-kernel, transformed and contracted at once. Plain C with GCC vector extensions
  * (compiled for the host CPU: AVX-512, AVX2 or NEON); pairs are shared among OpenMP threads.
@@ -132,7 +137,7 @@ static inline v8 ld_wc(const double *wc, int64_t i, int64_t j, int64_t m) {
 
 typedef struct {
     int64_t m, mp, K, Kp;
-    double *Lp, *RT, *Xt, *wlp, *wrp, *hl, *bR, *aL, *yr;
+    double *Lp, *RT, *Xt, *wlp, *wrp, *hl, *bR, *aL, *yr, *ca;
 } work_t;
 
 static int work_alloc(work_t *w, int64_t m, int64_t K, int backward) {
@@ -142,10 +147,10 @@ static int work_alloc(work_t *w, int64_t m, int64_t K, int backward) {
     w->mp = (m + CW - 1) / CW * CW;
     w->Kp = (K + VW - 1) / VW * VW;
     int64_t mp = w->mp;
-    size_t sz[9] = {mp * K, K * mp, RB * mp, mp, mp, mp, backward ? mp * w->Kp : 0,
-                    backward ? mp * w->Kp : 0, backward ? mp * w->Kp : 0};
-    double **ptr[9] = {&w->Lp, &w->RT, &w->Xt, &w->wlp, &w->wrp, &w->hl, &w->bR, &w->aL, &w->yr};
-    for (int q = 0; q < 9; q++) {
+    size_t sz[10] = {mp * K, K * mp, RB * mp, mp, mp, mp, backward ? mp * w->Kp : 0,
+                     backward ? mp * w->Kp : 0, backward ? mp * w->Kp : 0, backward ? mp : 0};
+    double **ptr[10] = {&w->Lp, &w->RT, &w->Xt, &w->wlp, &w->wrp, &w->hl, &w->bR, &w->aL, &w->yr, &w->ca};
+    for (int q = 0; q < 10; q++) {
         size_t bytes = (sz[q] * sizeof(double) + 63) / 64 * 64;
         if (bytes == 0) continue;
         *ptr[q] = aligned_alloc(64, bytes);
@@ -156,8 +161,8 @@ static int work_alloc(work_t *w, int64_t m, int64_t K, int backward) {
 }
 
 static void work_free(work_t *w) {
-    double *ptr[9] = {w->Lp, w->RT, w->Xt, w->wlp, w->wrp, w->hl, w->bR, w->aL, w->yr};
-    for (int q = 0; q < 9; q++) free(ptr[q]);
+    double *ptr[10] = {w->Lp, w->RT, w->Xt, w->wlp, w->wrp, w->hl, w->bR, w->aL, w->yr, w->ca};
+    for (int q = 0; q < 10; q++) free(ptr[q]);
 }
 
 /* Copies pair k's left (zero-padded rows), right transposed (zero-padded columns), wl, wr. */
@@ -171,58 +176,9 @@ static void load_pair(work_t *w, const double *left, const double *right, const 
     memcpy(w->wrp, wr, (size_t)m * sizeof(double));
 }
 
-/* Forward for all n_pairs pairs of B*P: val[k], hr[k] (m), hl[k] (m). Wc of pair k = b*P + p (p < nd) is
- * wc + b*wc_bstride + p*m*m. Pairs are shared among the OpenMP threads (torch's own runtime when loaded
- * into a torch process: the same libgomp.so.1). Returns 0, or -1 when memory ran out. */
-int qc_forward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, const double *left,
-               const double *right, const double *wl, const double *wr, const double *wc,
-               int64_t wc_bstride, double cap, double *val, double *hr, double *hl) {
-    int failed = 0;
-#pragma omp parallel if (n_pairs * m * m >= PARALLEL_ENTRIES && n_pairs > 1) reduction(| : failed)
-    {
-    work_t w;
-    int ok = work_alloc(&w, m, K, 0) == 0;
-    failed |= !ok;
-    int64_t mp = w.mp;
-    const v8 vcap = bc(cap), vlo = bc(EXP_MIN);
-#pragma omp for schedule(dynamic, 1) /* diagonal pairs (with Wc) cost more */
-    for (int64_t k = 0; k < n_pairs; k++) {
-        if (!ok) continue;
-        int64_t b = k / P, p = k % P;
-        const double *W = (wc && p < nd) ? wc + b * wc_bstride + p * m * m : NULL;
-        load_pair(&w, left + k * m * K, right + k * m * K, wl + k * m, wr + k * m);
-        memset(w.hl, 0, (size_t)mp * sizeof(double));
-        double total = 0.0;
-        for (int64_t i0 = 0; i0 < m; i0 += RB) {
-            form_block(w.Lp, w.RT, w.Xt, i0, K, mp);
-            int rows = m - i0 < RB ? (int)(m - i0) : RB;
-            for (int r = 0; r < rows; r++) {
-                int64_t i = i0 + r;
-                const double *x = w.Xt + r * mp;
-                v8 acc = bc(0.0), a = bc(w.wlp[i]);
-                for (int64_t j = 0; j < mp; j += VW) {
-                    v8 h = v_expm1(vmax(vmin(ld(x + j), vcap), vlo));
-                    if (W) h *= ld_wc(W, i, j, m);
-                    acc += h * ld(w.wrp + j);
-                    st(w.hl + j, ld(w.hl + j) + a * h);
-                }
-                double hri = hsum(acc);
-                hr[k * m + i] = hri;
-                total += w.wlp[i] * hri;
-            }
-        }
-        memcpy(hl + k * m, w.hl, (size_t)m * sizeof(double));
-        val[k] = total;
-    }
-    work_free(&w);
-    }
-    return failed ? -1 : 0;
-}
-
-/* yl (RB x KV*8) = A_block (RB x mp) @ bR (mp x Kp); yr (mp x Kp) += A_block' @ aL_block (RB x Kp). */
-#define DEFINE_CONTRACT(KV)                                                                              \
-    static void contract_##KV(const double *Xt, const double *bR, const double *aL, double *yr,          \
-                              double *yl, int64_t mp) {                                                  \
+/* yl (RB x KV*8) = A_block (RB x mp) @ bR (mp x Kp). */
+#define DEFINE_CONTRACT_L(KV)                                                                            \
+    static void contract_l_##KV(const double *Xt, const double *bR, double *yl, int64_t mp) {           \
         const int64_t Kp = KV * VW;                                                                      \
         v8 acc[RB][KV];                                                                                  \
         _Pragma("GCC unroll 8") for (int r = 0; r < RB; r++) for (int v = 0; v < KV; v++) acc[r][v] =    \
@@ -237,6 +193,14 @@ int qc_forward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, con
         }                                                                                                \
         for (int r = 0; r < RB; r++)                                                                     \
             for (int v = 0; v < KV; v++) st(yl + r * Kp + v * VW, acc[r][v]);                            \
+    }
+/* contract_l, and yr (mp x Kp) += A_block' @ aL_block (RB x Kp). */
+#define DEFINE_CONTRACT(KV)                                                                              \
+    DEFINE_CONTRACT_L(KV)                                                                                \
+    static void contract_##KV(const double *Xt, const double *bR, const double *aL, double *yr,          \
+                              double *yl, int64_t mp) {                                                  \
+        const int64_t Kp = KV * VW;                                                                      \
+        contract_l_##KV(Xt, bR, yl, mp);                                                                 \
         v8 al[RB][KV];                                                                                   \
         _Pragma("GCC unroll 8") for (int r = 0; r < RB; r++) for (int v = 0; v < KV; v++) al[r][v] =     \
             ld(aL + r * Kp + v * VW);                                                                    \
@@ -254,6 +218,92 @@ DEFINE_CONTRACT(1)
 DEFINE_CONTRACT(2)
 DEFINE_CONTRACT(3)
 DEFINE_CONTRACT(4)
+
+static void contract_l(int64_t KV, const double *Xt, const double *bR, double *yl, int64_t mp) {
+    switch (KV) {
+        case 1: contract_l_1(Xt, bR, yl, mp); break;
+        case 2: contract_l_2(Xt, bR, yl, mp); break;
+        case 3: contract_l_3(Xt, bR, yl, mp); break;
+        default: contract_l_4(Xt, bR, yl, mp); break;
+    }
+}
+
+/* bR (mp x Kp) = wr_j right_j, zero-padded (rows past m, columns past K stay as allocated: zero). */
+static void load_bR(work_t *w, const double *Rk) {
+    for (int64_t j = 0; j < w->m; j++)
+        for (int64_t c = 0; c < w->K; c++) w->bR[j * w->Kp + c] = w->wrp[j] * Rk[j * w->K + c];
+}
+
+/* Forward for all n_pairs pairs of B*P: val[k], hr[k] (m), hl[k] (m). Wc of pair k = b*P + p (p < nd) is
+ * wc + b*wc_bstride + p*m*m. With yl and ca not NULL (K at most 32) also yl[k] (m x K) and ca[k] (m), see
+ * the top of the file. Pairs are shared among the OpenMP threads (torch's own runtime when loaded
+ * into a torch process: the same libgomp.so.1). Returns 0, -1 when memory ran out, -2 for K > 32 with yl. */
+int qc_forward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, const double *left,
+               const double *right, const double *wl, const double *wr, const double *wc,
+               int64_t wc_bstride, double cap, double *val, double *hr, double *hl, double *yl,
+               double *ca) {
+    const int grad = yl != NULL && ca != NULL;
+    if (grad && K > 4 * VW) return -2;
+    int failed = 0;
+#pragma omp parallel if (n_pairs * m * m >= PARALLEL_ENTRIES && n_pairs > 1) reduction(| : failed)
+    {
+    work_t w;
+    int ok = work_alloc(&w, m, K, grad) == 0;
+    failed |= !ok;
+    int64_t mp = w.mp, Kp = w.Kp, KV = Kp / VW;
+    const v8 vcap = bc(cap), vlo = bc(EXP_MIN), one = bc(1.0);
+    double ylb[RB * 4 * VW] __attribute__((aligned(64)));
+#pragma omp for schedule(dynamic, 1) /* diagonal pairs (with Wc) cost more */
+    for (int64_t k = 0; k < n_pairs; k++) {
+        if (!ok) continue;
+        int64_t b = k / P, p = k % P;
+        const double *W = (wc && p < nd) ? wc + b * wc_bstride + p * m * m : NULL;
+        load_pair(&w, left + k * m * K, right + k * m * K, wl + k * m, wr + k * m);
+        memset(w.hl, 0, (size_t)mp * sizeof(double));
+        if (grad) {
+            load_bR(&w, right + k * m * K);
+            memset(w.ca, 0, (size_t)mp * sizeof(double));
+        }
+        double total = 0.0;
+        for (int64_t i0 = 0; i0 < m; i0 += RB) {
+            form_block(w.Lp, w.RT, w.Xt, i0, K, mp);
+            int rows = m - i0 < RB ? (int)(m - i0) : RB;
+            for (int r = 0; r < rows; r++) {
+                int64_t i = i0 + r;
+                double *x = w.Xt + r * mp;
+                v8 acc = bc(0.0), a = bc(w.wlp[i]);
+                for (int64_t j = 0; j < mp; j += VW) {
+                    v8 xv = ld(x + j), s;
+                    v8 e = expm1_small(reduce(vmax(vmin(xv, vcap), vlo), &s)) * s;
+                    v8 h = e + (s - one);                          /* expm1 */
+                    if (W) h *= ld_wc(W, i, j, m);
+                    acc += h * ld(w.wrp + j);
+                    st(w.hl + j, ld(w.hl + j) + a * h);
+                    if (grad) {
+                        v8 ex = (v8)((v8i)(e + s) & (xv <= vcap)); /* exp, zero slope where capped */
+                        if (W) ex *= ld_wc(W, i, j, m);
+                        st(w.ca + j, ld(w.ca + j) + a * ex);
+                        st(x + j, ex);
+                    }
+                }
+                double hri = hsum(acc);
+                hr[k * m + i] = hri;
+                total += w.wlp[i] * hri;
+            }
+            if (grad) {
+                contract_l(KV, w.Xt, w.bR, ylb, mp);
+                for (int r = 0; r < rows; r++)
+                    for (int64_t c = 0; c < K; c++) yl[k * m * K + (i0 + r) * K + c] = ylb[r * Kp + c];
+            }
+        }
+        memcpy(hl + k * m, w.hl, (size_t)m * sizeof(double));
+        if (grad) memcpy(ca + k * m, w.ca, (size_t)m * sizeof(double));
+        val[k] = total;
+    }
+    work_free(&w);
+    }
+    return failed ? -1 : 0;
+}
 
 /* Backward for all n_pairs pairs: dleft[k], dright[k] (m x K each) for the incoming gradients g[k].
  * K must be at most 32. Returns 0, -1 when memory ran out, -2 for K > 32. */
@@ -283,11 +333,9 @@ int qc_backward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, co
         const double *W = (wc && p < nd) ? wc + b * wc_bstride + p * m * m : NULL;
         const double *Lk = left + k * m * K, *Rk = right + k * m * K;
         load_pair(&w, Lk, Rk, wl + k * m, wr + k * m);
+        load_bR(&w, Rk);
         for (int64_t j = 0; j < m; j++)
-            for (int64_t c = 0; c < K; c++) {
-                w.bR[j * Kp + c] = w.wrp[j] * Rk[j * K + c];
-                w.aL[j * Kp + c] = w.wlp[j] * Lk[j * K + c];
-            }
+            for (int64_t c = 0; c < K; c++) w.aL[j * Kp + c] = w.wlp[j] * Lk[j * K + c];
         memset(w.yr, 0, (size_t)(mp * Kp) * sizeof(double));
         for (int64_t i0 = 0; i0 < m; i0 += RB) {
             form_block(w.Lp, w.RT, w.Xt, i0, K, mp);
@@ -439,6 +487,49 @@ void po_backward(int64_t N, int64_t E, int64_t P, int64_t m, int64_t D, const do
                     }
                     dge[i] -= dr[D + 1];
                 }
+            }
+        }
+    }
+}
+
+/* ---- gradient parts of moment_match._PairContract ---------------------------------------------------
+ * For each of N*P pairs k = (n, p) with outputs a = ia[p], b = ib[p], from qc_forward's yl (m x (D + 2))
+ * and ca (m), and ua_i = u[n,a,i,:], ub_j = u[n,b,j,:]:
+ *
+ *     r_i = wl_i yl_i[D],   c_j = wr_j ca_j                        (row / column sums of d val / d X)
+ *     NT  = sum_i ua_i (wl_i yl_i[:D] + r_i ua_i / 2)' + sum_j c_j ub_j ub_j' / 2          (D x D)
+ *     uar = sum_i r_i ua_i,   ubc = sum_j c_j ub_j                                          (D)
+ *
+ * Shapes (contiguous): u N x E x m x D, wl/wr/ca/r/c N x P x m, yl N x P x m x (D + 2), NT N x P x D x D,
+ * uar/ubc N x P x D. D at most 64. */
+void pc_parts(int64_t N, int64_t E, int64_t P, int64_t m, int64_t D, const double *u, const int64_t *ia,
+              const int64_t *ib, const double *wl, const double *wr, const double *yl, const double *ca,
+              double *r, double *c, double *NT, double *uar, double *ubc) {
+    const int64_t K = D + 2;
+#pragma omp parallel for schedule(static) if (N * P * m * D * D >= PARALLEL_ENTRIES * 8)
+    for (int64_t k = 0; k < N * P; k++) {
+        int64_t n = k / P, p = k % P;
+        const double *ua = u + (n * E + ia[p]) * m * D, *ub = u + (n * E + ib[p]) * m * D;
+        const double *wlk = wl + k * m, *wrk = wr + k * m, *ylk = yl + k * m * K, *cak = ca + k * m;
+        double *rk = r + k * m, *ck = c + k * m, *Nk = NT + k * D * D, *sa = uar + k * D, *sb = ubc + k * D;
+        double t[64], h[64];
+        for (int64_t q = 0; q < D * D; q++) Nk[q] = 0.0;
+        for (int64_t q = 0; q < D; q++) sa[q] = sb[q] = 0.0;
+        for (int64_t i = 0; i < m; i++) {
+            const double *x = ua + i * D, *y = ub + i * D, *yi = ylk + i * K;
+            const double ri = wlk[i] * yi[D], ci = wrk[i] * cak[i];
+            rk[i] = ri;
+            ck[i] = ci;
+            for (int64_t q = 0; q < D; q++) {
+                t[q] = wlk[i] * yi[q] + 0.5 * ri * x[q];
+                h[q] = 0.5 * ci * y[q];
+                sa[q] += ri * x[q];
+                sb[q] += ci * y[q];
+            }
+            for (int64_t e = 0; e < D; e++) {
+                const double xe = x[e], ye = y[e];
+                double *row = Nk + e * D;
+                for (int64_t q = 0; q < D; q++) row[q] += xe * t[q] + ye * h[q];
             }
         }
     }

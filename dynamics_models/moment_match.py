@@ -46,6 +46,7 @@ appears; the mean-only variant adds ``1e-6`` to every diagonal entry of ``S``.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import warnings
@@ -512,6 +513,94 @@ def _pair_operands(u: Tensor, T: Tensor, g: Tensor, const: Tensor, pairs: _Pairs
     return left.view(batch + left.shape[1:]), right.view(batch + right.shape[1:])
 
 
+class _PairContract(torch.autograd.Function):
+    """The pairs' contraction ``val`` (as :class:`_QContract` of :class:`_PairOperands`), for operands that
+    depend on the input distribution only, with its gradient formed in the forward pass.
+
+    When the centres and lengthscales are fixed (the dynamics GP during policy search), ``u_a,i = (c_i -
+    mean) / ell_a²`` moves only by the shift ``s_a = mean / ell_a²``. With ``G_ij = d val / d X_ij = wl_i wr_j
+    A_ij`` (``A`` as in the kernel), its row sums ``r``, column sums ``c`` and ``N = sum_ij G_ij ua_i ub_j'``:
+
+        d val / d T     = N + sum_i r_i ua_i ua_i' / 2 + sum_j c_j ub_j ub_j' / 2
+        d val / d s_a   = -(T_s ua' r + T ub' c),   d val / d s_b = -(T_s ub' c + T' ua' r),  T_s = (T + T')/2
+        d val / d g_a,i = -r_i,   d val / d g_b,j = -c_j,   d val / d const = sum_i r_i
+
+    ``r``, ``c`` and ``N`` need ``G @ [ub, 1]`` and the column sums of ``G``, which the kernel forms in the
+    same pass as the value (one more ``m x m x (D + 2)`` contraction); the backward pass only scales them.
+    Through :class:`_QContract` the backward pass recomputes every ``X`` and makes two such contractions
+    (for the gradients of all of ``left``/``right``, i.e. also of the centres and lengthscales).
+
+    Args (forward): u `N x E x m x D` (values: its gradient is returned for ``shift``), shift `N x E x D`
+    (``u = const - shift``), T `N x P x D x D`, g `N x E x m`, cst `N x P`, wl, wr `N x P x m`, Wc
+    `Nw x nd x m x m` or None (all contiguous), ia, ib `P` int64 output indices, kern the loaded kernel.
+    Returns `N x P` values.
+    """
+
+    @staticmethod
+    def forward(ctx, u, shift, T, g, cst, wl, wr, Wc, ia, ib, kern):  # type: ignore[override]
+        left, right = kern.pair_operands(u, T, g, cst, ia, ib)
+        nd = 0 if Wc is None else Wc.shape[-3]
+        grad = any(ctx.needs_input_grad)
+        out = kern.forward(left, right, wl, wr, Wc, nd, _EXPONENT_MAX, gradient_parts=grad)
+        if grad:
+            val, hr, hl, yl, ca = out
+            r, c, NT, uar, ubc = kern.pair_gradient_parts(u, ia, ib, wl, wr, yl, ca)
+            ctx.E = u.shape[-3]
+            ctx.save_for_backward(T, ia, ib, hr, hl, r, c, NT, uar, ubc)
+        return out[0]
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gval):  # type: ignore[override]
+        T, ia, ib, hr, hl, r, c, NT, uar, ubc = ctx.saved_tensors
+        N, P, m = r.shape
+        D = T.shape[-1]
+        gk = gval[..., None]  # N x P x 1
+        Tt = T.transpose(-1, -2)
+        Ts = 0.5 * (T + Tt)
+        uar, ubc = uar[..., None], ubc[..., None]
+        dsa = gk * (Ts @ uar + T @ ubc).squeeze(-1)  # N x P x D
+        dsb = gk * (Ts @ ubc + Tt @ uar).squeeze(-1)
+        dshift = T.new_zeros(N, ctx.E, D).index_add_(1, ia, dsa).index_add_(1, ib, dsb).neg_()
+        dg = T.new_zeros(N, ctx.E, m).index_add_(1, ia, gk * r).index_add_(1, ib, gk * c).neg_()
+        return (None, dshift, gk[..., None] * NT, dg, gval * r.sum(-1), gk * hr, gk * hl, None, None, None,
+                None)
+
+
+def _pair_contract_kernel(centres: Tensor, ell: Tensor, Wc: Tensor | None, D: int) -> _fused.Kernel | None:
+    """The kernel when :class:`_PairContract` can evaluate these pairs (fixed centres, lengthscales and
+    ``Wc``; float64 on the CPU; ``D + 2`` at most the kernel's width), else None."""
+    if centres.requires_grad or ell.requires_grad or (Wc is not None and Wc.requires_grad):
+        return None
+    if centres.device.type != "cpu" or centres.dtype != torch.float64 or D + 2 > _fused.MAX_K:
+        return None
+    if Wc is not None and (Wc.dtype != torch.float64 or Wc.device.type != "cpu"):
+        return None
+    return _fused.kernel()
+
+
+def _pair_contract(kern: _fused.Kernel, u: Tensor, shift: Tensor, T: Tensor, g: Tensor, const: Tensor,
+                   wl: Tensor, wr: Tensor, Wc: Tensor | None, pairs: _Pairs) -> Tensor:
+    """``val`` `B x P` of :class:`_PairContract`, the arguments broadcast and flattened to its shapes."""
+    batch = torch.broadcast_shapes(u.shape[:-3], shift.shape[:-2], T.shape[:-3], g.shape[:-2],
+                                   const.shape[:-1], wl.shape[:-2], wr.shape[:-2])
+    E, m, D = u.shape[-3:]
+    P = T.shape[-3]
+
+    def flat(t: Tensor, tail: tuple[int, ...]) -> Tensor:
+        return t.expand(batch + tail).reshape((-1,) + tail).contiguous()
+
+    if Wc is not None:
+        if math.prod(Wc.shape[:-3]) != 1 and Wc.shape[:-3] != batch:
+            Wc = Wc.expand(batch + Wc.shape[-3:])
+        Wc = Wc.reshape(-1, *Wc.shape[-3:]).contiguous()
+    val = _PairContract.apply(
+        flat(u, (E, m, D)), flat(shift, (E, D)), flat(T, (P, D, D)), flat(g, (E, m)), flat(const, (P,)),
+        flat(wl, (P, m)), flat(wr, (P, m)), Wc, pairs.ia, pairs.ib, kern,
+    )
+    return val.view(batch + (P,))
+
+
 def _tiles_reaching_cap(left: Tensor, right: Tensor, tiles: list[tuple[int, int]]) -> list[bool]:
     """Per tile, whether any exponent ``X_ij = left_i' right_j`` may exceed :data:`_EXPONENT_MAX`.
 
@@ -597,7 +686,9 @@ def _moments_core(
     g = 0.5 * (t * (inn @ Amat)).sum(-1)  # B x E x m
 
     # ---- output covariance: centred Q_ab via the log-sum trick, all P = E(E+1)/2 pairs at once ----------
-    u = inn * iell[..., :, None, :]  # zeta / ell², B x E x m x D
+    fast = _pair_contract_kernel(centres, ell, Wc, D)
+    with torch.no_grad() if fast is not None else contextlib.nullcontext():
+        u = inn * iell[..., :, None, :]  # zeta / ell², B x E x m x D (fast: = const - mean / ell²)
     ia, ib = pairs.ia, pairs.ib
     sq = torch.sqrt(iell2.index_select(-2, ia) + iell2.index_select(-2, ib))  # P^1/2, bm x P x D
     A2 = sq[..., :, None] * cov_ * sq[..., None, :]  # B x P x D x D
@@ -607,15 +698,18 @@ def _moments_core(
     const = 0.5 * (logdet_b.index_select(-1, ia) + logdet_b.index_select(-1, ib) - _logdet_i_plus(A2, Lr))
     # delta_ij = ea_i + eb_j + ua_i' T ub_j as one matmul of augmented columns: left_i' right_j, with
     # ua = u_a, ea_i = ua_i' T ua_i / 2 - g_a,i + const (likewise eb without const)
-    left, right = _pair_operands(u, T, g, const, pairs)
     if Wc is not None:  # diagonal pairs: q' ((Q - q q') ∘ (beta beta' - iK)) q / (q q')
         wl = torch.cat([q, w.index_select(-2, pairs.ia_off)], dim=-2)
         wr = torch.cat([q, w.index_select(-2, pairs.ib_off)], dim=-2)
     else:
         wl, wr = w.index_select(-2, ia), w.index_select(-2, ib)
-    nb = max(1, math.prod(left.shape[:-3]))
-    per_tile = max(1, min(pair_budget, _TILE_ENTRIES) // (nb * m * m))
-    val = _QContract.apply(left, right, wl, wr, Wc, per_tile)  # B x P
+    if fast is not None:  # B x P
+        val = _pair_contract(fast, u, mean[..., None, :] * iell2, T, g, const, wl, wr, Wc, pairs)
+    else:
+        left, right = _pair_operands(u, T, g, const, pairs)
+        nb = max(1, math.prod(left.shape[:-3]))
+        per_tile = max(1, min(pair_budget, _TILE_ENTRIES) // (nb * m * m))
+        val = _QContract.apply(left, right, wl, wr, Wc, per_tile)
 
     diag = var_add.expand(M.shape)
     for grp in unc:  # + sf2 - q' iK q (the GP's variance at the "mean kernel vector")

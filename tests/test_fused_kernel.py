@@ -8,6 +8,8 @@ widest supported input.
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 import torch
 
@@ -16,9 +18,12 @@ from dynamics_models.moment_match import (
     _EXPONENT_MAX,
     _pair_operands,
     _pair_operands_torch,
+    _PairContract,
     _pairs,
     _QContract,
 )
+
+MM = sys.modules["dynamics_models.moment_match"]  # the module (the package exports a function of that name)
 
 DT = torch.float64
 EPS = torch.finfo(DT).eps
@@ -190,6 +195,108 @@ def test_moment_matching_through_the_kernel_equals_the_torch_path(kern, monkeypa
     fused = run()
     monkeypatch.setattr(_fused, "kernel", lambda: None)
     _assert_same(fused, run(), rtol=1e-11)
+
+
+def _gp(seed, n, D, E, *, kind="exact", model_batch=()):
+    g = torch.Generator().manual_seed(seed)
+    X = torch.randn(*model_batch, n, D, generator=g, dtype=DT)
+    Y = torch.sin(X @ torch.randn(D, E, generator=g, dtype=DT) / 3)
+    ell = 0.8 + 2 * torch.rand(*model_batch, E, D, generator=g, dtype=DT)
+    sf2 = 0.5 + torch.rand(*model_batch, E, generator=g, dtype=DT)
+    if kind == "rbf":  # the policy's network, weights given
+        return GPMomentMatcher.from_beta(X, Y, ell, sf2)
+    sn2 = 0.01 + 0.02 * torch.rand(*model_batch, E, generator=g, dtype=DT)
+    Z = X[..., : n // 3, :] + 0.05 if kind == "fitc" else None
+    return GPMomentMatcher(X, Y, ell, sf2, sn2, inducing=Z, model_uncertainty=kind != "mean-only")
+
+
+def _gaussian(seed, batch, D, scale=0.05):
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(*batch, D, D, generator=g, dtype=DT)
+    return (0.3 * torch.randn(*batch, D, generator=g, dtype=DT),
+            scale * A @ A.mT / D + 1e-3 * torch.eye(D, dtype=DT))
+
+
+def _moments_and_grads(mm, mean0, cov0):
+    mean, cov = mean0.clone().requires_grad_(True), cov0.clone().requires_grad_(True)
+    M, S, C = mm(mean, cov)
+    wS = torch.linspace(0.2, 1.7, S.shape[-1] ** 2, dtype=DT).reshape(S.shape[-2:])
+    (M.sum() + (S * wS).sum() + (C * C).sum()).backward()
+    return [M.detach(), S.detach(), C.detach(), mean.grad, cov.grad]
+
+
+def _spy_pair_contract(monkeypatch):
+    calls = []
+    apply = _PairContract.apply
+
+    def spy(*args):
+        calls.append(1)
+        return apply(*args)
+
+    monkeypatch.setattr(_PairContract, "apply", spy)
+    return calls
+
+
+@pytest.mark.parametrize(("kind", "n", "D", "E", "batch", "model_batch"), [
+    ("exact", 37, 18, 4, (), ()),
+    ("exact", 30, 6, 3, (3,), ()),  # several input distributions
+    ("fitc", 45, 7, 3, (2,), ()),
+    ("mean-only", 25, 5, 5, (), ()),
+    ("rbf", 10, 12, 8, (2,), (2,)),  # one network per restart
+    ("exact", 300, 20, 9, (), ()),  # the swimmer's size (several threads)
+])
+def test_pair_contract_equals_the_general_kernel_path(kern, monkeypatch, kind, n, D, E, batch, model_batch):
+    """The fast path (fixed centres: gradients formed in the forward pass) against the kernel's backward."""
+    mm = _gp(10 + n, n, D, E, kind=kind, model_batch=model_batch)
+    mean0, cov0 = _gaussian(n + D, batch, D)
+    calls = _spy_pair_contract(monkeypatch)
+    fast = _moments_and_grads(mm, mean0, cov0)
+    assert calls, "the fast path was not taken"
+    monkeypatch.setattr(MM, "_pair_contract_kernel", lambda *a: None)
+    _assert_same(fast, _moments_and_grads(mm, mean0, cov0), rtol=1e-11)
+
+
+def test_pair_contract_gradcheck(kern, monkeypatch):
+    """Gradients of all three moments with respect to the input mean and covariance, against finite
+    differences, through the fast path (exact GP with model uncertainty, and FITC)."""
+    calls = _spy_pair_contract(monkeypatch)
+    for kind in ("exact", "fitc"):
+        mm = _gp(7, 14, 3, 2, kind=kind)
+        mean0, cov0 = _gaussian(8, (2,), 3, scale=0.3)
+        root = torch.linalg.cholesky(cov0).requires_grad_(True)
+        fn = lambda mean, L, mm=mm: mm(mean, L @ L.mT)  # noqa: E731
+        assert torch.autograd.gradcheck(fn, (mean0.requires_grad_(True), root), eps=1e-6, atol=1e-8)
+    assert calls
+
+
+def test_pair_contract_caps_exponents_like_the_general_path(kern, monkeypatch):
+    mm = _gp(11, 20, 4, 3, kind="exact")
+    mm._ell = 0.03 * mm._ell  # lengthscales near the input's spread, centres far out: exponents > 1000
+    mean0, cov0 = _gaussian(12, (), 4, scale=0.002)
+    top = []
+    forward = kern.forward
+    monkeypatch.setattr(kern, "forward", lambda left, right, *a, **k: (
+        top.append(float((left @ right.mT).max())), forward(left, right, *a, **k))[1])
+    fast = _moments_and_grads(mm, mean0, cov0)
+    assert max(top) > 2 * _EXPONENT_MAX
+    assert all(bool(torch.isfinite(t).all()) for t in fast)
+    monkeypatch.setattr(MM, "_pair_contract_kernel", lambda *a: None)
+    _assert_same(fast, _moments_and_grads(mm, mean0, cov0), rtol=1e-11)
+
+
+def test_pair_contract_does_not_depend_on_the_thread_count(kern):
+    mm = _gp(13, 200, 10, 5, kind="exact")
+    mean0, cov0 = _gaussian(14, (), 10)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = _moments_and_grads(mm, mean0, cov0)
+        torch.set_num_threads(2)
+        two = _moments_and_grads(mm, mean0, cov0)
+    finally:
+        torch.set_num_threads(before)
+    for a, b in zip(one, two, strict=True):
+        assert torch.equal(a, b)
 
 
 def test_inputs_wider_than_the_kernel_fall_back_to_torch(kern):
