@@ -7,7 +7,10 @@ recomputed matmul, ``exp`` and two more matmuls); the C kernel forms a few rows 
 the L1 cache and does all of it in one pass, with a vectorised ``expm1``. Same values to round-off. The
 library also forms the contraction's operands (``left``/``right``, `P x m x (D + 2)` per step, from the
 `E x m x D` scaled centres and each pair's `D x D` matrix) and their gradients in one pass each, which through
-torch ops takes some fifteen passes and as many autograd nodes.
+torch ops takes some fifteen passes and as many autograd nodes. For operands that move only with the
+input distribution (fixed centres), the forward pass can also return the pieces of the gradient that do
+not depend on the incoming gradient (:meth:`Kernel.forward` with ``gradient_parts``, then
+:meth:`Kernel.pair_gradient_parts`), so that no backward pass over the `m x m` matrices is needed.
 
 The kernel is compiled on first use with the system C compiler (``$CC``, else ``cc``/``gcc``/``clang``,
 flags ``-O3 -march=native``) into a per-user cache (``$SWIMGAIT_CACHE`` or ``~/.cache/swimgait``), keyed by
@@ -116,6 +119,16 @@ class Kernel:
         lib.po_backward.argtypes, lib.po_backward.restype = [_I] * 5 + [_D] * 11, None
         lib.pc_parts.argtypes, lib.pc_parts.restype = [_I] * 5 + [_D] * 12, None
         self._lib, self.path = lib, path
+
+    def set_threads(self, n: int) -> None:
+        """Threads of the kernel's parallel regions: ``n > 0`` fixes them, 0 follows
+        ``torch.get_num_threads()`` (the default)."""
+        ctypes.c_int.in_dll(self._lib, "qc_threads").value = max(0, int(n))
+
+    @property
+    def threads(self) -> int:
+        """The kernel's own thread setting (0: torch's)."""
+        return ctypes.c_int.in_dll(self._lib, "qc_threads").value
 
     @staticmethod
     def _check(code: int) -> None:

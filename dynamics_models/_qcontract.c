@@ -36,6 +36,16 @@ typedef int64_t v8i __attribute__((vector_size(64), aligned(8)));
 #define EXP_MIN (-700.0)
 #define PARALLEL_ENTRIES 65536 /* fewer m x m entries in a call: one thread (forking costs more) */
 
+/* Threads of the kernel's parallel regions: qc_threads when set (> 0), else the caller's OpenMP default
+ * (torch.set_num_threads). Set from Python with Kernel.set_threads. */
+int qc_threads = 0;
+#ifdef _OPENMP
+#include <omp.h>
+static inline int team(void) { return qc_threads > 0 ? qc_threads : omp_get_max_threads(); }
+#else
+static inline int team(void) { return 1; }
+#endif
+
 static inline v8 bc(double x) { return (v8){x, x, x, x, x, x, x, x}; }
 static inline v8 ld(const double *p) { return *(const v8 *)p; }
 static inline void st(double *p, v8 v) { *(v8 *)p = v; }
@@ -245,7 +255,7 @@ int qc_forward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, con
     const int grad = yl != NULL && ca != NULL;
     if (grad && K > 4 * VW) return -2;
     int failed = 0;
-#pragma omp parallel if (n_pairs * m * m >= PARALLEL_ENTRIES && n_pairs > 1) reduction(| : failed)
+#pragma omp parallel num_threads(team()) if (n_pairs * m * m >= PARALLEL_ENTRIES && n_pairs > 1) reduction(| : failed)
     {
     work_t w;
     int ok = work_alloc(&w, m, K, grad) == 0;
@@ -312,7 +322,7 @@ int qc_backward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, co
                 int64_t wc_bstride, double cap, const double *g, double *dleft, double *dright) {
     if (K > 4 * VW) return -2;
     int failed = 0;
-#pragma omp parallel if (n_pairs * m * m >= PARALLEL_ENTRIES && n_pairs > 1) reduction(| : failed)
+#pragma omp parallel num_threads(team()) if (n_pairs * m * m >= PARALLEL_ENTRIES && n_pairs > 1) reduction(| : failed)
     {
     work_t w;
     int ok = work_alloc(&w, m, K, 1) == 0;
@@ -386,7 +396,7 @@ void po_forward(int64_t N, int64_t E, int64_t P, int64_t m, int64_t D, const dou
                 const double *g, const double *cst, const int64_t *ia, const int64_t *ib, double *left,
                 double *right) {
     const int64_t K = D + 2;
-#pragma omp parallel for schedule(static) if (N * P * m * D * D >= PARALLEL_ENTRIES * 8)
+#pragma omp parallel for num_threads(team()) schedule(static) if (N * P * m * D * D >= PARALLEL_ENTRIES * 8)
     for (int64_t k = 0; k < N * P; k++) {
         int64_t n = k / P, p = k % P;
         const double *Tk = T + k * D * D;
@@ -427,7 +437,7 @@ void po_backward(int64_t N, int64_t E, int64_t P, int64_t m, int64_t D, const do
                  double *du, double *dT, double *dg, double *dcst) {
     const int64_t K = D + 2;
     const int par = N * P * m * D * D >= PARALLEL_ENTRIES * 8;
-#pragma omp parallel for schedule(static) if (par)
+#pragma omp parallel for num_threads(team()) schedule(static) if (par)
     for (int64_t k = 0; k < N * P; k++) {
         int64_t n = k / P, p = k % P;
         const double *ua = u + (n * E + ia[p]) * m * D, *ub = u + (n * E + ib[p]) * m * D;
@@ -447,7 +457,7 @@ void po_backward(int64_t N, int64_t E, int64_t P, int64_t m, int64_t D, const do
         }
         dcst[k] = acc;
     }
-#pragma omp parallel for schedule(static) if (par)
+#pragma omp parallel for num_threads(team()) schedule(static) if (par)
     for (int64_t ne = 0; ne < N * E; ne++) {
         int64_t n = ne / E, e = ne % E;
         const double *ue = u + ne * m * D;
@@ -506,7 +516,7 @@ void pc_parts(int64_t N, int64_t E, int64_t P, int64_t m, int64_t D, const doubl
               const int64_t *ib, const double *wl, const double *wr, const double *yl, const double *ca,
               double *r, double *c, double *NT, double *uar, double *ubc) {
     const int64_t K = D + 2;
-#pragma omp parallel for schedule(static) if (N * P * m * D * D >= PARALLEL_ENTRIES * 8)
+#pragma omp parallel for num_threads(team()) schedule(static) if (N * P * m * D * D >= PARALLEL_ENTRIES * 8)
     for (int64_t k = 0; k < N * P; k++) {
         int64_t n = k / P, p = k % P;
         const double *ua = u + (n * E + ia[p]) * m * D, *ub = u + (n * E + ib[p]) * m * D;

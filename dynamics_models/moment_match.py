@@ -30,7 +30,11 @@ per output pair (never an ``E x E x n x n x D`` array), as one augmented matmul 
 with ``beta`` and the ``iK`` trace in one custom autograd function whose backward pass recomputes the
 ``n x n`` matrices instead of storing them: memory is ``O(p n² + E n D)`` per input for ``p`` the pairs
 of one cache-sized tile (at most a memory budget), ``O(E² n D)`` for the graph of a rollout step, and
-only the upper triangle ``a <= b`` of pairs is evaluated. ``R_ab^-1 cov`` is
+only the upper triangle ``a <= b`` of pairs is evaluated. When the centres and lengthscales are fixed
+(the dynamics GP during policy search) the gradient with respect to the input distribution needs only a
+few sums over each ``n x n`` matrix, which the C kernel forms in the same pass as the value
+(:class:`_PairContract`); there is then no backward pass over the ``n x n`` matrices at all, and the
+graph holds ``O(E² (n + D²))`` per step. ``R_ab^-1 cov`` is
 evaluated in the symmetric, well-conditioned form ``P^-1/2 (A + I)^-1 A P^-1/2`` with
 ``P = Lambda_a^-1 + Lambda_b^-1`` and ``A = P^1/2 cov P^1/2`` (so ``cov`` may be singular, even zero).
 
@@ -309,6 +313,54 @@ def _logdet_i_plus(A: Tensor, L: Tensor) -> Tensor:
     off = L.tril(-1)
     delta = A.diagonal(dim1=-2, dim2=-1) - (off * off).sum(-1)
     return torch.log1p(delta.clamp_min(-0.5)).sum(-1)
+
+
+class _SolveIPlus(torch.autograd.Function):
+    """``X = (I + A)^-1 R`` and ``log det(I + A)`` for symmetric PSD ``A``, with a closed-form backward.
+
+    With ``B = (I + A)^-1`` (kept from the forward pass): ``dL/dR = B G_X`` and
+    ``dL/dA = sym(g_ld B - B G_X X')``. Autograd through ``cholesky``, ``cholesky_solve`` and the
+    log-determinant takes some twenty small ops and two triangular solves per use; this takes four matmuls.
+    The values are those of ``cholesky_solve`` and :func:`_logdet_i_plus` (accurate as ``A -> 0``).
+
+    Args (forward): A `... x D x D`, R `... x D x k` (broadcasting against ``A``'s batch).
+    Returns X `... x D x k`, log-determinant `...`.
+    """
+
+    @staticmethod
+    def forward(ctx, A, R):  # type: ignore[override]
+        eye = _eye(A.shape[-1], A.device)
+        L = torch.linalg.cholesky(A + eye)
+        X = torch.cholesky_solve(R, L)
+        ld = _logdet_i_plus(A, L)
+        if any(ctx.needs_input_grad):
+            ctx.save_for_backward(torch.cholesky_inverse(L), X)
+            ctx.r_shape = R.shape
+        return X, ld
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gX, gld):  # type: ignore[override]
+        B, X = ctx.saved_tensors
+        BgX = None if gX is None else B @ gX
+        gA = gR = None
+        if ctx.needs_input_grad[0]:
+            gA = torch.zeros_like(B) if gld is None else gld[..., None, None] * B
+            if BgX is not None:
+                gA = gA - BgX @ X.transpose(-1, -2)
+            gA = 0.5 * (gA + gA.transpose(-1, -2))
+        if ctx.needs_input_grad[1] and BgX is not None:
+            gR = BgX.sum_to_size(ctx.r_shape)
+        return gA, gR
+
+
+def solve_i_plus(A: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
+    """``((I + A)^-1 R, log det(I + A))`` for symmetric PSD ``A`` `... x D x D` and ``R`` `... x D x k`.
+
+    Differentiable (first order) through a closed-form backward pass (:class:`_SolveIPlus`); raises like
+    ``torch.linalg.cholesky`` when ``I + A`` is not positive definite.
+    """
+    return _SolveIPlus.apply(A, R)
 
 
 def _pair_tiles(P: int, nd: int, per_tile: int) -> list[tuple[int, int]]:
@@ -662,7 +714,6 @@ def _moments_core(
     D = mean.shape[-1]
     E = beta.shape[-2]
     m = centres.shape[-2]
-    eye = _eye(D, mean.device)
     pairs = _pairs(E, mean.device)
     iell = 1.0 / ell  # bm x E x D
     iell2 = iell * iell
@@ -672,9 +723,8 @@ def _moments_core(
     inn = zeta * iell[..., :, None, :]  # B x E x m x D   (zeta / ell)
     cov_ = cov[..., None, :, :]  # b x 1 x D x D
     Amat = iell[..., :, :, None] * cov_ * iell[..., :, None, :]  # Lambda^-1/2 cov Lambda^-1/2, B x E x D x D
-    Lb = torch.linalg.cholesky(Amat + eye)
-    t = torch.cholesky_solve(inn.transpose(-1, -2), Lb).transpose(-1, -2)  # inn B^-1, B x E x m x D
-    logdet_b = _logdet_i_plus(Amat, Lb)  # B x E
+    tT, logdet_b = solve_i_plus(Amat, inn.transpose(-1, -2))  # logdet_b: B x E
+    t = tT.transpose(-1, -2)  # inn B^-1, B x E x m x D
     logc = torch.log(sf2) - 0.5 * logdet_b  # B x E
     q = torch.exp(logc[..., None] - 0.5 * (inn * t).sum(-1))  # E_x[k_a(x, c_i)], B x E x m
     w = q * beta  # B x E x m
@@ -692,10 +742,9 @@ def _moments_core(
     ia, ib = pairs.ia, pairs.ib
     sq = torch.sqrt(iell2.index_select(-2, ia) + iell2.index_select(-2, ib))  # P^1/2, bm x P x D
     A2 = sq[..., :, None] * cov_ * sq[..., None, :]  # B x P x D x D
-    Lr = torch.linalg.cholesky(A2 + eye)
-    Tm = torch.cholesky_solve(A2, Lr)  # (A + I)^-1 A
+    Tm, logdet_r = solve_i_plus(A2, A2)  # (A + I)^-1 A
     T = (Tm + Tm.transpose(-1, -2)) / (2.0 * sq[..., :, None] * sq[..., None, :])  # R^-1 cov, B x P x D x D
-    const = 0.5 * (logdet_b.index_select(-1, ia) + logdet_b.index_select(-1, ib) - _logdet_i_plus(A2, Lr))
+    const = 0.5 * (logdet_b.index_select(-1, ia) + logdet_b.index_select(-1, ib) - logdet_r)
     # delta_ij = ea_i + eb_j + ua_i' T ub_j as one matmul of augmented columns: left_i' right_j, with
     # ua = u_a, ea_i = ua_i' T ua_i / 2 - g_a,i + const (likewise eb without const)
     if Wc is not None:  # diagonal pairs: q' ((Q - q q') ∘ (beta beta' - iK)) q / (q q')

@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from dynamics_models.moment_match import _EXPONENT_MAX, MEAN_ONLY_JITTER, _logdet_i_plus
+from dynamics_models.moment_match import _EXPONENT_MAX, MEAN_ONLY_JITTER, solve_i_plus
 
 __all__ = ["shared_rbf_moments"]
 
@@ -51,15 +51,12 @@ def shared_rbf_moments(
     Returns:
         ``M`` `... x F`, ``S`` `... x F x F` (symmetric), ``V`` `... x D x F` with ``Cov[x, f(x)] = cov V``.
     """
-    D = mean.shape[-1]
-    eye = torch.eye(D, dtype=mean.dtype, device=mean.device)
     iell = 1.0 / lengthscales  # ... x D
     zeta = centres - mean[..., None, :]  # ... x m x D
     inn = zeta * iell[..., None, :]  # zeta / ell
     Amat = iell[..., :, None] * cov * iell[..., None, :]  # Lambda^-1/2 cov Lambda^-1/2
-    Lb = torch.linalg.cholesky(Amat + eye)
-    t = torch.cholesky_solve(inn.transpose(-1, -2), Lb).transpose(-1, -2)  # inn B^-1, ... x m x D
-    logdet_b = _logdet_i_plus(Amat, Lb)
+    tT, logdet_b = solve_i_plus(Amat, inn.transpose(-1, -2))
+    t = tT.transpose(-1, -2)  # inn B^-1, ... x m x D
     q = torch.exp(-0.5 * logdet_b[..., None] - 0.5 * (inn * t).sum(-1))  # ... x m
     W = q[..., :, None] * weights  # ... x m x F
     M = W.sum(-2)
@@ -68,10 +65,9 @@ def shared_rbf_moments(
     # the one pair (every output has the same lengthscales): Delta_ij = e_i + e_j + u_i' T u_j
     sq = (2.0**0.5) * iell  # P^1/2
     A2 = sq[..., :, None] * cov * sq[..., None, :]
-    Lr = torch.linalg.cholesky(A2 + eye)
-    Tm = torch.cholesky_solve(A2, Lr)  # (A + I)^-1 A
+    Tm, logdet_r = solve_i_plus(A2, A2)  # (A + I)^-1 A
     T = (Tm + Tm.transpose(-1, -2)) / (2.0 * sq[..., :, None] * sq[..., None, :])  # R^-1 cov, symmetric
-    half_const = 0.5 * logdet_b - 0.25 * _logdet_i_plus(A2, Lr)
+    half_const = 0.5 * logdet_b - 0.25 * logdet_r
     u = inn * iell[..., None, :]  # zeta / ell²
     uT = u @ T
     e = 0.5 * (uT * u).sum(-1) - g + half_const[..., None]  # ... x m

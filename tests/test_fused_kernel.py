@@ -288,15 +288,19 @@ def test_pair_contract_does_not_depend_on_the_thread_count(kern):
     mm = _gp(13, 200, 10, 5, kind="exact")
     mean0, cov0 = _gaussian(14, (), 10)
     before = torch.get_num_threads()
+    runs = []
     try:
-        torch.set_num_threads(1)
-        one = _moments_and_grads(mm, mean0, cov0)
-        torch.set_num_threads(2)
-        two = _moments_and_grads(mm, mean0, cov0)
+        for torch_threads, kernel_threads in ((1, 0), (2, 0), (1, 2), (2, 1)):
+            torch.set_num_threads(torch_threads)
+            kern.set_threads(kernel_threads)
+            assert kern.threads == kernel_threads
+            runs.append(_moments_and_grads(mm, mean0, cov0))
     finally:
         torch.set_num_threads(before)
-    for a, b in zip(one, two, strict=True):
-        assert torch.equal(a, b)
+        kern.set_threads(0)
+    for other in runs[1:]:
+        for a, b in zip(runs[0], other, strict=True):
+            assert torch.equal(a, b)
 
 
 def test_inputs_wider_than_the_kernel_fall_back_to_torch(kern):

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from dynamics_models import GPMomentMatcher, _fused
-from dynamics_models.moment_match import _logdet_i_plus, _QContract
+from dynamics_models.moment_match import _logdet_i_plus, _QContract, solve_i_plus
 
 DT = torch.float64
 
@@ -77,6 +77,53 @@ def test_logdet_i_plus_is_exact_and_accurate_for_tiny_matrices():
     zero = torch.zeros(2, 3, 3, dtype=DT)
     L0 = torch.linalg.cholesky(zero + torch.eye(3, dtype=DT))
     assert float(_logdet_i_plus(zero, L0).abs().max()) == 0.0
+
+
+@pytest.mark.parametrize(("a_batch", "r_batch", "k"), [((), (), 1), ((3,), (3,), 4), ((2, 3), (3,), 2)])
+def test_solve_i_plus_values_and_gradcheck(a_batch, r_batch, k):
+    """Closed-form backward of ((I + A)^-1 R, log det(I + A)) against finite differences, with ``A``
+    parametrised as a symmetric PSD matrix, ``R`` independent or ``A`` itself (the pair exponent's use)."""
+    g = torch.Generator().manual_seed(k)
+    D = 4
+    root = torch.randn(*a_batch, D, D, generator=g, dtype=DT).requires_grad_(True)
+    R = torch.randn(*r_batch, D, k, generator=g, dtype=DT).requires_grad_(True)
+    w = torch.randn(*a_batch, D, D, generator=g, dtype=DT)
+
+    def fn(root, R):
+        A = 0.3 * root @ root.mT
+        X, ld = solve_i_plus(A, R)
+        Y, ld2 = solve_i_plus(A, A)  # right-hand side = A: gradient through both arguments
+        return X, ld, (Y * w).sum((-1, -2)) + ld2
+
+    assert torch.autograd.gradcheck(fn, (root, R), eps=1e-6, atol=1e-8)
+    A = 0.3 * root.detach() @ root.detach().mT
+    X, ld = solve_i_plus(A, R.detach())
+    eye = torch.eye(D, dtype=DT)
+    torch.testing.assert_close(X, torch.linalg.solve(A + eye, R.detach().expand(X.shape)), rtol=1e-12,
+                               atol=1e-13)
+    torch.testing.assert_close(ld, torch.logdet(A + eye), rtol=1e-12, atol=1e-13)
+
+
+def test_solve_i_plus_gradient_equals_autograd_through_cholesky():
+    g = torch.Generator().manual_seed(9)
+    D = 6
+    B = torch.randn(D, D, generator=g, dtype=DT)
+    A0, R0 = 1e-3 * B @ B.mT, torch.randn(D, 5, generator=g, dtype=DT)
+    wX, wld = torch.randn(D, 5, generator=g, dtype=DT), 0.7
+
+    def grads(use_closed_form):
+        A, R = A0.clone().requires_grad_(True), R0.clone().requires_grad_(True)
+        if use_closed_form:
+            X, ld = solve_i_plus(A, R)
+        else:
+            L = torch.linalg.cholesky(A + torch.eye(D, dtype=DT))
+            X, ld = torch.cholesky_solve(R, L), _logdet_i_plus(A, L)
+        ((X * wX).sum() + wld * ld).backward()
+        return A.grad, R.grad
+
+    (gA, gR), (rA, rR) = grads(True), grads(False)
+    torch.testing.assert_close(gR, rR, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(gA, 0.5 * (rA + rA.mT), rtol=1e-11, atol=1e-14)  # symmetric directions
 
 
 def _model(variant: str, n: int = 12, D: int = 3, E: int = 3, seed: int = 3):
