@@ -2,7 +2,7 @@
 
 Run: ``python bench/bench_learning.py [--points 300] [--horizon 20] [--source auto|swimmer|synthetic]
 [--max-iterations 100] [--threads N] [--task 1] [--seed 0] [--max-exact-points 300] [--n-inducing M]
-[--inducing-iter K] [--body-state]``.
+[--inducing-iter K] [--body-state] [--steady]``.
 
 Setup: the swimmer learner state (``S = 9``: three rates, three angles, depth, two flipper encoders; the
 angles enter the GP and the policy as sin/cos, so the GP has ``9 + 3 + 8 = 20`` inputs) and ``F = 8``
@@ -14,6 +14,10 @@ sizes (the output says which). One iteration is :meth:`transfer.pilco.PILCOLearn
 dynamics GP on all ``points`` transitions (exact GP: the default sparse threshold is 300 points;
 ``--max-exact-points 100 --n-inducing 100`` measures the FITC sparse GP with 100 pseudo-inputs), optimise
 a 10-basis RBF policy with L-BFGS on the ``horizon``-step analytic rollout, then run one episode.
+With ``--steady`` the learner starts from
+``points - horizon`` transitions and runs one iteration first (its episode brings the data to ``points``);
+the measured iteration is the second, as every iteration of a learning run after the first: its GP fit
+warm-starts from the previous hyperparameters and its policy search continues from the previous policy.
 Reported: fit seconds, optimisation seconds, L-BFGS evaluations, seconds per objective evaluation
 (rollout forward + backward), and the machine.
 """
@@ -132,6 +136,9 @@ def main() -> None:
     ap.add_argument("--max-exact-points", type=int, default=None, help="GP: FITC above this many points")
     ap.add_argument("--n-inducing", type=int, default=None, help="GP: FITC pseudo-inputs")
     ap.add_argument("--inducing-iter", type=int, default=None, help="GP: L-BFGS iterations, pseudo-inputs")
+    ap.add_argument("--steady", action="store_true",
+                    help="measure a learner's second iteration (GP fit warm-started, policy continued), "
+                         "as in a learning run, instead of a fresh learner's first")
     args = ap.parse_args()
     gp_options = {k: v for k, v in (("max_exact_points", args.max_exact_points),
                                     ("n_inducing", args.n_inducing),
@@ -162,7 +169,13 @@ def main() -> None:
     config = LearnerConfig(horizon=args.horizon, n_basis=args.n_basis, max_iterations=args.max_iterations,
                            max_seconds=args.max_seconds, gp_options=gp_options)
     learner = PILCOLearner(robot, task_loss(robot, args.task), config=config, seed=args.seed,
-                           initial_experience=episodes)
+                           initial_experience=episodes[:-1] if args.steady else episodes)
+    if args.steady:  # one iteration at n - T first: its episode brings the data to n, its GP warm-starts
+        t0 = time.perf_counter()
+        first = learner.iterate()
+        print(f"first iteration (n = {first.n_data}, cold GP fit): {time.perf_counter() - t0:.2f} s "
+              f"(fit {first.fit_seconds:.2f} s, {first.optimiser['n_evaluations']} evaluations in "
+              f"{first.optimise_seconds:.2f} s); measured: the next one")
     t0 = time.perf_counter()
     rec = learner.iterate()
     total = time.perf_counter() - t0
@@ -170,7 +183,8 @@ def main() -> None:
     per_eval = rec.optimise_seconds / max(1, opt["n_evaluations"])
     sparse = learner.model.sparse
     m = learner.model.inducing.shape[0] if sparse else rec.n_data
-    print(f"GP: {f'FITC sparse, m = {m} pseudo-inputs' if sparse else 'exact'} on {rec.n_data} points")
+    print(f"GP: {f'FITC sparse, m = {m} pseudo-inputs' if sparse else 'exact'} on {rec.n_data} points"
+          f"{' (warm-started fit)' if args.steady else ''}")
     print(f"fit        {rec.fit_seconds:8.2f} s")
     print(f"optimise   {rec.optimise_seconds:8.2f} s  ({opt['n_evaluations']} objective evaluations, "
           f"{per_eval:.3f} s each = T-step rollout forward + backward; stopped by clock: "
@@ -182,7 +196,7 @@ def main() -> None:
         "source": "synthetic" if isinstance(robot, SyntheticSwimmer) else "swimmer",
         "n": rec.n_data, "T": args.horizon, "threads": torch.get_num_threads(), "fit_s": rec.fit_seconds,
         "optimise_s": rec.optimise_seconds, "evaluations": opt["n_evaluations"], "per_eval_s": per_eval,
-        "iteration_s": total, "sparse": sparse, "centres": m,
+        "iteration_s": total, "sparse": sparse, "centres": m, "steady": args.steady,
     }))
 
 

@@ -321,7 +321,8 @@ class _SolveIPlus(torch.autograd.Function):
     With ``B = (I + A)^-1`` (kept from the forward pass): ``dL/dR = B G_X`` and
     ``dL/dA = sym(g_ld B - B G_X X')``. Autograd through ``cholesky``, ``cholesky_solve`` and the
     log-determinant takes some twenty small ops and two triangular solves per use; this takes four matmuls.
-    The values are those of ``cholesky_solve`` and :func:`_logdet_i_plus` (accurate as ``A -> 0``).
+    ``X`` is ``B R`` (``I + A`` has eigenvalues >= 1, so ``B`` is well conditioned and ``X`` accurate to
+    round-off, also as ``A -> 0``); the log-determinant is :func:`_logdet_i_plus`.
 
     Args (forward): A `... x D x D`, R `... x D x k` (broadcasting against ``A``'s batch).
     Returns X `... x D x k`, log-determinant `...`.
@@ -331,10 +332,11 @@ class _SolveIPlus(torch.autograd.Function):
     def forward(ctx, A, R):  # type: ignore[override]
         eye = _eye(A.shape[-1], A.device)
         L = torch.linalg.cholesky(A + eye)
-        X = torch.cholesky_solve(R, L)
+        B = torch.cholesky_inverse(L)  # I + A has eigenvalues >= 1: its inverse is well conditioned
+        X = B @ R  # for small batched matrices cheaper than cholesky_solve, and B is needed anyway
         ld = _logdet_i_plus(A, L)
         if any(ctx.needs_input_grad):
-            ctx.save_for_backward(torch.cholesky_inverse(L), X)
+            ctx.save_for_backward(B, X)
             ctx.r_shape = R.shape
         return X, ld
 
