@@ -1,4 +1,4 @@
-# A small transfer study: about seven minutes on two cores. One seed: its ranking is one draw of a noisy
+# A small transfer study: about five minutes on two cores. One seed: its ranking is one draw of a noisy
 # learner (results/README.md).
 #
 #   swimgait run studies/quickstart.yaml
