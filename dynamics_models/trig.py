@@ -15,6 +15,7 @@ from typing import Any
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from dynamics_models.moment_match import _to_tensor, validate_gaussian
 
@@ -75,8 +76,26 @@ def trig_moments(
     if e.shape != (A,):
         raise DataError(f"scale has shape {tuple(e.shape)}; expected ({A},) for {A} angles")
     it, sel = _layout(tuple(idx), D, mean.device)
-    m = mean[..., it]  # ... x A
-    s = cov[..., it[:, None], it[None, :]]  # ... x A x A
+    if e.requires_grad:  # amplitudes being differentiated: autograd through the formulas
+        M, S, Vblock = _trig_core(mean[..., it], cov[..., it[:, None], it[None, :]], e)
+    else:
+        M, S, Vblock = _TrigMoments.apply(mean, cov, it, e)
+    V = sel * Vblock[..., None, :]  # ... x D x 2A: row i_k holds (E[e cos], -E[e sin]) of angle k
+    C = cov @ V
+    if return_v:
+        return M, S, C, V
+    return M, S, C
+
+
+def _trig_core(m: Tensor, s: Tensor, e: Tensor) -> tuple[Tensor, ...]:
+    """``M`` `... x 2A`, ``S`` `... x 2A x 2A` and the angle rows of ``V`` (`... x 2A`) from the angles'
+    mean ``m`` `... x A` and covariance ``s`` `... x A x A` (torch ops: differentiable by autograd)."""
+    return _trig_parts(m, s, e)[:3]
+
+
+def _trig_parts(m: Tensor, s: Tensor, e: Tensor) -> tuple[Tensor, ...]:
+    """:func:`_trig_core`'s results followed by the intermediates :class:`_TrigMoments` keeps."""
+    A = m.shape[-1]
     v = torch.diagonal(s, dim1=-2, dim2=-1)  # ... x A
     damp = torch.exp(-0.5 * v)
     es, ec = e * damp * torch.sin(m), e * damp * torch.cos(m)  # E[e sin], E[e cos]
@@ -99,11 +118,84 @@ def trig_moments(
     S = torch.stack([top, bot], dim=-3)  # ... x A x 2 x A x 2
     S = S.reshape(S.shape[:-4] + (2 * A, 2 * A))
     S = 0.5 * (S + S.transpose(-1, -2))
-
-    # V = inv(cov) Cov[x, features]: row i_k holds (E[e cos], -E[e sin]) of angle k, zero elsewhere
     Vblock = torch.stack([ec, -es], dim=-1).flatten(-2)  # ... x 2A
-    V = sel * Vblock[..., None, :]  # ... x D x 2A
-    C = cov @ V
-    if return_v:
-        return M, S, C, V
-    return M, S, C
+    return M, S, Vblock, es, ec, dm, dp, cmin, cplus, smin, splus, ee
+
+
+class _TrigMoments(torch.autograd.Function):
+    """``(M, S, V rows)`` of :func:`_trig_core` from the full ``mean``/``cov``, with a closed-form backward.
+
+    With ``G_ss``, ``G_cc`` and ``G_sc`` the blocks of the symmetrised ``dL/dS``:
+
+        G_cmin = ee (G_ss + G_cc) / 2,  G_cplus = ee (G_cc - G_ss) / 2,  G_splus = G_smin = ee G_sc / 2
+        G_es = g_M,sin - g_V,sin - (G_ss + G_ss') es - G_sc ec,  G_ec = g_M,cos + g_V,cos - (G_cc + G_cc') ec
+               - G_sc' es
+        c-/s-terms ``d (cos, sin)(m_i -+ m_j)`` give the mean through ``-+`` and the covariance through the
+        dampings ``d = exp(-(v_i + v_j -+ 2 s_ij) / 2)``; ``es``, ``ec`` through ``m`` and ``v``.
+
+    Autograd through the formulas takes some 90 ops forward and 130 backward per call; this takes about
+    30 in the backward pass and keeps no graph.
+
+    Args (forward): mean `... x D`, cov `... x D x D`, it `A` angle indices, e `A` amplitudes (fixed).
+    """
+
+    @staticmethod
+    def forward(ctx, mean, cov, it, e):  # type: ignore[override]
+        m, s = mean[..., it], cov[..., it[:, None], it[None, :]]
+        parts = _trig_parts(m, s, e)
+        if any(ctx.needs_input_grad):
+            ctx.save_for_backward(it, m, *parts[3:])
+            ctx.shapes = (mean.shape, cov.shape)
+        return parts[:3]
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gM, gS, gVb):  # type: ignore[override]
+        it, m, es, ec, dm, dp, cmin, cplus, smin, splus, ee = ctx.saved_tensors
+        A = m.shape[-1]
+        batch = torch.broadcast_shapes(m.shape[:-1], dm.shape[:-2])
+        zA = m.new_zeros(batch + (A,))
+        g_es, g_ec = zA.clone(), zA.clone()
+        if gM is not None:
+            g_es = g_es + gM[..., 0::2]
+            g_ec = g_ec + gM[..., 1::2]
+        if gVb is not None:  # V rows: (ec, -es)
+            g_ec = g_ec + gVb[..., 0::2]
+            g_es = g_es - gVb[..., 1::2]
+        g_s = m.new_zeros(batch + (A, A))
+        g_m = zA.clone()
+        if gS is not None:
+            G = 0.5 * (gS + gS.transpose(-1, -2))
+            G = G.reshape(batch + (A, 2, A, 2))
+            Gss, Gsc = G[..., :, 0, :, 0], G[..., :, 0, :, 1] + G[..., :, 1, :, 0].transpose(-1, -2)
+            Gcc = G[..., :, 1, :, 1]
+            g_es = g_es - ((Gss + Gss.transpose(-1, -2)) @ es[..., None]).squeeze(-1) - (
+                Gsc @ ec[..., None]).squeeze(-1)
+            g_ec = g_ec - ((Gcc + Gcc.transpose(-1, -2)) @ ec[..., None]).squeeze(-1) - (
+                Gsc.transpose(-1, -2) @ es[..., None]).squeeze(-1)
+            g_cmin, g_cplus, g_sin = 0.5 * ee * (Gss + Gcc), 0.5 * ee * (Gcc - Gss), 0.5 * ee * Gsc
+            # cmin = dm cos(m_i - m_j), smin = dm sin(m_i - m_j); likewise + with dp
+            g_dif = g_sin * cmin - g_cmin * smin  # d / d (m_i - m_j)
+            g_sum = g_sin * cplus - g_cplus * splus  # d / d (m_i + m_j)
+            g_m = g_m + (g_dif + g_sum).sum(-1) + (g_sum - g_dif).sum(-2)
+            gdm = (g_cmin * cmin + g_sin * smin)  # g_dm * dm (cmin = dm cos, smin = dm sin)
+            gdp = (g_cplus * cplus + g_sin * splus)
+            g_s = g_s + gdm - gdp  # d dm / d s_ij = dm, d dp / d s_ij = -dp
+            g_v = -0.5 * ((gdm + gdp).sum(-1) + (gdm + gdp).sum(-2))
+        else:
+            g_v = zA.clone()
+        # es = e exp(-v/2) sin m, ec = e exp(-v/2) cos m
+        g_m = g_m + g_es * ec - g_ec * es
+        g_v = g_v - 0.5 * (g_es * es + g_ec * ec)
+        g_s = g_s + torch.diag_embed(g_v)
+        mean_shape, cov_shape = ctx.shapes
+        g_mean = g_cov = None
+        if ctx.needs_input_grad[0]:
+            g_mean = m.new_zeros(batch + mean_shape[-1:])
+            g_mean[..., it] = g_m
+            g_mean = g_mean.sum_to_size(mean_shape)
+        if ctx.needs_input_grad[1]:
+            g_cov = m.new_zeros(batch + cov_shape[-2:])
+            g_cov[..., it[:, None], it[None, :]] = g_s
+            g_cov = g_cov.sum_to_size(cov_shape)
+        return g_mean, g_cov, None, None

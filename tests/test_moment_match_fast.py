@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dynamics_models import GPMomentMatcher, _fused
+from dynamics_models import GPMomentMatcher, _fused, trig_moments
 from dynamics_models.moment_match import _logdet_i_plus, _QContract, solve_i_plus
 
 DT = torch.float64
@@ -284,4 +284,29 @@ def test_shared_rbf_moments_cap_far_centres_like_the_general_matcher():
     ref = GPMomentMatcher.from_beta(centres, w, ell.expand(F, D), torch.ones(F, dtype=DT))
     M0, S0, _, V0 = ref(mean, cov, validate=False, return_v=True)
     for a, b in ((M, M0), (S, S0), (V, V0)):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize(("batch", "D", "angles"), [((), 9, [3, 4, 5]), ((3,), 6, [0, 2]), ((2,), 4, [1])])
+def test_trig_moments_closed_form_backward_equals_autograd_and_gradcheck(batch, D, angles):
+    """The closed-form backward of the sin/cos moments (fixed amplitudes) against finite differences and
+    against autograd through the same formulas (taken when the amplitudes need a gradient)."""
+    g = torch.Generator().manual_seed(D)
+    root = (0.4 * torch.randn(*batch, D, D, generator=g, dtype=DT)).requires_grad_(True)
+    mean = torch.randn(*batch, D, generator=g, dtype=DT).requires_grad_(True)
+
+    def fn(mean, root, scale=None):
+        cov = root @ root.mT + 0.01 * torch.eye(D, dtype=DT)
+        return trig_moments(mean, cov, angles, scale=scale, return_v=True, validate=False)
+
+    assert torch.autograd.gradcheck(fn, (mean, root), eps=1e-6, atol=1e-8)
+    outs = fn(mean, root)
+    w = [torch.randn(o.shape, generator=g, dtype=DT) for o in outs]
+    closed = torch.autograd.grad(sum((o * x).sum() for o, x in zip(outs, w, strict=True)), (mean, root))
+    ones = torch.ones(len(angles), dtype=DT, requires_grad=True)  # forces autograd through the formulas
+    ref_outs = fn(mean, root, ones)
+    ref = torch.autograd.grad(sum((o * x).sum() for o, x in zip(ref_outs, w, strict=True)), (mean, root))
+    for a, b in zip(outs, ref_outs, strict=True):
+        assert torch.equal(a, b)
+    for a, b in zip(closed, ref, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)
