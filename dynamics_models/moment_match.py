@@ -493,14 +493,24 @@ def _fused_args(left: Tensor, right: Tensor, wl: Tensor, wr: Tensor, Wc: Tensor 
         wl.expand(left.shape[:-1]).reshape(flat).contiguous(),
         wr.expand(left.shape[:-1]).reshape(flat).contiguous(),
     ]
-    if Wc is not None:
-        if Wc.dtype != torch.float64 or Wc.device.type != "cpu":
-            return None
-        nw = math.prod(Wc.shape[:-3])
-        if nw != 1 and Wc.shape[:-3] != batch:
-            Wc = Wc.expand(batch + Wc.shape[-3:])
-        Wc = Wc.reshape(-1, *Wc.shape[-3:]).contiguous()
-    return kern, (*args, Wc)
+    if Wc is not None and (Wc.dtype != torch.float64 or Wc.device.type != "cpu"):
+        return None
+    return kern, (*args, _flat_wc(Wc, batch))
+
+
+def _flat(t: Tensor, batch: torch.Size, tail: tuple[int, ...]) -> Tensor:
+    """``t`` broadcast to ``batch + tail`` and flattened to a contiguous `N x tail` (the kernel's layout)."""
+    return t.expand(batch + tail).reshape((-1,) + tail).contiguous()
+
+
+def _flat_wc(Wc: Tensor | None, batch: torch.Size) -> Tensor | None:
+    """``Wc`` `... x nd x m x m` as the kernel takes it: `1 x nd x m x m` when shared by the whole batch,
+    else broadcast to ``batch`` and flattened (`N x nd x m x m`); contiguous."""
+    if Wc is None:
+        return None
+    if math.prod(Wc.shape[:-3]) != 1 and Wc.shape[:-3] != batch:
+        Wc = Wc.expand(batch + Wc.shape[-3:])
+    return Wc.reshape(-1, *Wc.shape[-3:]).contiguous()
 
 
 class _PairOperands(torch.autograd.Function):
@@ -557,12 +567,9 @@ def _pair_operands(u: Tensor, T: Tensor, g: Tensor, const: Tensor, pairs: _Pairs
         return _pair_operands_torch(u, T, g, const, pairs.ia, pairs.ib)
     batch = torch.broadcast_shapes(u.shape[:-3], T.shape[:-3], g.shape[:-2], const.shape[:-1])
     E, m, P = u.shape[-3], u.shape[-2], T.shape[-3]
-
-    def flat(t: Tensor, tail: tuple[int, ...]) -> Tensor:
-        return t.expand(batch + tail).reshape((-1,) + tail).contiguous()
-
     left, right = _PairOperands.apply(
-        flat(u, (E, m, D)), flat(T, (P, D, D)), flat(g, (E, m)), flat(const, (P,)), pairs.ia, pairs.ib, kern
+        _flat(u, batch, (E, m, D)), _flat(T, batch, (P, D, D)), _flat(g, batch, (E, m)),
+        _flat(const, batch, (P,)), pairs.ia, pairs.ib, kern,
     )
     return left.view(batch + left.shape[1:]), right.view(batch + right.shape[1:])
 
@@ -640,17 +647,10 @@ def _pair_contract(kern: _fused.Kernel, u: Tensor, shift: Tensor, T: Tensor, g: 
                                    const.shape[:-1], wl.shape[:-2], wr.shape[:-2])
     E, m, D = u.shape[-3:]
     P = T.shape[-3]
-
-    def flat(t: Tensor, tail: tuple[int, ...]) -> Tensor:
-        return t.expand(batch + tail).reshape((-1,) + tail).contiguous()
-
-    if Wc is not None:
-        if math.prod(Wc.shape[:-3]) != 1 and Wc.shape[:-3] != batch:
-            Wc = Wc.expand(batch + Wc.shape[-3:])
-        Wc = Wc.reshape(-1, *Wc.shape[-3:]).contiguous()
     val = _PairContract.apply(
-        flat(u, (E, m, D)), flat(shift, (E, D)), flat(T, (P, D, D)), flat(g, (E, m)), flat(const, (P,)),
-        flat(wl, (P, m)), flat(wr, (P, m)), Wc, pairs.ia, pairs.ib, kern,
+        _flat(u, batch, (E, m, D)), _flat(shift, batch, (E, D)), _flat(T, batch, (P, D, D)),
+        _flat(g, batch, (E, m)), _flat(const, batch, (P,)), _flat(wl, batch, (P, m)),
+        _flat(wr, batch, (P, m)), _flat_wc(Wc, batch), pairs.ia, pairs.ib, kern,
     )
     return val.view(batch + (P,))
 

@@ -77,7 +77,7 @@ def trig_moments(
         raise DataError(f"scale has shape {tuple(e.shape)}; expected ({A},) for {A} angles")
     it, sel = _layout(tuple(idx), D, mean.device)
     if e.requires_grad:  # amplitudes being differentiated: autograd through the formulas
-        M, S, Vblock = _trig_core(mean[..., it], cov[..., it[:, None], it[None, :]], e)
+        M, S, Vblock = _trig_parts(mean[..., it], cov[..., it[:, None], it[None, :]], e)[:3]
     else:
         M, S, Vblock = _TrigMoments.apply(mean, cov, it, e)
     V = sel * Vblock[..., None, :]  # ... x D x 2A: row i_k holds (E[e cos], -E[e sin]) of angle k
@@ -87,14 +87,10 @@ def trig_moments(
     return M, S, C
 
 
-def _trig_core(m: Tensor, s: Tensor, e: Tensor) -> tuple[Tensor, ...]:
-    """``M`` `... x 2A`, ``S`` `... x 2A x 2A` and the angle rows of ``V`` (`... x 2A`) from the angles'
-    mean ``m`` `... x A` and covariance ``s`` `... x A x A` (torch ops: differentiable by autograd)."""
-    return _trig_parts(m, s, e)[:3]
-
-
 def _trig_parts(m: Tensor, s: Tensor, e: Tensor) -> tuple[Tensor, ...]:
-    """:func:`_trig_core`'s results followed by the intermediates :class:`_TrigMoments` keeps."""
+    """``M`` `... x 2A`, ``S`` `... x 2A x 2A` and the angle rows of ``V`` (`... x 2A`) from the angles'
+    mean ``m`` `... x A` and covariance ``s`` `... x A x A` (torch ops: differentiable by autograd),
+    followed by the intermediates :class:`_TrigMoments` keeps for its backward pass."""
     A = m.shape[-1]
     v = torch.diagonal(s, dim1=-2, dim2=-1)  # ... x A
     damp = torch.exp(-0.5 * v)
@@ -123,7 +119,7 @@ def _trig_parts(m: Tensor, s: Tensor, e: Tensor) -> tuple[Tensor, ...]:
 
 
 class _TrigMoments(torch.autograd.Function):
-    """``(M, S, V rows)`` of :func:`_trig_core` from the full ``mean``/``cov``, with a closed-form backward.
+    """``(M, S, V rows)`` of :func:`_trig_parts` from the full ``mean``/``cov``, with a closed-form backward.
 
     With ``G_ss``, ``G_cc`` and ``G_sc`` the blocks of the symmetrised ``dL/dS``:
 
@@ -154,8 +150,8 @@ class _TrigMoments(torch.autograd.Function):
         it, m, es, ec, dm, dp, cmin, cplus, smin, splus, ee = ctx.saved_tensors
         A = m.shape[-1]
         batch = torch.broadcast_shapes(m.shape[:-1], dm.shape[:-2])
-        zA = m.new_zeros(batch + (A,))
-        g_es, g_ec = zA.clone(), zA.clone()
+        zA = m.new_zeros(batch + (A,))  # the gradients below are built out of place: one zero serves all
+        g_es, g_ec = zA, zA
         if gM is not None:
             g_es = g_es + gM[..., 0::2]
             g_ec = g_ec + gM[..., 1::2]
@@ -163,7 +159,7 @@ class _TrigMoments(torch.autograd.Function):
             g_ec = g_ec + gVb[..., 0::2]
             g_es = g_es - gVb[..., 1::2]
         g_s = m.new_zeros(batch + (A, A))
-        g_m = zA.clone()
+        g_m = zA
         if gS is not None:
             G = 0.5 * (gS + gS.transpose(-1, -2))
             G = G.reshape(batch + (A, 2, A, 2))
@@ -183,7 +179,7 @@ class _TrigMoments(torch.autograd.Function):
             g_s = g_s + gdm - gdp  # d dm / d s_ij = dm, d dp / d s_ij = -dp
             g_v = -0.5 * ((gdm + gdp).sum(-1) + (gdm + gdp).sum(-2))
         else:
-            g_v = zA.clone()
+            g_v = zA
         # es = e exp(-v/2) sin m, ec = e exp(-v/2) cos m
         g_m = g_m + g_es * ec - g_ec * es
         g_v = g_v - 0.5 * (g_es * es + g_ec * ec)
