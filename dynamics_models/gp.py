@@ -243,6 +243,10 @@ class GPDynamicsModel:
         fitter: ``"direct"`` (default): scipy L-BFGS-B per output on :func:`curbed_exact_nlml` (analytic
             gradients, log parameters, the noise floor as a bound); ``"botorch"``: the original botorch /
             gpytorch batched fit (same objective and constraints; ~20-50x slower), kept for comparison.
+        ignored_states: names of state entries the dynamics do not depend on, left out of the GP inputs
+            (pilcoV0.9's ``dyni`` lists the entries kept). The model still predicts their differences.
+            For example ``("yaw",)`` for a swimmer at fixed depth in still water, whose dynamics are the
+            same at every heading: data gathered at one heading then informs every other.
         prior_mean: None (zero prior mean), a fitted :class:`GPDynamicsModel` (e.g. fitted to simulator
             data; its posterior mean is used as this model's prior mean, and :meth:`predict_moments` stays
             exact), or a callable ``prior(x (N, S), u (N, F)) -> (N, S)`` on float64 tensors (then only
@@ -271,6 +275,7 @@ class GPDynamicsModel:
         max_hyp_points: int = 1000,
         warm_start: bool = True,
         fitter: str = "direct",
+        ignored_states: Sequence[str] = (),
         prior_mean: GPDynamicsModel | PriorMean | None = None,
         name: str = "dynamics GP",
     ) -> None:
@@ -292,9 +297,24 @@ class GPDynamicsModel:
             raise ConfigError(f"fitter must be 'direct' or 'botorch', got {fitter!r}")
         if not 0 <= restarts < max_attempts:
             raise ConfigError(f"restarts ({restarts}) must be in 0..max_attempts-1 ({max_attempts - 1})")
+        if isinstance(ignored_states, str):
+            ignored_states = (ignored_states,)
+        ignored = tuple(str(n) for n in ignored_states)
+        unknown = [n for n in ignored if n not in state_space.names]
+        if unknown or len(set(ignored)) != len(ignored) or len(ignored) == state_space.dim:
+            raise ConfigError(
+                f"ignored_states {list(ignored)}: must be distinct names of state entries "
+                f"({', '.join(state_space.names)}), not all of them; unknown: {unknown}"
+            )
         if isinstance(prior_mean, GPDynamicsModel):
             if prior_mean.state_space != state_space or prior_mean.command_dim != command_dim:
                 raise ConfigError(f"prior_mean {prior_mean.name!r} models a different state/command layout")
+            theirs = list(prior_mean.options.get("ignored_states", ()))
+            if tuple(theirs) != ignored:
+                raise ConfigError(
+                    f"prior_mean {prior_mean.name!r} ignores states {theirs} but this model ignores "
+                    f"{list(ignored)}: the analytic sum of the two needs the same GP inputs"
+                )
             if not prior_mean.is_fitted:
                 raise ConfigError(f"prior_mean {prior_mean.name!r} must be fitted first")
         elif prior_mean is not None and not callable(prior_mean):
@@ -317,12 +337,14 @@ class GPDynamicsModel:
             "max_hyp_points": int(max_hyp_points),
             "warm_start": bool(warm_start),
             "fitter": str(fitter),
+            "ignored_states": list(ignored),
         }
         self.prior_mean = prior_mean
         self.name = name
         S = state_space.dim
-        self._angles = list(state_space.angle_indices)
-        self._plain = [i for i in range(S) if i not in set(self._angles)]
+        skip = {state_space.names.index(n) for n in ignored}
+        self._angles = [i for i in state_space.angle_indices if i not in skip]  # angles in the GP inputs
+        self._plain = [i for i in range(S) if i not in set(state_space.angle_indices) | skip]
         self._state: dict[str, Tensor | None] | None = None
         self._matcher: GPMomentMatcher | None = None
         self.fit_log: list[str] = []
@@ -341,8 +363,9 @@ class GPDynamicsModel:
 
     @property
     def gp_input_dim(self) -> int:
-        """``D_gp = S + A + F``: GP inputs with every angle replaced by its sin and cos."""
-        return self.state_dim + len(self._angles) + self.command_dim
+        """``D_gp = S' + A + F``: GP inputs (the ``S'`` state entries not ignored) with every angle replaced
+        by its sin and cos."""
+        return len(self._plain) + 2 * len(self._angles) + self.command_dim
 
     @property
     def gp_input_names(self) -> list[str]:

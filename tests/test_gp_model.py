@@ -249,6 +249,91 @@ def test_to_dict_round_trip(pend_model):
 
 
 # ---------------------------------------------------------------------------------------------------------
+# ignored states (pilco's dyni): a heading the dynamics do not depend on
+# ---------------------------------------------------------------------------------------------------------
+HEAD = StateSpace(("rate", "angle", "heading"), ("rad/s", "rad", "rad"), angle_indices=(1, 2))
+
+
+def head_step(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """A pendulum whose heading integrates its rate: ``Delta`` does not depend on the heading."""
+    d = pend_step(x[..., :2], u)
+    return np.concatenate([d, (0.05 * x[..., 0] + 0.03 * np.cos(x[..., 1]))[..., None]], axis=-1)
+
+
+def head_episodes(n_eps: int, seed: int = 0) -> list[Episode]:
+    """Episodes whose heading stays within about 1.5 rad of 0."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n_eps):
+        x = np.array([rng.normal(0, 0.7), rng.normal(0, 0.7), rng.normal(0, 0.1)])
+        xs, us = [x], []
+        for _ in range(15):
+            u = rng.uniform(-2, 2, 1)
+            x = x + head_step(x, u) + rng.normal(0.0, 0.01, 3)
+            xs.append(x)
+            us.append(u)
+        out.append(Episode(np.array(xs), np.array(us), {"seed": seed}))
+    return out
+
+
+def test_ignored_state_leaves_the_gp_inputs_and_generalises_over_it():
+    eps = head_episodes(8)
+    assert max(np.abs(e.states[:, 2]).max() for e in eps) < 2.0
+    full = GPDynamicsModel(HEAD, 1, seed=0).fit(eps)
+    inv = GPDynamicsModel(HEAD, 1, seed=0, ignored_states=("heading",)).fit(eps)
+    assert inv.gp_input_names == ["rate", "sin(angle)", "cos(angle)", "u[0]"] and inv.gp_input_dim == 4
+    assert full.gp_input_dim == 6 and inv.train_inputs.shape[1] == 4
+    # the prediction is the same at every heading, so data near heading 0 serves heading 3 (never visited)
+    rng = np.random.default_rng(1)
+    x = np.column_stack([rng.normal(0, 0.5, 200), rng.normal(0, 0.5, 200), np.full(200, 3.0)])
+    u = rng.uniform(-1.5, 1.5, (200, 1))
+    mu3, var3 = inv.predict(x, u)
+    x0 = x.copy()
+    x0[:, 2] = 0.0
+    mu0, var0 = inv.predict(x0, u)
+    torch.testing.assert_close(mu3, mu0, rtol=0, atol=0)
+    torch.testing.assert_close(var3, var0, rtol=0, atol=0)
+    truth = head_step(x, u)
+    err_inv = np.sqrt(((mu3.numpy() - truth) ** 2).mean(0))
+    err_full = np.sqrt(((full.predict(x, u)[0].numpy() - truth) ** 2).mean(0))
+    assert (err_inv < 0.2 * truth.std(0)).all(), err_inv
+    assert (err_full > 2 * err_inv).all(), (err_full, err_inv)
+    # moments at a point are the point prediction; uncertain inputs stay close to Monte Carlo, including
+    # the rows of Cov[(x, u), Delta] of the ignored heading (here correlated with the rate and the command)
+    mean = torch.tensor([0.3, 2.5, 3.0, -0.4], dtype=DT)
+    M, S, C = inv.predict_moments(mean, torch.zeros(4, 4, dtype=DT))
+    mu, var = inv.predict(mean[None, :3], mean[None, 3:])
+    torch.testing.assert_close(M, mu[0], rtol=1e-8, atol=1e-10)
+    torch.testing.assert_close(S, torch.diag(var[0]), rtol=1e-6, atol=1e-10)
+    cov = torch.tensor([[0.04, 0.0, 0.02, 0.0], [0.0, 0.05, 0.0, 0.0], [0.02, 0.0, 0.03, 0.04],
+                        [0.0, 0.0, 0.04, 0.09]], dtype=DT)
+    M, S, C = inv.predict_moments(mean, cov)
+    Mm, _, Sm, _, Cm, _ = mc_delta(inv, mean, cov)
+    scale = Sm.diagonal().sqrt()
+    assert bool(((M - Mm).abs() < 0.05 * scale).all()), (M, Mm)
+    assert bool(((S - Sm).abs() < 0.05 * scale[:, None] * scale[None, :]).all()), (S, Sm)
+    assert bool(((C - Cm).abs() < 0.05 * cov.diagonal().sqrt()[:, None] * scale[None, :]).all()), (C, Cm)
+    assert float(Cm[2].abs().max()) > 0.01  # the heading rows are not trivially zero
+    # persistence keeps the layout
+    restored = GPDynamicsModel.from_dict(inv.to_dict())
+    assert restored.gp_input_names == inv.gp_input_names
+    for a, b in zip(inv.predict_moments(mean, cov), restored.predict_moments(mean, cov), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_ignored_states_are_validated():
+    with pytest.raises(ConfigError, match=r"ignored_states \['speed'\].*rate, angle, heading.*unknown"):
+        GPDynamicsModel(HEAD, 1, ignored_states=("speed",))
+    with pytest.raises(ConfigError, match="not all of them"):
+        GPDynamicsModel(HEAD, 1, ignored_states=("rate", "angle", "heading"))
+    with pytest.raises(ConfigError, match="distinct"):
+        GPDynamicsModel(HEAD, 1, ignored_states=("heading", "heading"))
+    prior = GPDynamicsModel(HEAD, 1, seed=0).fit(head_episodes(2))
+    with pytest.raises(ConfigError, match=r"ignores states \[\] but this model ignores \['heading'\]"):
+        GPDynamicsModel(HEAD, 1, ignored_states="heading", prior_mean=prior)
+
+
+# ---------------------------------------------------------------------------------------------------------
 # prior mean
 # ---------------------------------------------------------------------------------------------------------
 def test_gp_prior_mean_learns_residual_and_propagates_exactly(flat_model):

@@ -127,6 +127,15 @@ def test_unknown_profile_and_hydro_names() -> None:
     assert "thrust_gain" in msg and "range" in msg
 
 
+def test_gp_options_are_checked() -> None:
+    msg = _error("learning:\n  gp: {max_exact: 100}\n")
+    assert "bad.yaml:2" in msg and "max_exact_points" in msg
+    msg = _error("learning:\n  gp:\n    ignored_states: [heading]\n")
+    assert "bad.yaml:2" in msg and "heading" in msg and "yaw" in msg and "back_left_encoder" in msg
+    study = study_from_yaml("learning:\n  gp: {ignored_states: [yaw]}\n")
+    assert study.learning.learner_options()["gp_options"] == {"ignored_states": ["yaw"]}
+
+
 def test_negative_counts() -> None:
     msg = _error("name: x\nseeds: -1\n")
     assert "bad.yaml:2" in msg and "seeds" in msg

@@ -27,6 +27,7 @@ from dynamics_models import GPDynamicsModel
 from sim.errors import ConfigError
 from sim.hydro import HydroParams
 from sim.robots import DEFAULT_TARGET_PROFILE, TARGET_PROFILES
+from sim.sensors import BODY_STATE, encoder_name
 from sim.tasks import TASKS, get_task
 
 Experience = Literal["REAL-RAND", "SIM-RAND", "SIM-ALL", "MIXED-ALL"]
@@ -199,6 +200,14 @@ class LearningOptions(BaseModel):
         unknown = [k for k in value if k not in valid]
         if unknown:
             raise ValueError(f"unknown GP option(s) {unknown}; valid: {', '.join(sorted(valid))}")
+        if "ignored_states" in value:
+            names = value["ignored_states"]
+            states = BODY_STATE.names + tuple(encoder_name(f) for f in get_args(Flipper))
+            if not isinstance(names, list) or not all(isinstance(n, str) and n in states for n in names):
+                raise ValueError(
+                    f"ignored_states must be a list of swimmer state names (got {names!r}); valid: "
+                    f"{', '.join(states)}"
+                )
         return value
 
     def learner_options(self) -> dict[str, Any]:
