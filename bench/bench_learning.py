@@ -166,8 +166,10 @@ def main() -> None:
           f"n = {n} transitions from {n_episodes} episodes ({sim_s:.1f} s to simulate), T = {args.horizon}, "
           f"{args.n_basis} RBF basis functions")
 
+    encoders = tuple(n for n in robot.state_space.names if n.endswith("_encoder"))  # a study's default
     config = LearnerConfig(horizon=args.horizon, n_basis=args.n_basis, max_iterations=args.max_iterations,
-                           max_seconds=args.max_seconds, gp_options=gp_options)
+                           max_seconds=args.max_seconds, gp_options=gp_options,
+                           process_noise=encoders or False)
     learner = PILCOLearner(robot, task_loss(robot, args.task), config=config, seed=args.seed,
                            initial_experience=episodes[:-1] if args.steady else episodes)
     if args.steady:  # one iteration at n - T first: its episode brings the data to n, its GP warm-starts

@@ -1,7 +1,8 @@
 """Tabula rasa PILCO on the swimmer: does task 1 (U-turn) get learned with two flippers?
 
 Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1] [--out runs/learn]
-[--gp JSON] [--restarts R] [--max-iterations N] [--max-seconds S] [--body-state] [--rate-weight W]``.
+[--gp JSON] [--restarts R] [--max-iterations N] [--max-seconds S] [--body-state] [--rate-weight W]
+[--process-noise [NAME ...] | --no-process-noise]``.
 For each seed: J random bootstrap episodes on the source simulator, then N learning iterations. Prints the
 learning curve (cumulative loss per episode, predicted loss, data size, fit/optimise seconds), the final
 yaw against the target, and the issue-3 criterion: mean loss of the last three iterations at most half
@@ -25,6 +26,15 @@ from sim.tasks import get_task
 from transfer.pilco import LearnerConfig, PILCOLearner, SaturatingLoss
 
 
+def process_noise(args: argparse.Namespace, robot) -> bool | tuple[str, ...]:
+    """``LearnerConfig.process_noise`` from the flags (default: as a study, the encoders in the state)."""
+    if args.no_process_noise:
+        return False
+    if args.process_noise is None:
+        return tuple(n for n in robot.state_space.names if n.endswith("_encoder"))
+    return tuple(args.process_noise) if args.process_noise else True
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
@@ -35,7 +45,10 @@ def main() -> None:
     parser.add_argument("--max-iterations", type=int, default=60, help="L-BFGS iterations per optimisation")
     parser.add_argument("--max-seconds", type=float, default=120.0, help="time budget per optimisation")
     parser.add_argument("--restarts", type=int, default=0, help="extra optimiser starts from random policies")
-    parser.add_argument("--process-noise", action="store_true", help="LearnerConfig.process_noise")
+    parser.add_argument("--process-noise", nargs="*", default=None, metavar="NAME",
+                        help="LearnerConfig.process_noise: alone, every state entry; with names, those "
+                        "entries; not given: the studies' default (the flipper encoders, when in the state)")
+    parser.add_argument("--no-process-noise", action="store_true", help="no process noise (pilcoV0.9)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--body-state", action="store_true",
                         help="learner state without the flipper encoders (encoders_in_state=False)")
@@ -68,7 +81,7 @@ def main() -> None:
             max_iterations=args.max_iterations,
             max_seconds=args.max_seconds,
             restarts=args.restarts,
-            process_noise=args.process_noise,
+            process_noise=process_noise(args, robot),
             gp_options=json.loads(args.gp),
         )
         learner = PILCOLearner(robot, loss, config=config, seed=seed)

@@ -42,8 +42,11 @@ log = logging.getLogger(__name__)
 _SOURCE = Path(__file__).with_name("_qcontract.c")
 _FLAGS = ["-O3", "-march=native", "-std=gnu11", "-fPIC", "-shared", "-fno-math-errno"]
 _OPENMP = "-fopenmp"  # dropped (one thread) when the compiler cannot link OpenMP
+_LIBS = ["-lm"]
 MAX_K = 32
 """Largest augmented input width ``K = D + 2`` the backward kernel handles (larger: the torch path)."""
+MAX_ANGLES = 64
+"""Most angles the sin/cos moments kernel handles (more: the torch path)."""
 
 _D = ctypes.c_void_p
 _I = ctypes.c_int64
@@ -83,7 +86,8 @@ def build(force: bool = False) -> Path:
         raise RuntimeError("no C compiler found ($CC, cc, gcc or clang): the fused kernel cannot be built")
     version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
     key = hashlib.sha256(
-        _SOURCE.read_bytes() + " ".join([*_FLAGS, _OPENMP]).encode() + version.encode() + _cpu_id().encode()
+        _SOURCE.read_bytes() + " ".join([*_FLAGS, _OPENMP, *_LIBS]).encode() + version.encode()
+        + _cpu_id().encode()
     ).hexdigest()[:16]
     out = cache_dir() / f"qcontract-{key}.so"
     if out.exists() and not force:
@@ -92,11 +96,13 @@ def build(force: bool = False) -> Path:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
     try:
-        res = subprocess.run([cc, *_FLAGS, _OPENMP, str(_SOURCE), "-o", tmp], capture_output=True, text=True)
+        res = subprocess.run([cc, *_FLAGS, _OPENMP, str(_SOURCE), "-o", tmp, *_LIBS], capture_output=True,
+                             text=True)
         if res.returncode != 0:
             log.warning("compiling %s with OpenMP failed, building it single-threaded:\n%s", _SOURCE.name,
                         res.stderr.strip())
-            res = subprocess.run([cc, *_FLAGS, str(_SOURCE), "-o", tmp], capture_output=True, text=True)
+            res = subprocess.run([cc, *_FLAGS, str(_SOURCE), "-o", tmp, *_LIBS], capture_output=True,
+                                 text=True)
         if res.returncode != 0:
             raise RuntimeError(f"compiling {_SOURCE.name} with {cc} failed:\n{res.stderr.strip()}")
         os.replace(tmp, out)  # atomic: concurrent builders each write their own file
@@ -118,6 +124,8 @@ class Kernel:
         lib.po_forward.argtypes, lib.po_forward.restype = [_I] * 5 + [_D] * 8, None
         lib.po_backward.argtypes, lib.po_backward.restype = [_I] * 5 + [_D] * 11, None
         lib.pc_parts.argtypes, lib.pc_parts.restype = [_I] * 5 + [_D] * 12, None
+        lib.tm_forward.argtypes, lib.tm_forward.restype = [_I] * 3 + [_D] * 7, None
+        lib.tm_backward.argtypes, lib.tm_backward.restype = [_I] * 3 + [_D] * 9, None
         self._lib, self.path = lib, path
 
     def set_threads(self, n: int) -> None:
@@ -207,6 +215,28 @@ class Kernel:
                            wr.data_ptr(), yl.data_ptr(), ca.data_ptr(), r.data_ptr(), c.data_ptr(),
                            NT.data_ptr(), uar.data_ptr(), ubc.data_ptr())
         return r, c, NT, uar, ubc
+
+    def trig_moments(self, mean: Tensor, cov: Tensor, it: Tensor, e: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``M`` `N x 2A`, ``S`` `N x 2A x 2A` and the angle rows of ``V`` `N x 2A` of the sin/cos features
+        (``tm_forward`` in the source) for contiguous ``mean`` `N x D`, ``cov`` `N x D x D`, int64 angle
+        indices ``it`` `A` (at most :data:`MAX_ANGLES`) and amplitudes ``e`` `A`."""
+        N, D = mean.shape
+        A = it.shape[0]
+        M, S, Vb = mean.new_empty(N, 2 * A), mean.new_empty(N, 2 * A, 2 * A), mean.new_empty(N, 2 * A)
+        self._lib.tm_forward(N, D, A, mean.data_ptr(), cov.data_ptr(), it.data_ptr(), e.data_ptr(),
+                             M.data_ptr(), S.data_ptr(), Vb.data_ptr())
+        return M, S, Vb
+
+    def trig_moments_backward(self, mean: Tensor, cov: Tensor, it: Tensor, e: Tensor, gM: Tensor | None,
+                              gS: Tensor | None, gVb: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Gradients `N x D` and `N x D x D` of :meth:`trig_moments` for incoming ``gM``, ``gS``, ``gVb``
+        (contiguous, or None for zero)."""
+        N, D = mean.shape
+        gmean, gcov = torch.empty_like(mean), torch.empty_like(cov)
+        ptr = [None if g is None else g.data_ptr() for g in (gM, gS, gVb)]
+        self._lib.tm_backward(N, D, it.shape[0], mean.data_ptr(), cov.data_ptr(), it.data_ptr(), e.data_ptr(),
+                              *ptr, gmean.data_ptr(), gcov.data_ptr())
+        return gmean, gcov
 
     def elementwise(self, x: Tensor, which: str) -> Tensor:
         """The kernel's own ``expm1`` or ``exp`` (arguments clamped to [-700, 700]), for testing."""

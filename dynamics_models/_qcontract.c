@@ -25,6 +25,7 @@
  */
 #include <stdint.h>
 #include <stdlib.h>
+#include <math.h>
 #include <string.h>
 
 typedef double v8 __attribute__((vector_size(64), aligned(8)));
@@ -541,6 +542,128 @@ void pc_parts(int64_t N, int64_t E, int64_t P, int64_t m, int64_t D, const doubl
                 double *row = Nk + e * D;
                 for (int64_t q = 0; q < D; q++) row[q] += xe * t[q] + ye * h[q];
             }
+        }
+    }
+}
+
+/* ---- sin/cos moments of Gaussian angles (dynamics_models.trig._TrigMomentsFused) ---------------------
+ * For each of N items (mean D, cov D x D, contiguous) and the A angle entries it[k] with amplitudes e[k]:
+ *
+ *     es_k = e_k exp(-v_k / 2) sin m_k,  ec_k = e_k exp(-v_k / 2) cos m_k      (m = mean[it], v = diag s)
+ *     dm_kl = exp(-(v_k + v_l - 2 s_kl) / 2),  dp_kl = exp(-(v_k + v_l + 2 s_kl) / 2)
+ *     Cov[sin_k, sin_l] = ee (dm cos(m_k - m_l) - dp cos(m_k + m_l)) / 2 - es_k es_l
+ *     Cov[cos_k, cos_l] = ee (dm cos(m_k - m_l) + dp cos(m_k + m_l)) / 2 - ec_k ec_l
+ *     Cov[sin_k, cos_l] = ee (dp sin(m_k + m_l) + dm sin(m_k - m_l)) / 2 - es_k ec_l
+ *
+ * laid out interleaved: M (N x 2A) = (es_k, ec_k), S (N x 2A x 2A), Vb (N x 2A) = (ec_k, -es_k).
+ * tm_backward gives d/dmean (N x D) and d/dcov (N x D x D, nonzero only at the angle entries) for incoming
+ * gM, gS, gVb (each may be NULL), with the formulas of trig._TrigMoments.backward. A at most 64. */
+#define TM_MAX 64
+typedef struct {
+    double m[TM_MAX], v[TM_MAX], es[TM_MAX], ec[TM_MAX];
+} tm_vec_t;
+
+static void tm_prepare(int64_t D, int64_t A, const double *mean, const double *cov, const int64_t *it,
+                       const double *e, tm_vec_t *t) {
+    for (int64_t k = 0; k < A; k++) {
+        t->m[k] = mean[it[k]];
+        t->v[k] = cov[it[k] * D + it[k]];
+        double damp = e[k] * exp(-0.5 * t->v[k]);
+        t->es[k] = damp * sin(t->m[k]);
+        t->ec[k] = damp * cos(t->m[k]);
+    }
+}
+
+void tm_forward(int64_t N, int64_t D, int64_t A, const double *mean, const double *cov, const int64_t *it,
+                const double *e, double *M, double *S, double *Vb) {
+    const int64_t W = 2 * A;
+    for (int64_t n = 0; n < N; n++) {
+        const double *mu = mean + n * D, *cv = cov + n * D * D;
+        double *Mn = M + n * W, *Sn = S + n * W * W, *Vn = Vb + n * W;
+        tm_vec_t t;
+        tm_prepare(D, A, mu, cv, it, e, &t);
+        for (int64_t k = 0; k < A; k++) {
+            Mn[2 * k] = t.es[k];
+            Mn[2 * k + 1] = t.ec[k];
+            Vn[2 * k] = t.ec[k];
+            Vn[2 * k + 1] = -t.es[k];
+        }
+        for (int64_t k = 0; k < A; k++)
+            for (int64_t l = k; l < A; l++) {
+                double skl = 0.5 * (cv[it[k] * D + it[l]] + cv[it[l] * D + it[k]]);
+                double dm = exp(-0.5 * (t.v[k] + t.v[l] - 2.0 * skl));
+                double dp = exp(-0.5 * (t.v[k] + t.v[l] + 2.0 * skl));
+                double ee = 0.5 * e[k] * e[l];
+                double cmin = dm * cos(t.m[k] - t.m[l]), cplus = dp * cos(t.m[k] + t.m[l]);
+                double splus = dp * sin(t.m[k] + t.m[l]), smin = dm * sin(t.m[k] - t.m[l]);
+                double ss = ee * (cmin - cplus) - t.es[k] * t.es[l];
+                double cc = ee * (cmin + cplus) - t.ec[k] * t.ec[l];
+                double sc = ee * (splus + smin) - t.es[k] * t.ec[l];  /* Cov[sin_k, cos_l] */
+                double cs = ee * (splus - smin) - t.ec[k] * t.es[l];  /* Cov[cos_k, sin_l] = Cov[sin_l, cos_k] */
+                Sn[(2 * k) * W + 2 * l] = Sn[(2 * l) * W + 2 * k] = ss;
+                Sn[(2 * k + 1) * W + 2 * l + 1] = Sn[(2 * l + 1) * W + 2 * k + 1] = cc;
+                Sn[(2 * k) * W + 2 * l + 1] = Sn[(2 * l + 1) * W + 2 * k] = sc;
+                Sn[(2 * k + 1) * W + 2 * l] = Sn[(2 * l) * W + 2 * k + 1] = cs;
+            }
+    }
+}
+
+void tm_backward(int64_t N, int64_t D, int64_t A, const double *mean, const double *cov, const int64_t *it,
+                 const double *e, const double *gM, const double *gS, const double *gVb, double *gmean,
+                 double *gcov) {
+    const int64_t W = 2 * A;
+    memset(gmean, 0, (size_t)(N * D) * sizeof(double));
+    memset(gcov, 0, (size_t)(N * D * D) * sizeof(double));
+    for (int64_t n = 0; n < N; n++) {
+        const double *cv = cov + n * D * D;
+        double *gc = gcov + n * D * D;
+        tm_vec_t t;
+        tm_prepare(D, A, mean + n * D, cv, it, e, &t);
+        double g_es[TM_MAX] = {0}, g_ec[TM_MAX] = {0}, g_m[TM_MAX] = {0}, g_v[TM_MAX] = {0};
+        for (int64_t k = 0; k < A; k++) {
+            if (gM) {
+                g_es[k] += gM[n * W + 2 * k];
+                g_ec[k] += gM[n * W + 2 * k + 1];
+            }
+            if (gVb) {
+                g_ec[k] += gVb[n * W + 2 * k];
+                g_es[k] -= gVb[n * W + 2 * k + 1];
+            }
+        }
+        if (gS) { /* every ordered (k, l): S[2k,2l] = ss_kl, S[2k+1,2l+1] = cc_kl, S[2k,2l+1] = sc_kl and
+                   * S[2k+1,2l] = sc_lk, so sc_kl collects both gS[2k,2l+1] and gS[2l+1,2k] */
+            const double *G = gS + n * W * W;
+            for (int64_t k = 0; k < A; k++)
+                for (int64_t l = 0; l < A; l++) {
+                    double Gss = G[(2 * k) * W + 2 * l], Gcc = G[(2 * k + 1) * W + 2 * l + 1];
+                    double Gsc = G[(2 * k) * W + 2 * l + 1] + G[(2 * l + 1) * W + 2 * k];
+                    g_es[k] -= Gss * t.es[l] + Gsc * t.ec[l];
+                    g_es[l] -= Gss * t.es[k];
+                    g_ec[k] -= Gcc * t.ec[l];
+                    g_ec[l] -= Gcc * t.ec[k] + Gsc * t.es[k];
+                    double skl = 0.5 * (cv[it[k] * D + it[l]] + cv[it[l] * D + it[k]]);
+                    double dm = exp(-0.5 * (t.v[k] + t.v[l] - 2.0 * skl));
+                    double dp = exp(-0.5 * (t.v[k] + t.v[l] + 2.0 * skl));
+                    double ee = 0.5 * e[k] * e[l];
+                    double cmin = dm * cos(t.m[k] - t.m[l]), cplus = dp * cos(t.m[k] + t.m[l]);
+                    double splus = dp * sin(t.m[k] + t.m[l]), smin = dm * sin(t.m[k] - t.m[l]);
+                    double g_cmin = ee * (Gss + Gcc), g_cplus = ee * (Gcc - Gss), g_sin = ee * Gsc;
+                    double g_dif = g_sin * cmin - g_cmin * smin, g_sum = g_sin * cplus - g_cplus * splus;
+                    g_m[k] += g_dif + g_sum;
+                    g_m[l] += g_sum - g_dif;
+                    double gdm = g_cmin * cmin + g_sin * smin, gdp = g_cplus * cplus + g_sin * splus;
+                    double gs = 0.5 * (gdm - gdp); /* s_kl enters symmetrised */
+                    gc[it[k] * D + it[l]] += gs;
+                    gc[it[l] * D + it[k]] += gs;
+                    g_v[k] -= 0.5 * (gdm + gdp);
+                    g_v[l] -= 0.5 * (gdm + gdp);
+                }
+        }
+        for (int64_t k = 0; k < A; k++) { /* es = e exp(-v/2) sin m, ec = e exp(-v/2) cos m */
+            g_m[k] += g_es[k] * t.ec[k] - g_ec[k] * t.es[k];
+            g_v[k] -= 0.5 * (g_es[k] * t.es[k] + g_ec[k] * t.ec[k]);
+            gmean[n * D + it[k]] = g_m[k];
+            gc[it[k] * D + it[k]] += g_v[k];
         }
     }
 }

@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from dynamics_models import _fused
 from dynamics_models.moment_match import _to_tensor, validate_gaussian
 
 __all__ = ["trig_moments"]
@@ -76,8 +77,11 @@ def trig_moments(
     if e.shape != (A,):
         raise DataError(f"scale has shape {tuple(e.shape)}; expected ({A},) for {A} angles")
     it, sel = _layout(tuple(idx), D, mean.device)
+    kern = _fused.kernel() if mean.device.type == "cpu" and 0 < A <= _fused.MAX_ANGLES else None
     if e.requires_grad:  # amplitudes being differentiated: autograd through the formulas
         M, S, Vblock = _trig_parts(mean[..., it], cov[..., it[:, None], it[None, :]], e)[:3]
+    elif kern is not None:
+        M, S, Vblock = _TrigMomentsFused.apply(mean, cov, it, e.contiguous(), kern)
     else:
         M, S, Vblock = _TrigMoments.apply(mean, cov, it, e)
     V = sel * Vblock[..., None, :]  # ... x D x 2A: row i_k holds (E[e cos], -E[e sin]) of angle k
@@ -195,3 +199,42 @@ class _TrigMoments(torch.autograd.Function):
             g_cov[..., it[:, None], it[None, :]] = g_s
             g_cov = g_cov.sum_to_size(cov_shape)
         return g_mean, g_cov, None, None
+
+
+class _TrigMomentsFused(torch.autograd.Function):
+    """:class:`_TrigMoments` computed by the C library (``tm_forward`` / ``tm_backward`` in
+    ``_qcontract.c``): the same formulas, one call each way instead of some 90 torch ops forward and 60
+    backward. Values agree with the torch path to round-off (libm's ``exp``, ``sin`` and ``cos``).
+
+    Args (forward): mean `... x D`, cov `... x D x D`, it `A` angle indices, e `A` amplitudes (fixed),
+    kern the loaded :class:`dynamics_models._fused.Kernel`.
+    """
+
+    @staticmethod
+    def forward(ctx, mean, cov, it, e, kern):  # type: ignore[override]
+        batch = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
+        D, A = mean.shape[-1], it.shape[0]
+        mb = mean.detach().expand(batch + (D,)).reshape(-1, D).contiguous()
+        cb = cov.detach().expand(batch + (D, D)).reshape(-1, D, D).contiguous()
+        M, S, Vb = kern.trig_moments(mb, cb, it, e)
+        if any(ctx.needs_input_grad):
+            ctx.save_for_backward(mb, cb, it, e)
+            ctx.kern, ctx.shapes = kern, (batch, mean.shape, cov.shape)
+        return M.view(batch + (2 * A,)), S.view(batch + (2 * A, 2 * A)), Vb.view(batch + (2 * A,))
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gM, gS, gVb):  # type: ignore[override]
+        mb, cb, it, e = ctx.saved_tensors
+        batch, mean_shape, cov_shape = ctx.shapes
+        N, W = mb.shape[0], 2 * it.shape[0]
+
+        def flat(g: Tensor | None, tail: tuple[int, ...]) -> Tensor | None:
+            return None if g is None else g.expand(batch + tail).reshape((N,) + tail).contiguous()
+
+        g_mean, g_cov = ctx.kern.trig_moments_backward(
+            mb, cb, it, e, flat(gM, (W,)), flat(gS, (W, W)), flat(gVb, (W,)))
+        need_mean, need_cov = ctx.needs_input_grad[:2]
+        g_mean = g_mean.view(batch + mean_shape[-1:]).sum_to_size(mean_shape) if need_mean else None
+        g_cov = g_cov.view(batch + cov_shape[-2:]).sum_to_size(cov_shape) if need_cov else None
+        return g_mean, g_cov, None, None, None

@@ -288,9 +288,10 @@ def test_shared_rbf_moments_cap_far_centres_like_the_general_matcher():
 
 
 @pytest.mark.parametrize(("batch", "D", "angles"), [((), 9, [3, 4, 5]), ((3,), 6, [0, 2]), ((2,), 4, [1])])
-def test_trig_moments_closed_form_backward_equals_autograd_and_gradcheck(batch, D, angles):
-    """The closed-form backward of the sin/cos moments (fixed amplitudes) against finite differences and
-    against autograd through the same formulas (taken when the amplitudes need a gradient)."""
+def test_trig_moments_closed_form_backward_equals_autograd_and_gradcheck(batch, D, angles, contract_path):
+    """The closed-form backward of the sin/cos moments (fixed amplitudes; in C on the fused path, in torch
+    otherwise) against finite differences and against autograd through the same formulas (taken when the
+    amplitudes need a gradient)."""
     g = torch.Generator().manual_seed(D)
     root = (0.4 * torch.randn(*batch, D, D, generator=g, dtype=DT)).requires_grad_(True)
     mean = torch.randn(*batch, D, generator=g, dtype=DT).requires_grad_(True)
@@ -301,12 +302,39 @@ def test_trig_moments_closed_form_backward_equals_autograd_and_gradcheck(batch, 
 
     assert torch.autograd.gradcheck(fn, (mean, root), eps=1e-6, atol=1e-8)
     outs = fn(mean, root)
+    want = "_TrigMomentsFused" if contract_path == "fused" else "_TrigMoments"
+    assert type(outs[0].grad_fn).__name__.startswith(want + "Backward")
     w = [torch.randn(o.shape, generator=g, dtype=DT) for o in outs]
     closed = torch.autograd.grad(sum((o * x).sum() for o, x in zip(outs, w, strict=True)), (mean, root))
     ones = torch.ones(len(angles), dtype=DT, requires_grad=True)  # forces autograd through the formulas
     ref_outs = fn(mean, root, ones)
     ref = torch.autograd.grad(sum((o * x).sum() for o, x in zip(ref_outs, w, strict=True)), (mean, root))
     for a, b in zip(outs, ref_outs, strict=True):
-        assert torch.equal(a, b)
+        if contract_path == "torch":
+            assert torch.equal(a, b)
+        else:  # libm's exp / sin / cos against torch's
+            torch.testing.assert_close(a, b, rtol=1e-14, atol=1e-15)
     for a, b in zip(closed, ref, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)
+
+
+def test_trig_moments_broadcast_batches(contract_path):
+    """An unbatched mean with a batch of covariances (and the reverse) gives the rows of the full batch, and
+    gradients summed back to each input's own shape."""
+    g = torch.Generator().manual_seed(3)
+    D, angles = 5, [1, 3]
+    X = torch.randn(4, D, D, generator=g, dtype=DT)
+    covs = (X @ X.mT / D + 0.05 * torch.eye(D, dtype=DT)).requires_grad_(True)
+    mean = torch.randn(D, generator=g, dtype=DT).requires_grad_(True)
+    outs = trig_moments(mean, covs, angles, return_v=True, validate=False)
+    for k in range(4):
+        one = trig_moments(mean, covs[k], angles, return_v=True, validate=False)
+        for a, b in zip(outs, one, strict=True):
+            torch.testing.assert_close(a[k], b, rtol=0, atol=0)
+    gm, gc = torch.autograd.grad(sum(o.sum() for o in outs), (mean, covs))
+    assert gm.shape == mean.shape and gc.shape == covs.shape
+    loop = [torch.autograd.grad(sum(o.sum() for o in trig_moments(mean, covs[k], angles, return_v=True,
+                                                                   validate=False)), (mean, covs))
+            for k in range(4)]
+    torch.testing.assert_close(gm, sum(lg[0] for lg in loop), rtol=1e-13, atol=1e-15)
+    torch.testing.assert_close(gc, sum(lg[1] for lg in loop), rtol=1e-13, atol=1e-15)

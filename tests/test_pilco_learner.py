@@ -132,6 +132,27 @@ def test_prior_mean_is_passed_to_the_model() -> None:
     assert learner.model.prior_mean is prior and rec.predicted_loss is not None
 
 
+def test_process_noise_on_named_entries() -> None:
+    """``process_noise`` names the state entries whose GP noise is process noise; the others get none."""
+    learner = _learner(config=TINY.model_copy(update={"process_noise": ("angular_velocity",)}))
+    learner.bootstrap()
+    learner.fit_model()
+    sn2 = learner.model.hyperparameters()["noise_var"]
+    policy_noise, process = learner._noises()
+    torch.testing.assert_close(policy_noise, 0.5 * sn2)
+    torch.testing.assert_close(process, torch.stack([sn2[0], torch.zeros((), dtype=sn2.dtype)]))
+    # the named entry's predicted spread grows by the added variance, step after step
+    narrow = _learner(config=TINY)
+    narrow.experience, narrow.model = learner.experience, learner.model
+    wide, base = learner.predict(), narrow.predict()
+    assert bool((wide.covs[2:, 0, 0] > base.covs[2:, 0, 0] + 0.5 * float(sn2[0])).all())
+    every = _learner(config=TINY.model_copy(update={"process_noise": True}))
+    every.model = learner.model
+    torch.testing.assert_close(every._noises()[1], sn2)
+    with pytest.raises(ConfigError, match=r"process_noise names \['speed'\].*angular_velocity, angle"):
+        _learner(config=TINY.model_copy(update={"process_noise": ("speed",)}))
+
+
 def test_restarts_follow_the_given_policy_family() -> None:
     """Restarts draw random policies shaped like the current one (here 2 basis functions, config says 3)."""
     robot = PendulumRobot()

@@ -174,4 +174,19 @@ def test_learner_defaults_match_the_learner() -> None:
     study = study_from_yaml("{}")
     ours = learner_config(study).model_dump()
     theirs = LearnerConfig().model_dump()
+    # one deliberate difference: studies treat the flipper encoders' GP noise as process noise
+    assert ours.pop("process_noise") == ("back_left_encoder", "back_right_encoder")
+    assert theirs.pop("process_noise") is False
     assert ours == theirs
+
+
+def test_process_noise_forms() -> None:
+    from transfer.study._worker import learner_config
+
+    three = study_from_yaml("robot: {active_flippers: [back_left, back_right, front_left]}\n")
+    assert learner_config(three).process_noise == tuple(
+        f"{f}_encoder" for f in ("back_left", "back_right", "front_left"))
+    for text, want in (("false", False), ("true", True), ("[yaw, depth]", ("yaw", "depth"))):
+        assert learner_config(study_from_yaml(f"learning: {{process_noise: {text}}}\n")).process_noise == want
+    msg = _error("learning:\n  process_noise: [speed]\n")
+    assert "bad.yaml:2" in msg and "speed" in msg and "back_left_encoder" in msg

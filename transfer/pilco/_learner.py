@@ -76,9 +76,11 @@ class LearnerConfig(BaseModel):
     noisy_policy_input: bool = Field(
         True, description="in the predicted rollouts the policy sees the state through measurement noise of "
         "half the dynamics GP's noise variances (pilcoV0.9 propagate.m); False: the noise-free state")
-    process_noise: bool = Field(
+    process_noise: bool | tuple[str, ...] = Field(
         False, description="predicted rollouts add the dynamics GP's noise variances to every step's state "
-        "difference (unexplained variation treated as process noise; pilcoV0.9 adds none)")
+        "difference (unexplained variation treated as process noise; pilcoV0.9 adds none): True for every "
+        "state entry, or the names of the entries (e.g. a swimmer's flipper encoders, whose variation at "
+        "the sampling instants is the flippers' unmodelled phase, not sensor noise)")
     init_var_floor: float = Field(
         1e-4, ge=0, description="variance added to an initial-state covariance estimated from experience")
 
@@ -194,6 +196,14 @@ class PILCOLearner:
             )
         if initial_policy is not None:
             self._check_policy(initial_policy)
+        pn = self.config.process_noise
+        if not isinstance(pn, bool):
+            unknown = [n for n in pn if n not in robot.state_space.names]
+            if unknown or len(set(pn)) != len(pn):
+                raise ConfigError(
+                    f"process_noise names {list(pn)}: each must be a distinct state entry of "
+                    f"{', '.join(robot.state_space.names)}; unknown: {unknown}"
+                )
         streams = np.random.SeedSequence(self.seed).spawn(3)
         self._rng = {name: np.random.default_rng(s) for name, s in zip(("robot", "policy", "model"), streams,
                                                                         strict=True)}
@@ -356,8 +366,14 @@ class PILCOLearner:
         """`S` variances of the policy's measurement noise and of the process noise in a rollout (None:
         none, as the config says)."""
         sn2 = self.model.hyperparameters()["noise_var"].detach()
-        return (0.5 * sn2 if self.config.noisy_policy_input else None,
-                sn2 if self.config.process_noise else None)
+        pn = self.config.process_noise
+        if isinstance(pn, bool):
+            process = sn2 if pn else None
+        else:
+            keep = torch.zeros_like(sn2)
+            keep[[self.robot.state_space.names.index(n) for n in pn]] = 1.0
+            process = sn2 * keep if pn else None
+        return (0.5 * sn2 if self.config.noisy_policy_input else None, process)
 
     def predict(self, policy: BasePolicy | None = None, horizon: int | None = None) -> Rollout:
         """The analytic rollout of ``policy`` (default the current one) under the last fitted model."""

@@ -192,6 +192,12 @@ class LearningOptions(BaseModel):
     init_var_floor: float = Field(
         1e-4, ge=0, description="variance added to an initial-state covariance estimated from experience"
     )
+    process_noise: bool | Literal["encoders"] | tuple[str, ...] = Field(
+        "encoders",
+        description="state entries whose dynamics-GP noise the predicted rollouts add at every step as "
+        "process noise: 'encoders' (the active flippers' encoder angles, sampled at a flapping phase the "
+        "state does not carry), a list of state names, true (all) or false (none, as pilcoV0.9)",
+    )
 
     @field_validator("gp")
     @classmethod
@@ -200,9 +206,9 @@ class LearningOptions(BaseModel):
         unknown = [k for k in value if k not in valid]
         if unknown:
             raise ValueError(f"unknown GP option(s) {unknown}; valid: {', '.join(sorted(valid))}")
-        if "ignored_states" in value:
+        if "ignored_states" in value:  # names of the swimmer's learner state (sim.sensors)
             names = value["ignored_states"]
-            states = BODY_STATE.names + tuple(encoder_name(f) for f in get_args(Flipper))
+            states = _swimmer_state_names()
             if not isinstance(names, list) or not all(isinstance(n, str) and n in states for n in names):
                 raise ValueError(
                     f"ignored_states must be a list of swimmer state names (got {names!r}); valid: "
@@ -222,6 +228,25 @@ class LearningOptions(BaseModel):
             "gp_options": dict(self.gp),
             "init_var_floor": self.init_var_floor,
         }
+
+    @field_validator("process_noise", mode="before")
+    @classmethod
+    def _process_noise_names(cls, value: Any) -> Any:
+        if isinstance(value, bool) or value == "encoders":
+            return value
+        states = _swimmer_state_names()
+        if not isinstance(value, list) or not all(isinstance(n, str) and n in states for n in value):
+            raise ValueError(
+                f"process_noise is 'encoders', true, false or a list of swimmer state names (got {value!r}); "
+                f"state names: {', '.join(states)}"
+            )
+        return value
+
+    def process_noise_entries(self, active_flippers: Sequence[str]) -> bool | tuple[str, ...]:
+        """``LearnerConfig.process_noise`` for a swimmer driving ``active_flippers`` ('encoders' resolved)."""
+        if self.process_noise == "encoders":
+            return tuple(encoder_name(f) for f in active_flippers)
+        return self.process_noise
 
 
 class SourceOptions(BaseModel):
@@ -455,6 +480,11 @@ class Study(BaseModel):
 
 
 # ---------------------------------------------------------------------- helpers for validators
+
+
+def _swimmer_state_names() -> tuple[str, ...]:
+    """Every name a swimmer's learner state can have (the body state, then any flipper's encoder)."""
+    return BODY_STATE.names + tuple(encoder_name(f) for f in get_args(Flipper))
 
 
 def _check_hydro_names(value: dict[str, float]) -> dict[str, float]:

@@ -114,6 +114,7 @@ def learner_config(study: Study) -> Any:
     return LearnerConfig(
         horizon=study.robot.episode_length,
         n_bootstrap=study.learning.bootstrap_episodes,
+        process_noise=study.learning.process_noise_entries(study.robot.active_flippers),
         **study.learning.learner_options(),
     )
 
