@@ -47,6 +47,8 @@ MAX_K = 32
 """Largest augmented input width ``K = D + 2`` the backward kernel handles (larger: the torch path)."""
 MAX_ANGLES = 64
 """Most angles the sin/cos moments kernel handles (more: the torch path)."""
+MAX_COMMANDS = 32
+"""Most entries the squash moments kernel handles (more: the torch path)."""
 
 _D = ctypes.c_void_p
 _I = ctypes.c_int64
@@ -126,6 +128,8 @@ class Kernel:
         lib.pc_parts.argtypes, lib.pc_parts.restype = [_I] * 5 + [_D] * 12, None
         lib.tm_forward.argtypes, lib.tm_forward.restype = [_I] * 3 + [_D] * 7, None
         lib.tm_backward.argtypes, lib.tm_backward.restype = [_I] * 3 + [_D] * 9, None
+        lib.sq_forward.argtypes, lib.sq_forward.restype = [_I] * 2 + [_D] * 7, None
+        lib.sq_backward.argtypes, lib.sq_backward.restype = [_I] * 2 + [_D] * 8, None
         self._lib, self.path = lib, path
 
     def set_threads(self, n: int) -> None:
@@ -236,6 +240,28 @@ class Kernel:
         ptr = [None if g is None else g.data_ptr() for g in (gM, gS, gVb)]
         self._lib.tm_backward(N, D, it.shape[0], mean.data_ptr(), cov.data_ptr(), it.data_ptr(), e.data_ptr(),
                               *ptr, gmean.data_ptr(), gcov.data_ptr())
+        return gmean, gcov
+
+    def squash_moments(self, mean: Tensor, cov: Tensor, centre: Tensor, half: Tensor
+                       ) -> tuple[Tensor, Tensor, Tensor]:
+        """``M`` `N x F`, ``S`` `N x F x F` and the gain ``V`` `N x F x F` of the squash
+        ``centre + half (9 sin x + sin 3x) / 8`` (``sq_forward`` in the source) for contiguous ``mean``
+        `N x F`, ``cov`` `N x F x F`, ``centre`` and ``half`` `F` (at most :data:`MAX_COMMANDS`)."""
+        N, F = mean.shape
+        M, S, V = mean.new_empty(N, F), mean.new_empty(N, F, F), mean.new_empty(N, F, F)
+        self._lib.sq_forward(N, F, mean.data_ptr(), cov.data_ptr(), centre.data_ptr(), half.data_ptr(),
+                             M.data_ptr(), S.data_ptr(), V.data_ptr())
+        return M, S, V
+
+    def squash_moments_backward(self, mean: Tensor, cov: Tensor, half: Tensor, gM: Tensor | None,
+                                gS: Tensor | None, gV: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Gradients `N x F` and `N x F x F` of :meth:`squash_moments` for incoming ``gM``, ``gS``, ``gV``
+        (contiguous, or None for zero)."""
+        N, F = mean.shape
+        gmean, gcov = torch.empty_like(mean), torch.empty_like(cov)
+        ptr = [None if g is None else g.data_ptr() for g in (gM, gS, gV)]
+        self._lib.sq_backward(N, F, mean.data_ptr(), cov.data_ptr(), half.data_ptr(), *ptr, gmean.data_ptr(),
+                              gcov.data_ptr())
         return gmean, gcov
 
     def elementwise(self, x: Tensor, which: str) -> Tensor:

@@ -667,3 +667,124 @@ void tm_backward(int64_t N, int64_t D, int64_t A, const double *mean, const doub
         }
     }
 }
+
+/* ---- moments of the squash (transfer.pilco._squash._SquashMomentsFused) ------------------------------
+ * u_a = c_a + h_a (9 sin x_a + sin 3 x_a) / 8 for x ~ N(mean, cov) (N items, F entries each): with the
+ * 2F features y_k = sin(al_k x_a(k)) (k < F: al 1, a = k; k >= F: al 3, a = k - F), weights w_k (9 h / 8,
+ * then h / 8), mu_k = al_k m_a, v_kl = al_k al_l s_a(k)a(l):
+ *     E[y_k] = exp(-v_kk / 2) sin mu_k
+ *     Cov[y_k, y_l] = (exp(g) expm1(v_kl) cos(mu_k - mu_l) - exp(g) expm1(-v_kl) cos(mu_k + mu_l)) / 2,
+ *                     g = -(v_kk + v_ll) / 2   (exp(g + v) - exp(g) where v > 1, as _squash._exp_expm1)
+ *     M = c + W E[y],  S = W Cov[y] W',  V = diagonal, V_aa = sum_k al_k w_k exp(-v_kk / 2) cos mu_k
+ * (V the gain: Cov[x, u] = cov V). sq_backward: d/dmean (N x F), d/dcov (N x F x F) for incoming gM, gS,
+ * gV (each may be NULL). F at most 32. */
+#define SQ_MAX 32
+
+static inline double sq_expexpm1(double g, double v) {
+    return v > 1.0 ? exp(g + v) - exp(g) : exp(g) * expm1(v);
+}
+
+typedef struct {
+    double mu[2 * SQ_MAX], vd[2 * SQ_MAX], damp[2 * SQ_MAX], w[2 * SQ_MAX], al[2 * SQ_MAX];
+    int a[2 * SQ_MAX];
+} sq_vec_t;
+
+static void sq_prepare(int64_t F, const double *mean, const double *cov, const double *half, sq_vec_t *t) {
+    for (int64_t k = 0; k < 2 * F; k++) {
+        int a = (int)(k < F ? k : k - F);
+        double al = k < F ? 1.0 : 3.0;
+        t->a[k] = a;
+        t->al[k] = al;
+        t->mu[k] = al * mean[a];
+        t->vd[k] = al * al * cov[a * F + a];
+        t->damp[k] = exp(-0.5 * t->vd[k]);
+        t->w[k] = (k < F ? 9.0 : 1.0) * half[a] / 8.0;
+    }
+}
+
+void sq_forward(int64_t N, int64_t F, const double *mean, const double *cov, const double *centre,
+                const double *half, double *M, double *S, double *V) {
+    const int64_t K = 2 * F;
+    for (int64_t n = 0; n < N; n++) {
+        const double *mu = mean + n * F, *cv = cov + n * F * F;
+        double *Mn = M + n * F, *Sn = S + n * F * F, *Vn = V + n * F * F;
+        sq_vec_t t;
+        sq_prepare(F, mu, cv, half, &t);
+        memset(Sn, 0, (size_t)(F * F) * sizeof(double));
+        memset(Vn, 0, (size_t)(F * F) * sizeof(double));
+        for (int64_t a = 0; a < F; a++) Mn[a] = centre[a];
+        for (int64_t k = 0; k < K; k++) {
+            Mn[t.a[k]] += t.w[k] * t.damp[k] * sin(t.mu[k]);
+            Vn[t.a[k] * F + t.a[k]] += t.al[k] * t.w[k] * t.damp[k] * cos(t.mu[k]);
+        }
+        for (int64_t k = 0; k < K; k++)
+            for (int64_t l = k; l < K; l++) {
+                int a = t.a[k], b = t.a[l];
+                double v = t.al[k] * t.al[l] * 0.5 * (cv[a * F + b] + cv[b * F + a]);
+                double g = -0.5 * (t.vd[k] + t.vd[l]);
+                double sy = 0.5 * (sq_expexpm1(g, v) * cos(t.mu[k] - t.mu[l])
+                                   - sq_expexpm1(g, -v) * cos(t.mu[k] + t.mu[l]));
+                double c = t.w[k] * t.w[l] * sy;
+                Sn[a * F + b] += c;
+                if (l != k) Sn[b * F + a] += c;
+            }
+        for (int64_t a = 0; a < F; a++) /* exact symmetry (S_ab and S_ba summed in different orders) */
+            for (int64_t b = a + 1; b < F; b++) Sn[a * F + b] = Sn[b * F + a] = 0.5 * (Sn[a * F + b] + Sn[b * F + a]);
+    }
+}
+
+void sq_backward(int64_t N, int64_t F, const double *mean, const double *cov, const double *half,
+                 const double *gM, const double *gS, const double *gV, double *gmean, double *gcov) {
+    const int64_t K = 2 * F;
+    memset(gmean, 0, (size_t)(N * F) * sizeof(double));
+    memset(gcov, 0, (size_t)(N * F * F) * sizeof(double));
+    for (int64_t n = 0; n < N; n++) {
+        const double *cv = cov + n * F * F;
+        double *gm = gmean + n * F, *gc = gcov + n * F * F;
+        sq_vec_t t;
+        sq_prepare(F, mean + n * F, cv, half, &t);
+        double g_mu[2 * SQ_MAX] = {0}, g_vd[2 * SQ_MAX] = {0};
+        for (int64_t k = 0; k < K; k++) {
+            int a = t.a[k];
+            double s = sin(t.mu[k]), c = cos(t.mu[k]);
+            if (gM) { /* M_a += w damp sin mu */
+                double gk = gM[n * F + a] * t.w[k];
+                g_mu[k] += gk * t.damp[k] * c;
+                g_vd[k] -= 0.5 * gk * t.damp[k] * s;
+            }
+            if (gV) { /* V_aa += al w damp cos mu */
+                double gk = gV[n * F * F + a * F + a] * t.al[k] * t.w[k];
+                g_mu[k] -= gk * t.damp[k] * s;
+                g_vd[k] -= 0.5 * gk * t.damp[k] * c;
+            }
+        }
+        if (gS) { /* every ordered (k, l) with the symmetrised incoming gradient */
+            const double *G = gS + n * F * F;
+            for (int64_t k = 0; k < K; k++)
+                for (int64_t l = 0; l < K; l++) {
+                    int a = t.a[k], b = t.a[l];
+                    double gy = t.w[k] * t.w[l] * 0.5 * (G[a * F + b] + G[b * F + a]);
+                    double v = t.al[k] * t.al[l] * 0.5 * (cv[a * F + b] + cv[b * F + a]);
+                    double g = -0.5 * (t.vd[k] + t.vd[l]);
+                    double e1 = sq_expexpm1(g, v), e2 = sq_expexpm1(g, -v);
+                    double dif = t.mu[k] - t.mu[l], sum = t.mu[k] + t.mu[l];
+                    double cd = cos(dif), cs = cos(sum), sd = sin(dif), ss = sin(sum);
+                    double sy = 0.5 * (e1 * cd - e2 * cs);
+                    double gv = gy * 0.5 * (exp(g + v) * cd + exp(g - v) * cs); /* d / d v_kl */
+                    double gg = gy * sy;                                           /* d / d g */
+                    g_mu[k] += gy * 0.5 * (-e1 * sd + e2 * ss);
+                    g_mu[l] += gy * 0.5 * (e1 * sd + e2 * ss);
+                    g_vd[k] -= 0.5 * gg;
+                    g_vd[l] -= 0.5 * gg;
+                    double gs = 0.5 * t.al[k] * t.al[l] * gv; /* s_ab enters symmetrised */
+                    gc[a * F + b] += gs;
+                    gc[b * F + a] += gs;
+                }
+        }
+        for (int64_t k = 0; k < K; k++) {
+            int a = t.a[k];
+            gm[a] += t.al[k] * g_mu[k];
+            gc[a * F + a] += t.al[k] * t.al[k] * g_vd[k];
+        }
+    }
+}

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import torch
 
+from dynamics_models import _fused
 from sim.interface import CommandSpace, StateSpace
 from transfer.pilco import LinearPolicy, RBFPolicy, SaturatingLoss, squash, squash_moments
 from transfer.pilco._features import TrigFeatures
-from transfer.pilco._squash import sin_moments
+from transfer.pilco._squash import _SquashMomentsFused, sin_moments, squash_moments_gain
 
 N_MC = 200_000
 D64 = torch.float64
@@ -36,6 +37,18 @@ def _close(a: torch.Tensor, b: torch.Tensor, atol: float) -> None:
     assert torch.allclose(a, b, atol=atol, rtol=0), f"max |diff| {float((a - b).abs().max()):.3g}\n{a}\n{b}"
 
 
+@pytest.fixture(params=["fused", "torch"])
+def path(request, monkeypatch):
+    """Runs a test through the C library's squash moments and through the torch formulas."""
+    if request.param == "torch":
+        monkeypatch.setattr(_fused, "kernel", lambda: None)
+    elif _fused.kernel() is None:
+        if _fused._compiler() is not None:
+            pytest.fail("a C compiler is present but the fused kernel did not build (see the log)")
+        pytest.skip("no C compiler: the fused kernel cannot be built here")
+    return request.param
+
+
 # --------------------------------------------------------------------------------------------------
 def test_sin_moments_match_mc() -> None:
     m, s = _gaussian(3, 0)
@@ -50,7 +63,7 @@ def test_sin_moments_match_mc() -> None:
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_squash_moments_match_mc(seed: int) -> None:
+def test_squash_moments_match_mc(seed: int, path: str) -> None:
     m, s = _gaussian(3, seed, scale=0.8)
     low = torch.tensor([-2.0, 0.0, 0.5], dtype=D64)
     high = torch.tensor([2.0, 3.0, 0.7], dtype=D64)
@@ -65,7 +78,7 @@ def test_squash_moments_match_mc(seed: int) -> None:
     _close(C / half, Cm / half, 1e-2)
 
 
-def test_squash_batched_equals_loop() -> None:
+def test_squash_batched_equals_loop(path: str) -> None:
     ms, ss = zip(*[_gaussian(2, k) for k in range(4)], strict=True)
     m, s = torch.stack(ms), torch.stack(ss)
     low, high = -torch.ones(2, dtype=D64), 2 * torch.ones(2, dtype=D64)
@@ -225,7 +238,7 @@ def test_loss_agrees_with_task_definitions() -> None:
         assert np.allclose(loss.point(torch.as_tensor(x)).numpy(), task.loss(x, ss), atol=1e-13), task.name
 
 
-def test_squash_moments_finite_for_huge_variance() -> None:
+def test_squash_moments_finite_for_huge_variance(path: str) -> None:
     """Wild optimiser trial points give huge pre-command variances: moments stay finite and correct."""
     low, high = -torch.ones(2, dtype=D64), torch.ones(2, dtype=D64)
     m = torch.tensor([3.0, -1.0], dtype=D64, requires_grad=True)
@@ -236,3 +249,35 @@ def test_squash_moments_finite_for_huge_variance() -> None:
     # the angle is spread over many periods: E[u] ~ 0 and Var[u] -> (81 + 1) / 64 / 2 (sum of two sines)
     assert torch.allclose(M, torch.zeros(2, dtype=D64), atol=1e-12)
     assert torch.allclose(torch.diagonal(S), torch.full((2,), 82 / 128, dtype=D64), atol=1e-9)
+
+
+@pytest.mark.parametrize(("batch", "scale"), [((), 0.3), ((3,), 1.5)])
+def test_squash_moments_in_c_equal_the_formulas_and_gradcheck(batch, scale, monkeypatch) -> None:
+    """The C squash moments (scale 1.5 reaches the large-variance branch) against the torch formulas,
+    values and gradients, and against finite differences; an unbatched mean broadcasts against batched
+    covariances."""
+    if _fused.kernel() is None:
+        if _fused._compiler() is not None:
+            pytest.fail("a C compiler is present but the fused kernel did not build (see the log)")
+        pytest.skip("no C compiler: the fused kernel cannot be built here")
+    g = torch.Generator().manual_seed(len(batch))
+    F = 8
+    low = torch.tensor([0.0, 0.0, -np.pi, -1.0] * 2, dtype=D64)
+    high = torch.tensor([1.0, 3.0, np.pi, 1.0] * 2, dtype=D64)
+    X = scale * torch.randn(*batch, F, F, generator=g, dtype=D64)
+    cov = (X @ X.mT / F + 0.01 * torch.eye(F, dtype=D64)).requires_grad_(True)
+    mean = torch.randn(F, generator=g, dtype=D64).requires_grad_(True)
+    fused = squash_moments_gain(mean, cov, low, high)
+    assert type(fused[0].grad_fn).__name__.startswith(_SquashMomentsFused.__name__)
+    w = [torch.randn(o.shape, generator=g, dtype=D64) for o in fused]
+    g_fused = torch.autograd.grad(sum((o * x).sum() for o, x in zip(fused, w, strict=True)), (mean, cov))
+    with monkeypatch.context() as mp:
+        mp.setattr(_fused, "kernel", lambda: None)
+        ref = squash_moments_gain(mean, cov, low, high)
+        g_ref = torch.autograd.grad(sum((o * x).sum() for o, x in zip(ref, w, strict=True)), (mean, cov))
+    for a, b in zip(fused, ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-14)
+    torch.testing.assert_close(g_fused[0], g_ref[0], rtol=1e-12, atol=1e-13)
+    sym = lambda t: 0.5 * (t + t.mT)  # noqa: E731 - the C path spreads d/dcov over both triangles
+    torch.testing.assert_close(sym(g_fused[1]), sym(g_ref[1]), rtol=1e-12, atol=1e-13)
+    assert torch.autograd.gradcheck(lambda m, c: squash_moments_gain(m, c, low, high), (mean, cov))

@@ -19,6 +19,9 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
+
+from dynamics_models import _fused
 
 
 def sin_moments(
@@ -98,9 +101,12 @@ def squash_moments_gain(
         ``Cov[x, u] = cov @ V``.
     """
     F = mean.shape[-1]
+    centre, half = _bounds(low.to(mean), high.to(mean))
+    kern = _fused.kernel() if mean.device.type == "cpu" and F <= _fused.MAX_COMMANDS else None
+    if kern is not None and not (centre.requires_grad or half.requires_grad):
+        return _SquashMomentsFused.apply(mean, cov, centre.contiguous(), half.contiguous(), kern)
     eye = torch.eye(F, dtype=mean.dtype, device=mean.device)
     A = torch.cat([eye, 3.0 * eye], dim=0)  # 2F x F
-    centre, half = _bounds(low.to(mean), high.to(mean))
     W = torch.cat([torch.diag(9.0 * half / 8.0), torch.diag(half / 8.0)], dim=1)  # F x 2F
     Ms, Ss, Vs = sin_moments(mean, cov, A)
     M = centre + (W @ Ms.unsqueeze(-1)).squeeze(-1)
@@ -125,3 +131,42 @@ def squash_moments(mean: Tensor, cov: Tensor, low: Tensor, high: Tensor) -> tupl
     """
     M, S, V = squash_moments_gain(mean, cov, low, high)
     return M, S, cov @ V
+
+
+class _SquashMomentsFused(torch.autograd.Function):
+    """:func:`squash_moments_gain` computed by the C library (``sq_forward`` / ``sq_backward`` in
+    ``dynamics_models/_qcontract.c``): the same formulas in one call each way (the torch path makes some
+    90 ops forward and 170 backward). Values agree with it to round-off.
+
+    Args (forward): mean `... x F`, cov `... x F x F`, centre and half `F` (fixed), kern the loaded
+    :class:`dynamics_models._fused.Kernel`.
+    """
+
+    @staticmethod
+    def forward(ctx, mean, cov, centre, half, kern):  # type: ignore[override]
+        batch = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
+        F = mean.shape[-1]
+        mb = mean.detach().expand(batch + (F,)).reshape(-1, F).contiguous()
+        cb = cov.detach().expand(batch + (F, F)).reshape(-1, F, F).contiguous()
+        M, S, V = kern.squash_moments(mb, cb, centre, half)
+        if any(ctx.needs_input_grad):
+            ctx.save_for_backward(mb, cb, half)
+            ctx.kern, ctx.shapes = kern, (batch, mean.shape, cov.shape)
+        return M.view(batch + (F,)), S.view(batch + (F, F)), V.view(batch + (F, F))
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gM, gS, gV):  # type: ignore[override]
+        mb, cb, half = ctx.saved_tensors
+        batch, mean_shape, cov_shape = ctx.shapes
+        N, F = mb.shape
+
+        def flat(g: Tensor | None, tail: tuple[int, ...]) -> Tensor | None:
+            return None if g is None else g.expand(batch + tail).reshape((N,) + tail).contiguous()
+
+        g_mean, g_cov = ctx.kern.squash_moments_backward(
+            mb, cb, half, flat(gM, (F,)), flat(gS, (F, F)), flat(gV, (F, F)))
+        need_mean, need_cov = ctx.needs_input_grad[:2]
+        g_mean = g_mean.view(batch + mean_shape[-1:]).sum_to_size(mean_shape) if need_mean else None
+        g_cov = g_cov.view(batch + cov_shape[-2:]).sum_to_size(cov_shape) if need_cov else None
+        return g_mean, g_cov, None, None, None
