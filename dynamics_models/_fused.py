@@ -130,6 +130,7 @@ class Kernel:
         lib.tm_backward.argtypes, lib.tm_backward.restype = [_I] * 3 + [_D] * 9, None
         lib.sq_forward.argtypes, lib.sq_forward.restype = [_I] * 2 + [_D] * 7, None
         lib.sq_backward.argtypes, lib.sq_backward.restype = [_I] * 2 + [_D] * 8, None
+        lib.sip_forward.argtypes, lib.sip_forward.restype = [_I] * 2 + [_D] * 3, ctypes.c_int
         self._lib, self.path = lib, path
 
     def set_threads(self, n: int) -> None:
@@ -241,6 +242,21 @@ class Kernel:
         self._lib.tm_backward(N, D, it.shape[0], mean.data_ptr(), cov.data_ptr(), it.data_ptr(), e.data_ptr(),
                               *ptr, gmean.data_ptr(), gcov.data_ptr())
         return gmean, gcov
+
+    def inverse_i_plus(self, A: Tensor) -> tuple[Tensor, Tensor]:
+        """``B = (I + A)^-1`` `N x D x D` and ``log det(I + A)`` `N` for contiguous symmetric PSD ``A``
+        `N x D x D` (``D`` at most 64; ``sip_forward`` in the source).
+
+        Raises:
+            torch.linalg.LinAlgError: ``I + A`` is not positive definite (names the batch entry).
+        """
+        N, D = A.shape[0], A.shape[-1]
+        B, ld = torch.empty_like(A), A.new_empty(N)
+        code = self._lib.sip_forward(N, D, A.data_ptr(), B.data_ptr(), ld.data_ptr())
+        if code != 0:
+            raise torch.linalg.LinAlgError(
+                f"inverse_i_plus: I + A (batch entry {code - 1} of {N}) is not positive definite")
+        return B, ld
 
     def squash_moments(self, mean: Tensor, cov: Tensor, centre: Tensor, half: Tensor
                        ) -> tuple[Tensor, Tensor, Tensor]:

@@ -788,3 +788,47 @@ void sq_backward(int64_t N, int64_t F, const double *mean, const double *cov, co
         }
     }
 }
+
+/* ---- (I + A)^-1 and log det(I + A) for small symmetric PSD A (moment_match._SolveIPlus) ---------------
+ * For each of N matrices A (D x D, contiguous, symmetric PSD): the Cholesky factor L of I + A with
+ * L_ii² = 1 + delta_i, delta_i = A_ii - sum_{k<i} L_ik² (the Schur complements, formed from A and L's
+ * off-diagonal, never as L_ii² - 1), log det(I + A) = sum log1p(delta_i) (delta clamped at -1/2, as
+ * moment_match._logdet_i_plus), and B = (I + A)^-1 = L^-T L^-1. Returns 0, or 1 + the index of the first
+ * matrix whose I + A is not positive definite. D at most 64. */
+int sip_forward(int64_t N, int64_t D, const double *A, double *B, double *ld) {
+    if (D > 64) return -1;
+    for (int64_t n = 0; n < N; n++) {
+        const double *An = A + n * D * D;
+        double *Bn = B + n * D * D;
+        double L[64 * 64], Li[64 * 64];
+        double acc_ld = 0.0;
+        for (int64_t i = 0; i < D; i++) {
+            for (int64_t j = 0; j < i; j++) {
+                double s = 0.5 * (An[i * D + j] + An[j * D + i]);
+                for (int64_t k = 0; k < j; k++) s -= L[i * D + k] * L[j * D + k];
+                L[i * D + j] = s / L[j * D + j];
+            }
+            double delta = An[i * D + i];
+            for (int64_t k = 0; k < i; k++) delta -= L[i * D + k] * L[i * D + k];
+            if (!(1.0 + delta > 0.0)) return (int)(n + 1);
+            L[i * D + i] = sqrt(1.0 + delta);
+            acc_ld += log1p(delta > -0.5 ? delta : -0.5);
+        }
+        ld[n] = acc_ld;
+        for (int64_t j = 0; j < D; j++) { /* Li = L^-1 (lower), column by column */
+            Li[j * D + j] = 1.0 / L[j * D + j];
+            for (int64_t i = j + 1; i < D; i++) {
+                double s = 0.0;
+                for (int64_t k = j; k < i; k++) s -= L[i * D + k] * Li[k * D + j];
+                Li[i * D + j] = s / L[i * D + i];
+            }
+        }
+        for (int64_t i = 0; i < D; i++) /* B = Li' Li, symmetric */
+            for (int64_t j = i; j < D; j++) {
+                double s = 0.0;
+                for (int64_t k = j; k < D; k++) s += Li[k * D + i] * Li[k * D + j];
+                Bn[i * D + j] = Bn[j * D + i] = s;
+            }
+    }
+    return 0;
+}

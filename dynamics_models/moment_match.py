@@ -322,7 +322,9 @@ class _SolveIPlus(torch.autograd.Function):
     ``dL/dA = sym(g_ld B - B G_X X')``. Autograd through ``cholesky``, ``cholesky_solve`` and the
     log-determinant takes some twenty small ops and two triangular solves per use; this takes four matmuls.
     ``X`` is ``B R`` (``I + A`` has eigenvalues >= 1, so ``B`` is well conditioned and ``X`` accurate to
-    round-off, also as ``A -> 0``); the log-determinant is :func:`_logdet_i_plus`.
+    round-off, also as ``A -> 0``); the log-determinant is :func:`_logdet_i_plus`. With the C library
+    (``sip_forward``) the Cholesky factor, ``B`` and the log-determinant of all the small matrices come
+    from one call (torch's batched Cholesky and inverse cost some 5-10 us per matrix).
 
     Args (forward): A `... x D x D`, R `... x D x k` (broadcasting against ``A``'s batch).
     Returns X `... x D x k`, log-determinant `...`.
@@ -330,11 +332,16 @@ class _SolveIPlus(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, A, R):  # type: ignore[override]
-        eye = _eye(A.shape[-1], A.device)
-        L = torch.linalg.cholesky(A + eye)
-        B = torch.cholesky_inverse(L)  # I + A has eigenvalues >= 1: its inverse is well conditioned
+        D = A.shape[-1]
+        kern = _fused.kernel() if A.device.type == "cpu" and A.dtype == torch.float64 and D <= 64 else None
+        if kern is not None:  # Cholesky, inverse and log-determinant of the small matrices in one C call
+            B, ld = kern.inverse_i_plus(A.detach().reshape(-1, D, D).contiguous())
+            B, ld = B.view(A.shape), ld.view(A.shape[:-2])
+        else:
+            L = torch.linalg.cholesky(A + _eye(D, A.device))
+            B = torch.cholesky_inverse(L)  # I + A has eigenvalues >= 1: its inverse is well conditioned
+            ld = _logdet_i_plus(A, L)
         X = B @ R  # for small batched matrices cheaper than cholesky_solve, and B is needed anyway
-        ld = _logdet_i_plus(A, L)
         if any(ctx.needs_input_grad):
             ctx.save_for_backward(B, X)
             ctx.r_shape = R.shape

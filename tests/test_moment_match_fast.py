@@ -80,9 +80,10 @@ def test_logdet_i_plus_is_exact_and_accurate_for_tiny_matrices():
 
 
 @pytest.mark.parametrize(("a_batch", "r_batch", "k"), [((), (), 1), ((3,), (3,), 4), ((2, 3), (3,), 2)])
-def test_solve_i_plus_values_and_gradcheck(a_batch, r_batch, k):
+def test_solve_i_plus_values_and_gradcheck(a_batch, r_batch, k, contract_path):
     """Closed-form backward of ((I + A)^-1 R, log det(I + A)) against finite differences, with ``A``
-    parametrised as a symmetric PSD matrix, ``R`` independent or ``A`` itself (the pair exponent's use)."""
+    parametrised as a symmetric PSD matrix, ``R`` independent or ``A`` itself (the pair exponent's use);
+    the inverse and log-determinant in C on the fused path, by torch's Cholesky otherwise."""
     g = torch.Generator().manual_seed(k)
     D = 4
     root = torch.randn(*a_batch, D, D, generator=g, dtype=DT).requires_grad_(True)
@@ -104,7 +105,24 @@ def test_solve_i_plus_values_and_gradcheck(a_batch, r_batch, k):
     torch.testing.assert_close(ld, torch.logdet(A + eye), rtol=1e-12, atol=1e-13)
 
 
-def test_solve_i_plus_gradient_equals_autograd_through_cholesky():
+def test_solve_i_plus_tiny_and_indefinite(contract_path):
+    """The log-determinant keeps its relative accuracy for tiny ``A`` on both paths, and an ``I + A`` that is
+    not positive definite raises ``torch.linalg.LinAlgError`` (a trial point the optimiser backs off from)."""
+    g = torch.Generator().manual_seed(5)
+    B = torch.randn(3, 20, 20, generator=g, dtype=DT)
+    for scale in (1.0, 1e-7, 1e-14):
+        A = scale * B @ B.mT
+        X, ld = solve_i_plus(A, A)
+        torch.testing.assert_close(ld, torch.log1p(torch.linalg.eigvalsh(A)).sum(-1), rtol=1e-11, atol=0)
+        eye = torch.eye(20, dtype=DT)
+        torch.testing.assert_close(X, torch.linalg.solve(A + eye, A), rtol=1e-11, atol=1e-14 * scale)
+    bad = torch.zeros(2, 4, 4, dtype=DT)
+    bad[1, 2, 2] = -3.0
+    with pytest.raises(torch.linalg.LinAlgError):
+        solve_i_plus(bad, bad)
+
+
+def test_solve_i_plus_gradient_equals_autograd_through_cholesky(contract_path):
     g = torch.Generator().manual_seed(9)
     D = 6
     B = torch.randn(D, D, generator=g, dtype=DT)
