@@ -574,6 +574,20 @@ static void tm_prepare(int64_t D, int64_t A, const double *mean, const double *c
     }
 }
 
+/* The (k, l) terms: dm cos / sin (m_k - m_l) and dp cos / sin (m_k + m_l), and ee = e_k e_l / 2 (s_kl
+ * symmetrised). */
+typedef struct { double cmin, cplus, smin, splus, ee; } tm_pair_t;
+
+static inline tm_pair_t tm_pair(int64_t D, const double *cv, const int64_t *it, const double *e,
+                                const tm_vec_t *t, int64_t k, int64_t l) {
+    double skl = 0.5 * (cv[it[k] * D + it[l]] + cv[it[l] * D + it[k]]);
+    double dm = exp(-0.5 * (t->v[k] + t->v[l] - 2.0 * skl));
+    double dp = exp(-0.5 * (t->v[k] + t->v[l] + 2.0 * skl));
+    tm_pair_t p = {dm * cos(t->m[k] - t->m[l]), dp * cos(t->m[k] + t->m[l]), dm * sin(t->m[k] - t->m[l]),
+                   dp * sin(t->m[k] + t->m[l]), 0.5 * e[k] * e[l]};
+    return p;
+}
+
 void tm_forward(int64_t N, int64_t D, int64_t A, const double *mean, const double *cov, const int64_t *it,
                 const double *e, double *M, double *S, double *Vb) {
     const int64_t W = 2 * A;
@@ -590,16 +604,11 @@ void tm_forward(int64_t N, int64_t D, int64_t A, const double *mean, const doubl
         }
         for (int64_t k = 0; k < A; k++)
             for (int64_t l = k; l < A; l++) {
-                double skl = 0.5 * (cv[it[k] * D + it[l]] + cv[it[l] * D + it[k]]);
-                double dm = exp(-0.5 * (t.v[k] + t.v[l] - 2.0 * skl));
-                double dp = exp(-0.5 * (t.v[k] + t.v[l] + 2.0 * skl));
-                double ee = 0.5 * e[k] * e[l];
-                double cmin = dm * cos(t.m[k] - t.m[l]), cplus = dp * cos(t.m[k] + t.m[l]);
-                double splus = dp * sin(t.m[k] + t.m[l]), smin = dm * sin(t.m[k] - t.m[l]);
-                double ss = ee * (cmin - cplus) - t.es[k] * t.es[l];
-                double cc = ee * (cmin + cplus) - t.ec[k] * t.ec[l];
-                double sc = ee * (splus + smin) - t.es[k] * t.ec[l];  /* Cov[sin_k, cos_l] */
-                double cs = ee * (splus - smin) - t.ec[k] * t.es[l];  /* Cov[cos_k, sin_l] = Cov[sin_l, cos_k] */
+                tm_pair_t p = tm_pair(D, cv, it, e, &t, k, l);
+                double ss = p.ee * (p.cmin - p.cplus) - t.es[k] * t.es[l];
+                double cc = p.ee * (p.cmin + p.cplus) - t.ec[k] * t.ec[l];
+                double sc = p.ee * (p.splus + p.smin) - t.es[k] * t.ec[l]; /* Cov[sin_k, cos_l] */
+                double cs = p.ee * (p.splus - p.smin) - t.ec[k] * t.es[l]; /* Cov[cos_k, sin_l] */
                 Sn[(2 * k) * W + 2 * l] = Sn[(2 * l) * W + 2 * k] = ss;
                 Sn[(2 * k + 1) * W + 2 * l + 1] = Sn[(2 * l + 1) * W + 2 * k + 1] = cc;
                 Sn[(2 * k) * W + 2 * l + 1] = Sn[(2 * l + 1) * W + 2 * k] = sc;
@@ -641,13 +650,9 @@ void tm_backward(int64_t N, int64_t D, int64_t A, const double *mean, const doub
                     g_es[l] -= Gss * t.es[k];
                     g_ec[k] -= Gcc * t.ec[l];
                     g_ec[l] -= Gcc * t.ec[k] + Gsc * t.es[k];
-                    double skl = 0.5 * (cv[it[k] * D + it[l]] + cv[it[l] * D + it[k]]);
-                    double dm = exp(-0.5 * (t.v[k] + t.v[l] - 2.0 * skl));
-                    double dp = exp(-0.5 * (t.v[k] + t.v[l] + 2.0 * skl));
-                    double ee = 0.5 * e[k] * e[l];
-                    double cmin = dm * cos(t.m[k] - t.m[l]), cplus = dp * cos(t.m[k] + t.m[l]);
-                    double splus = dp * sin(t.m[k] + t.m[l]), smin = dm * sin(t.m[k] - t.m[l]);
-                    double g_cmin = ee * (Gss + Gcc), g_cplus = ee * (Gcc - Gss), g_sin = ee * Gsc;
+                    tm_pair_t p = tm_pair(D, cv, it, e, &t, k, l);
+                    double cmin = p.cmin, cplus = p.cplus, smin = p.smin, splus = p.splus;
+                    double g_cmin = p.ee * (Gss + Gcc), g_cplus = p.ee * (Gcc - Gss), g_sin = p.ee * Gsc;
                     double g_dif = g_sin * cmin - g_cmin * smin, g_sum = g_sin * cplus - g_cplus * splus;
                     g_m[k] += g_dif + g_sum;
                     g_m[l] += g_sum - g_dif;

@@ -14,6 +14,21 @@ import os
 if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
     os.environ["MUJOCO_GL"] = "egl"  # headless rendering; must be set before any test imports mujoco
 
+import pytest  # noqa: E402
 import torch  # noqa: E402
 
 torch.set_num_threads(1)
+
+
+@pytest.fixture(params=["fused", "torch"])
+def contract_path(request, monkeypatch):
+    """Runs a test through the C library (``dynamics_models._fused``) and through the torch formulas."""
+    from dynamics_models import _fused
+
+    if request.param == "torch":
+        monkeypatch.setattr(_fused, "kernel", lambda: None)
+    elif _fused.kernel() is None:
+        if _fused._compiler() is not None:
+            pytest.fail("a C compiler is present but the fused kernel did not build (see the log)")
+        pytest.skip("no C compiler: the fused kernel cannot be built here")
+    return request.param

@@ -6,22 +6,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dynamics_models import GPMomentMatcher, _fused, trig_moments
+from dynamics_models import GPMomentMatcher, trig_moments
 from dynamics_models.moment_match import _logdet_i_plus, _QContract, solve_i_plus
 
 DT = torch.float64
-
-
-@pytest.fixture(params=["fused", "torch"])
-def contract_path(request, monkeypatch):
-    """Runs a test through the fused C kernel and through the torch implementation of the contraction."""
-    if request.param == "torch":
-        monkeypatch.setattr(_fused, "kernel", lambda: None)
-    elif _fused.kernel() is None:
-        if _fused._compiler() is not None:
-            pytest.fail("a C compiler is present but the fused kernel did not build (see the log)")
-        pytest.skip("no C compiler: the fused kernel cannot be built here")
-    return request.param
 
 
 def _contract_inputs(seed: int, batch: tuple[int, ...], P: int, nd: int, m: int, K: int, wc_grad: bool):

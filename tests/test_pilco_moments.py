@@ -37,18 +37,6 @@ def _close(a: torch.Tensor, b: torch.Tensor, atol: float) -> None:
     assert torch.allclose(a, b, atol=atol, rtol=0), f"max |diff| {float((a - b).abs().max()):.3g}\n{a}\n{b}"
 
 
-@pytest.fixture(params=["fused", "torch"])
-def path(request, monkeypatch):
-    """Runs a test through the C library's squash moments and through the torch formulas."""
-    if request.param == "torch":
-        monkeypatch.setattr(_fused, "kernel", lambda: None)
-    elif _fused.kernel() is None:
-        if _fused._compiler() is not None:
-            pytest.fail("a C compiler is present but the fused kernel did not build (see the log)")
-        pytest.skip("no C compiler: the fused kernel cannot be built here")
-    return request.param
-
-
 # --------------------------------------------------------------------------------------------------
 def test_sin_moments_match_mc() -> None:
     m, s = _gaussian(3, 0)
@@ -63,7 +51,7 @@ def test_sin_moments_match_mc() -> None:
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_squash_moments_match_mc(seed: int, path: str) -> None:
+def test_squash_moments_match_mc(seed: int, contract_path: str) -> None:
     m, s = _gaussian(3, seed, scale=0.8)
     low = torch.tensor([-2.0, 0.0, 0.5], dtype=D64)
     high = torch.tensor([2.0, 3.0, 0.7], dtype=D64)
@@ -78,7 +66,7 @@ def test_squash_moments_match_mc(seed: int, path: str) -> None:
     _close(C / half, Cm / half, 1e-2)
 
 
-def test_squash_batched_equals_loop(path: str) -> None:
+def test_squash_batched_equals_loop(contract_path: str) -> None:
     ms, ss = zip(*[_gaussian(2, k) for k in range(4)], strict=True)
     m, s = torch.stack(ms), torch.stack(ss)
     low, high = -torch.ones(2, dtype=D64), 2 * torch.ones(2, dtype=D64)
@@ -238,7 +226,7 @@ def test_loss_agrees_with_task_definitions() -> None:
         assert np.allclose(loss.point(torch.as_tensor(x)).numpy(), task.loss(x, ss), atol=1e-13), task.name
 
 
-def test_squash_moments_finite_for_huge_variance(path: str) -> None:
+def test_squash_moments_finite_for_huge_variance(contract_path: str) -> None:
     """Wild optimiser trial points give huge pre-command variances: moments stay finite and correct."""
     low, high = -torch.ones(2, dtype=D64), torch.ones(2, dtype=D64)
     m = torch.tensor([3.0, -1.0], dtype=D64, requires_grad=True)

@@ -206,14 +206,8 @@ class LearningOptions(BaseModel):
         unknown = [k for k in value if k not in valid]
         if unknown:
             raise ValueError(f"unknown GP option(s) {unknown}; valid: {', '.join(sorted(valid))}")
-        if "ignored_states" in value:  # names of the swimmer's learner state (sim.sensors)
-            names = value["ignored_states"]
-            states = _swimmer_state_names()
-            if not isinstance(names, list) or not all(isinstance(n, str) and n in states for n in names):
-                raise ValueError(
-                    f"ignored_states must be a list of swimmer state names (got {names!r}); valid: "
-                    f"{', '.join(states)}"
-                )
+        if "ignored_states" in value:
+            _check_state_names(value["ignored_states"], "ignored_states must be")
         return value
 
     def learner_options(self) -> dict[str, Any]:
@@ -232,14 +226,8 @@ class LearningOptions(BaseModel):
     @field_validator("process_noise", mode="before")
     @classmethod
     def _process_noise_names(cls, value: Any) -> Any:
-        if isinstance(value, bool) or value == "encoders":
-            return value
-        states = _swimmer_state_names()
-        if not isinstance(value, list) or not all(isinstance(n, str) and n in states for n in value):
-            raise ValueError(
-                f"process_noise is 'encoders', true, false or a list of swimmer state names (got {value!r}); "
-                f"state names: {', '.join(states)}"
-            )
+        if not (isinstance(value, bool) or value == "encoders"):
+            _check_state_names(value, "process_noise is 'encoders', true, false or")
         return value
 
     def process_noise_entries(self, active_flippers: Sequence[str]) -> bool | tuple[str, ...]:
@@ -482,9 +470,12 @@ class Study(BaseModel):
 # ---------------------------------------------------------------------- helpers for validators
 
 
-def _swimmer_state_names() -> tuple[str, ...]:
-    """Every name a swimmer's learner state can have (the body state, then any flipper's encoder)."""
-    return BODY_STATE.names + tuple(encoder_name(f) for f in get_args(Flipper))
+def _check_state_names(value: Any, what: str) -> None:
+    """Raise unless ``value`` is a list of names a swimmer's learner state can have (the body state, then
+    any flipper's encoder); ``what`` starts the message."""
+    states = BODY_STATE.names + tuple(encoder_name(f) for f in get_args(Flipper))
+    if not isinstance(value, list) or not all(isinstance(n, str) and n in states for n in value):
+        raise ValueError(f"{what} a list of swimmer state names (got {value!r}); valid: {', '.join(states)}")
 
 
 def _check_hydro_names(value: dict[str, float]) -> dict[str, float]:
