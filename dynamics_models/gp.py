@@ -247,6 +247,12 @@ class GPDynamicsModel:
             (pilcoV0.9's ``dyni`` lists the entries kept). The model still predicts their differences.
             For example ``("yaw",)`` for a swimmer at fixed depth in still water, whose dynamics are the
             same at every heading: data gathered at one heading then informs every other.
+        command_phases: periodic-command phases that enter the GP inputs as sin/cos: each
+            ``(frequency_index, phase_index, period)`` adds ``psi = 2 pi period u[frequency_index] +
+            u[phase_index]`` (radians; the phase a periodic command ``A sin(2 pi f t + phi)`` started at the
+            control instant reaches one period later). A swimmer's flipper angle at the next control instant
+            is ``A sin(psi) + b``: smooth in ``sin psi``, far too fast in ``f`` for the kernel. ``psi`` is
+            linear in the command, so its sin/cos moments under a Gaussian input stay exact.
         prior_mean: None (zero prior mean), a fitted :class:`GPDynamicsModel` (e.g. fitted to simulator
             data; its posterior mean is used as this model's prior mean, and :meth:`predict_moments` stays
             exact), or a callable ``prior(x (N, S), u (N, F)) -> (N, S)`` on float64 tensors (then only
@@ -276,6 +282,7 @@ class GPDynamicsModel:
         warm_start: bool = True,
         fitter: str = "direct",
         ignored_states: Sequence[str] = (),
+        command_phases: Sequence[Sequence[float]] = (),
         prior_mean: GPDynamicsModel | PriorMean | None = None,
         name: str = "dynamics GP",
     ) -> None:
@@ -306,7 +313,16 @@ class GPDynamicsModel:
                 f"ignored_states {list(ignored)}: must be distinct names of state entries "
                 f"({', '.join(state_space.names)}), not all of them; unknown: {unknown}"
             )
+        phases = [(int(f), int(p), float(T)) for f, p, T in command_phases]
+        F = int(command_dim)
+        if any(not (0 <= f < F and 0 <= p < F and f != p and T > 0) for f, p, T in phases):
+            raise ConfigError(
+                f"command_phases {list(command_phases)}: each is (frequency index, phase index, period > 0) "
+                f"with distinct indices in 0..{int(command_dim) - 1}"
+            )
         if isinstance(prior_mean, GPDynamicsModel):
+            if [tuple(c) for c in prior_mean.options.get("command_phases", ())] != phases:
+                raise ConfigError(f"prior_mean {prior_mean.name!r} has other command_phases than this model")
             if prior_mean.state_space != state_space or prior_mean.command_dim != command_dim:
                 raise ConfigError(f"prior_mean {prior_mean.name!r} models a different state/command layout")
             theirs = list(prior_mean.options.get("ignored_states", ()))
@@ -338,6 +354,7 @@ class GPDynamicsModel:
             "warm_start": bool(warm_start),
             "fitter": str(fitter),
             "ignored_states": list(ignored),
+            "command_phases": [list(c) for c in phases],
         }
         self.prior_mean = prior_mean
         self.name = name
@@ -345,6 +362,11 @@ class GPDynamicsModel:
         skip = {state_space.names.index(n) for n in ignored}
         self._angles = [i for i in state_space.angle_indices if i not in skip]  # angles in the GP inputs
         self._plain = [i for i in range(S) if i not in set(state_space.angle_indices) | skip]
+        # psi = W (x, u): one row per command phase
+        W = torch.zeros(len(phases), S + int(command_dim), dtype=DT)
+        for k, (f, p, T) in enumerate(phases):
+            W[k, S + f], W[k, S + p] = 2.0 * math.pi * T, 1.0
+        self._phase_map = W
         self._state: dict[str, Tensor | None] | None = None
         self._matcher: GPMomentMatcher | None = None
         self.fit_log: list[str] = []
@@ -365,7 +387,7 @@ class GPDynamicsModel:
     def gp_input_dim(self) -> int:
         """``D_gp = S' + A + F``: GP inputs (the ``S'`` state entries not ignored) with every angle replaced
         by its sin and cos."""
-        return len(self._plain) + 2 * len(self._angles) + self.command_dim
+        return len(self._plain) + 2 * (len(self._angles) + self._phase_map.shape[0]) + self.command_dim
 
     @property
     def gp_input_names(self) -> list[str]:
@@ -373,6 +395,9 @@ class GPDynamicsModel:
         names = [self.state_space.names[i] for i in self._plain]
         for i in self._angles:
             names += [f"sin({self.state_space.names[i]})", f"cos({self.state_space.names[i]})"]
+        for f, p, T in self.options["command_phases"]:
+            psi = f"2pi*{T:g}*u[{f}]+u[{p}]"
+            names += [f"sin({psi})", f"cos({psi})"]
         return names + [f"u[{k}]" for k in range(self.command_dim)]
 
     def gp_inputs(self, x: Any, u: Any) -> Tensor:
@@ -380,8 +405,10 @@ class GPDynamicsModel:
         x = _to_tensor(x, "x")
         u = _to_tensor(u, "u", x.device)
         parts = [x[..., self._plain]]
-        if self._angles:
-            a = x[..., self._angles]
+        a = x[..., self._angles]
+        if self._phase_map.shape[0]:
+            a = torch.cat([a, torch.cat([x, u], dim=-1) @ self._phase_map.to(x.device).T], dim=-1)
+        if a.shape[-1]:
             parts.append(torch.stack([torch.sin(a), torch.cos(a)], dim=-1).flatten(-2))
         parts.append(u)
         return torch.cat(parts, dim=-1)
@@ -880,13 +907,23 @@ class GPDynamicsModel:
             self._mean_parts()  # raises the explanatory ConfigError
         mean, cov = validate_gaussian(mean, cov, self.input_dim)
         S = self.state_dim
-        A = len(self._angles)
+        n_phase = self._phase_map.shape[0]
+        A = len(self._angles) + n_phase
         lin_x = self._plain + list(range(S, self.input_dim))  # entries of (x, u) copied into z
         D_in, D_z = self.input_dim, self.gp_input_dim
         n_plain = len(self._plain)
-        # z = [x_plain, trig, u]; Cxz = Cov[(x,u), z]; Vxz = inv(cov) Cxz
+        # z = [x_plain, trig (state angles, then command phases), u]; Cxz = Cov[(x,u), z]; Vxz = inv(cov) Cxz
         eye = torch.eye(D_in, dtype=DT, device=mean.device)
-        if A:
+        if n_phase:  # the phases psi = W (x, u) appended to the Gaussian: (x, u, psi), singular, exact
+            W = self._phase_map.to(mean.device)
+            cw = cov @ W.T
+            ym = torch.cat([mean, mean @ W.T], dim=-1)
+            yc = torch.cat([torch.cat([cov, cw], dim=-1),
+                            torch.cat([cw.transpose(-1, -2), W @ cw], dim=-1)], dim=-2)
+            idx = self._angles + list(range(D_in, D_in + n_phase))
+            Mt, St, Ct, Vt = trig_moments(ym, yc, idx, return_v=True, validate=False)
+            Ct, Vt = Ct[..., :D_in, :], Vt[..., :D_in, :] + W.T @ Vt[..., D_in:, :]  # back to (x, u)
+        elif A:
             Mt, St, Ct, Vt = trig_moments(mean, cov, self._angles, return_v=True, validate=False)
         lin_i = torch.tensor(lin_x, dtype=torch.long, device=mean.device)
         C_lin = cov[..., :, lin_i]

@@ -334,6 +334,76 @@ def test_ignored_states_are_validated():
 
 
 # ---------------------------------------------------------------------------------------------------------
+# command phases: a flipper angle sampled one period after a periodic command started
+# ---------------------------------------------------------------------------------------------------------
+FLAP = StateSpace(("rate", "flipper"), ("rad/s", "rad"))
+
+
+def flap_episodes(n_eps: int, seed: int = 0, T: int = 12) -> list[Episode]:
+    """Commands (f Hz, phi rad); the flipper ends a 1 s period at sin(2 pi f + phi), the rate follows it."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n_eps):
+        x = np.zeros(2)
+        xs, us = [x], []
+        for _ in range(T):
+            u = np.array([rng.uniform(0.0, 3.5), rng.uniform(-np.pi, np.pi)])
+            end = np.sin(2 * np.pi * u[0] + u[1])
+            x = np.array([0.6 * x[0] + 0.3 * end, end]) + rng.normal(0.0, 0.005, 2)
+            xs.append(x)
+            us.append(u)
+        out.append(Episode(np.array(xs), np.array(us), {"seed": seed}))
+    return out
+
+
+def test_command_phases_make_a_sampled_flipper_angle_predictable():
+    eps = flap_episodes(6)
+    plain = GPDynamicsModel(FLAP, 2, seed=0).fit(eps)
+    phased = GPDynamicsModel(FLAP, 2, seed=0, command_phases=[(0, 1, 1.0)]).fit(eps)
+    assert phased.gp_input_names == ["rate", "flipper", "sin(2pi*1*u[0]+u[1])", "cos(2pi*1*u[0]+u[1])",
+                                     "u[0]", "u[1]"]
+    # from 72 transitions the phase feature predicts unseen commands; the raw frequency does not
+    test = flap_episodes(3, seed=5)
+    x = np.concatenate([e.states[:-1] for e in test])
+    u = np.concatenate([e.commands for e in test])
+    truth = np.concatenate([np.diff(e.states, axis=0) for e in test])
+    err = np.sqrt(((phased.predict(x, u)[0].numpy() - truth) ** 2).mean(0))
+    err_plain = np.sqrt(((plain.predict(x, u)[0].numpy() - truth) ** 2).mean(0))
+    assert (err < 0.05 * truth.std(0)).all(), err
+    assert (err_plain > 5 * err).all(), (err_plain, err)
+    # moments: the point prediction at a deterministic input; Monte Carlo at an uncertain one (the phase's
+    # sin/cos moments are exact, so the remaining error is moment matching's)
+    mean = torch.tensor([0.1, 0.3, 1.2, 0.4], dtype=DT)
+    M, S, C = phased.predict_moments(mean, torch.zeros(4, 4, dtype=DT))
+    mu, var = phased.predict(mean[None, :2], mean[None, 2:])
+    torch.testing.assert_close(M, mu[0], rtol=1e-8, atol=1e-10)
+    torch.testing.assert_close(S, torch.diag(var[0]), rtol=1e-6, atol=1e-10)
+    cov = torch.diag(torch.tensor([0.01, 0.01, 0.0004, 0.01], dtype=DT))
+    cov[0, 2] = cov[2, 0] = 0.001
+    M, S, C = phased.predict_moments(mean, cov)
+    Mm, _, Sm, _, Cm, _ = mc_delta(phased, mean, cov)
+    scale = Sm.diagonal().sqrt()
+    assert bool(((M - Mm).abs() < 0.05 * scale).all()), (M, Mm)
+    assert bool(((S - Sm).abs() < 0.05 * scale[:, None] * scale[None, :]).all()), (S, Sm)
+    assert bool(((C - Cm).abs() < 0.05 * cov.diagonal().sqrt()[:, None] * scale[None, :]).all()), (C, Cm)
+    restored = GPDynamicsModel.from_dict(phased.to_dict())
+    for a, b in zip(phased.predict_moments(mean, cov), restored.predict_moments(mean, cov), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_command_phases_are_validated():
+    with pytest.raises(ConfigError, match="command_phases"):
+        GPDynamicsModel(FLAP, 2, command_phases=[(0, 2, 1.0)])
+    with pytest.raises(ConfigError, match="command_phases"):
+        GPDynamicsModel(FLAP, 2, command_phases=[(0, 0, 1.0)])
+    with pytest.raises(ConfigError, match="command_phases"):
+        GPDynamicsModel(FLAP, 2, command_phases=[(0, 1, 0.0)])
+    prior = GPDynamicsModel(FLAP, 2, seed=0).fit(flap_episodes(2))
+    with pytest.raises(ConfigError, match="other command_phases"):
+        GPDynamicsModel(FLAP, 2, command_phases=[(0, 1, 1.0)], prior_mean=prior)
+
+
+# ---------------------------------------------------------------------------------------------------------
 # prior mean
 # ---------------------------------------------------------------------------------------------------------
 def test_gp_prior_mean_learns_residual_and_propagates_exactly(flat_model):
