@@ -2,7 +2,7 @@
 
 Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1] [--out runs/learn]
 [--gp JSON] [--restarts R] [--max-iterations N] [--max-seconds S] [--body-state] [--rate-weight W]
-[--process-noise [NAME ...] | --no-process-noise]``.
+[--process-noise [NAME ...] | --no-process-noise] [--command-phases]``.
 For each seed: J random bootstrap episodes on the source simulator, then N learning iterations. Prints the
 learning curve (cumulative loss per episode, predicted loss, data size, fit/optimise seconds), the final
 yaw against the target, and the issue-3 criterion: mean loss of the last three iterations at most half
@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sim.plc import plc_command_phases
 from sim.robots import make_source_robot
 from sim.tasks import get_task
 from transfer.pilco import LearnerConfig, PILCOLearner, SaturatingLoss
@@ -33,6 +34,14 @@ def process_noise(args: argparse.Namespace, robot) -> bool | tuple[str, ...]:
     if args.process_noise is None:
         return tuple(n for n in robot.state_space.names if n.endswith("_encoder"))
     return tuple(args.process_noise) if args.process_noise else True
+
+
+def gp_options(args: argparse.Namespace, robot) -> dict:
+    """``LearnerConfig.gp_options`` from ``--gp`` and ``--command-phases``."""
+    options = json.loads(args.gp)
+    if args.command_phases and "command_phases" not in options:
+        options["command_phases"] = plc_command_phases(robot.command_space, robot.control_period)
+    return options
 
 
 def main() -> None:
@@ -49,6 +58,9 @@ def main() -> None:
                         help="LearnerConfig.process_noise: alone, every state entry; with names, those "
                         "entries; not given: the studies' default (the flipper encoders, when in the state)")
     parser.add_argument("--no-process-noise", action="store_true", help="no process noise (pilcoV0.9)")
+    parser.add_argument("--command-phases", action="store_true",
+                        help="the GP also sees sin/cos of each flipper's phase one period after its command "
+                        "started (sim.plc.plc_command_phases; a study's learning.command_phases)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--body-state", action="store_true",
                         help="learner state without the flipper encoders (encoders_in_state=False)")
@@ -82,7 +94,7 @@ def main() -> None:
             max_seconds=args.max_seconds,
             restarts=args.restarts,
             process_noise=process_noise(args, robot),
-            gp_options=json.loads(args.gp),
+            gp_options=gp_options(args, robot),
         )
         learner = PILCOLearner(robot, loss, config=config, seed=seed)
         t0 = time.perf_counter()

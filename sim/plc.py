@@ -82,6 +82,27 @@ def plc_command_space(active_flippers: Sequence[str]) -> CommandSpace:
     return CommandSpace(names, np.tile(PLC_LOW, len(flippers)), np.tile(PLC_HIGH, len(flippers)))
 
 
+def plc_command_phases(command_space: CommandSpace, period: float) -> list[tuple[int, int, float]]:
+    """``(frequency index, phase index, period)`` of every flipper in a PLC command space: the GP input
+    option ``dynamics_models.GPDynamicsModel(command_phases=...)``.
+
+    Each command restarts its oscillation, so a flipper reaches the phase ``2 pi f period + phi`` at the
+    next control instant, and its angle there is ``A sin(that) + b`` (servo lag aside): a function of the
+    command too fast in ``f`` for a GP to learn from ``f`` itself.
+
+    Args:
+        command_space: names ``"<flipper>.<field>"`` (:func:`plc_command_space`).
+        period: the control period, seconds.
+    """
+    names = list(command_space.names)
+    out = []
+    for i, name in enumerate(names):
+        flipper, _, field = name.rpartition(".")
+        if field == "frequency" and f"{flipper}.phase" in names:
+            out.append((i, names.index(f"{flipper}.phase"), float(period)))
+    return out
+
+
 def commands_from_mapping(
     active_flippers: Sequence[str], commands: dict[str, PeriodicLegCommand | Sequence[float]]
 ) -> np.ndarray:

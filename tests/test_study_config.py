@@ -180,6 +180,17 @@ def test_learner_defaults_match_the_learner() -> None:
     assert ours == theirs
 
 
+def test_command_phases_option() -> None:
+    from transfer.study._worker import learner_config
+
+    on = study_from_yaml("robot: {command_period: 0.5}\nlearning: {command_phases: true}\n")
+    assert learner_config(on).gp_options["command_phases"] == [(1, 2, 0.5), (5, 6, 0.5)]
+    mine = study_from_yaml("learning: {command_phases: true, gp: {command_phases: [[1, 2, 2.0]]}}\n")
+    assert learner_config(mine).gp_options["command_phases"] == [[1, 2, 2.0]]  # the explicit one wins
+    off = study_from_yaml("learning: {command_phases: false}\n")
+    assert "command_phases" not in learner_config(off).gp_options
+
+
 def test_process_noise_forms() -> None:
     from transfer.study._worker import learner_config
 

@@ -192,6 +192,12 @@ class LearningOptions(BaseModel):
     init_var_floor: float = Field(
         1e-4, ge=0, description="variance added to an initial-state covariance estimated from experience"
     )
+    command_phases: bool = Field(
+        False,
+        description="the dynamics GP also sees sin/cos of each active flipper's phase one command period "
+        "after its command started (2 pi T f + phi: the phase its encoder is read at; "
+        "sim.plc.plc_command_phases)",
+    )
     process_noise: bool | Literal["encoders"] | tuple[str, ...] = Field(
         "encoders",
         description="state entries whose dynamics-GP noise the predicted rollouts add at every step as "

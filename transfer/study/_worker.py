@@ -109,13 +109,19 @@ def _robot_fields(study: Study) -> dict[str, Any]:
 
 def learner_config(study: Study) -> Any:
     """The ``LearnerConfig`` of every learning run of the study."""
+    from sim.plc import plc_command_phases, plc_command_space
     from transfer.pilco import LearnerConfig
 
+    options = study.learning.learner_options()
+    if study.learning.command_phases and "command_phases" not in options["gp_options"]:
+        space = plc_command_space(study.robot.active_flippers)
+        options["gp_options"] = {**options["gp_options"],
+                                 "command_phases": plc_command_phases(space, study.robot.command_period)}
     return LearnerConfig(
         horizon=study.robot.episode_length,
         n_bootstrap=study.learning.bootstrap_episodes,
         process_noise=study.learning.process_noise_entries(study.robot.active_flippers),
-        **study.learning.learner_options(),
+        **options,
     )
 
 
