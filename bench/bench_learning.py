@@ -35,6 +35,7 @@ import torch
 from _machine import cpu_model
 
 from sim.interface import CommandSpace, Robot, StateSpace, random_policy, run_episode
+from sim.plc import plc_command_phases
 from transfer.pilco import LearnerConfig, PILCOLearner, SaturatingLoss
 
 SWIMMER_NAMES = ("roll_rate", "pitch_rate", "yaw_rate", "roll", "pitch", "yaw", "depth")
@@ -166,7 +167,9 @@ def main() -> None:
           f"n = {n} transitions from {n_episodes} episodes ({sim_s:.1f} s to simulate), T = {args.horizon}, "
           f"{args.n_basis} RBF basis functions")
 
-    encoders = tuple(n for n in robot.state_space.names if n.endswith("_encoder"))  # a study's default
+    encoders = tuple(n for n in robot.state_space.names if n.endswith("_encoder"))  # a study's defaults
+    if encoders and "command_phases" not in gp_options:
+        gp_options["command_phases"] = plc_command_phases(robot.command_space, robot.control_period)
     config = LearnerConfig(horizon=args.horizon, n_basis=args.n_basis, max_iterations=args.max_iterations,
                            max_seconds=args.max_seconds, gp_options=gp_options,
                            process_noise=encoders or False)

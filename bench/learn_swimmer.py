@@ -2,7 +2,7 @@
 
 Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1] [--out runs/learn]
 [--gp JSON] [--restarts R] [--max-iterations N] [--max-seconds S] [--body-state] [--rate-weight W]
-[--process-noise [NAME ...] | --no-process-noise] [--command-phases]``.
+[--process-noise [NAME ...] | --no-process-noise] [--no-command-phases]``.
 For each seed: J random bootstrap episodes on the source simulator, then N learning iterations. Prints the
 learning curve (cumulative loss per episode, predicted loss, data size, fit/optimise seconds), the final
 yaw against the target, and the issue-3 criterion: mean loss of the last three iterations at most half
@@ -37,9 +37,9 @@ def process_noise(args: argparse.Namespace, robot) -> bool | tuple[str, ...]:
 
 
 def gp_options(args: argparse.Namespace, robot) -> dict:
-    """``LearnerConfig.gp_options`` from ``--gp`` and ``--command-phases``."""
+    """``LearnerConfig.gp_options`` from ``--gp`` and ``--no-command-phases``."""
     options = json.loads(args.gp)
-    if args.command_phases and "command_phases" not in options:
+    if not args.no_command_phases and "command_phases" not in options:
         options["command_phases"] = plc_command_phases(robot.command_space, robot.control_period)
     return options
 
@@ -58,9 +58,9 @@ def main() -> None:
                         help="LearnerConfig.process_noise: alone, every state entry; with names, those "
                         "entries; not given: the studies' default (the flipper encoders, when in the state)")
     parser.add_argument("--no-process-noise", action="store_true", help="no process noise (pilcoV0.9)")
-    parser.add_argument("--command-phases", action="store_true",
-                        help="the GP also sees sin/cos of each flipper's phase one period after its command "
-                        "started (sim.plc.plc_command_phases; a study's learning.command_phases)")
+    parser.add_argument("--no-command-phases", action="store_true",
+                        help="the GP without sin/cos of each flipper's phase one period after its command "
+                        "started (default: with them, as a study's learning.command_phases)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--body-state", action="store_true",
                         help="learner state without the flipper encoders (encoders_in_state=False)")

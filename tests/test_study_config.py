@@ -174,9 +174,11 @@ def test_learner_defaults_match_the_learner() -> None:
     study = study_from_yaml("{}")
     ours = learner_config(study).model_dump()
     theirs = LearnerConfig().model_dump()
-    # one deliberate difference: studies treat the flipper encoders' GP noise as process noise
+    # two deliberate differences: studies give the GP the flippers' command phases and treat the flipper
+    # encoders' GP noise as process noise (the learner serves any robot: pilco's choices)
     assert ours.pop("process_noise") == ("back_left_encoder", "back_right_encoder")
     assert theirs.pop("process_noise") is False
+    assert ours["gp_options"].pop("command_phases") == [(1, 2, 1.0), (5, 6, 1.0)]
     assert ours == theirs
 
 

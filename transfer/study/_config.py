@@ -193,7 +193,7 @@ class LearningOptions(BaseModel):
         1e-4, ge=0, description="variance added to an initial-state covariance estimated from experience"
     )
     command_phases: bool = Field(
-        False,
+        True,
         description="the dynamics GP also sees sin/cos of each active flipper's phase one command period "
         "after its command started (2 pi T f + phi: the phase its encoder is read at; "
         "sim.plc.plc_command_phases)",
