@@ -30,6 +30,7 @@ learning:
     max_seconds: 60.0
   gp: {}
   init_var_floor: 0.0001
+  command_phases: true
   process_noise: encoders
 source:
   hydro: {}
