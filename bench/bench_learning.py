@@ -5,7 +5,8 @@ Run: ``python bench/bench_learning.py [--points 300] [--horizon 20] [--source au
 [--inducing-iter K] [--body-state] [--steady]``.
 
 Setup: the swimmer learner state (``S = 9``: three rates, three angles, depth, two flipper encoders; the
-angles enter the GP and the policy as sin/cos, so the GP has ``9 + 3 + 8 = 20`` inputs) and ``F = 8``
+angles enter the GP and the policy as sin/cos, and the GP also sees sin/cos of the two flippers' command
+phases, as a study's default ``learning.command_phases``: ``9 + 3 + 8 + 4 = 24`` inputs) and ``F = 8``
 commands (two back flippers' PLC parameters); the synthetic stand-in has the body state only (``S = 7``).
 Experience: ``points / horizon`` random-command episodes of ``horizon``
 control periods from the MuJoCo source simulator (``sim.robots.make_source_robot``) or, when that cannot
@@ -163,13 +164,13 @@ def main() -> None:
     n = sum(ep.length for ep in episodes)
     S, F = robot.state_space.dim, robot.command_space.dim
     A = len(robot.state_space.angle_indices)
-    print(f"sizes: S = {S} ({A} angles), F = {F}, GP inputs {S + A + F}, policy inputs {S + A}, "
-          f"n = {n} transitions from {n_episodes} episodes ({sim_s:.1f} s to simulate), T = {args.horizon}, "
-          f"{args.n_basis} RBF basis functions")
-
     encoders = tuple(n for n in robot.state_space.names if n.endswith("_encoder"))  # a study's defaults
     if encoders and "command_phases" not in gp_options:
         gp_options["command_phases"] = plc_command_phases(robot.command_space, robot.control_period)
+    n_gp = S + A + F + 2 * len(gp_options.get("command_phases", ()))
+    print(f"sizes: S = {S} ({A} angles), F = {F}, GP inputs {n_gp}, policy inputs {S + A}, "
+          f"n = {n} transitions from {n_episodes} episodes ({sim_s:.1f} s to simulate), T = {args.horizon}, "
+          f"{args.n_basis} RBF basis functions")
     config = LearnerConfig(horizon=args.horizon, n_basis=args.n_basis, max_iterations=args.max_iterations,
                            max_seconds=args.max_seconds, gp_options=gp_options,
                            process_noise=encoders or False)

@@ -385,8 +385,8 @@ class GPDynamicsModel:
 
     @property
     def gp_input_dim(self) -> int:
-        """``D_gp = S' + A + F``: GP inputs (the ``S'`` state entries not ignored) with every angle replaced
-        by its sin and cos."""
+        """``D_gp``: the state entries not ignored (each angle as its sin and cos), sin and cos of each
+        command phase, and the ``F`` commands."""
         return len(self._plain) + 2 * (len(self._angles) + self._phase_map.shape[0]) + self.command_dim
 
     @property

@@ -79,8 +79,8 @@ class LearnerConfig(BaseModel):
     process_noise: bool | tuple[str, ...] = Field(
         False, description="predicted rollouts add the dynamics GP's noise variances to every step's state "
         "difference (unexplained variation treated as process noise; pilcoV0.9 adds none): True for every "
-        "state entry, or the names of the entries (e.g. a swimmer's flipper encoders, whose variation at "
-        "the sampling instants is the flippers' unmodelled phase, not sensor noise)")
+        "state entry, or the names of the entries (e.g. a swimmer's flipper encoders, whose reading at the "
+        "sampling instants a GP without command phases cannot follow)")
     init_var_floor: float = Field(
         1e-4, ge=0, description="variance added to an initial-state covariance estimated from experience")
 
