@@ -48,6 +48,7 @@ static inline int team(void) { return 1; }
 #endif
 
 static inline v8 bc(double x) { return (v8){x, x, x, x, x, x, x, x}; }
+static inline v8i bc_i(int64_t x) { return (v8i){x, x, x, x, x, x, x, x}; }
 static inline v8 ld(const double *p) { return *(const v8 *)p; }
 static inline void st(double *p, v8 v) { *(v8 *)p = v; }
 static inline double hsum(v8 v) {
@@ -87,36 +88,78 @@ static inline v8 expm1_small(v8 r) {
     return p * r;
 }
 
-static inline v8 v_expm1(v8 x) {
-    v8 s;
-    v8 r = reduce(x, &s);
-    v8 p = expm1_small(r);
-    return s * p + (s - bc(1.0));
+/* expm1(r) for |r| <= 1/16: Taylor to degree 9 (truncation < 5e-18 relative). */
+static inline v8 expm1_tiny(v8 r) {
+    v8 p = bc(1.0 / 362880.0);
+    p = p * r + bc(1.0 / 40320.0);
+    p = p * r + bc(1.0 / 5040.0);
+    p = p * r + bc(1.0 / 720.0);
+    p = p * r + bc(1.0 / 120.0);
+    p = p * r + bc(1.0 / 24.0);
+    p = p * r + bc(1.0 / 6.0);
+    p = p * r + bc(0.5);
+    p = p * r + bc(1.0);
+    return p * r;
 }
 
-static inline v8 v_exp(v8 x) {
+/* The exponents of a block are mostly tiny (a narrow input distribution against the lengthscales: |X| of
+ * order 1e-3 to 0.5 along a swimmer rollout), so each block picks the cheapest evaluation that covers its
+ * largest |X|: tier 0 (|X| <= 1/16) the degree-9 polynomial, tier 1 (|X| <= ln2 / 2) the degree-13 one
+ * without range reduction (bit-identical to tier 2 there: the reduction is the identity), tier 2 the
+ * reduced evaluation with the clamp and the cap. */
+#define TINY_X 0.0625
+#define HALF_LN2 0.34657359027997264
+static inline int exp_tier(double amax, double cap) {
+    return amax <= TINY_X && cap >= TINY_X ? 0 : (amax <= HALF_LN2 && cap >= HALF_LN2 ? 1 : 2);
+}
+static inline v8 vabs(v8 x) { return (v8)((v8i)x & bc_i(INT64_MAX)); }
+
+/* h = expm1(min(x, cap)) and *ex = [x <= cap] exp(x), for |x| within the tier's range. */
+static inline __attribute__((always_inline)) v8 expm1_exp(v8 x, int tier, v8 vcap, v8 *ex) {
+    if (tier == 0) {
+        v8 h = expm1_tiny(x);
+        *ex = h + bc(1.0);
+        return h;
+    }
+    if (tier == 1) {
+        v8 h = expm1_small(x);
+        *ex = h + bc(1.0);
+        return h;
+    }
     v8 s;
-    v8 r = reduce(x, &s);
-    v8 p = expm1_small(r);
-    return s * p + s;
+    v8 e = expm1_small(reduce(vmax(vmin(x, vcap), bc(EXP_MIN)), &s)) * s;
+    *ex = (v8)((v8i)(e + s) & (x <= vcap)); /* exp, zero slope where capped */
+    return e + (s - bc(1.0));
 }
 
-/* Exported for the accuracy test: y[i] = expm1(clamp(x[i])) (which = 0) or exp (which = 1). */
+/* Exported for the accuracy test: y[i] = expm1(clamp(x[i])) (which = 0) or exp (which = 1), each vector of
+ * 8 through the tier its largest |x| selects (as the kernels' blocks do). */
 void qc_vec_fn(int64_t n, const double *x, double *y, int64_t which) {
     double buf[VW];
+    const v8 vcap = bc(700.0);
     for (int64_t i = 0; i < n; i += VW) {
         int64_t w = n - i < VW ? n - i : VW;
         memset(buf, 0, sizeof buf);
         memcpy(buf, x + i, (size_t)w * sizeof(double));
-        v8 v = vmax(vmin(ld(buf), bc(700.0)), bc(EXP_MIN));
-        st(buf, which ? v_exp(v) : v_expm1(v));
+        v8 v = vmax(vmin(ld(buf), vcap), bc(EXP_MIN)), ex, h;
+        v8 a = vabs(v);
+        double amax = 0.0;
+        for (int q = 0; q < VW; q++) amax = a[q] > amax ? a[q] : amax;
+        switch (exp_tier(amax, 700.0)) {
+            case 0: h = expm1_exp(v, 0, vcap, &ex); break;
+            case 1: h = expm1_exp(v, 1, vcap, &ex); break;
+            default: h = expm1_exp(v, 2, vcap, &ex); break;
+        }
+        st(buf, which ? ex : h);
         memcpy(y + i, buf, (size_t)w * sizeof(double));
     }
 }
 
-/* Xt (RB x mp) = Lp[i0 : i0 + RB] (RB x K) @ RT (K x mp). */
-static inline void form_block(const double *Lp, const double *RT, double *Xt, int64_t i0, int64_t K,
-                              int64_t mp) {
+/* Xt (RB x mp) = Lp[i0 : i0 + RB] (RB x K) @ RT (K x mp); returns the largest |Xt| (padding included:
+ * zero). */
+static inline double form_block(const double *Lp, const double *RT, double *Xt, int64_t i0, int64_t K,
+                                int64_t mp) {
+    v8 amax = bc(0.0);
     for (int64_t j = 0; j < mp; j += CW) {
         v8 acc[RB][2];
 #pragma GCC unroll 8
@@ -134,8 +177,12 @@ static inline void form_block(const double *Lp, const double *RT, double *Xt, in
         for (int r = 0; r < RB; r++) {
             st(Xt + r * mp + j, acc[r][0]);
             st(Xt + r * mp + j + VW, acc[r][1]);
+            amax = vmax(amax, vmax(vabs(acc[r][0]), vabs(acc[r][1])));
         }
     }
+    double a = 0.0;
+    for (int q = 0; q < VW; q++) a = amax[q] > a ? amax[q] : a;
+    return a; /* a NaN is skipped: it stays NaN through any tier */
 }
 
 /* Loads 8 entries of Wc's row i at column j (row length m); zeros past the row's end. */
@@ -148,7 +195,7 @@ static inline v8 ld_wc(const double *wc, int64_t i, int64_t j, int64_t m) {
 
 typedef struct {
     int64_t m, mp, K, Kp;
-    double *Lp, *RT, *Xt, *wlp, *wrp, *hl, *bR, *aL, *yr, *ca;
+    double *Lp, *RT, *Xt, *wlp, *wrp, *hl, *bR, *aL, *yr, *ca, *b2;
 } work_t;
 
 static int work_alloc(work_t *w, int64_t m, int64_t K, int backward) {
@@ -158,10 +205,12 @@ static int work_alloc(work_t *w, int64_t m, int64_t K, int backward) {
     w->mp = (m + CW - 1) / CW * CW;
     w->Kp = (K + VW - 1) / VW * VW;
     int64_t mp = w->mp;
-    size_t sz[10] = {mp * K, K * mp, RB * mp, mp, mp, mp, backward ? mp * w->Kp : 0,
-                     backward ? mp * w->Kp : 0, backward ? mp * w->Kp : 0, backward ? mp : 0};
-    double **ptr[10] = {&w->Lp, &w->RT, &w->Xt, &w->wlp, &w->wrp, &w->hl, &w->bR, &w->aL, &w->yr, &w->ca};
-    for (int q = 0; q < 10; q++) {
+    size_t sz[11] = {mp * K, K * mp, RB * mp, mp, mp, mp, backward ? mp * w->Kp : 0,
+                     backward ? mp * w->Kp : 0, backward ? mp * w->Kp : 0, backward ? mp : 0,
+                     backward ? 2 * mp : 0};
+    double **ptr[11] = {&w->Lp, &w->RT, &w->Xt, &w->wlp, &w->wrp, &w->hl, &w->bR, &w->aL, &w->yr, &w->ca,
+                        &w->b2};
+    for (int q = 0; q < 11; q++) {
         size_t bytes = (sz[q] * sizeof(double) + 63) / 64 * 64;
         if (bytes == 0) continue;
         *ptr[q] = aligned_alloc(64, bytes);
@@ -172,8 +221,8 @@ static int work_alloc(work_t *w, int64_t m, int64_t K, int backward) {
 }
 
 static void work_free(work_t *w) {
-    double *ptr[10] = {w->Lp, w->RT, w->Xt, w->wlp, w->wrp, w->hl, w->bR, w->aL, w->yr, w->ca};
-    for (int q = 0; q < 10; q++) free(ptr[q]);
+    double *ptr[11] = {w->Lp, w->RT, w->Xt, w->wlp, w->wrp, w->hl, w->bR, w->aL, w->yr, w->ca, w->b2};
+    for (int q = 0; q < 11; q++) free(ptr[q]);
 }
 
 /* Copies pair k's left (zero-padded rows), right transposed (zero-padded columns), wl, wr. */
@@ -245,25 +294,71 @@ static void load_bR(work_t *w, const double *Rk) {
         for (int64_t c = 0; c < w->K; c++) w->bR[j * w->Kp + c] = w->wrp[j] * Rk[j * w->K + c];
 }
 
+/* For the forward's gradient parts: bR (mp x Kcp) = wr_j right_j[:Kc] (the columns contracted block by
+ * block), b2 (2 x mp) = wr_j right_j[Kc:] (the last nt <= 2 columns, summed in the exp pass). The buffers
+ * hold zeros past what is written (as allocated, and Kc, Kcp fixed for the call). */
+static void load_bR_split(work_t *w, const double *Rk, int64_t Kc, int64_t Kcp) {
+    const int64_t K = w->K, mp = w->mp;
+    for (int64_t j = 0; j < w->m; j++) {
+        for (int64_t c = 0; c < Kc; c++) w->bR[j * Kcp + c] = w->wrp[j] * Rk[j * K + c];
+        for (int64_t c = Kc; c < K; c++) w->b2[(c - Kc) * mp + j] = w->wrp[j] * Rk[j * K + c];
+    }
+}
+
+/* One row of a forward block (row i of the pair, weight a = wl_i): hr_i, and hl += a h; with grad also
+ * ca += a A and, for the nt in-pass columns, y2[t] = sum_j A_ij b2[t][j]; with grad the row's A is left in
+ * x for the block's contraction. */
+static inline __attribute__((always_inline)) double fwd_row(double *x, const work_t *w, const double *W,
+                                                           int64_t i, int tier, int grad, int nt, v8 vcap,
+                                                           double *y2) {
+    const int64_t m = w->m, mp = w->mp;
+    v8 acc = bc(0.0), a = bc(w->wlp[i]), s0 = bc(0.0), s1 = bc(0.0);
+    for (int64_t j = 0; j < mp; j += VW) {
+        v8 xv = ld(x + j), ex;
+        v8 h = expm1_exp(xv, tier, vcap, &ex);
+        if (W) h *= ld_wc(W, i, j, m);
+        acc += h * ld(w->wrp + j);
+        st(w->hl + j, ld(w->hl + j) + a * h);
+        if (grad) {
+            if (W) ex *= ld_wc(W, i, j, m);
+            st(w->ca + j, ld(w->ca + j) + a * ex);
+            if (nt > 0) s0 += ex * ld(w->b2 + j);
+            if (nt > 1) s1 += ex * ld(w->b2 + mp + j);
+            st(x + j, ex);
+        }
+    }
+    if (grad) {
+        y2[0] = hsum(s0);
+        y2[1] = hsum(s1);
+    }
+    return hsum(acc);
+}
+
 /* Forward for all n_pairs pairs of B*P: val[k], hr[k] (m), hl[k] (m). Wc of pair k = b*P + p (p < nd) is
- * wc + b*wc_bstride + p*m*m. With yl and ca not NULL (K at most 32) also yl[k] (m x K) and ca[k] (m), see
- * the top of the file. Pairs are shared among the OpenMP threads (torch's own runtime when loaded
- * into a torch process: the same libgomp.so.1). Returns 0, -1 when memory ran out, -2 for K > 32 with yl. */
+ * wc + b*wc_bstride + p*m*m. With yl and ca not NULL also yl[k] (m x K) and ca[k] (m), see the top of the
+ * file: the last min(K, 2) columns of yl are summed in the exp pass and the first K - 2 (at most 32)
+ * contracted block by block (for the pair operands, K = D + 2: the centres' D columns contracted, the
+ * constant and quadratic columns summed). Pairs are shared among the OpenMP threads (torch's own runtime
+ * when loaded into a torch process: the same libgomp.so.1). Returns 0, -1 when memory ran out, -2 for
+ * K > 34 with yl. */
 int qc_forward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, const double *left,
                const double *right, const double *wl, const double *wr, const double *wc,
                int64_t wc_bstride, double cap, double *val, double *hr, double *hl, double *yl,
                double *ca) {
     const int grad = yl != NULL && ca != NULL;
-    if (grad && K > 4 * VW) return -2;
+    const int nt = K < 2 ? (int)K : 2;
+    const int64_t Kc = K - nt, KV = (Kc + VW - 1) / VW, Kcp = KV * VW;
+    if (grad && KV > 4) return -2;
     int failed = 0;
 #pragma omp parallel num_threads(team()) if (n_pairs * m * m >= PARALLEL_ENTRIES && n_pairs > 1) reduction(| : failed)
     {
     work_t w;
     int ok = work_alloc(&w, m, K, grad) == 0;
     failed |= !ok;
-    int64_t mp = w.mp, Kp = w.Kp, KV = Kp / VW;
-    const v8 vcap = bc(cap), vlo = bc(EXP_MIN), one = bc(1.0);
+    int64_t mp = w.mp;
+    const v8 vcap = bc(cap);
     double ylb[RB * 4 * VW] __attribute__((aligned(64)));
+    double y2[RB][2];
 #pragma omp for schedule(dynamic, 1) /* diagonal pairs (with Wc) cost more */
     for (int64_t k = 0; k < n_pairs; k++) {
         if (!ok) continue;
@@ -272,39 +367,31 @@ int qc_forward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, con
         load_pair(&w, left + k * m * K, right + k * m * K, wl + k * m, wr + k * m);
         memset(w.hl, 0, (size_t)mp * sizeof(double));
         if (grad) {
-            load_bR(&w, right + k * m * K);
+            load_bR_split(&w, right + k * m * K, Kc, Kcp);
             memset(w.ca, 0, (size_t)mp * sizeof(double));
         }
         double total = 0.0;
         for (int64_t i0 = 0; i0 < m; i0 += RB) {
-            form_block(w.Lp, w.RT, w.Xt, i0, K, mp);
+            int tier = exp_tier(form_block(w.Lp, w.RT, w.Xt, i0, K, mp), cap);
             int rows = m - i0 < RB ? (int)(m - i0) : RB;
             for (int r = 0; r < rows; r++) {
                 int64_t i = i0 + r;
-                double *x = w.Xt + r * mp;
-                v8 acc = bc(0.0), a = bc(w.wlp[i]);
-                for (int64_t j = 0; j < mp; j += VW) {
-                    v8 xv = ld(x + j), s;
-                    v8 e = expm1_small(reduce(vmax(vmin(xv, vcap), vlo), &s)) * s;
-                    v8 h = e + (s - one);                          /* expm1 */
-                    if (W) h *= ld_wc(W, i, j, m);
-                    acc += h * ld(w.wrp + j);
-                    st(w.hl + j, ld(w.hl + j) + a * h);
-                    if (grad) {
-                        v8 ex = (v8)((v8i)(e + s) & (xv <= vcap)); /* exp, zero slope where capped */
-                        if (W) ex *= ld_wc(W, i, j, m);
-                        st(w.ca + j, ld(w.ca + j) + a * ex);
-                        st(x + j, ex);
-                    }
+                double *x = w.Xt + r * mp, hri;
+                switch (tier) {
+                    case 0: hri = fwd_row(x, &w, W, i, 0, grad, nt, vcap, y2[r]); break;
+                    case 1: hri = fwd_row(x, &w, W, i, 1, grad, nt, vcap, y2[r]); break;
+                    default: hri = fwd_row(x, &w, W, i, 2, grad, nt, vcap, y2[r]); break;
                 }
-                double hri = hsum(acc);
                 hr[k * m + i] = hri;
                 total += w.wlp[i] * hri;
             }
             if (grad) {
-                contract_l(KV, w.Xt, w.bR, ylb, mp);
-                for (int r = 0; r < rows; r++)
-                    for (int64_t c = 0; c < K; c++) yl[k * m * K + (i0 + r) * K + c] = ylb[r * Kp + c];
+                if (KV > 0) contract_l(KV, w.Xt, w.bR, ylb, mp);
+                for (int r = 0; r < rows; r++) {
+                    double *yo = yl + k * m * K + (i0 + r) * K;
+                    for (int64_t c = 0; c < Kc; c++) yo[c] = ylb[r * Kcp + c];
+                    for (int t = 0; t < nt; t++) yo[Kc + t] = y2[r][t];
+                }
             }
         }
         memcpy(hl + k * m, w.hl, (size_t)m * sizeof(double));
@@ -314,6 +401,17 @@ int qc_forward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, con
     work_free(&w);
     }
     return failed ? -1 : 0;
+}
+
+/* Row i of a backward block: x <- [x <= cap] exp(x) [* Wc_i] (rows past m: zero). */
+static inline __attribute__((always_inline)) void bwd_row(double *x, const double *W, int64_t i, int64_t m,
+                                                          int64_t mp, int tier, v8 vcap) {
+    for (int64_t j = 0; j < mp; j += VW) {
+        v8 e;
+        expm1_exp(ld(x + j), tier, vcap, &e);
+        if (W) e *= (i < m) ? ld_wc(W, i, j, m) : bc(0.0);
+        st(x + j, e);
+    }
 }
 
 /* Backward for all n_pairs pairs: dleft[k], dright[k] (m x K each) for the incoming gradients g[k].
@@ -329,7 +427,7 @@ int qc_backward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, co
     int ok = work_alloc(&w, m, K, 1) == 0;
     failed |= !ok;
     int64_t mp = w.mp, Kp = w.Kp, KV = Kp / VW;
-    const v8 vcap = bc(cap), vlo = bc(EXP_MIN);
+    const v8 vcap = bc(cap);
     double yl[RB * 4 * VW] __attribute__((aligned(64)));
 #pragma omp for schedule(dynamic, 1) /* diagonal pairs (with Wc) cost more */
     for (int64_t k = 0; k < n_pairs; k++) {
@@ -349,16 +447,14 @@ int qc_backward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, co
             for (int64_t c = 0; c < K; c++) w.aL[j * Kp + c] = w.wlp[j] * Lk[j * K + c];
         memset(w.yr, 0, (size_t)(mp * Kp) * sizeof(double));
         for (int64_t i0 = 0; i0 < m; i0 += RB) {
-            form_block(w.Lp, w.RT, w.Xt, i0, K, mp);
+            int tier = exp_tier(form_block(w.Lp, w.RT, w.Xt, i0, K, mp), cap);
             for (int r = 0; r < RB; r++) {
                 double *x = w.Xt + r * mp;
                 int64_t i = i0 + r;
-                for (int64_t j = 0; j < mp; j += VW) {
-                    v8 xv = ld(x + j);
-                    v8 e = v_exp(vmax(vmin(xv, vcap), vlo));
-                    e = (v8)((v8i)e & (xv <= vcap)); /* zero slope where the exponent is capped */
-                    if (W) e *= (i < m) ? ld_wc(W, i, j, m) : bc(0.0);
-                    st(x + j, e);
+                switch (tier) {
+                    case 0: bwd_row(x, W, i, m, mp, 0, vcap); break;
+                    case 1: bwd_row(x, W, i, m, mp, 1, vcap); break;
+                    default: bwd_row(x, W, i, m, mp, 2, vcap); break;
                 }
             }
             const double *aLb = w.aL + i0 * Kp;
