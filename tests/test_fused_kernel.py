@@ -112,6 +112,36 @@ def test_fused_contraction_caps_exponents_like_the_torch_path(kern, monkeypatch)
     _assert_same(fused, _value_and_grads(args))
 
 
+@pytest.mark.parametrize("scale", [0.02, 0.09, 0.3, (0.02, 0.3)])
+@pytest.mark.parametrize(("K", "nd"), [(26, 2), (1, 1), (2, 0), (11, 1)])
+def test_forward_and_gradient_parts_equal_torch_in_every_exponent_tier(kern, monkeypatch, scale, K, nd):
+    """Each row block evaluates expm1 / exp by the range of its exponents (|X| below 1/16, below ln2 / 2, or
+    any): values, ``yl`` and ``ca`` of the forward against torch's formulas, and the general path's
+    gradients, with exponents in one tier, and (``scale`` a pair) tiny in some blocks and large in others."""
+    left, right, wl, wr, Wc = _contract_args(6, (2,), 3, nd, 43, K)
+    with torch.no_grad():
+        if isinstance(scale, tuple):  # rows 0-15 tiny, the rest large: blocks of different tiers
+            left[..., :16, :] *= scale[0] / 0.3
+            left[..., 16:, :] *= scale[1] / 0.3
+            right *= scale[0] / 0.3
+        else:
+            left *= scale / 0.3
+            right *= scale / 0.3
+    X = left @ right.mT
+    W = torch.ones_like(X)
+    if nd:
+        W[..., :nd, :, :] = Wc
+    H, A = torch.expm1(X) * W, torch.exp(X) * W
+    val, hr, hl, yl, ca = kern.forward(left.contiguous(), right.contiguous(), wl, wr,
+                                       None if Wc is None else Wc[None], nd, _EXPONENT_MAX, gradient_parts=True)
+    expect = [(wl[..., :, None] * H * wr[..., None, :]).sum((-1, -2)), (H * wr[..., None, :]).sum(-1),
+              (wl[..., :, None] * H).sum(-2), A @ (wr[..., None] * right), (wl[..., :, None] * A).sum(-2)]
+    _assert_same([val, hr, hl, yl, ca], expect, rtol=1e-13)
+    fused = _value_and_grads((left, right, wl, wr, Wc))
+    monkeypatch.setattr(_fused, "kernel", lambda: None)
+    _assert_same(fused, _value_and_grads((left, right, wl, wr, Wc)))
+
+
 def test_fused_results_do_not_depend_on_the_thread_count(kern):
     args = _contract_args(2, (2,), 15, 5, 70, 20)
     before = torch.get_num_threads()
