@@ -192,6 +192,20 @@ def _one_blas_thread():
         yield
 
 
+@contextlib.contextmanager
+def _torch_threads(n: int):
+    """Torch's intra-op threads set to ``n`` for the block (restored after)."""
+    before = torch.get_num_threads()
+    if before == n:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def _curbed_mll_class():
     """ExactMarginalLogLikelihood plus pilco's hypCurb penalty (built lazily: gpytorch import is slow)."""
     from gpytorch.mlls import ExactMarginalLogLikelihood
@@ -673,7 +687,14 @@ class GPDynamicsModel:
         """One fit: scipy L-BFGS-B per output on :func:`curbed_exact_nlml` (log parameters, analytic
         gradients, ``log sn2 >= log noise_floor`` as a bound).
 
+        The outputs' fits are independent: they run side by side on ``torch.get_num_threads()`` Python
+        threads, each with one torch thread (torch releases the GIL inside its operations; at ``n`` of a few
+        hundred, two threads inside one ``n x n`` operation gain much less than two operations at once). The
+        results do not depend on the thread count.
+
         Returns ``ell``, ``sf2``, ``sn2`` and the `E` losses per point (scaled units)."""
+        from concurrent.futures import ThreadPoolExecutor
+
         from scipy.optimize import minimize
 
         opts = self.options
@@ -684,32 +705,37 @@ class GPDynamicsModel:
         kw = {"lengthscale_max": opts["lengthscale_max"], "snr_max": opts["snr_max"]}
         theta0 = torch.cat([ell0.log(), sf0.log()[:, None], sn0.log()[:, None]], dim=-1)
         yt = ys.T.contiguous()
-        out = torch.empty(E, D + 2, dtype=DT)
-        losses = torch.empty(E, dtype=DT)
-        n_evals = 0
-        with _one_blas_thread():
-            for e in range(E):
-                ye = yt[e : e + 1]
 
-                def fun(th: np.ndarray, ye: Tensor = ye) -> tuple[float, np.ndarray]:
-                    t = torch.from_numpy(th)[None]
-                    loss, g = curbed_exact_nlml(zs, ye, t[:, :D], t[:, D], t[:, D + 1], **kw)
-                    return float(loss[0]), g[0].numpy()
+        def fit_output(e: int) -> tuple[Tensor, Tensor, int]:
+            ye = yt[e : e + 1]
 
-                res = minimize(
-                    fun, theta0[e].numpy(), jac=True, method="L-BFGS-B", bounds=bounds,
-                    options={"maxiter": opts["max_iter"]},
-                )
-                n_evals += int(res.nfev)
-                if not res.success:
-                    logger.debug("%s attempt %d output %d: %s", self.name, attempt, e, res.message)
-                th = torch.as_tensor(res.x, dtype=DT)
-                th[D + 1] = th[D + 1].clamp_min(lo)
-                out[e] = th
-                losses[e] = curbed_exact_nlml(
-                    zs, ye, th[None, :D], th[None, D], th[None, D + 1], grad=False, **kw
-                )[0][0]
-        self._last_evals = n_evals
+            def fun(th: np.ndarray) -> tuple[float, np.ndarray]:
+                t = torch.from_numpy(th)[None]
+                loss, g = curbed_exact_nlml(zs, ye, t[:, :D], t[:, D], t[:, D + 1], **kw)
+                return float(loss[0]), g[0].numpy()
+
+            res = minimize(
+                fun, theta0[e].numpy(), jac=True, method="L-BFGS-B", bounds=bounds,
+                options={"maxiter": opts["max_iter"]},
+            )
+            if not res.success:
+                logger.debug("%s attempt %d output %d: %s", self.name, attempt, e, res.message)
+            th = torch.as_tensor(res.x, dtype=DT)
+            th[D + 1] = th[D + 1].clamp_min(lo)
+            t = th[None]
+            loss = curbed_exact_nlml(zs, ye, t[:, :D], t[:, D], t[:, D + 1], grad=False, **kw)[0][0]
+            return th, loss, int(res.nfev)
+
+        workers = max(1, min(E, torch.get_num_threads()))
+        with _one_blas_thread(), _torch_threads(1):
+            if workers == 1:
+                fits = [fit_output(e) for e in range(E)]
+            else:
+                with ThreadPoolExecutor(workers, thread_name_prefix="gp-fit") as pool:
+                    fits = list(pool.map(fit_output, range(E)))
+        out = torch.stack([th for th, _, _ in fits])
+        losses = torch.stack([loss for _, loss, _ in fits])
+        self._last_evals = sum(k for _, _, k in fits)
         # the noise bound is on log sn2: keep the floor exact after exp()
         sn2 = torch.exp(out[:, D + 1]).clamp_min(opts["noise_floor"])
         return torch.exp(out[:, :D]), torch.exp(out[:, D]), sn2, losses

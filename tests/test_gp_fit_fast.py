@@ -118,3 +118,21 @@ def test_learner_saves_the_warm_start(tmp_path):
     resumed.iterate()
     for k, v in learner.model.hyperparameters().items():
         assert torch.equal(v, resumed.model.hyperparameters()[k]), k
+
+
+def test_direct_fit_does_not_depend_on_the_thread_count_and_restores_it():
+    """The outputs are fitted side by side, each on one torch thread: the same hyperparameters from one
+    thread or several, and the caller's thread setting is back afterwards."""
+    eps = episodes(flat_step, 4)
+    before = torch.get_num_threads()
+    fits = []
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            fits.append(GPDynamicsModel(FLAT, 1, seed=0).fit(eps).hyperparameters())
+            assert torch.get_num_threads() == threads
+    finally:
+        torch.set_num_threads(before)
+    for other in fits[1:]:
+        for k, v in fits[0].items():
+            assert torch.equal(v, other[k]), k
