@@ -489,10 +489,43 @@ int qc_backward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, co
  * with ua_i = u[n,a,i,:], ub_i = u[n,b,i,:] (D entries), T_k D x D, so that left_i . right_j is the
  * exponent ea_i + eb_j + ua_i' T_k ub_j. Shapes (contiguous, row-major): u N x E x m x D, T N x P x D x D,
  * g N x E x m, cst N x P, left/right N x P x m x (D + 2). */
+#define PO_ROWS 4  /* rows per register block of the D x D products */
+#define PO_CW 24   /* columns per pass: three vectors */
+#define PO_DMAX 64 /* largest D (the Python side checks) */
+#define PO_DQ 72   /* PO_DMAX rounded up to PO_CW */
+
+/* S (PO_ROWS x Dq) = X (PO_ROWS x D, row stride D) @ Tq (D x Dq), Dq a multiple of PO_CW: each column pass
+ * keeps PO_ROWS x 3 accumulators in registers (the sum over c in order, as a scalar loop would). */
+static inline void rows_times(const double *X, const double *Tq, int64_t D, int64_t Dq, double *S) {
+    for (int64_t j0 = 0; j0 < Dq; j0 += PO_CW) {
+        v8 acc[PO_ROWS][3];
+        for (int r = 0; r < PO_ROWS; r++) acc[r][0] = acc[r][1] = acc[r][2] = bc(0.0);
+        for (int64_t c = 0; c < D; c++) {
+            const double *t = Tq + c * Dq + j0;
+            v8 t0 = ld(t), t1 = ld(t + VW), t2 = ld(t + 2 * VW);
+#pragma GCC unroll 4
+            for (int r = 0; r < PO_ROWS; r++) {
+                v8 x = bc(X[r * D + c]);
+                acc[r][0] += x * t0;
+                acc[r][1] += x * t1;
+                acc[r][2] += x * t2;
+            }
+        }
+        for (int r = 0; r < PO_ROWS; r++)
+            for (int v = 0; v < 3; v++) st(S + r * Dq + j0 + v * VW, acc[r][v]);
+    }
+}
+
+/* Rows i0 .. i0 + rows of X (m x D) into Xb (PO_ROWS x D), zero past the rows. */
+static inline void load_rows(const double *X, int64_t i0, int rows, int64_t D, double *Xb) {
+    memcpy(Xb, X + i0 * D, (size_t)(rows * D) * sizeof(double));
+    if (rows < PO_ROWS) memset(Xb + rows * D, 0, (size_t)((PO_ROWS - rows) * D) * sizeof(double));
+}
+
 void po_forward(int64_t N, int64_t E, int64_t P, int64_t m, int64_t D, const double *u, const double *T,
                 const double *g, const double *cst, const int64_t *ia, const int64_t *ib, double *left,
                 double *right) {
-    const int64_t K = D + 2;
+    const int64_t K = D + 2, Dq = (D + PO_CW - 1) / PO_CW * PO_CW;
 #pragma omp parallel for num_threads(team()) schedule(static) if (N * P * m * D * D >= PARALLEL_ENTRIES * 8)
     for (int64_t k = 0; k < N * P; k++) {
         int64_t n = k / P, p = k % P;
@@ -500,24 +533,33 @@ void po_forward(int64_t N, int64_t E, int64_t P, int64_t m, int64_t D, const dou
         const double *ua = u + (n * E + ia[p]) * m * D, *ub = u + (n * E + ib[p]) * m * D;
         const double *ga = g + (n * E + ia[p]) * m, *gb = g + (n * E + ib[p]) * m;
         double *L = left + k * m * K, *R = right + k * m * K;
-        double s[64];
-        for (int64_t i = 0; i < m; i++) {
-            const double *x = ua + i * D, *y = ub + i * D;
-            double *l = L + i * K, *r = R + i * K;
-            for (int64_t j = 0; j < D; j++) s[j] = 0.0;
-            for (int64_t c = 0; c < D; c++)
-                for (int64_t j = 0; j < D; j++) s[j] += x[c] * Tk[c * D + j];
-            double e = 0.0;
-            for (int64_t j = 0; j < D; j++) { l[j] = s[j]; e += s[j] * x[j]; }
-            l[D] = 0.5 * e - ga[i] + cst[k];
-            l[D + 1] = 1.0;
-            for (int64_t j = 0; j < D; j++) s[j] = 0.0;
-            for (int64_t c = 0; c < D; c++)
-                for (int64_t j = 0; j < D; j++) s[j] += y[c] * Tk[c * D + j];
-            e = 0.0;
-            for (int64_t j = 0; j < D; j++) { r[j] = y[j]; e += s[j] * y[j]; }
-            r[D] = 1.0;
-            r[D + 1] = 0.5 * e - gb[i];
+        double Tq[PO_DMAX * PO_DQ], Xb[PO_ROWS * PO_DMAX], Sb[PO_ROWS * PO_DQ];
+        for (int64_t c = 0; c < D; c++) {
+            memcpy(Tq + c * Dq, Tk + c * D, (size_t)D * sizeof(double));
+            memset(Tq + c * Dq + D, 0, (size_t)(Dq - D) * sizeof(double));
+        }
+        for (int64_t i0 = 0; i0 < m; i0 += PO_ROWS) {
+            int rows = m - i0 < PO_ROWS ? (int)(m - i0) : PO_ROWS;
+            load_rows(ua, i0, rows, D, Xb);
+            rows_times(Xb, Tq, D, Dq, Sb);
+            for (int r = 0; r < rows; r++) {
+                int64_t i = i0 + r;
+                const double *x = ua + i * D, *sr = Sb + r * Dq;
+                double *l = L + i * K, e = 0.0;
+                for (int64_t j = 0; j < D; j++) { l[j] = sr[j]; e += sr[j] * x[j]; }
+                l[D] = 0.5 * e - ga[i] + cst[k];
+                l[D + 1] = 1.0;
+            }
+            load_rows(ub, i0, rows, D, Xb);
+            rows_times(Xb, Tq, D, Dq, Sb);
+            for (int r = 0; r < rows; r++) {
+                int64_t i = i0 + r;
+                const double *y = ub + i * D, *sr = Sb + r * Dq;
+                double *rr = R + i * K, e = 0.0;
+                for (int64_t j = 0; j < D; j++) { rr[j] = y[j]; e += sr[j] * y[j]; }
+                rr[D] = 1.0;
+                rr[D + 1] = 0.5 * e - gb[i];
+            }
         }
     }
 }
@@ -612,15 +654,24 @@ void po_backward(int64_t N, int64_t E, int64_t P, int64_t m, int64_t D, const do
 void pc_parts(int64_t N, int64_t E, int64_t P, int64_t m, int64_t D, const double *u, const int64_t *ia,
               const int64_t *ib, const double *wl, const double *wr, const double *yl, const double *ca,
               double *r, double *c, double *NT, double *uar, double *ubc) {
-    const int64_t K = D + 2;
-#pragma omp parallel for num_threads(team()) schedule(static) if (N * P * m * D * D >= PARALLEL_ENTRIES * 8)
+    const int64_t K = D + 2, De = (D + VW - 1) / VW * VW, Dq = (D + PO_CW - 1) / PO_CW * PO_CW;
+#pragma omp parallel num_threads(team()) if (N * P * m * D * D >= PARALLEL_ENTRIES * 8)
+    {
+    /* per thread: the pair's rows t_i and h_i (m x Dq, zero-padded columns) */
+    size_t bytes = ((size_t)(m * Dq) * sizeof(double) + 63) / 64 * 64;
+    double *tb = aligned_alloc(64, bytes);
+    double *hb = aligned_alloc(64, bytes);
+    int ok = tb != NULL && hb != NULL;
+    if (ok) {
+        memset(tb, 0, (size_t)(m * Dq) * sizeof(double));
+        memset(hb, 0, (size_t)(m * Dq) * sizeof(double));
+    }
+#pragma omp for schedule(static)
     for (int64_t k = 0; k < N * P; k++) {
         int64_t n = k / P, p = k % P;
         const double *ua = u + (n * E + ia[p]) * m * D, *ub = u + (n * E + ib[p]) * m * D;
         const double *wlk = wl + k * m, *wrk = wr + k * m, *ylk = yl + k * m * K, *cak = ca + k * m;
         double *rk = r + k * m, *ck = c + k * m, *Nk = NT + k * D * D, *sa = uar + k * D, *sb = ubc + k * D;
-        double t[64], h[64];
-        for (int64_t q = 0; q < D * D; q++) Nk[q] = 0.0;
         for (int64_t q = 0; q < D; q++) sa[q] = sb[q] = 0.0;
         for (int64_t i = 0; i < m; i++) {
             const double *x = ua + i * D, *y = ub + i * D, *yi = ylk + i * K;
@@ -628,17 +679,56 @@ void pc_parts(int64_t N, int64_t E, int64_t P, int64_t m, int64_t D, const doubl
             rk[i] = ri;
             ck[i] = ci;
             for (int64_t q = 0; q < D; q++) {
-                t[q] = wlk[i] * yi[q] + 0.5 * ri * x[q];
-                h[q] = 0.5 * ci * y[q];
                 sa[q] += ri * x[q];
                 sb[q] += ci * y[q];
             }
-            for (int64_t e = 0; e < D; e++) {
-                const double xe = x[e], ye = y[e];
-                double *row = Nk + e * D;
-                for (int64_t q = 0; q < D; q++) row[q] += xe * t[q] + ye * h[q];
+            if (ok) {
+                double *ti = tb + i * Dq, *hi = hb + i * Dq;
+                for (int64_t q = 0; q < D; q++) {
+                    ti[q] = wlk[i] * yi[q] + 0.5 * ri * x[q];
+                    hi[q] = 0.5 * ci * y[q];
+                }
             }
         }
+        if (!ok) { /* out of memory for the row buffers: the same sums one row at a time */
+            for (int64_t q = 0; q < D * D; q++) Nk[q] = 0.0;
+            for (int64_t i = 0; i < m; i++) {
+                const double *x = ua + i * D, *y = ub + i * D, *yi = ylk + i * K;
+                for (int64_t e = 0; e < D; e++)
+                    for (int64_t q = 0; q < D; q++)
+                        Nk[e * D + q] += x[e] * (wlk[i] * yi[q] + 0.5 * rk[i] * x[q]) + y[e] * 0.5 * ck[i] * y[q];
+            }
+            continue;
+        }
+        /* NT = sum_i x_i t_i' + y_i h_i': blocks of 8 rows e x 24 columns q in registers, i in order */
+        for (int64_t e0 = 0; e0 < De; e0 += VW) {
+            int er = D - e0 < VW ? (int)(D - e0) : VW;
+            for (int64_t q0 = 0; q0 < Dq; q0 += PO_CW) {
+                v8 acc[VW][3];
+                for (int a = 0; a < VW; a++) acc[a][0] = acc[a][1] = acc[a][2] = bc(0.0);
+                for (int64_t i = 0; i < m; i++) {
+                    const double *ti = tb + i * Dq + q0, *hi = hb + i * Dq + q0;
+                    const double *x = ua + i * D + e0, *y = ub + i * D + e0;
+                    v8 t0 = ld(ti), t1 = ld(ti + VW), t2 = ld(ti + 2 * VW);
+                    v8 h0 = ld(hi), h1 = ld(hi + VW), h2 = ld(hi + 2 * VW);
+                    for (int a = 0; a < er; a++) {
+                        v8 xa = bc(x[a]), ya = bc(y[a]);
+                        acc[a][0] += xa * t0 + ya * h0;
+                        acc[a][1] += xa * t1 + ya * h1;
+                        acc[a][2] += xa * t2 + ya * h2;
+                    }
+                }
+                for (int a = 0; a < er; a++) {
+                    double row[PO_CW];
+                    for (int v = 0; v < 3; v++) st(row + v * VW, acc[a][v]);
+                    int64_t qn = D - q0 < PO_CW ? D - q0 : PO_CW;
+                    memcpy(Nk + (e0 + a) * D + q0, row, (size_t)qn * sizeof(double));
+                }
+            }
+        }
+    }
+    free(tb);
+    free(hb);
     }
 }
 
