@@ -988,11 +988,14 @@ void sq_backward(int64_t N, int64_t F, const double *mean, const double *cov, co
  * matrix whose I + A is not positive definite. D at most 64. */
 int sip_forward(int64_t N, int64_t D, const double *A, double *B, double *ld) {
     if (D > 64) return -1;
+    int64_t first_bad = N + 1; /* 1 + the first matrix that is not positive definite */
+#pragma omp parallel for num_threads(team()) schedule(static) if (N * D * D * D >= PARALLEL_ENTRIES * 4) reduction(min : first_bad)
     for (int64_t n = 0; n < N; n++) {
         const double *An = A + n * D * D;
         double *Bn = B + n * D * D;
         double L[64 * 64], Li[64 * 64];
         double acc_ld = 0.0;
+        int bad = 0;
         for (int64_t i = 0; i < D; i++) {
             for (int64_t j = 0; j < i; j++) {
                 double s = 0.5 * (An[i * D + j] + An[j * D + i]);
@@ -1001,9 +1004,16 @@ int sip_forward(int64_t N, int64_t D, const double *A, double *B, double *ld) {
             }
             double delta = An[i * D + i];
             for (int64_t k = 0; k < i; k++) delta -= L[i * D + k] * L[i * D + k];
-            if (!(1.0 + delta > 0.0)) return (int)(n + 1);
+            if (!(1.0 + delta > 0.0)) {
+                bad = 1;
+                break;
+            }
             L[i * D + i] = sqrt(1.0 + delta);
             acc_ld += log1p(delta > -0.5 ? delta : -0.5);
+        }
+        if (bad) {
+            if (n + 1 < first_bad) first_bad = n + 1;
+            continue;
         }
         ld[n] = acc_ld;
         for (int64_t j = 0; j < D; j++) { /* Li = L^-1 (lower), column by column */
@@ -1021,5 +1031,5 @@ int sip_forward(int64_t N, int64_t D, const double *A, double *B, double *ld) {
                 Bn[i * D + j] = Bn[j * D + i] = s;
             }
     }
-    return 0;
+    return first_bad <= N ? (int)first_bad : 0;
 }

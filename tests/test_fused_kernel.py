@@ -132,8 +132,9 @@ def test_forward_and_gradient_parts_equal_torch_in_every_exponent_tier(kern, mon
     if nd:
         W[..., :nd, :, :] = Wc
     H, A = torch.expm1(X) * W, torch.exp(X) * W
-    val, hr, hl, yl, ca = kern.forward(left.contiguous(), right.contiguous(), wl, wr,
-                                       None if Wc is None else Wc[None], nd, _EXPONENT_MAX, gradient_parts=True)
+    Wk = None if Wc is None else Wc[None]
+    val, hr, hl, yl, ca = kern.forward(left.contiguous(), right.contiguous(), wl, wr, Wk, nd, _EXPONENT_MAX,
+                                       gradient_parts=True)
     expect = [(wl[..., :, None] * H * wr[..., None, :]).sum((-1, -2)), (H * wr[..., None, :]).sum(-1),
               (wl[..., :, None] * H).sum(-2), A @ (wr[..., None] * right), (wl[..., :, None] * A).sum(-2)]
     _assert_same([val, hr, hl, yl, ca], expect, rtol=1e-13)

@@ -3,6 +3,8 @@ hand-written backward), the Cholesky log-determinant, tiling invariance and the 
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -108,6 +110,13 @@ def test_solve_i_plus_tiny_and_indefinite(contract_path):
     bad[1, 2, 2] = -3.0
     with pytest.raises(torch.linalg.LinAlgError):
         solve_i_plus(bad, bad)
+    many = 1e-2 * torch.eye(24, dtype=DT).repeat(45, 1, 1)  # a batch the C path shares among threads
+    many[30, 5, 5] = -3.0
+    with pytest.raises(torch.linalg.LinAlgError):
+        solve_i_plus(many, many)
+    many[30, 5, 5] = 1e-2
+    expect = torch.full((45,), 24 * math.log1p(1e-2), dtype=DT)
+    torch.testing.assert_close(solve_i_plus(many, many)[1], expect)
 
 
 def test_solve_i_plus_gradient_equals_autograd_through_cholesky(contract_path):
