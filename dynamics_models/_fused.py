@@ -131,6 +131,8 @@ class Kernel:
         lib.sq_forward.argtypes, lib.sq_forward.restype = [_I] * 2 + [_D] * 7, None
         lib.sq_backward.argtypes, lib.sq_backward.restype = [_I] * 2 + [_D] * 8, None
         lib.sip_forward.argtypes, lib.sip_forward.restype = [_I] * 2 + [_D] * 3, ctypes.c_int
+        lib.mb_forward.argtypes, lib.mb_forward.restype = [_I] * 5 + [_D] * 16, ctypes.c_int
+        lib.mb_backward.argtypes, lib.mb_backward.restype = [_I] * 5 + [_D] * 18, None
         self._lib, self.path = lib, path
 
     def set_threads(self, n: int) -> None:
@@ -241,6 +243,49 @@ class Kernel:
         ptr = [None if g is None else g.data_ptr() for g in (gM, gS, gVb)]
         self._lib.tm_backward(N, D, it.shape[0], mean.data_ptr(), cov.data_ptr(), it.data_ptr(), e.data_ptr(),
                               *ptr, gmean.data_ptr(), gcov.data_ptr())
+        return gmean, gcov
+
+    def mean_block(self, mean: Tensor, cov: Tensor, centres: Tensor, ell: Tensor, sf2: Tensor, beta: Tensor
+                   ) -> tuple[Tensor, ...]:
+        """The mean block of exact moment matching (``mb_forward`` in the source) for contiguous ``mean``
+        `N x D`, ``cov`` `N x D x D`, ``centres`` `N x Ec x m x D` (``Ec`` 1 or ``E``), ``ell`` `N x E x D`,
+        ``sf2`` `N x E` and ``beta`` `N x E x m` (``D`` at most 64): ``q``, ``w``, ``g`` `N x E x m`, ``M``,
+        ``ld`` `N x E`, ``V`` `N x E x D`, ``u`` `N x E x m x D`, then ``B`` `N x E x D x D`, ``t`` and ``r``
+        `N x E x m x D` for :meth:`mean_block_backward`.
+
+        Raises:
+            torch.linalg.LinAlgError: an ``I + A`` is not positive definite (names the entry).
+        """
+        N, Ec, m, D = centres.shape
+        E = ell.shape[1]
+        q, w, g = (mean.new_empty(N, E, m) for _ in range(3))
+        M, ld = mean.new_empty(N, E), mean.new_empty(N, E)
+        V = mean.new_empty(N, E, D)
+        u, t, r = (mean.new_empty(N, E, m, D) for _ in range(3))
+        B = mean.new_empty(N, E, D, D)
+        code = self._lib.mb_forward(N, E, Ec, m, D, *(x.data_ptr() for x in (
+            mean, cov, centres, ell, sf2, beta, q, w, M, V, g, ld, u, B, t, r)))
+        if code != 0:
+            raise torch.linalg.LinAlgError(
+                f"moment matching: I + diag(1/ell) cov diag(1/ell) (input {(code - 1) // E}, output "
+                f"{(code - 1) % E}) is not positive definite")
+        return q, w, g, M, ld, V, u, B, t, r
+
+    def mean_block_backward(self, mean: Tensor, centres: Tensor, ell: Tensor, beta: Tensor, q: Tensor,
+                            w: Tensor, B: Tensor, t: Tensor, r: Tensor, gq: Tensor | None, gw: Tensor | None,
+                            gg: Tensor | None, gM: Tensor | None, gld: Tensor | None, gV: Tensor | None
+                            ) -> tuple[Tensor, Tensor]:
+        """Gradients `N x D` and `N x D x D` (symmetric) of :meth:`mean_block` with respect to ``mean`` and
+        ``cov`` for the incoming gradients of ``q``, ``w``, ``g``, ``M``, ``ld`` and ``V`` (contiguous, or
+        None for zero)."""
+        N, Ec, m, D = centres.shape
+        E = ell.shape[1]
+        gmean, gcov = mean.new_empty(N, D), mean.new_empty(N, D, D)
+        work = mean.new_empty(N, E, D * D + D)
+        ptr = [None if x is None else x.data_ptr() for x in (gq, gw, gg, gM, gld, gV)]
+        saved = (mean, centres, ell, beta, q, w, B, t, r)
+        self._lib.mb_backward(N, E, Ec, m, D, *(x.data_ptr() for x in saved), *ptr, gmean.data_ptr(),
+                              gcov.data_ptr(), work.data_ptr())
         return gmean, gcov
 
     def inverse_i_plus(self, A: Tensor) -> tuple[Tensor, Tensor]:

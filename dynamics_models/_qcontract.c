@@ -1033,3 +1033,185 @@ int sip_forward(int64_t N, int64_t D, const double *A, double *B, double *ld) {
     }
     return first_bad <= N ? (int)first_bad : 0;
 }
+
+/* ---- the mean block of exact moment matching (moment_match._MeanBlock) --------------------------------
+ * For each of N inputs (mean mu D, cov S D x D, symmetric) and E outputs a, with lengthscales l (D), signal
+ * variance sf2, weights beta (m) and centres c (m x D, shared by the outputs when Ec = 1):
+ *
+ *     inn_i = (c_i - mu) / l,   A = diag(1/l) S diag(1/l),   B = (I + A)^-1,   ld = log det(I + A)
+ *     t_i = B inn_i,   p_i = A' inn_i,   r_i = B p_i  (= inn_i - t_i, formed without the cancellation)
+ *     q_i = exp(log sf2 - ld / 2 - inn_i . t_i / 2),   w_i = q_i beta_i,   M = sum_i w_i
+ *     V = sum_i w_i t_i / l,   g_i = t_i . p_i / 2,   u_i = inn_i / l
+ *
+ * B and ld as sip_forward (Cholesky with the Schur complements, log1p). Shapes (contiguous): mean N x D,
+ * cov N x D x D, centres N x Ec x m x D, ell N x E x D, sf2 N x E, beta N x E x m; out q, w, g N x E x m,
+ * M, ld N x E, V N x E x D, u N x E x m x D, and (saved for mb_backward) B N x E x D x D, t, r
+ * N x E x m x D. Returns 0, or 1 + the index n E + a of the first I + A that is not positive definite.
+ * D at most 64. */
+static int sip_one(int64_t D, const double *An, double *Bn, double *ld) {
+    double L[64 * 64], Li[64 * 64];
+    double acc_ld = 0.0;
+    for (int64_t i = 0; i < D; i++) {
+        for (int64_t j = 0; j < i; j++) {
+            double s = 0.5 * (An[i * D + j] + An[j * D + i]);
+            for (int64_t k = 0; k < j; k++) s -= L[i * D + k] * L[j * D + k];
+            L[i * D + j] = s / L[j * D + j];
+        }
+        double delta = An[i * D + i];
+        for (int64_t k = 0; k < i; k++) delta -= L[i * D + k] * L[i * D + k];
+        if (!(1.0 + delta > 0.0)) return 1;
+        L[i * D + i] = sqrt(1.0 + delta);
+        acc_ld += log1p(delta > -0.5 ? delta : -0.5);
+    }
+    *ld = acc_ld;
+    for (int64_t j = 0; j < D; j++) {
+        Li[j * D + j] = 1.0 / L[j * D + j];
+        for (int64_t i = j + 1; i < D; i++) {
+            double s = 0.0;
+            for (int64_t k = j; k < i; k++) s -= L[i * D + k] * Li[k * D + j];
+            Li[i * D + j] = s / L[i * D + i];
+        }
+    }
+    for (int64_t i = 0; i < D; i++)
+        for (int64_t j = i; j < D; j++) {
+            double s = 0.0;
+            for (int64_t k = j; k < D; k++) s += Li[k * D + i] * Li[k * D + j];
+            Bn[i * D + j] = Bn[j * D + i] = s;
+        }
+    return 0;
+}
+
+int mb_forward(int64_t N, int64_t E, int64_t Ec, int64_t m, int64_t D, const double *mean, const double *cov,
+               const double *centres, const double *ell, const double *sf2, const double *beta, double *q,
+               double *w, double *M, double *V, double *g, double *ld, double *u, double *B, double *t,
+               double *r) {
+    if (D > 64) return -1;
+    int64_t first_bad = N * E + 1;
+#pragma omp parallel for num_threads(team()) schedule(static) if (N * E * m * D * D >= PARALLEL_ENTRIES * 8) reduction(min : first_bad)
+    for (int64_t k = 0; k < N * E; k++) {
+        int64_t n = k / E, a = k % E;
+        const double *mu = mean + n * D, *S = cov + n * D * D, *l = ell + k * D;
+        const double *c = centres + (n * Ec + (Ec == 1 ? 0 : a)) * m * D, *bk = beta + k * m;
+        double *Bk = B + k * D * D, A[64 * 64], il[64], inn[64], p[64];
+        for (int64_t d = 0; d < D; d++) il[d] = 1.0 / l[d];
+        for (int64_t d = 0; d < D; d++)
+            for (int64_t e = 0; e < D; e++) A[d * D + e] = il[d] * S[d * D + e] * il[e];
+        double ldk;
+        if (sip_one(D, A, Bk, &ldk)) {
+            if (k + 1 < first_bad) first_bad = k + 1;
+            continue;
+        }
+        ld[k] = ldk;
+        const double logc = log(sf2[k]) - 0.5 * ldk;
+        double Mk = 0.0, *Vk = V + k * D;
+        for (int64_t d = 0; d < D; d++) Vk[d] = 0.0;
+        for (int64_t i = 0; i < m; i++) {
+            const double *ci = c + i * D;
+            double *ti = t + (k * m + i) * D, *ri = r + (k * m + i) * D, *ui = u + (k * m + i) * D;
+            for (int64_t d = 0; d < D; d++) {
+                inn[d] = (ci[d] - mu[d]) * il[d];
+                ui[d] = inn[d] * il[d];
+                ti[d] = p[d] = 0.0;
+            }
+            for (int64_t d = 0; d < D; d++) { /* t = B inn, p = A' inn (rows of B and A, in order) */
+                const double x = inn[d], *Bd = Bk + d * D, *Ad = A + d * D;
+                for (int64_t e = 0; e < D; e++) {
+                    ti[e] += Bd[e] * x;
+                    p[e] += Ad[e] * x;
+                }
+            }
+            double s = 0.0, gp = 0.0;
+            for (int64_t e = 0; e < D; e++) { ri[e] = 0.0; s += inn[e] * ti[e]; gp += ti[e] * p[e]; }
+            for (int64_t d = 0; d < D; d++) { /* r = B p */
+                const double x = p[d], *Bd = Bk + d * D;
+                for (int64_t e = 0; e < D; e++) ri[e] += Bd[e] * x;
+            }
+            const double qi = exp(logc - 0.5 * s), wi = qi * bk[i];
+            q[k * m + i] = qi;
+            w[k * m + i] = wi;
+            g[k * m + i] = 0.5 * gp;
+            Mk += wi;
+            for (int64_t d = 0; d < D; d++) Vk[d] += wi * ti[d] * il[d];
+        }
+        M[k] = Mk;
+    }
+    return first_bad <= N * E ? (int)first_bad : 0;
+}
+
+/* Gradients of mb_forward with respect to mean (N x D) and cov (N x D x D, symmetric) for incoming gq, gw,
+ * gg (N x E x m), gM, gld (N x E), gV (N x E x D), each of which may be NULL (zero):
+ *
+ *     qb_i = gq_i + beta_i (gw_i + gM + gV . t_i / l),  cq_i = qb_i q_i,  z = B (gV / l)
+ *     G_inn_i = -cq_i t_i + w_i z + gg_i r_i,           gmean = -sum_a sum_i G_inn_i / l
+ *     G_A = sym((gld - sum_i cq_i / 2) B + sum_i (cq_i t_i t_i' + gg_i (t_i inn_i' - t_i r_i)) / 2
+ *               - z (sum_i w_i t_i)'),                  gcov = sum_a G_A / (l l')
+ *
+ * (the t_i inn_i' term: g's direct dependence on A through p). Each thread keeps its own D x D and D
+ * accumulators per input; the outputs are reduced over a in order. */
+void mb_backward(int64_t N, int64_t E, int64_t Ec, int64_t m, int64_t D, const double *mean,
+                 const double *centres, const double *ell, const double *beta, const double *q, const double *w,
+                 const double *B, const double *t, const double *r, const double *gq, const double *gw,
+                 const double *gg, const double *gM, const double *gld, const double *gV, double *gmean,
+                 double *gcov, double *work) {
+    /* work: N x E x (D x D + D) per-output partial gradients, reduced below */
+#pragma omp parallel for num_threads(team()) schedule(static) if (N * E * m * D * D >= PARALLEL_ENTRIES * 8)
+    for (int64_t k = 0; k < N * E; k++) {
+        int64_t n = k / E, a = k % E;
+        const double *mu = mean + n * D, *l = ell + k * D, *Bk = B + k * D * D;
+        const double *c = centres + (n * Ec + (Ec == 1 ? 0 : a)) * m * D, *bk = beta + k * m;
+        double *GA = work + k * (D * D + D), *Gm = GA + D * D;
+        double il[64], z[64], gvl[64], swt[64], inn[64], Gi[64];
+        for (int64_t d = 0; d < D; d++) {
+            il[d] = 1.0 / l[d];
+            gvl[d] = gV ? gV[k * D + d] * il[d] : 0.0;
+            swt[d] = 0.0;
+            Gm[d] = 0.0;
+        }
+        for (int64_t d = 0; d < D; d++) {
+            double s = 0.0;
+            for (int64_t e = 0; e < D; e++) s += Bk[d * D + e] * gvl[e];
+            z[d] = s;
+        }
+        for (int64_t q2 = 0; q2 < D * D; q2++) GA[q2] = 0.0;
+        const double gMk = gM ? gM[k] : 0.0;
+        double sum_cq = 0.0;
+        for (int64_t i = 0; i < m; i++) {
+            const double *ti = t + (k * m + i) * D, *ri = r + (k * m + i) * D, *ci = c + i * D;
+            double tv = 0.0;
+            for (int64_t d = 0; d < D; d++) tv += gvl[d] * ti[d];
+            const double qb = (gq ? gq[k * m + i] : 0.0) + bk[i] * ((gw ? gw[k * m + i] : 0.0) + gMk + tv);
+            const double cq = qb * q[k * m + i], wi = w[k * m + i], ggi = gg ? gg[k * m + i] : 0.0;
+            sum_cq += cq;
+            for (int64_t d = 0; d < D; d++) {
+                inn[d] = (ci[d] - mu[d]) * il[d];
+                Gi[d] = -cq * ti[d] + wi * z[d] + ggi * ri[d];
+                Gm[d] -= Gi[d] * il[d];
+                swt[d] += wi * ti[d];
+            }
+            /* GA += (cq t t' + gg (t inn' - t r')) / 2 = t (cq t + gg (inn - r))' / 2, symmetrised below */
+            for (int64_t d = 0; d < D; d++) {
+                const double td = 0.5 * ti[d];
+                double *row = GA + d * D;
+                for (int64_t e = 0; e < D; e++) row[e] += td * (cq * ti[e] + ggi * (inn[e] - ri[e]));
+            }
+        }
+        const double gl = (gld ? gld[k] : 0.0) - 0.5 * sum_cq;
+        for (int64_t d = 0; d < D; d++)
+            for (int64_t e = 0; e < D; e++) GA[d * D + e] += gl * Bk[d * D + e] - z[d] * swt[e];
+        for (int64_t d = 0; d < D; d++) /* symmetrise, then to the covariance's scale */
+            for (int64_t e = d; e < D; e++) {
+                double s = 0.5 * (GA[d * D + e] + GA[e * D + d]) * il[d] * il[e];
+                GA[d * D + e] = GA[e * D + d] = s;
+            }
+    }
+    for (int64_t n = 0; n < N; n++) {
+        double *gm = gmean + n * D, *gc = gcov + n * D * D;
+        for (int64_t d = 0; d < D; d++) gm[d] = 0.0;
+        for (int64_t q2 = 0; q2 < D * D; q2++) gc[q2] = 0.0;
+        for (int64_t a = 0; a < E; a++) {
+            const double *GA = work + (n * E + a) * (D * D + D), *Gm = GA + D * D;
+            for (int64_t q2 = 0; q2 < D * D; q2++) gc[q2] += GA[q2];
+            for (int64_t d = 0; d < D; d++) gm[d] += Gm[d];
+        }
+    }
+}

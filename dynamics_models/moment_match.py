@@ -635,6 +635,64 @@ class _PairContract(torch.autograd.Function):
                 None)
 
 
+class _MeanBlock(torch.autograd.Function):
+    """The moments' mean block for fixed centres, lengthscales, weights and signal variances (the dynamics
+    GP during policy search), in one C call each way (``mb_forward`` / ``mb_backward`` in ``_qcontract.c``).
+
+    Per output ``a`` and centre ``i``, with ``inn_i = (c_i - mean) / ell``, ``A = Lambda^-1/2 cov
+    Lambda^-1/2``, ``B = (I + A)^-1``: ``t_i = B inn_i``, ``q_i = sf2 det(I + A)^-1/2 exp(-inn_i . t_i / 2)``,
+    ``w_i = q_i beta_i``, ``M = sum w``, ``V = sum_i w_i t_i / ell``, ``g_i = t_i' A inn_i / 2`` and ``u_i =
+    inn_i / ell`` (no gradient: the pair contraction takes it through ``mean / ell²``), the same formulas as
+    the torch ops of :func:`_moments_core`, which take some 40 autograd nodes on `B x E x m x D` tensors.
+    The backward pass forms the gradients with respect to ``mean`` and ``cov`` in closed form (see
+    ``mb_backward``); the one with respect to ``cov`` is symmetrised (``cov`` is symmetric here).
+
+    Args (forward): mean `b x D`, cov `b x D x D`, centres `bm x Ec x m x D`, ell `bm x E x D`, sf2 `bm x E`,
+    beta `bm x E x m`, kern the loaded kernel. Returns ``q``, ``w``, ``g`` `B x E x m`, ``M``, ``logdet``
+    `B x E`, ``V`` `B x E x D`, ``u`` `B x E x m x D`.
+    """
+
+    @staticmethod
+    def forward(ctx, mean, cov, centres, ell, sf2, beta, kern):  # type: ignore[override]
+        ctx.set_materialize_grads(False)
+        E, m, D, Ec = beta.shape[-2], beta.shape[-1], mean.shape[-1], centres.shape[-3]
+        batch = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2], centres.shape[:-3], ell.shape[:-2],
+                                       sf2.shape[:-1], beta.shape[:-2])
+
+        def flat(x: Tensor, tail: tuple[int, ...]) -> Tensor:
+            return x.detach().expand(batch + tail).reshape((-1,) + tail).contiguous()
+
+        mb, cb, cn = flat(mean, (D,)), flat(cov, (D, D)), flat(centres, (Ec, m, D))
+        lb, bb = flat(ell, (E, D)), flat(beta, (E, m))
+        q, w, g, M, ld, V, u, B, t, r = kern.mean_block(mb, cb, cn, lb, flat(sf2, (E,)), bb)
+        if any(ctx.needs_input_grad[:2]):
+            ctx.save_for_backward(mb, cn, lb, bb, q, w, B, t, r)
+            ctx.kern, ctx.shapes = kern, (batch, mean.shape, cov.shape)
+        out = (q.view(batch + (E, m)), w.view(batch + (E, m)), g.view(batch + (E, m)), M.view(batch + (E,)),
+               ld.view(batch + (E,)), V.view(batch + (E, D)), u.view(batch + (E, m, D)))
+        ctx.mark_non_differentiable(out[-1])
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gq, gw, gg, gM, gld, gV, gu):  # type: ignore[override]
+        mb, cn, lb, bb, q, w, B, t, r = ctx.saved_tensors
+        batch, mean_shape, cov_shape = ctx.shapes
+        N, E, m = q.shape
+        D = mb.shape[-1]
+
+        def flat(g: Tensor | None, tail: tuple[int, ...]) -> Tensor | None:
+            return None if g is None else g.expand(batch + tail).reshape((N,) + tail).contiguous()
+
+        gmean, gcov = ctx.kern.mean_block_backward(
+            mb, cn, lb, bb, q, w, B, t, r, flat(gq, (E, m)), flat(gw, (E, m)), flat(gg, (E, m)),
+            flat(gM, (E,)), flat(gld, (E,)), flat(gV, (E, D)))
+        need_mean, need_cov = ctx.needs_input_grad[:2]
+        gmean = gmean.view(batch + (D,)).sum_to_size(mean_shape) if need_mean else None
+        gcov = gcov.view(batch + (D, D)).sum_to_size(cov_shape) if need_cov else None
+        return gmean, gcov, None, None, None, None, None
+
+
 def _pair_contract_kernel(centres: Tensor, ell: Tensor, Wc: Tensor | None, D: int) -> _fused.Kernel | None:
     """The kernel when :class:`_PairContract` can evaluate these pairs (fixed centres, lengthscales and
     ``Wc``; float64 on the CPU; ``D + 2`` at most the kernel's width), else None."""
@@ -680,6 +738,32 @@ def _tiles_reaching_cap(left: Tensor, right: Tensor, tiles: list[tuple[int, int]
 
 def _cat(parts: list[Tensor], dim: int) -> Tensor:
     return torch.cat(parts, dim=dim) if len(parts) > 1 else parts[0]
+
+
+def _mean_block_torch(centres: Tensor, beta: Tensor, ell: Tensor, sf2: Tensor, mean: Tensor, cov: Tensor,
+                      fixed_centres: bool) -> tuple[Tensor, ...]:
+    """The mean block of :func:`_moments_core` in torch ops (see :class:`_MeanBlock` for the formulas):
+    ``q``, ``w``, ``g``, ``M``, ``logdet``, ``V``, ``C = cov V'`` and ``u`` (without a graph when
+    ``fixed_centres``: the pair contraction then takes its gradient through ``mean / ell²``)."""
+    iell = 1.0 / ell  # bm x E x D
+    zeta = centres - mean[..., None, None, :]  # B x Ec x m x D
+    inn = zeta * iell[..., :, None, :]  # B x E x m x D   (zeta / ell)
+    cov_ = cov[..., None, :, :]  # b x 1 x D x D
+    Amat = iell[..., :, :, None] * cov_ * iell[..., :, None, :]  # Lambda^-1/2 cov Lambda^-1/2, B x E x D x D
+    tT, logdet_b = solve_i_plus(Amat, inn.transpose(-1, -2))  # logdet_b: B x E
+    t = tT.transpose(-1, -2)  # inn B^-1, B x E x m x D
+    logc = torch.log(sf2) - 0.5 * logdet_b  # B x E
+    q = torch.exp(logc[..., None] - 0.5 * (inn * t).sum(-1))  # E_x[k_a(x, c_i)], B x E x m
+    w = q * beta  # B x E x m
+    M = w.sum(-1)  # B x E
+    tL = t * iell[..., :, None, :]  # (cov + Lambda)^-1 zeta, B x E x m x D
+    V = (w[..., None, :] @ tL).squeeze(-2)  # inv(cov) Cov[x, f], B x E x D
+    C = cov @ V.transpose(-1, -2)  # B x D x E
+    # g_ai = zeta_i' (Lambda^-1 - (cov + Lambda)^-1) zeta_i / 2 = t_i' A inn_i / 2, proportional to cov
+    g = 0.5 * (t * (inn @ Amat)).sum(-1)  # B x E x m
+    with torch.no_grad() if fixed_centres else contextlib.nullcontext():
+        u = inn * iell[..., :, None, :]  # zeta / ell², B x E x m x D (fixed: = const - mean / ell²)
+    return q, w, g, M, logdet_b, V, C, u
 
 
 def _moments_core(
@@ -728,26 +812,16 @@ def _moments_core(
     iell2 = iell * iell
 
     # ---- mean and input-output covariance --------------------------------------------------------------
-    zeta = centres - mean[..., None, None, :]  # B x Ec x m x D
-    inn = zeta * iell[..., :, None, :]  # B x E x m x D   (zeta / ell)
+    fast = _pair_contract_kernel(centres, ell, Wc, D)
     cov_ = cov[..., None, :, :]  # b x 1 x D x D
-    Amat = iell[..., :, :, None] * cov_ * iell[..., :, None, :]  # Lambda^-1/2 cov Lambda^-1/2, B x E x D x D
-    tT, logdet_b = solve_i_plus(Amat, inn.transpose(-1, -2))  # logdet_b: B x E
-    t = tT.transpose(-1, -2)  # inn B^-1, B x E x m x D
-    logc = torch.log(sf2) - 0.5 * logdet_b  # B x E
-    q = torch.exp(logc[..., None] - 0.5 * (inn * t).sum(-1))  # E_x[k_a(x, c_i)], B x E x m
-    w = q * beta  # B x E x m
-    M = w.sum(-1)  # B x E
-    tL = t * iell[..., :, None, :]  # (cov + Lambda)^-1 zeta, B x E x m x D
-    V = (w[..., None, :] @ tL).squeeze(-2)  # inv(cov) Cov[x, f], B x E x D
-    C = cov @ V.transpose(-1, -2)  # B x D x E
-    # g_ai = zeta_i' (Lambda^-1 - (cov + Lambda)^-1) zeta_i / 2 = t_i' A inn_i / 2, proportional to cov
-    g = 0.5 * (t * (inn @ Amat)).sum(-1)  # B x E x m
+    if fast is not None and not (beta.requires_grad or sf2.requires_grad):  # one C call each way
+        q, w, g, M, logdet_b, V, u = _MeanBlock.apply(mean, cov, centres, ell, sf2, beta, fast)
+        C = cov @ V.transpose(-1, -2)  # B x D x E
+    else:
+        fixed = fast is not None
+        q, w, g, M, logdet_b, V, C, u = _mean_block_torch(centres, beta, ell, sf2, mean, cov, fixed)
 
     # ---- output covariance: centred Q_ab via the log-sum trick, all P = E(E+1)/2 pairs at once ----------
-    fast = _pair_contract_kernel(centres, ell, Wc, D)
-    with torch.no_grad() if fast is not None else contextlib.nullcontext():
-        u = inn * iell[..., :, None, :]  # zeta / ell², B x E x m x D (fast: = const - mean / ell²)
     ia, ib = pairs.ia, pairs.ib
     sq = torch.sqrt(iell2.index_select(-2, ia) + iell2.index_select(-2, ib))  # P^1/2, bm x P x D
     A2 = sq[..., :, None] * cov_ * sq[..., None, :]  # B x P x D x D

@@ -256,6 +256,62 @@ def _moments_and_grads(mm, mean0, cov0):
     return [M.detach(), S.detach(), C.detach(), mean.grad, cov.grad]
 
 
+@pytest.mark.parametrize(("Ec", "batch", "model_batch"),
+                         [(1, (), ()), (4, (), ()), (1, (3,), ()), (4, (2,), (2,))])
+def test_mean_block_equals_the_torch_ops(kern, Ec, batch, model_batch):
+    """The C mean block against the torch ops it replaces: the seven outputs, and the gradients with respect
+    to the input mean and (symmetrised) covariance for weighted incoming gradients on every output; centres
+    shared (``Ec = 1``) or per output, several input distributions and model batches."""
+    g = torch.Generator().manual_seed(21)
+    E, m, D = 4, 29, 7
+    centres = torch.randn(*model_batch, Ec, m, D, generator=g, dtype=DT)
+    ell = 0.7 + torch.rand(*model_batch, E, D, generator=g, dtype=DT)
+    sf2 = 0.5 + torch.rand(*model_batch, E, generator=g, dtype=DT)
+    beta = torch.randn(*model_batch, E, m, generator=g, dtype=DT)
+    mean0, cov0 = _gaussian(22, batch, D, scale=0.3)
+    weights = None
+
+    def run(fused):
+        nonlocal weights
+        mean, cov = mean0.clone().requires_grad_(True), cov0.clone().requires_grad_(True)
+        if fused:
+            out = MM._MeanBlock.apply(mean, cov, centres, ell, sf2, beta, kern)
+        else:
+            q, w, gg, M, ld, V, _, u = MM._mean_block_torch(centres, beta, ell, sf2, mean, cov, True)
+            out = (q, w, gg, M, ld, V, u)
+        if weights is None:
+            weights = [torch.randn(o.shape, generator=g, dtype=DT) for o in out[:-1]]
+        sum(((o * wo).sum() for o, wo in zip(out[:-1], weights, strict=True))).backward()
+        assert not out[-1].requires_grad
+        return [o.detach() for o in out] + [mean.grad, 0.5 * (cov.grad + cov.grad.mT)]
+
+    _assert_same(run(True), run(False), rtol=1e-12)
+
+
+def test_mean_block_gradcheck(kern):
+    g = torch.Generator().manual_seed(23)
+    E, m, D = 3, 11, 4
+    centres = torch.randn(1, m, D, generator=g, dtype=DT)
+    ell = 0.7 + torch.rand(E, D, generator=g, dtype=DT)
+    sf2 = 0.5 + torch.rand(E, generator=g, dtype=DT)
+    beta = torch.randn(E, m, generator=g, dtype=DT)
+    mean0, cov0 = _gaussian(24, (2,), D, scale=0.3)
+    root = torch.linalg.cholesky(cov0).requires_grad_(True)
+
+    def fn(mean, L):
+        return MM._MeanBlock.apply(mean, L @ L.mT, centres, ell, sf2, beta, kern)[:-1]
+
+    assert torch.autograd.gradcheck(fn, (mean0.requires_grad_(True), root), eps=1e-6, atol=1e-8)
+
+
+def test_mean_block_names_an_indefinite_input(kern):
+    mean, cov = torch.zeros(2, 3, dtype=DT), torch.zeros(2, 3, 3, dtype=DT)
+    cov[1, 1, 1] = -5.0
+    with pytest.raises(torch.linalg.LinAlgError, match=r"input 1, output 0"):
+        MM._MeanBlock.apply(mean, cov, torch.zeros(1, 4, 3, dtype=DT), torch.ones(2, 3, dtype=DT),
+                            torch.ones(2, dtype=DT), torch.ones(2, 4, dtype=DT), kern)
+
+
 def _spy_pair_contract(monkeypatch):
     calls = []
     apply = _PairContract.apply
