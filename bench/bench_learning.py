@@ -2,7 +2,7 @@
 
 Run: ``python bench/bench_learning.py [--points 300] [--horizon 20] [--source auto|swimmer|synthetic]
 [--max-iterations 100] [--threads N] [--task 1] [--seed 0] [--max-exact-points 300] [--n-inducing M]
-[--inducing-iter K] [--body-state] [--steady]``.
+[--inducing-iter K] [--body-state] [--no-command-phases] [--steady]``.
 
 Setup: the swimmer learner state (``S = 9``: three rates, three angles, depth, two flipper encoders; the
 angles enter the GP and the policy as sin/cos, and the GP also sees sin/cos of the two flippers' command
@@ -138,6 +138,8 @@ def main() -> None:
     ap.add_argument("--max-exact-points", type=int, default=None, help="GP: FITC above this many points")
     ap.add_argument("--n-inducing", type=int, default=None, help="GP: FITC pseudo-inputs")
     ap.add_argument("--inducing-iter", type=int, default=None, help="GP: L-BFGS iterations, pseudo-inputs")
+    ap.add_argument("--no-command-phases", action="store_true",
+                    help="GP without the flippers' command phases (a study's learning.command_phases: false)")
     ap.add_argument("--steady", action="store_true",
                     help="measure a learner's second iteration (GP fit warm-started, policy continued), "
                          "as in a learning run, instead of a fresh learner's first")
@@ -165,7 +167,7 @@ def main() -> None:
     S, F = robot.state_space.dim, robot.command_space.dim
     A = len(robot.state_space.angle_indices)
     encoders = tuple(n for n in robot.state_space.names if n.endswith("_encoder"))  # a study's defaults
-    if encoders and "command_phases" not in gp_options:
+    if encoders and "command_phases" not in gp_options and not args.no_command_phases:
         gp_options["command_phases"] = plc_command_phases(robot.command_space, robot.control_period)
     n_gp = S + A + F + 2 * len(gp_options.get("command_phases", ()))
     print(f"sizes: S = {S} ({A} angles), F = {F}, GP inputs {n_gp}, policy inputs {S + A}, "
