@@ -986,68 +986,7 @@ void sq_backward(int64_t N, int64_t F, const double *mean, const double *cov, co
  * off-diagonal, never as L_ii² - 1), log det(I + A) = sum log1p(delta_i) (delta clamped at -1/2, as
  * moment_match._logdet_i_plus), and B = (I + A)^-1 = L^-T L^-1. Returns 0, or 1 + the index of the first
  * matrix whose I + A is not positive definite. D at most 64. */
-int sip_forward(int64_t N, int64_t D, const double *A, double *B, double *ld) {
-    if (D > 64) return -1;
-    int64_t first_bad = N + 1; /* 1 + the first matrix that is not positive definite */
-#pragma omp parallel for num_threads(team()) schedule(static) if (N * D * D * D >= PARALLEL_ENTRIES * 4) reduction(min : first_bad)
-    for (int64_t n = 0; n < N; n++) {
-        const double *An = A + n * D * D;
-        double *Bn = B + n * D * D;
-        double L[64 * 64], Li[64 * 64];
-        double acc_ld = 0.0;
-        int bad = 0;
-        for (int64_t i = 0; i < D; i++) {
-            for (int64_t j = 0; j < i; j++) {
-                double s = 0.5 * (An[i * D + j] + An[j * D + i]);
-                for (int64_t k = 0; k < j; k++) s -= L[i * D + k] * L[j * D + k];
-                L[i * D + j] = s / L[j * D + j];
-            }
-            double delta = An[i * D + i];
-            for (int64_t k = 0; k < i; k++) delta -= L[i * D + k] * L[i * D + k];
-            if (!(1.0 + delta > 0.0)) {
-                bad = 1;
-                break;
-            }
-            L[i * D + i] = sqrt(1.0 + delta);
-            acc_ld += log1p(delta > -0.5 ? delta : -0.5);
-        }
-        if (bad) {
-            if (n + 1 < first_bad) first_bad = n + 1;
-            continue;
-        }
-        ld[n] = acc_ld;
-        for (int64_t j = 0; j < D; j++) { /* Li = L^-1 (lower), column by column */
-            Li[j * D + j] = 1.0 / L[j * D + j];
-            for (int64_t i = j + 1; i < D; i++) {
-                double s = 0.0;
-                for (int64_t k = j; k < i; k++) s -= L[i * D + k] * Li[k * D + j];
-                Li[i * D + j] = s / L[i * D + i];
-            }
-        }
-        for (int64_t i = 0; i < D; i++) /* B = Li' Li, symmetric */
-            for (int64_t j = i; j < D; j++) {
-                double s = 0.0;
-                for (int64_t k = j; k < D; k++) s += Li[k * D + i] * Li[k * D + j];
-                Bn[i * D + j] = Bn[j * D + i] = s;
-            }
-    }
-    return first_bad <= N ? (int)first_bad : 0;
-}
-
-/* ---- the mean block of exact moment matching (moment_match._MeanBlock) --------------------------------
- * For each of N inputs (mean mu D, cov S D x D, symmetric) and E outputs a, with lengthscales l (D), signal
- * variance sf2, weights beta (m) and centres c (m x D, shared by the outputs when Ec = 1):
- *
- *     inn_i = (c_i - mu) / l,   A = diag(1/l) S diag(1/l),   B = (I + A)^-1,   ld = log det(I + A)
- *     t_i = B inn_i,   p_i = A' inn_i,   r_i = B p_i  (= inn_i - t_i, formed without the cancellation)
- *     q_i = exp(log sf2 - ld / 2 - inn_i . t_i / 2),   w_i = q_i beta_i,   M = sum_i w_i
- *     V = sum_i w_i t_i / l,   g_i = t_i . p_i / 2,   u_i = inn_i / l
- *
- * B and ld as sip_forward (Cholesky with the Schur complements, log1p). Shapes (contiguous): mean N x D,
- * cov N x D x D, centres N x Ec x m x D, ell N x E x D, sf2 N x E, beta N x E x m; out q, w, g N x E x m,
- * M, ld N x E, V N x E x D, u N x E x m x D, and (saved for mb_backward) B N x E x D x D, t, r
- * N x E x m x D. Returns 0, or 1 + the index n E + a of the first I + A that is not positive definite.
- * D at most 64. */
+/* One matrix of sip_forward: B and *ld; returns 1 (B, *ld not written) when I + A is not PD. */
 static int sip_one(int64_t D, const double *An, double *Bn, double *ld) {
     double L[64 * 64], Li[64 * 64];
     double acc_ld = 0.0;
@@ -1081,6 +1020,29 @@ static int sip_one(int64_t D, const double *An, double *Bn, double *ld) {
     return 0;
 }
 
+int sip_forward(int64_t N, int64_t D, const double *A, double *B, double *ld) {
+    if (D > 64) return -1;
+    int64_t first_bad = N + 1; /* 1 + the first matrix that is not positive definite */
+#pragma omp parallel for num_threads(team()) schedule(static) if (N * D * D * D >= PARALLEL_ENTRIES * 4) reduction(min : first_bad)
+    for (int64_t n = 0; n < N; n++)
+        if (sip_one(D, A + n * D * D, B + n * D * D, ld + n) && n + 1 < first_bad) first_bad = n + 1;
+    return first_bad <= N ? (int)first_bad : 0;
+}
+
+/* ---- the mean block of exact moment matching (moment_match._MeanBlock) --------------------------------
+ * For each of N inputs (mean mu D, cov S D x D, symmetric) and E outputs a, with lengthscales l (D), signal
+ * variance sf2, weights beta (m) and centres c (m x D, shared by the outputs when Ec = 1):
+ *
+ *     inn_i = (c_i - mu) / l,   A = diag(1/l) S diag(1/l),   B = (I + A)^-1,   ld = log det(I + A)
+ *     t_i = B inn_i,   p_i = A' inn_i,   r_i = B p_i  (= inn_i - t_i, formed without the cancellation)
+ *     q_i = exp(log sf2 - ld / 2 - inn_i . t_i / 2),   w_i = q_i beta_i,   M = sum_i w_i
+ *     V = sum_i w_i t_i / l,   g_i = t_i . p_i / 2,   u_i = inn_i / l
+ *
+ * B and ld as sip_forward (Cholesky with the Schur complements, log1p). Shapes (contiguous): mean N x D,
+ * cov N x D x D, centres N x Ec x m x D, ell N x E x D, sf2 N x E, beta N x E x m; out q, w, g N x E x m,
+ * M, ld N x E, V N x E x D, u N x E x m x D, and (saved for mb_backward) B N x E x D x D, t, r
+ * N x E x m x D. Returns 0, or 1 + the index n E + a of the first I + A that is not positive definite.
+ * D at most 64. */
 int mb_forward(int64_t N, int64_t E, int64_t Ec, int64_t m, int64_t D, const double *mean, const double *cov,
                const double *centres, const double *ell, const double *sf2, const double *beta, double *q,
                double *w, double *M, double *V, double *g, double *ld, double *u, double *B, double *t,
