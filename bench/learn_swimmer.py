@@ -1,7 +1,7 @@
 """Tabula rasa PILCO on the swimmer: does task 1 (U-turn) get learned with two flippers?
 
 Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1] [--out runs/learn]
-[--gp JSON] [--restarts R] [--max-iterations N] [--max-seconds S] [--body-state] [--rate-weight W]
+[--gp JSON] [--restarts R] [--max-iterations N] [--max-seconds S] [--body-state] [--rate-weight W] [--width W]
 [--process-noise [NAME ...] | --no-process-noise] [--no-command-phases]``.
 For each seed: J random bootstrap episodes on the source simulator, then N learning iterations. Prints the
 learning curve (cumulative loss per episode, predicted loss, data size, fit/optimise seconds), the final
@@ -67,6 +67,8 @@ def main() -> None:
     parser.add_argument("--rate-weight", type=float, default=0.0,
                         help="add zero-rate targets with this weight (1/(rad/s)^2) on the rates the task "
                         "leaves untargeted (an experiment on the loss; 0: the task as defined)")
+    parser.add_argument("--width", type=float, default=None,
+                        help="the saturating loss width (an experiment on the loss; default: the task's)")
     parser.add_argument("--out", default="runs/learn")
     parser.add_argument("--gp", default="{}", help='GP options as JSON, e.g. \'{"max_exact_points": 100, '
                         '"n_inducing": 100, "inducing_iter": 50}\' (FITC, m = 100, past 100 points)')
@@ -80,6 +82,8 @@ def main() -> None:
             target={**task.target, **{r: 0.0 for r in rates}},
             weights={**task.weights, **{r: args.rate_weight for r in rates}},
         )
+    if args.width is not None:
+        task = dataclasses.replace(task, width=args.width)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summary = []
