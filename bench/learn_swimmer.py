@@ -2,6 +2,7 @@
 
 Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1] [--out runs/learn]
 [--gp JSON] [--restarts R] [--max-iterations N] [--max-seconds S] [--body-state] [--rate-weight W] [--width W]
+[--narrow AFTER WIDTH]
 [--process-noise [NAME ...] | --no-process-noise] [--no-command-phases]``.
 For each seed: J random bootstrap episodes on the source simulator, then N learning iterations. Prints the
 learning curve (cumulative loss per episode, predicted loss, data size, fit/optimise seconds), the final
@@ -69,6 +70,9 @@ def main() -> None:
                         "leaves untargeted (an experiment on the loss; 0: the task as defined)")
     parser.add_argument("--width", type=float, default=None,
                         help="the saturating loss width (an experiment on the loss; default: the task's)")
+    parser.add_argument("--narrow", nargs=2, type=float, metavar=("AFTER", "WIDTH"), default=None,
+                        help="from iteration AFTER + 1 on, the policy search uses the loss at WIDTH (an "
+                        "experiment on the hold; episode losses and the criterion stay on the task's loss)")
     parser.add_argument("--out", default="runs/learn")
     parser.add_argument("--gp", default="{}", help='GP options as JSON, e.g. \'{"max_exact_points": 100, '
                         '"n_inducing": 100, "inducing_iter": 50}\' (FITC, m = 100, past 100 points)')
@@ -113,8 +117,12 @@ def main() -> None:
             f"(mean {np.mean(boot_losses):.2f})"
         )
         states: list[dict] = []
-        for _ in range(args.iterations):
+        for i in range(args.iterations):
+            if args.narrow is not None and i == int(args.narrow[0]):
+                narrow = dataclasses.replace(task, width=args.narrow[1])
+                learner.loss = SaturatingLoss.from_task(narrow, robot.state_space)
             rec = learner.iterate()
+            episode_loss = loss.episode_cost(rec.episode.states)  # the task's loss, whatever the search used
             names = robot.state_space.names
             states.extend(
                 dict(iteration=rec.iteration, t=t, **dict(zip(names, x.tolist(), strict=True)))
@@ -126,7 +134,7 @@ def main() -> None:
                     seed=seed,
                     iteration=rec.iteration,
                     kind="learned",
-                    episode_loss=rec.episode_loss,
+                    episode_loss=episode_loss,
                     predicted_loss=rec.predicted_loss,
                     n_data=rec.n_data,
                     fit_s=rec.fit_seconds,
@@ -135,7 +143,7 @@ def main() -> None:
                 )
             )
             print(
-                f"  iter {rec.iteration:2d}: loss {rec.episode_loss:6.2f} "
+                f"  iter {rec.iteration:2d}: loss {episode_loss:6.2f} "
                 f"predicted {rec.predicted_loss:6.2f} "
                 f"n={rec.n_data:3d} fit {rec.fit_seconds:5.1f}s opt {rec.optimise_seconds:6.1f}s "
                 f"final yaw {yaw:7.1f} deg",
