@@ -70,37 +70,24 @@ static inline v8 reduce(v8 x, v8 *s) {
     return r;
 }
 
-/* expm1(r) for |r| <= ln2/2: Taylor to degree 13 (truncation < 1e-17 relative). */
-static inline v8 expm1_small(v8 r) {
-    v8 p = bc(1.0 / 6227020800.0);
-    p = p * r + bc(1.0 / 479001600.0);
-    p = p * r + bc(1.0 / 39916800.0);
-    p = p * r + bc(1.0 / 3628800.0);
-    p = p * r + bc(1.0 / 362880.0);
-    p = p * r + bc(1.0 / 40320.0);
-    p = p * r + bc(1.0 / 5040.0);
-    p = p * r + bc(1.0 / 720.0);
-    p = p * r + bc(1.0 / 120.0);
-    p = p * r + bc(1.0 / 24.0);
-    p = p * r + bc(1.0 / 6.0);
-    p = p * r + bc(0.5);
-    p = p * r + bc(1.0);
+/* 1 / k! for k = 0 .. 13: the Taylor coefficients of expm1. */
+static const double INV_FACTORIAL[14] = {
+    1.0, 1.0, 0.5, 1.0 / 6.0, 1.0 / 24.0, 1.0 / 120.0, 1.0 / 720.0, 1.0 / 5040.0, 1.0 / 40320.0,
+    1.0 / 362880.0, 1.0 / 3628800.0, 1.0 / 39916800.0, 1.0 / 479001600.0, 1.0 / 6227020800.0};
+
+/* expm1(r) by its Taylor polynomial of the given degree (at most 13), in Horner form. */
+static inline __attribute__((always_inline)) v8 expm1_taylor(v8 r, int degree) {
+    v8 p = bc(INV_FACTORIAL[degree]);
+#pragma GCC unroll 16
+    for (int k = degree - 1; k >= 1; k--) p = p * r + bc(INV_FACTORIAL[k]);
     return p * r;
 }
 
-/* expm1(r) for |r| <= 1/16: Taylor to degree 9 (truncation < 5e-18 relative). */
-static inline v8 expm1_tiny(v8 r) {
-    v8 p = bc(1.0 / 362880.0);
-    p = p * r + bc(1.0 / 40320.0);
-    p = p * r + bc(1.0 / 5040.0);
-    p = p * r + bc(1.0 / 720.0);
-    p = p * r + bc(1.0 / 120.0);
-    p = p * r + bc(1.0 / 24.0);
-    p = p * r + bc(1.0 / 6.0);
-    p = p * r + bc(0.5);
-    p = p * r + bc(1.0);
-    return p * r;
-}
+/* expm1(r) for |r| <= ln2/2: degree 13 (truncation < 1e-17 relative). */
+static inline v8 expm1_small(v8 r) { return expm1_taylor(r, 13); }
+
+/* expm1(r) for |r| <= 1/16: degree 9 (truncation < 5e-18 relative). */
+static inline v8 expm1_tiny(v8 r) { return expm1_taylor(r, 9); }
 
 /* The exponents of a block are mostly tiny (a narrow input distribution against the lengthscales: |X| of
  * order 1e-3 to 0.5 along a swimmer rollout), so each block picks the cheapest evaluation that covers its

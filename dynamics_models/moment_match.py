@@ -740,12 +740,12 @@ def _cat(parts: list[Tensor], dim: int) -> Tensor:
     return torch.cat(parts, dim=dim) if len(parts) > 1 else parts[0]
 
 
-def _mean_block_torch(centres: Tensor, beta: Tensor, ell: Tensor, sf2: Tensor, mean: Tensor, cov: Tensor,
+def _mean_block_torch(centres: Tensor, beta: Tensor, iell: Tensor, sf2: Tensor, mean: Tensor, cov: Tensor,
                       fixed_centres: bool) -> tuple[Tensor, ...]:
-    """The mean block of :func:`_moments_core` in torch ops (see :class:`_MeanBlock` for the formulas):
-    ``q``, ``w``, ``g``, ``M``, ``logdet``, ``V``, ``C = cov V'`` and ``u`` (without a graph when
-    ``fixed_centres``: the pair contraction then takes its gradient through ``mean / ell²``)."""
-    iell = 1.0 / ell  # bm x E x D
+    """The mean block of :func:`_moments_core` in torch ops (see :class:`_MeanBlock` for the formulas), with
+    ``iell = 1 / ell`` `bm x E x D`: ``q``, ``w``, ``g``, ``M``, ``logdet``, ``V``, ``C = cov V'`` and ``u``
+    (without a graph when ``fixed_centres``: the pair contraction then takes its gradient through ``mean /
+    ell²``)."""
     zeta = centres - mean[..., None, None, :]  # B x Ec x m x D
     inn = zeta * iell[..., :, None, :]  # B x E x m x D   (zeta / ell)
     cov_ = cov[..., None, :, :]  # b x 1 x D x D
@@ -819,7 +819,7 @@ def _moments_core(
         C = cov @ V.transpose(-1, -2)  # B x D x E
     else:
         fixed = fast is not None
-        q, w, g, M, logdet_b, V, C, u = _mean_block_torch(centres, beta, ell, sf2, mean, cov, fixed)
+        q, w, g, M, logdet_b, V, C, u = _mean_block_torch(centres, beta, iell, sf2, mean, cov, fixed)
 
     # ---- output covariance: centred Q_ab via the log-sum trick, all P = E(E+1)/2 pairs at once ----------
     ia, ib = pairs.ia, pairs.ib

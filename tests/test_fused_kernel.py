@@ -277,7 +277,7 @@ def test_mean_block_equals_the_torch_ops(kern, Ec, batch, model_batch):
         if fused:
             out = MM._MeanBlock.apply(mean, cov, centres, ell, sf2, beta, kern)
         else:
-            q, w, gg, M, ld, V, _, u = MM._mean_block_torch(centres, beta, ell, sf2, mean, cov, True)
+            q, w, gg, M, ld, V, _, u = MM._mean_block_torch(centres, beta, 1.0 / ell, sf2, mean, cov, True)
             out = (q, w, gg, M, ld, V, u)
         if weights is None:
             weights = [torch.randn(o.shape, generator=g, dtype=DT) for o in out[:-1]]

@@ -28,19 +28,26 @@ def flat_step(x: np.ndarray, u: np.ndarray) -> np.ndarray:
     )
 
 
-def episodes(step, n_eps: int, T: int = 15, seed: int = 0, noise: float = 0.01) -> list[Episode]:
+def rollouts(n_eps: int, T: int, seed: int, init, command, advance) -> list[Episode]:
+    """``n_eps`` episodes of ``T`` steps from one generator: ``x0 = init(rng)``, then per step ``u =
+    command(rng)`` and ``x = advance(x, u, rng)``."""
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n_eps):
-        x = rng.normal(0.0, 0.7, 2)
+        x = init(rng)
         xs, us = [x], []
         for _ in range(T):
-            u = rng.uniform(-2, 2, 1)
-            x = x + step(x, u) + rng.normal(0.0, noise, 2)
+            u = command(rng)
+            x = advance(x, u, rng)
             xs.append(x)
             us.append(u)
         out.append(Episode(np.array(xs), np.array(us), {"seed": seed}))
     return out
+
+
+def episodes(step, n_eps: int, T: int = 15, seed: int = 0, noise: float = 0.01) -> list[Episode]:
+    return rollouts(n_eps, T, seed, lambda rng: rng.normal(0.0, 0.7, 2), lambda rng: rng.uniform(-2, 2, 1),
+                    lambda x, u, rng: x + step(x, u) + rng.normal(0.0, noise, 2))
 
 
 @pytest.fixture(scope="module")
@@ -262,18 +269,10 @@ def head_step(x: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 def head_episodes(n_eps: int, seed: int = 0) -> list[Episode]:
     """Episodes whose heading stays within about 1.5 rad of 0."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(n_eps):
-        x = np.array([rng.normal(0, 0.7), rng.normal(0, 0.7), rng.normal(0, 0.1)])
-        xs, us = [x], []
-        for _ in range(15):
-            u = rng.uniform(-2, 2, 1)
-            x = x + head_step(x, u) + rng.normal(0.0, 0.01, 3)
-            xs.append(x)
-            us.append(u)
-        out.append(Episode(np.array(xs), np.array(us), {"seed": seed}))
-    return out
+    return rollouts(n_eps, 15, seed,
+                    lambda rng: np.array([rng.normal(0, 0.7), rng.normal(0, 0.7), rng.normal(0, 0.1)]),
+                    lambda rng: rng.uniform(-2, 2, 1),
+                    lambda x, u, rng: x + head_step(x, u) + rng.normal(0.0, 0.01, 3))
 
 
 def test_ignored_state_leaves_the_gp_inputs_and_generalises_over_it():
@@ -341,19 +340,13 @@ FLAP = StateSpace(("rate", "flipper"), ("rad/s", "rad"))
 
 def flap_episodes(n_eps: int, seed: int = 0, T: int = 12) -> list[Episode]:
     """Commands (f Hz, phi rad); the flipper ends a 1 s period at sin(2 pi f + phi), the rate follows it."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(n_eps):
-        x = np.zeros(2)
-        xs, us = [x], []
-        for _ in range(T):
-            u = np.array([rng.uniform(0.0, 3.5), rng.uniform(-np.pi, np.pi)])
-            end = np.sin(2 * np.pi * u[0] + u[1])
-            x = np.array([0.6 * x[0] + 0.3 * end, end]) + rng.normal(0.0, 0.005, 2)
-            xs.append(x)
-            us.append(u)
-        out.append(Episode(np.array(xs), np.array(us), {"seed": seed}))
-    return out
+
+    def advance(x: np.ndarray, u: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        end = np.sin(2 * np.pi * u[0] + u[1])
+        return np.array([0.6 * x[0] + 0.3 * end, end]) + rng.normal(0.0, 0.005, 2)
+
+    return rollouts(n_eps, T, seed, lambda rng: np.zeros(2),
+                    lambda rng: np.array([rng.uniform(0.0, 3.5), rng.uniform(-np.pi, np.pi)]), advance)
 
 
 def test_command_phases_make_a_sampled_flipper_angle_predictable():
