@@ -1,8 +1,8 @@
 """Tabula rasa PILCO on the swimmer: does task 1 (U-turn) get learned with two flippers?
 
 Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1] [--out runs/learn]
-[--gp JSON] [--restarts R] [--max-iterations N] [--max-seconds S] [--body-state] [--rate-weight W] [--width W]
-[--narrow AFTER WIDTH]
+[--gp JSON] [--restarts R] [--max-iterations N] [--max-seconds S] [--body-state] [--rate-weight W]
+[--width W [W ...]] [--narrow AFTER WIDTH]
 [--process-noise [NAME ...] | --no-process-noise] [--no-command-phases]``.
 For each seed: J random bootstrap episodes on the source simulator, then N learning iterations. Prints the
 learning curve (cumulative loss per episode, predicted loss, data size, fit/optimise seconds), the final
@@ -68,8 +68,9 @@ def main() -> None:
     parser.add_argument("--rate-weight", type=float, default=0.0,
                         help="add zero-rate targets with this weight (1/(rad/s)^2) on the rates the task "
                         "leaves untargeted (an experiment on the loss; 0: the task as defined)")
-    parser.add_argument("--width", type=float, default=None,
-                        help="the saturating loss width (an experiment on the loss; default: the task's)")
+    parser.add_argument("--width", type=float, nargs="+", default=None,
+                        help="the saturating loss width, or several for a scale mixture (an experiment on "
+                        "the loss; default: the task's)")
     parser.add_argument("--narrow", nargs=2, type=float, metavar=("AFTER", "WIDTH"), default=None,
                         help="from iteration AFTER + 1 on, the policy search uses the loss at WIDTH (an "
                         "experiment on the hold; episode losses and the criterion stay on the task's loss)")
@@ -87,7 +88,7 @@ def main() -> None:
             weights={**task.weights, **{r: args.rate_weight for r in rates}},
         )
     if args.width is not None:
-        task = dataclasses.replace(task, width=args.width)
+        task = dataclasses.replace(task, width=args.width[0] if len(args.width) == 1 else tuple(args.width))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summary = []

@@ -102,7 +102,8 @@ class Task:
         weights: state name → diagonal loss weight, 1/unit² (1/rad², 1/(rad/s)², 1/m²). Must name exactly
             the entries of ``target``; every weight is finite and non-negative, at least one positive.
         width: the saturating loss width (pilcoV0.9 ``cost.width``), dimensionless, > 0: the quadratic form
-            is divided by ``width²``.
+            is divided by ``width²``. A sequence of widths (stored as a tuple) makes the loss the mean of one
+            saturating loss per width (pilcoV0.9's scale mixture).
 
     Raises:
         ConfigError: if any field is out of range, with the task, the field and what is valid.
@@ -114,7 +115,7 @@ class Task:
     kind: Literal["angle", "rate"]
     target: Mapping[str, float] = field(hash=False)
     weights: Mapping[str, float] = field(hash=False)
-    width: float = 1.0
+    width: float | tuple[float, ...] = 1.0
 
     def __post_init__(self) -> None:
         where = f"task {self.number!r} ({self.name!r})"
@@ -139,9 +140,7 @@ class Task:
             raise ConfigError(f"{where}: weights must be >= 0 (1/unit²), got {negative}")
         if not any(v > 0 for v in weights.values()):
             raise ConfigError(f"{where}: at least one weight must be positive, got {weights}")
-        width = float(self.width)
-        if not (math.isfinite(width) and width > 0):
-            raise ConfigError(f"{where}: width must be a finite number > 0, got {self.width!r}")
+        width = _task_width(self.width, where)
         object.__setattr__(self, "target", MappingProxyType(target))
         object.__setattr__(self, "weights", MappingProxyType(weights))
         object.__setattr__(self, "width", width)
@@ -215,7 +214,9 @@ class Task:
         if angles:
             d[..., angles] = 2.0 * np.sin(0.5 * d[..., angles])
         quad = np.sum(self.loss_weights(state_space) * d * d, axis=-1)
-        return 1.0 - np.exp(-0.5 * quad / self.width**2)
+        widths = self.width if isinstance(self.width, tuple) else (self.width,)
+        terms = [1.0 - np.exp(-0.5 * quad / w**2) for w in widths]
+        return terms[0] if len(terms) == 1 else np.asarray(sum(terms) / len(terms))
 
     def _layout(self, state_space: StateSpace | Sequence[str], values: Mapping[str, float]) -> np.ndarray:
         names = tuple(state_space.names if isinstance(state_space, StateSpace) else state_space)
@@ -248,6 +249,21 @@ def _float_mapping(values: Any, where: str, what: str) -> dict[str, float]:
             raise ConfigError(f"{where}: {what}[{key!r}] must be finite, got {value!r}")
         out[key] = number
     return out
+
+
+def _task_width(width: Any, where: str) -> float | tuple[float, ...]:
+    """A task's width as a float, or a tuple of floats for a scale mixture (ConfigError otherwise)."""
+    many = isinstance(width, Sequence) and not isinstance(width, str)
+    values = list(width) if many else [width]
+    try:
+        out = [float(v) for v in values]
+    except (TypeError, ValueError):
+        out = []
+    if not out or not all(math.isfinite(v) and v > 0 for v in out):
+        raise ConfigError(
+            f"{where}: width must be a finite number > 0 or a non-empty list of them, got {width!r}"
+        )
+    return tuple(out) if many else out[0]
 
 
 def _normalise_name(name: str) -> str:

@@ -124,6 +124,43 @@ def test_loss_with_angle_target_vs_mc(angle_sd: float) -> None:
     assert abs(float(V) - float(lv.var())) < tol
 
 
+def test_loss_scale_mixture_is_exact_vs_mc() -> None:
+    """Several widths (pilcoV0.9's scale mixture): the mean of the per-width losses; without weighted
+    angles its expectation and its variance (with the covariances between the terms) are exact."""
+    loss = SaturatingLoss(STATE, target=[1.0, 0.0, 2.0], weights=[1.0, 0.0, 0.5], width=[1.0, 0.5, 0.25])
+    assert loss.width == (1.0, 0.5, 0.25) and loss.widths == (1.0, 0.5, 0.25)
+    m, s = _gaussian(3, 5, scale=0.6)
+    m = m + torch.tensor([0.6, 0.0, 1.5], dtype=D64)  # near the target, where the widths differ most
+    E, V = loss.moments(m, s, variance=True)
+    lv = loss.point(_samples(m, s, 6))
+    assert abs(float(E) - float(lv.mean())) < 3e-3
+    assert abs(float(V) - float(lv.var())) < 2e-3
+    terms = [SaturatingLoss(STATE, loss.target, loss.weights, w) for w in loss.widths]
+    x = _samples(m, s, 8, n=50)
+    _close(loss.point(x), sum(t.point(x) for t in terms) / 3, 1e-15)
+    _close(E, sum(t.expected(m, s) for t in terms) / 3, 1e-15)
+    # the mixture's variance is not the mean of the terms' variances: the terms are correlated
+    assert float(V) > float(sum(t.moments(m, s, variance=True)[1] for t in terms)) / 9
+    one = SaturatingLoss(STATE, loss.target, loss.weights, [0.7])
+    assert one.width == (0.7,)
+    _close(one.point(x), SaturatingLoss(STATE, loss.target, loss.weights, 0.7).point(x), 1e-15)
+    again = SaturatingLoss.from_dict(loss.to_dict(), STATE)
+    assert again.width == loss.width and loss.to_dict()["width"] == [1.0, 0.5, 0.25]
+    assert SaturatingLoss.from_dict(terms[1].to_dict(), STATE).width == 0.5
+
+
+def test_loss_scale_mixture_gradient() -> None:
+    """The mixture's expected loss is differentiable in the state mean and covariance (finite differences)."""
+    loss = SaturatingLoss(STATE, target=[0.5, np.pi, 0.0], weights=[0.3, 1.0, 0.1], width=(1.0, 0.5))
+    m0 = torch.tensor([0.2, 2.6, 0.4], dtype=D64, requires_grad=True)
+    A = torch.tensor([[0.3, 0.0, 0.0], [0.1, 0.2, 0.0], [0.0, 0.1, 0.4]], dtype=D64, requires_grad=True)
+
+    def f(m: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return loss.expected(m, a @ a.T + 1e-3 * torch.eye(3, dtype=D64))
+
+    assert torch.autograd.gradcheck(f, (m0, A))
+
+
 def test_loss_point_values_and_zero_cov_limit() -> None:
     loss = SaturatingLoss(STATE, target=[0.0, np.pi, 0.0], weights=[0.0, 1.0, 0.0], width=0.5)
     # at the target (up to 2 pi wraps) the loss is 0; hanging down (angle 0) it is 1 - exp(-0.5 * 4 / 0.25)
@@ -152,8 +189,9 @@ def test_loss_from_task_and_validation() -> None:
     assert loss.width == 0.4 and loss.features.dim == 3  # depth + sin/cos(roll); roll_rate ignored
     with pytest.raises(ValueError, match=r"needs \(3,\)"):
         SaturatingLoss(STATE, [0.0, 1.0], [1.0, 1.0], 0.5)
-    with pytest.raises(ValueError, match="width"):
-        SaturatingLoss(STATE, [0.0, 1.0, 0.0], [1.0, 1.0, 1.0], 0.0)
+    for bad in (0.0, [], [1.0, -0.5], [1.0, float("nan")], "wide", [[1.0]]):
+        with pytest.raises(ValueError, match="width must be a positive number or a list"):
+            SaturatingLoss(STATE, [0.0, 1.0, 0.0], [1.0, 1.0, 1.0], bad)
     with pytest.raises(ValueError, match="at least one"):
         SaturatingLoss(STATE, [0.0, 1.0, 0.0], [0.0, 0.0, 0.0], 1.0)
     with pytest.raises(ValueError, match="expected"):

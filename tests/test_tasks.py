@@ -136,6 +136,12 @@ def test_point_loss_zero_at_target_either_way_round_and_bounded():
     assert u_turn.loss(start + 1e3, SPACE) <= 1  # saturates (to 1.0 in floating point)
     wide = dataclasses.replace(u_turn, width=2.0)
     assert wide.loss(start, SPACE) == pytest.approx(1 - math.exp(-0.5))
+    mixture = dataclasses.replace(u_turn, width=[2.0, 1.0])  # scale mixture: the mean of the two losses
+    assert mixture.width == (2.0, 1.0)
+    assert mixture.loss(start, SPACE) == pytest.approx(0.5 * (2 - math.exp(-0.5) - math.exp(-2.0)))
+    states = np.stack([start, at, start + 0.3])
+    assert mixture.loss(states, SPACE) == pytest.approx(0.5 * (wide.loss(states, SPACE)
+                                                               + u_turn.loss(states, SPACE)))
     with pytest.raises(ConfigError, match=r"shape \(6,\)"):
         u_turn.loss(np.zeros(6), SPACE)
 
@@ -158,6 +164,9 @@ def test_tasks_are_frozen_and_picklable():
         ({"name": "U Turn"}, "slug"),
         ({"number": 0}, "positive int"),
         ({"width": 0.0}, "width must be"),
+        ({"width": []}, "width must be a finite number > 0 or a non-empty list"),
+        ({"width": [1.0, -1.0]}, "width must be"),
+        ({"width": "wide"}, "width must be"),
         ({"weights": {"yaw": 1.0}}, "only in target: \\['depth'\\]"),
         ({"weights": {"yaw": -1.0, "depth": 0.1}}, "weights must be >= 0"),
         ({"weights": {"yaw": 0.0, "depth": 0.0}}, "at least one weight"),

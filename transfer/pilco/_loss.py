@@ -5,10 +5,15 @@ and other non-angle entries as they are, angle entries as ``(sin, cos)`` pairs, 
 to its target is the chord in the (sin, cos) plane (pilcoV0.9 ``lossSat`` with angle dims), which equals
 the angle error to second order. ``W = diag(weights) / width^2``, with each angle's weight on both its
 sine and cosine. Entries with zero weight are ignored. This is the loss ``sim.tasks.Task.loss`` defines.
+
+Several widths make a scale mixture, the mean of one saturating loss per width (pilcoV0.9 ``loss_cp.m``
+and its siblings: ``cost.width`` an array, "scale mixture of immediate costs"): the wide terms keep a
+gradient far from the target, the narrow ones reward precision near it. Its expectation stays exact.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -20,6 +25,17 @@ from sim.interface import StateSpace
 from transfer.pilco._features import TrigFeatures
 
 
+def _widths(width: Any) -> tuple[float, ...]:
+    """The loss widths as a non-empty tuple of finite positive floats (ConfigError otherwise)."""
+    try:
+        values = np.asarray(width, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ConfigError(f"loss width must be a positive number or a list of them, got {width!r}") from None
+    if np.ndim(width) > 1 or values.size == 0 or not np.all(np.isfinite(values)) or np.any(values <= 0):
+        raise ConfigError(f"loss width must be a positive number or a list of them, got {width!r}")
+    return tuple(float(v) for v in values)
+
+
 class SaturatingLoss:
     """Saturating loss on a robot's state (values in ``[0, 1]``; 0 at the target).
 
@@ -29,13 +45,19 @@ class SaturatingLoss:
         weights: `S` non-negative diagonal weights, 1/unit² (1/rad² on an angle's squared chord); zero
             ignores that entry.
         width: loss width, dimensionless, > 0: the quadratic form is divided by ``width²`` (with unit
-            weight the loss reaches ``1 - exp(-1/2)`` at a distance of ``width`` units).
+            weight the loss reaches ``1 - exp(-1/2)`` at a distance of ``width`` units); or a sequence of
+            widths, whose losses are averaged (a scale mixture).
+
+    Attributes:
+        width: the width as given (a float, or a tuple of floats for a mixture).
+        widths: the widths as a tuple (one entry for a plain saturating loss).
 
     Raises:
         ConfigError: on wrong shapes, negative or all-zero weights, or a non-positive width.
     """
 
-    def __init__(self, state_space: StateSpace, target: Any, weights: Any, width: float) -> None:
+    def __init__(self, state_space: StateSpace, target: Any, weights: Any,
+                 width: float | Sequence[float]) -> None:
         S = state_space.dim
         target = np.asarray(target, dtype=np.float64).reshape(-1)
         weights = np.asarray(weights, dtype=np.float64).reshape(-1)
@@ -48,19 +70,19 @@ class SaturatingLoss:
             raise ConfigError("loss target and weights must be finite")
         if np.any(weights < 0) or not np.any(weights > 0):
             raise ConfigError(f"loss weights must be >= 0 with at least one > 0; got {weights.tolist()}")
-        if not (np.isfinite(width) and width > 0):
-            raise ConfigError(f"loss width must be a positive number, got {width}")
+        self.widths = _widths(width)
+        self.width: float | tuple[float, ...] = self.widths[0] if np.ndim(width) == 0 else self.widths
         self.state_space = state_space
         self.target = target
         self.weights = weights
-        self.width = float(width)
         dims = [int(i) for i in np.flatnonzero(weights > 0)]
         self.features = TrigFeatures(S, state_space.angle_indices, dims)
         f = self.features
         z = torch.as_tensor(target, dtype=torch.float64).unsqueeze(0)
         self._z = f.point(z)[0]  # D~
         w = [weights[d] for d in f.linear_dims] + [weights[d] for d in f.angle_dims for _ in (0, 1)]
-        self._w = torch.tensor(w, dtype=torch.float64) / self.width**2  # diag of W, D~
+        self._w = torch.tensor(w, dtype=torch.float64)  # diag of W at width 1, D~
+        self._c = [1.0 / v**2 for v in self.widths]  # the quadratic form's scale per width
 
     @classmethod
     def from_task(cls, task: Any, state_space: StateSpace) -> SaturatingLoss:
@@ -78,7 +100,8 @@ class SaturatingLoss:
             `...` losses in ``[0, 1]``.
         """
         d = self.features.point(states) - self._z.to(states)
-        return -torch.expm1(-0.5 * (d * d * self._w.to(states)).sum(-1))
+        quad = (d * d * self._w.to(states)).sum(-1)
+        return sum(-torch.expm1(-0.5 * c * quad) for c in self._c) / len(self._c)
 
     def moments(self, mean: Tensor, cov: Tensor, *, variance: bool = False) -> tuple[Tensor, Tensor | None]:
         """Exact expectation (and optionally variance) of the loss under ``x ~ N(mean, cov)``.
@@ -101,18 +124,20 @@ class SaturatingLoss:
         eye = torch.eye(len(w), dtype=mean.dtype, device=mean.device)
         rs = r.unsqueeze(-1) * s * r.unsqueeze(-2)  # W^1/2 s W^1/2
 
-        def q(scale: float) -> Tensor:
+        def q(scale: float) -> Tensor:  # E[exp(-1/2 scale (y - z)^T W (y - z))]
             B = eye + scale * rs
             L = torch.linalg.cholesky(B)
             y = torch.cholesky_solve(d.unsqueeze(-1), L).squeeze(-1)
             logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
             return torch.exp(-0.5 * logdet - 0.5 * scale * (d * y).sum(-1))
 
-        q1 = q(1.0)
+        n = len(self._c)
+        q1 = sum(q(c) for c in self._c) / n  # E[1 - L]
         expected = 1.0 - q1
         if not variance:
             return expected, None
-        return expected, (q(2.0) - q1 * q1).clamp_min(0.0)
+        q2 = sum(q(a + b) for a in self._c for b in self._c) / n**2  # E[(1 - L)^2]
+        return expected, (q2 - q1 * q1).clamp_min(0.0)
 
     def expected(self, mean: Tensor, cov: Tensor) -> Tensor:
         """``E[L(x)]`` for ``x ~ N(mean, cov)``: `... x S`, `... x S x S` → `...`."""
@@ -134,7 +159,8 @@ class SaturatingLoss:
     # ---------------------------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready description (target, weights, width; the state space is stored by the caller)."""
-        return {"target": self.target.tolist(), "weights": self.weights.tolist(), "width": self.width}
+        width = list(self.width) if isinstance(self.width, tuple) else self.width
+        return {"target": self.target.tolist(), "weights": self.weights.tolist(), "width": width}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], state_space: StateSpace) -> SaturatingLoss:
