@@ -2,7 +2,7 @@
 
 Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1] [--out runs/learn]
 [--gp JSON] [--restarts R] [--max-iterations N] [--max-seconds S] [--body-state] [--rate-weight W]
-[--width W [W ...]] [--narrow AFTER WIDTH]
+[--width W [W ...]] [--narrow AFTER WIDTH] [--velocity]
 [--process-noise [NAME ...] | --no-process-noise] [--no-command-phases]``.
 For each seed: J random bootstrap episodes on the source simulator, then N learning iterations. Prints the
 learning curve (cumulative loss per episode, predicted loss, data size, fit/optimise seconds), the final
@@ -65,6 +65,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--body-state", action="store_true",
                         help="learner state without the flipper encoders (encoders_in_state=False)")
+    parser.add_argument("--velocity", action="store_true",
+                        help="learner state with the velocity log's surge/sway/heave readings "
+                        "(SwimmerConfig.velocity_in_state; not the paper's sensors)")
     parser.add_argument("--rate-weight", type=float, default=0.0,
                         help="add zero-rate targets with this weight (1/(rad/s)^2) on the rates the task "
                         "leaves untargeted (an experiment on the loss; 0: the task as defined)")
@@ -93,7 +96,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     summary = []
     for seed in args.seeds:
-        robot = make_source_robot(encoders_in_state=not args.body_state)
+        robot = make_source_robot(encoders_in_state=not args.body_state, velocity_in_state=args.velocity)
         loss = SaturatingLoss.from_task(task, robot.state_space)
         config = LearnerConfig(
             horizon=20,

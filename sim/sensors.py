@@ -1,8 +1,9 @@
 """The swimmer's sensors and the learner's state vector (defined here, once).
 
 Sensors (as on Aqua): an IMU giving orientation (roll, pitch, yaw) and body-frame angular rates, a
-pressure sensor giving depth, and flipper encoders. Each reading gets Gaussian noise and the whole
-observation a latency, both configurable in :class:`SensorConfig`.
+pressure sensor giving depth, and flipper encoders. Optionally (not on Aqua, common on other underwater
+robots) a Doppler velocity log giving the body-frame linear velocity. Each reading gets Gaussian noise and
+the whole observation a latency, both configurable in :class:`SensorConfig`.
 
 The learner's state (:func:`swimmer_state_space`) is the body state :data:`BODY_STATE`, then one encoder
 angle per active flipper, as in the paper ("an IMU, a pressure sensor ... and motor encoders to determine leg
@@ -19,6 +20,9 @@ positions. The data from these sensors forms the state-space"):
  5    yaw           rad     angle, ZYX Euler, unwrapped, 0 at reset
  6    depth         m       below the surface, from pressure
  7..  <f>_encoder   rad     flipper f's hinge angle, one per active flipper, model order
+ ..   surge_velocity m/s    velocity log, body x (only with ``velocity=True``)
+ ..   sway_velocity  m/s    velocity log, body y
+ ..   heave_velocity m/s    velocity log, body z
 ====  ============  ======  ==========================================================
 
 Entries 3, 4, 5 are angles (a learner feeds them to its models as sin/cos). Roll and yaw are unwrapped
@@ -31,6 +35,11 @@ Without the encoders that is hidden state: on random-command episodes a GP fitte
 without them leaves about twice the held-out error in the rate and angle changes (RMSE 0.31-0.77 of each
 rate difference's spread against 0.17-0.31 with them, 0.57-0.71 against 0.36-0.50 for the angles;
 ``python bench/model_error.py``). ``SwimmerConfig(encoders_in_state=False)`` gives the body state only.
+
+The body's linear velocity is hidden state too: it builds up over seconds of flapping and changes how the
+flippers turn the body, so a GP on the paper's state misses part of the yaw dynamics once the swimmer
+gathers speed (on the U-turn's hold, a one-step bias of about 1 degree/s per second that the rollouts
+never see). ``SwimmerConfig(velocity_in_state=True)`` appends the velocity log's three readings.
 """
 
 from __future__ import annotations
@@ -51,28 +60,36 @@ BODY_STATE = StateSpace(
 """The body part of the swimmer's learner state, entries 0-6 (see the module docstring)."""
 
 
+VELOCITY_NAMES: tuple[str, ...] = ("surge_velocity", "sway_velocity", "heave_velocity")
+"""State and sensor entry names of the velocity log's readings (body x, y, z; m/s)."""
+
+
 def encoder_name(flipper: str) -> str:
     """State and sensor entry name of a flipper's encoder angle (``"back_left_encoder"``)."""
     return f"{flipper}_encoder"
 
 
-def swimmer_state_space(flippers: Sequence[str], *, encoders: bool = True) -> StateSpace:
+def swimmer_state_space(flippers: Sequence[str], *, encoders: bool = True, velocity: bool = False
+                        ) -> StateSpace:
     """The learner's state of a swimmer whose commands drive ``flippers`` (in model order).
 
     Args:
         flippers: the active flippers, in model order.
         encoders: append one encoder angle per active flipper (rad, not an angle entry: a hinge angle
-            within ±(pi/2 + 1) never wraps); False: :data:`BODY_STATE` alone.
+            within ±(pi/2 + 1) never wraps); False: no encoders.
+        velocity: then append the velocity log's :data:`VELOCITY_NAMES` (m/s).
 
     Returns:
-        ``BODY_STATE`` (7 entries), then ``<flipper>_encoder`` for each flipper when ``encoders``.
+        ``BODY_STATE`` (7 entries), then ``<flipper>_encoder`` for each flipper when ``encoders``, then the
+        three velocities when ``velocity``.
     """
-    if not encoders:
+    if not encoders and not velocity:
         return BODY_STATE
-    extra = tuple(encoder_name(f) for f in flippers)
+    enc = tuple(encoder_name(f) for f in flippers) if encoders else ()
+    vel = VELOCITY_NAMES if velocity else ()
     return StateSpace(
-        names=BODY_STATE.names + extra,
-        units=BODY_STATE.units + ("rad",) * len(extra),
+        names=BODY_STATE.names + enc + vel,
+        units=BODY_STATE.units + ("rad",) * len(enc) + ("m/s",) * len(vel),
         angle_indices=BODY_STATE.angle_indices,
     )
 
@@ -86,6 +103,7 @@ class SensorConfig:
         gyro_noise: standard deviation of each angular rate, rad/s.
         depth_noise: standard deviation of depth, metres.
         encoder_noise: standard deviation of each flipper encoder, radians.
+        velocity_noise: standard deviation of each velocity-log reading, m/s.
         latency: age of every reading when it is returned, seconds (at most one control period).
     """
 
@@ -94,21 +112,25 @@ class SensorConfig:
     depth_noise: float = 0.01
     encoder_noise: float = 0.002
     latency: float = 0.0
+    velocity_noise: float = 0.01
 
     def __post_init__(self) -> None:
-        for name in ("orientation_noise", "gyro_noise", "depth_noise", "encoder_noise", "latency"):
+        for name in ("orientation_noise", "gyro_noise", "depth_noise", "encoder_noise", "latency",
+                     "velocity_noise"):
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise ConfigError(f"SensorConfig.{name} = {value!r}; it must be finite and >= 0")
 
-    def state_noise(self, n_encoders: int = 0) -> np.ndarray:
-        """Per-entry noise standard deviation of the learner's state, shape `7 + n_encoders`.
+    def state_noise(self, n_encoders: int = 0, velocity: bool = False) -> np.ndarray:
+        """Per-entry noise standard deviation of the learner's state, shape `7 + n_encoders (+ 3)`.
 
         Args:
             n_encoders: encoder entries after :data:`BODY_STATE` (0: the body state alone).
+            velocity: the three velocity-log entries follow.
         """
         g, o = self.gyro_noise, self.orientation_noise
-        return np.array([g, g, g, o, o, o, self.depth_noise] + [self.encoder_noise] * int(n_encoders))
+        vel = [self.velocity_noise] * len(VELOCITY_NAMES) if velocity else []
+        return np.array([g, g, g, o, o, o, self.depth_noise] + [self.encoder_noise] * int(n_encoders) + vel)
 
 
 def quat_to_euler(quat: np.ndarray) -> np.ndarray:

@@ -56,6 +56,7 @@ from sim.interface import CommandSpace, Robot, StateSpace
 from sim.plc import check_command, plc_command_space, servo_targets, validate_flippers
 from sim.sensors import (
     BODY_STATE,
+    VELOCITY_NAMES,
     SensorConfig,
     encoder_name,
     euler_to_quat,
@@ -118,6 +119,8 @@ class SwimmerConfig:
         initial_rate_std: standard deviation of the initial angular rates, rad/s.
         encoders_in_state: the learner's state ends with the active flippers' encoder angles (the paper's
             state, ``sim.sensors.swimmer_state_space``); False: roll/pitch/yaw rates, angles and depth only.
+        velocity_in_state: the learner's state then ends with the body-frame surge, sway and heave velocity
+            of a velocity log (``sim.sensors.VELOCITY_NAMES``, m/s; not on Aqua, so not the paper's state).
     """
 
     active_flippers: tuple[str, ...] = ("back_left", "back_right")
@@ -129,6 +132,7 @@ class SwimmerConfig:
     initial_attitude_std: float = 0.02
     initial_rate_std: float = 0.02
     encoders_in_state: bool = True
+    velocity_in_state: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "active_flippers", validate_flippers(self.active_flippers))
@@ -352,6 +356,7 @@ class _Indices:
     sensor_gyro: slice
     sensor_pos: slice
     sensor_encoders: slice
+    sensor_velocity: slice
 
 
 def _indices(model: mujoco.MjModel, flippers: Sequence[str]) -> _Indices:
@@ -372,6 +377,7 @@ def _indices(model: mujoco.MjModel, flippers: Sequence[str]) -> _Indices:
         sensor_gyro=sens("angular_rate", 3),
         sensor_pos=sens("position", 3),
         sensor_encoders=slice(enc0, enc0 + len(flippers)),
+        sensor_velocity=sens("velocity", 3),
     )
 
 
@@ -435,9 +441,11 @@ class SwimmerRobot(Robot):
         self.data = mujoco.MjData(self.model)
         self.flippers = self.config.active_flippers
         self._idx = _indices(self.model, self.flippers)
-        encoders = self.config.encoders_in_state
-        self.state_space: StateSpace = swimmer_state_space(self.flippers, encoders=encoders)
-        self._n_enc = self.state_space.dim - BODY_STATE.dim
+        encoders, velocity = self.config.encoders_in_state, self.config.velocity_in_state
+        self.state_space: StateSpace = swimmer_state_space(
+            self.flippers, encoders=encoders, velocity=velocity
+        )
+        self._n_enc = len(self.flippers) if encoders else 0
         self.command_space: CommandSpace = plc_command_space(self.flippers)
         self.control_period = self.config.control_period
         self._nstep = self.config.steps_per_period
@@ -446,6 +454,7 @@ class SwimmerRobot(Robot):
         self._nstate = mujoco.mj_stateSize(self.model, _STATE_SPEC)
         self._state = np.zeros(self._nstate)
         self._rng = np.random.default_rng()
+        self._velocity_rng = np.random.default_rng()
         self._angles: np.ndarray | None = None  # unwrapped true (roll, pitch, yaw)
         self._yaw0 = 0.0
         self._sensors: dict[str, float] = {}
@@ -462,6 +471,8 @@ class SwimmerRobot(Robot):
             attitude: ``(roll, pitch)`` in radians to start from instead of the random perturbation.
         """
         self._rng = np.random.default_rng(seed)
+        # the velocity log's noise has a stream of its own: the other readings do not depend on it
+        self._velocity_rng = np.random.default_rng(self._rng.bit_generator.seed_seq.spawn(1)[0])
         cfg = self.config
         mujoco.mj_resetData(self.model, self.data)
         roll, pitch = self._rng.normal(0.0, cfg.initial_attitude_std, 2)
@@ -494,7 +505,8 @@ class SwimmerRobot(Robot):
         return self._obs.copy()
 
     def sensors(self) -> dict[str, float]:
-        """Latest readings: the state entries plus flipper encoders (``<flipper>_encoder``, rad)."""
+        """Latest readings: the state entries plus flipper encoders (``<flipper>_encoder``, rad), and the
+        velocity log's (``sim.sensors.VELOCITY_NAMES``, m/s) when it is in the state."""
         return dict(self._sensors)
 
     def metadata(self) -> dict[str, Any]:
@@ -512,12 +524,13 @@ class SwimmerRobot(Robot):
     def initial_state_distribution(self) -> tuple[np.ndarray, np.ndarray]:
         """Mean `S` and covariance `S x S` of the state returned by :meth:`reset` (noise included).
 
-        Flippers start at 0 rad, so the encoder entries have mean 0 and the encoder noise's variance.
+        Flippers start at 0 rad and the body at rest, so the encoder and velocity entries have mean 0 and
+        their noise's variance.
         """
         cfg = self.config
         mean = np.zeros(self.state_space.dim)
         mean[6] = cfg.start_depth
-        var = self.sensor_config.state_noise(self._n_enc) ** 2
+        var = self.sensor_config.state_noise(self._n_enc, cfg.velocity_in_state) ** 2
         var[0:3] += cfg.initial_rate_std**2
         var[3:5] += cfg.initial_attitude_std**2
         return mean, np.diag(var)
@@ -607,9 +620,16 @@ class SwimmerRobot(Robot):
         enc = sensordata[k, idx.sensor_encoders] + self._rng.normal(
             0.0, self.sensor_config.encoder_noise, len(self.flippers)
         )
-        self._obs = np.concatenate([body, enc]) if self._n_enc else body
+        parts = [body, enc] if self._n_enc else [body]
         self._sensors = dict(zip(BODY_STATE.names, body.tolist(), strict=True))
         self._sensors.update({encoder_name(f): float(v) for f, v in zip(self.flippers, enc, strict=True)})
+        if self.config.velocity_in_state:
+            vel = sensordata[k, idx.sensor_velocity] + self._velocity_rng.normal(
+                0.0, self.sensor_config.velocity_noise, len(VELOCITY_NAMES)
+            )
+            parts.append(vel)
+            self._sensors.update(zip(VELOCITY_NAMES, vel.tolist(), strict=True))
+        self._obs = np.concatenate(parts)
 
 
 def step_batch(robots: Sequence[SwimmerRobot], commands: Sequence[np.ndarray]) -> list[np.ndarray]:

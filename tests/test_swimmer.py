@@ -12,7 +12,14 @@ from sim import CommandError, ConfigError, run_episode
 from sim.hydro import FLIPPERS, HydroParams
 from sim.plc import PLC_HIGH, PLC_LOW, PeriodicLegCommand, commands_from_mapping
 from sim.robots import TARGET_PROFILES, make_source_robot, make_target_robot
-from sim.sensors import BODY_STATE, SensorConfig, euler_to_quat, quat_to_euler, swimmer_state_space
+from sim.sensors import (
+    BODY_STATE,
+    VELOCITY_NAMES,
+    SensorConfig,
+    euler_to_quat,
+    quat_to_euler,
+    swimmer_state_space,
+)
 from sim.swimmer import MODEL_DIR, SwimmerConfig, SwimmerRobot, step_batch, thrust_magnitude
 
 QUIET = SensorConfig(orientation_noise=0, gyro_noise=0, depth_noise=0, encoder_noise=0)
@@ -211,6 +218,36 @@ def test_encoder_entries_follow_the_servo_and_can_be_left_out():
     mean, cov = full.initial_state_distribution()
     assert mean.shape == (9,) and cov.shape == (9, 9)
     np.testing.assert_allclose(np.diag(cov)[7:], SensorConfig().encoder_noise ** 2)
+
+
+def test_velocity_log_reads_the_body_velocity_and_leaves_the_other_entries_alone():
+    u = np.array([0.8, 2.0, 0.0, 0.0, 0.8, 2.0, 0.0, 0.0])  # both flapping: the body gathers speed
+    paper = make_source_robot()
+    dvl = make_source_robot(velocity_in_state=True)
+    assert dvl.state_space.names == paper.state_space.names + VELOCITY_NAMES
+    assert dvl.state_space.units[-3:] == ("m/s",) * 3 and dvl.state_space.angle_indices == (3, 4, 5)
+    runs = []
+    for robot in (paper, dvl):
+        runs.append(np.array([robot.reset(4)] + [robot.step(u) for _ in range(4)]))
+    # the paper's entries are the same with or without the velocity log (its noise has its own stream)
+    np.testing.assert_array_equal(runs[0], runs[1][:, :9])
+    assert runs[1][-1, 9] > 0.05 and abs(runs[1][-1, 10]) < 0.05  # forward, not sideways
+    assert set(VELOCITY_NAMES) <= set(dvl.sensors()) and not set(VELOCITY_NAMES) & set(paper.sensors())
+    # without noise the reading is the body-frame velocity (one 1 ms physics step old)
+    quiet = make_source_robot(velocity_in_state=True, sensor_overrides={"velocity_noise": 0.0})
+    quiet.reset(4)
+    for _ in range(3):
+        x = quiet.step(u)
+        np.testing.assert_allclose(x[9:], quiet.true_velocity(), atol=2e-3)
+    assert np.abs(x[9:] - quiet.true_velocity()).max() > 0  # a reading, not the state itself
+    mean, cov = dvl.initial_state_distribution()
+    assert mean.shape == (12,) and np.all(mean[9:] == 0)
+    np.testing.assert_allclose(np.diag(cov)[9:], SensorConfig().velocity_noise ** 2)
+    body_dvl = make_source_robot(encoders_in_state=False, velocity_in_state=True)
+    assert body_dvl.state_space.names == BODY_STATE.names + VELOCITY_NAMES
+    assert body_dvl.reset(4).shape == (10,) and body_dvl.initial_state_distribution()[0].shape == (10,)
+    with pytest.raises(ConfigError, match="velocity_noise"):
+        SensorConfig(velocity_noise=-0.1)
 
 
 def test_step_batch_equals_individual_steps():

@@ -127,6 +127,9 @@
     <framequat name="orientation" objtype="site" objname="imu"/>
     <gyro name="angular_rate" site="imu"/>
     <framepos name="position" objtype="site" objname="imu"/>
+    <!-- Body-frame linear velocity over ground (a Doppler velocity log); in the learner's state only with
+         SwimmerConfig(velocity_in_state=True). -->
+    <velocimeter name="velocity" site="imu"/>
     <jointpos name="front_left_encoder" joint="front_left"/>
     <jointpos name="front_right_encoder" joint="front_right"/>
     <jointpos name="middle_left_encoder" joint="middle_left"/>
