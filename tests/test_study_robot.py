@@ -45,3 +45,18 @@ def test_episodes_queue_for_the_one_robot_and_match_a_private_robot() -> None:
     private = build_target_robot(study)
     ep = run_episode(private, random_policy(private.command_space, np.random.default_rng(20)), 3, seed=20)
     np.testing.assert_array_equal(results["run2/0"], ep.states)
+
+
+def test_a_study_can_give_both_robots_the_velocity_log() -> None:
+    """``velocity_in_state`` reaches both robots through ``source.kwargs`` and ``target.overrides``."""
+    from sim.sensors import VELOCITY_NAMES
+    from transfer.study._worker import build_source_robot
+
+    text = "source: {kwargs: {velocity_in_state: true}}\ntarget: {overrides: {velocity_in_state: true}}"
+    study = study_from_yaml(text)
+    source, target = build_source_robot(study), build_target_robot(study)
+    assert source.state_space.names == target.state_space.names
+    assert source.state_space.names[-3:] == VELOCITY_NAMES
+    assert target.reset(1).shape == (12,)
+    plain = study_from_yaml("robot: {episode_length: 3}")
+    assert not set(VELOCITY_NAMES) & set(build_source_robot(plain).state_space.names)
