@@ -173,6 +173,8 @@ def main() -> None:
         pd.DataFrame(rows).to_csv(out / f"task{task.number}_seed{seed}.csv", index=False)
         pd.DataFrame(states).to_csv(out / f"task{task.number}_seed{seed}_states.csv", index=False)
     print("summary:", json.dumps(summary))
+    passed = [r["seed"] for r in summary if r["passed"]]
+    print(f"criterion held on {len(passed)} of {len(summary)} seeds: {passed}")
 
 
 if __name__ == "__main__":
