@@ -65,6 +65,7 @@ __all__ = [
     "TASKS",
     "Task",
     "get_task",
+    "loss_widths",
 ]
 
 START_DEPTH = 2.0
@@ -140,7 +141,12 @@ class Task:
             raise ConfigError(f"{where}: weights must be >= 0 (1/unit²), got {negative}")
         if not any(v > 0 for v in weights.values()):
             raise ConfigError(f"{where}: at least one weight must be positive, got {weights}")
-        width = _task_width(self.width, where)
+        widths = loss_widths(self.width)
+        if widths is None:
+            raise ConfigError(
+                f"{where}: width must be a finite number > 0 or a non-empty list of them, got {self.width!r}"
+            )
+        width = widths[0] if np.ndim(self.width) == 0 else widths
         object.__setattr__(self, "target", MappingProxyType(target))
         object.__setattr__(self, "weights", MappingProxyType(weights))
         object.__setattr__(self, "width", width)
@@ -152,6 +158,11 @@ class Task:
             (self.number, self.name, self.description, self.kind, dict(self.target), dict(self.weights),
              self.width),
         )
+
+    @property
+    def widths(self) -> tuple[float, ...]:
+        """The loss widths as a tuple (one entry unless ``width`` is a scale mixture)."""
+        return self.width if isinstance(self.width, tuple) else (self.width,)
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -214,8 +225,7 @@ class Task:
         if angles:
             d[..., angles] = 2.0 * np.sin(0.5 * d[..., angles])
         quad = np.sum(self.loss_weights(state_space) * d * d, axis=-1)
-        widths = self.width if isinstance(self.width, tuple) else (self.width,)
-        terms = [1.0 - np.exp(-0.5 * quad / w**2) for w in widths]
+        terms = [1.0 - np.exp(-0.5 * quad / w**2) for w in self.widths]
         return terms[0] if len(terms) == 1 else np.asarray(sum(terms) / len(terms))
 
     def _layout(self, state_space: StateSpace | Sequence[str], values: Mapping[str, float]) -> np.ndarray:
@@ -251,19 +261,20 @@ def _float_mapping(values: Any, where: str, what: str) -> dict[str, float]:
     return out
 
 
-def _task_width(width: Any, where: str) -> float | tuple[float, ...]:
-    """A task's width as a float, or a tuple of floats for a scale mixture (ConfigError otherwise)."""
-    many = isinstance(width, Sequence) and not isinstance(width, str)
-    values = list(width) if many else [width]
+def loss_widths(width: Any) -> tuple[float, ...] | None:
+    """The widths of a saturating loss: one number, or a flat sequence of them (a scale mixture).
+
+    Returns:
+        The widths as a non-empty tuple of finite positive floats, or None when ``width`` is neither (the
+        caller raises, naming where the width came from).
+    """
     try:
-        out = [float(v) for v in values]
+        values = np.asarray(width, dtype=np.float64)
     except (TypeError, ValueError):
-        out = []
-    if not out or not all(math.isfinite(v) and v > 0 for v in out):
-        raise ConfigError(
-            f"{where}: width must be a finite number > 0 or a non-empty list of them, got {width!r}"
-        )
-    return tuple(out) if many else out[0]
+        return None
+    if values.ndim > 1 or values.size == 0 or not np.all(np.isfinite(values)) or np.any(values <= 0):
+        return None
+    return tuple(float(v) for v in values.reshape(-1))
 
 
 def _normalise_name(name: str) -> str:

@@ -22,18 +22,8 @@ from torch import Tensor
 
 from sim.errors import ConfigError
 from sim.interface import StateSpace
+from sim.tasks import loss_widths
 from transfer.pilco._features import TrigFeatures
-
-
-def _widths(width: Any) -> tuple[float, ...]:
-    """The loss widths as a non-empty tuple of finite positive floats (ConfigError otherwise)."""
-    try:
-        values = np.asarray(width, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise ConfigError(f"loss width must be a positive number or a list of them, got {width!r}") from None
-    if np.ndim(width) > 1 or values.size == 0 or not np.all(np.isfinite(values)) or np.any(values <= 0):
-        raise ConfigError(f"loss width must be a positive number or a list of them, got {width!r}")
-    return tuple(float(v) for v in values)
 
 
 class SaturatingLoss:
@@ -70,7 +60,10 @@ class SaturatingLoss:
             raise ConfigError("loss target and weights must be finite")
         if np.any(weights < 0) or not np.any(weights > 0):
             raise ConfigError(f"loss weights must be >= 0 with at least one > 0; got {weights.tolist()}")
-        self.widths = _widths(width)
+        widths = loss_widths(width)
+        if widths is None:
+            raise ConfigError(f"loss width must be a positive number or a list of them, got {width!r}")
+        self.widths = widths
         self.width: float | tuple[float, ...] = self.widths[0] if np.ndim(width) == 0 else self.widths
         self.state_space = state_space
         self.target = target
