@@ -2,7 +2,8 @@
 
 Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1] [--out runs/learn]
 [--gp JSON] [--restarts R] [--max-iterations N] [--max-seconds S] [--body-state] [--rate-weight W]
-[--width W [W ...]] [--narrow AFTER WIDTH] [--velocity]
+[--width W [W ...]] [--narrow AFTER WIDTH] [--velocity] [--sensors JSON]
+[--search-start-std STD] [--disturbance NAME=STD ...]
 [--process-noise [NAME ...] | --no-process-noise] [--no-command-phases]``.
 For each seed: J random bootstrap episodes on the source simulator, then N learning iterations. Prints the
 learning curve (cumulative loss per episode, predicted loss, data size, fit/optimise seconds), the final
@@ -35,6 +36,17 @@ def process_noise(args: argparse.Namespace, robot) -> bool | tuple[str, ...]:
     if args.process_noise is None:
         return tuple(n for n in robot.state_space.names if n.endswith("_encoder"))
     return tuple(args.process_noise) if args.process_noise else True
+
+
+def disturbance_std(items: list[str]) -> dict[str, float]:
+    """``LearnerConfig.disturbance_std`` from ``NAME=STD`` items."""
+    out = {}
+    for item in items:
+        name, sep, std = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--disturbance takes NAME=STD items (e.g. yaw_rate=0.02), got {item!r}")
+        out[name] = float(std)
+    return out
 
 
 def gp_options(args: argparse.Namespace, robot) -> dict:
@@ -77,6 +89,14 @@ def main() -> None:
     parser.add_argument("--narrow", nargs=2, type=float, metavar=("AFTER", "WIDTH"), default=None,
                         help="from iteration AFTER + 1 on, the policy search uses the loss at WIDTH (an "
                         "experiment on the hold; episode losses and the criterion stay on the task's loss)")
+    parser.add_argument("--search-start-std", type=float, default=0.0,
+                        help="LearnerConfig.search_start_std: extra spread of the predictions' start state")
+    parser.add_argument("--disturbance", nargs="+", default=[], metavar="NAME=STD",
+                        help="LearnerConfig.disturbance_std: the rollouts add a random disturbance of this "
+                        "standard deviation per period (state units) to these entries, e.g. yaw_rate=0.02")
+    parser.add_argument("--sensors", default="{}",
+                        help="SensorConfig overrides as JSON, e.g. '{\"gyro_noise\": 0.001}' "
+                        "(an experiment on the robot; default: the source simulator's sensors)")
     parser.add_argument("--out", default="runs/learn")
     parser.add_argument("--gp", default="{}", help='GP options as JSON, e.g. \'{"max_exact_points": 100, '
                         '"n_inducing": 100, "inducing_iter": 50}\' (FITC, m = 100, past 100 points)')
@@ -96,7 +116,10 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     summary = []
     for seed in args.seeds:
-        robot = make_source_robot(encoders_in_state=not args.body_state, velocity_in_state=args.velocity)
+        robot = make_source_robot(
+            encoders_in_state=not args.body_state, velocity_in_state=args.velocity,
+            sensor_overrides=json.loads(args.sensors),
+        )
         loss = SaturatingLoss.from_task(task, robot.state_space)
         config = LearnerConfig(
             horizon=20,
@@ -105,6 +128,8 @@ def main() -> None:
             max_iterations=args.max_iterations,
             max_seconds=args.max_seconds,
             restarts=args.restarts,
+            search_start_std=args.search_start_std,
+            disturbance_std=disturbance_std(args.disturbance),
             process_noise=process_noise(args, robot),
             gp_options=gp_options(args, robot),
         )

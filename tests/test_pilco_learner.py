@@ -153,16 +153,73 @@ def test_process_noise_on_named_entries() -> None:
         _learner(config=TINY.model_copy(update={"process_noise": ("speed",)}))
 
 
+def test_disturbance_std_adds_its_variance_to_the_named_entries() -> None:
+    """disturbance_std adds std**2 to the process noise of the named entries (on top of process_noise)."""
+    config = TINY.model_copy(update={"process_noise": ("angular_velocity",),
+                                     "disturbance_std": {"angle": 0.05}})
+    learner = _learner(config=config)
+    learner.bootstrap()
+    learner.fit_model()
+    sn2 = learner.model.hyperparameters()["noise_var"]
+    torch.testing.assert_close(learner._noises()[1], torch.stack([sn2[0], torch.tensor(0.05**2).to(sn2)]))
+    alone = _learner(config=TINY.model_copy(update={"disturbance_std": {"angle": 0.05}}))
+    alone.experience, alone.model = learner.experience, learner.model
+    torch.testing.assert_close(alone._noises()[1], torch.tensor([0.0, 0.05**2]).to(sn2))
+    plain = _learner(config=TINY)
+    plain.experience, plain.model = learner.experience, learner.model
+    a, b = plain.predict(), alone.predict()
+    # the angle's predicted variance grows by at least the added variance per step, beyond the first
+    assert bool((b.covs[1:, 1, 1] >= a.covs[1:, 1, 1] + 0.99 * 0.05**2).all())
+    assert float(b.covs[-1, 1, 1] - a.covs[-1, 1, 1]) > 2 * 0.05**2
+    with pytest.raises(ConfigError, match=r"disturbance_std names \['speed'\].*angular_velocity, angle"):
+        _learner(config=TINY.model_copy(update={"disturbance_std": {"speed": 0.1}}))
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        LearnerConfig(disturbance_std={"angle": -1.0})
+
+
 def test_restarts_follow_the_given_policy_family() -> None:
     """Restarts draw random policies shaped like the current one (here 2 basis functions, config says 3)."""
     robot = PendulumRobot()
     given = RBFPolicy.random(robot.state_space, robot.command_space, 2, seed=0)
-    config = TINY.model_copy(update={"restarts": 1, "max_iterations": 2})
+    config = TINY.model_copy(update={"restarts": 1, "max_iterations": 2, "plateau_restarts": 0})
     learner = _learner(config=config, initial_policy=given)
     learner.bootstrap()
     rec = learner.iterate()
     assert learner.policy is given and len(rec.policy_params) == len(given.get_params())
     assert len(learner.last_optimisation.start_objectives) == 2
+
+
+def test_plateau_restarts_only_while_the_prediction_is_saturated() -> None:
+    """Fresh starts follow while the best predicted J is at or above plateau_level * T, and not otherwise."""
+    always = TINY.model_copy(update={"plateau_level": 1e-6, "plateau_restarts": 2})
+    learner = _learner(config=always)
+    learner.bootstrap()
+    rec = learner.iterate()
+    starts = learner.last_optimisation.start_objectives
+    assert len(starts) == 3 and rec.optimiser["start_objectives"] == starts
+    assert rec.predicted_loss == min(starts)
+    never = TINY.model_copy(update={"plateau_level": 1.0, "plateau_restarts": 2})
+    learner = _learner(config=never)
+    learner.bootstrap()
+    learner.iterate()
+    assert len(learner.last_optimisation.start_objectives) == 1
+    with pytest.raises(ValueError, match="plateau_level"):
+        LearnerConfig(plateau_level=1.5)
+
+
+def test_search_start_std_widens_only_the_predictions_start() -> None:
+    """search_start_std adds std**2 to the start covariance the search propagates; the robot is untouched."""
+    plain = _learner(seed=2)
+    plain.bootstrap()
+    plain.fit_model()
+    wide = _learner(seed=2, config=TINY.model_copy(update={"search_start_std": 0.3}))
+    wide.bootstrap()
+    wide.fit_model()
+    assert np.array_equal(wide.experience[0].states, plain.experience[0].states)
+    a, b = plain.predict(), wide.predict()
+    torch.testing.assert_close(b.covs[0] - a.covs[0], 0.09 * torch.eye(a.covs.shape[-1], dtype=a.covs.dtype))
+    torch.testing.assert_close(b.means[0], a.means[0])
+    assert float(b.covs[-1].trace()) > float(a.covs[-1].trace())
 
 
 def test_run_initial_policy_only_first() -> None:
@@ -217,6 +274,37 @@ def test_optimiser_restarts_keep_best_and_clock_stops() -> None:
     res = optimise_policy(policy, objective, max_iterations=50, restarts=3, restart_params=restart,
                           max_seconds=0.0)
     assert res.stopped_by_clock and np.all(np.isfinite(policy.get_params()))
+
+
+def test_optimiser_leaves_a_flat_plateau_by_fresh_starts() -> None:
+    """A saturating objective whose start lies on its flat plateau: L-BFGS stops at once there, and only the
+    plateau starts reach the basin; they stop at the first start below the plateau level."""
+    policy = _toy_policy()
+    n = len(policy.get_params())
+    target = torch.linspace(-1, 1, n, dtype=torch.float64)
+
+    def objective() -> torch.Tensor:
+        theta = torch.cat([p.reshape(-1) for p in policy.parameters()])
+        return 1.0 - torch.exp(-0.5 * ((theta - target) ** 2).sum() / 0.3**2)
+
+    far = np.full(n, 40.0)
+    starts = []
+
+    def restart(k: int) -> np.ndarray:
+        starts.append(k)
+        return far if k < 3 else target.numpy() + 0.2
+
+    policy.set_params(far)
+    stuck = optimise_policy(policy, objective, max_iterations=50)
+    assert stuck.objective == pytest.approx(1.0) and stuck.n_evaluations <= 2
+    policy.set_params(far)
+    res = optimise_policy(policy, objective, max_iterations=50, restart_params=restart, plateau=0.9,
+                          plateau_restarts=5)
+    assert starts == [1, 2, 3] and res.best_start == 3 and len(res.start_objectives) == 4
+    assert res.objective < 1e-8
+    np.testing.assert_allclose(policy.get_params(), target.numpy(), atol=1e-3)
+    with pytest.raises(ValueError, match="restart_params"):
+        optimise_policy(policy, objective, plateau_restarts=1)
 
 
 def test_policy_roundtrip_and_protocol() -> None:

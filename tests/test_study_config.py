@@ -203,3 +203,19 @@ def test_process_noise_forms() -> None:
         assert learner_config(study_from_yaml(f"learning: {{process_noise: {text}}}\n")).process_noise == want
     msg = _error("learning:\n  process_noise: [speed]\n")
     assert "bad.yaml:2" in msg and "speed" in msg and "back_left_encoder" in msg
+
+
+def test_disturbance_option() -> None:
+    from transfer.study._worker import learner_config
+
+    plain = study_from_yaml("{}")
+    assert learner_config(plain).disturbance_std == {}
+    # an option added after the committed results: left at its default it keeps every study's hash
+    assert study_from_yaml("learning: {disturbance_std: {}}\n").hash() == plain.hash()
+    set_ = study_from_yaml("learning: {disturbance_std: {yaw_rate: 0.02}}\n")
+    assert learner_config(set_).disturbance_std == {"yaw_rate": 0.02}
+    assert set_.hash() != plain.hash()
+    assert study_from_yaml(set_.to_yaml()) == set_
+    msg = _error("learning:\n  disturbance_std: {speed: 0.1}\n")
+    assert "bad.yaml:2" in msg and "speed" in msg and "yaw_rate" in msg
+    assert ">= 0" in _error("learning:\n  disturbance_std: {yaw_rate: -0.1}\n")

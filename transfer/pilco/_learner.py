@@ -60,11 +60,26 @@ class LearnerConfig(BaseModel):
         1.0, gt=0, description="random RBF targets are uniform in ±this many pre-command units")
     max_iterations: int = Field(100, gt=0, description="L-BFGS iterations per optimiser start")
     restarts: int = Field(0, ge=0, description="extra optimiser starts from fresh random policies")
+    plateau_restarts: int = Field(
+        2, ge=0, description="further starts from fresh random policies, one at a time, while the search's "
+        "best predicted J is at or above plateau_level * horizon (the loss's saturated plateau, where the "
+        "gradient vanishes and L-BFGS stops at once); 0: none (pilcoV0.9)")
+    plateau_level: float = Field(
+        0.9, gt=0, le=1, description="mean predicted loss per step (the saturating loss is at most 1) that "
+        "counts as the plateau")
     max_seconds: float = Field(600.0, gt=0, description="wall-clock budget of one policy optimisation, s")
     gp_options: dict[str, Any] = Field(
         default_factory=dict,
         description="keyword arguments for dynamics_models.GPDynamicsModel (e.g. max_exact_points, "
         "n_inducing, noise_floor); seed and prior_mean come from the learner")
+
+    @field_validator("disturbance_std")
+    @classmethod
+    def _finite_std(cls, value: dict[str, float]) -> dict[str, float]:
+        bad = {k: v for k, v in value.items() if not (math.isfinite(v) and v >= 0)}
+        if bad:
+            raise ValueError(f"disturbance_std values must be finite and >= 0, got {bad}")
+        return value
 
     @field_validator("gp_options")
     @classmethod
@@ -81,8 +96,17 @@ class LearnerConfig(BaseModel):
         "difference (unexplained variation treated as process noise; pilcoV0.9 adds none): True for every "
         "state entry, or the names of the entries (e.g. a swimmer's flipper encoders, whose reading at the "
         "sampling instants a GP without command phases cannot follow)")
+    disturbance_std: dict[str, float] = Field(
+        default_factory=dict, description="standard deviation per control period (state units) of a random "
+        "disturbance the predicted rollouts add to these state entries, e.g. {'yaw_rate': 0.02}: forces the "
+        "model does not explain, which the policy must then correct, so it learns feedback where the "
+        "model's own uncertainty is too small to ask for any; {}: none (pilcoV0.9)")
     init_var_floor: float = Field(
         1e-4, ge=0, description="variance added to an initial-state covariance estimated from experience")
+    search_start_std: float = Field(
+        0.0, ge=0, description="standard deviation (state units) added to every entry of the start-state "
+        "distribution the policy search propagates, so the search sees more spread than the robot's reset "
+        "(pilcoV0.9's cart-pole starts its predictions from S0 = 0.1^2 I); 0: none")
 
 
 @dataclass
@@ -204,6 +228,12 @@ class PILCOLearner:
                     f"process_noise names {list(pn)}: each must be a distinct state entry of "
                     f"{', '.join(robot.state_space.names)}; unknown: {unknown}"
                 )
+        unknown = [n for n in self.config.disturbance_std if n not in robot.state_space.names]
+        if unknown:
+            raise ConfigError(
+                f"disturbance_std names {unknown} are not state entries; valid: "
+                f"{', '.join(robot.state_space.names)}"
+            )
         streams = np.random.SeedSequence(self.seed).spawn(3)
         self._rng = {name: np.random.default_rng(s) for name, s in zip(("robot", "policy", "model"), streams,
                                                                         strict=True)}
@@ -293,6 +323,13 @@ class PILCOLearner:
         cov = np.cov(x0.T, bias=True).reshape(S, S) if len(x0) > 1 else np.zeros((S, S))
         return mean, cov + self.config.init_var_floor * np.eye(S)
 
+    def _search_start(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean `S` and covariance `S x S` the predictions start from: the initial state distribution plus
+        ``config.search_start_std ** 2`` on the diagonal."""
+        mean, cov = self.initial_state_distribution()
+        cov = cov + self.config.search_start_std**2 * np.eye(len(mean))
+        return torch.as_tensor(mean), torch.as_tensor(cov)
+
     # ---------------------------------------------------------------------------------------------------
     def _episode_seed(self) -> int:
         return int(self._rng["robot"].integers(2**31 - 1))
@@ -373,13 +410,19 @@ class PILCOLearner:
             keep = torch.zeros_like(sn2)
             keep[[self.robot.state_space.names.index(n) for n in pn]] = 1.0
             process = sn2 * keep if pn else None
+        if self.config.disturbance_std:
+            names = self.robot.state_space.names
+            extra = torch.zeros_like(sn2)
+            for name, std in self.config.disturbance_std.items():
+                extra[names.index(name)] = std**2
+            process = extra if process is None else process + extra
         return (0.5 * sn2 if self.config.noisy_policy_input else None, process)
 
     def predict(self, policy: BasePolicy | None = None, horizon: int | None = None) -> Rollout:
         """The analytic rollout of ``policy`` (default the current one) under the last fitted model."""
         if self.model is None:
             raise ConfigError("no fitted model: call fit_model() or iterate() first")
-        m0, s0 = (torch.as_tensor(a) for a in self.initial_state_distribution())
+        m0, s0 = self._search_start()
         with torch.no_grad():
             T = horizon or self.config.horizon
             return rollout(policy or self.policy, self.model, self.loss, m0, s0, T, *self._noises())
@@ -400,7 +443,7 @@ class PILCOLearner:
         model = self.fit_model()
         fit_s = time.perf_counter() - t0
 
-        m0, s0 = (torch.as_tensor(a) for a in self.initial_state_distribution())
+        m0, s0 = self._search_start()
         T = self.config.horizon
 
         noises = self._noises()
@@ -414,6 +457,7 @@ class PILCOLearner:
         result = optimise_policy(
             policy, objective, max_iterations=self.config.max_iterations, restarts=self.config.restarts,
             max_seconds=self.config.max_seconds, restart_params=restart,
+            plateau=self.config.plateau_level * T, plateau_restarts=self.config.plateau_restarts,
         )
         self.last_optimisation = result
         params = policy.get_params().tolist()

@@ -144,6 +144,8 @@ def optimise_policy(
     history_size: int = 50,
     penalty: float = 10.0,
     max_bad_trials: int = 10,
+    plateau: float = float("inf"),
+    plateau_restarts: int = 0,
 ) -> OptimiseResult:
     """Minimise ``objective()`` over ``policy``'s parameters.
 
@@ -160,15 +162,21 @@ def optimise_policy(
             start's best value plus ``penalty * (1 + |best|)`` with a zero gradient, so the line search
             shrinks its step instead of failing.
         max_bad_trials: a start ends after this many bad trial points in a row (or a bad first point).
+        plateau: an objective value at or above which the search counts as stuck on the loss's saturated
+            plateau (where the gradient vanishes and L-BFGS stops within an evaluation or two).
+        plateau_restarts: at most this many further starts from ``restart_params`` while the best value
+            found is at or above ``plateau`` (after the ``restarts``); they stop as soon as one gets below.
 
     Returns:
         :class:`OptimiseResult`.
     """
-    if restarts > 0 and restart_params is None:
-        raise ValueError("restart_params is needed when restarts > 0")
+    if (restarts > 0 or plateau_restarts > 0) and restart_params is None:
+        raise ValueError("restart_params is needed when restarts > 0 or plateau_restarts > 0")
     search = _Search(policy, objective, max_seconds, penalty, max_bad_trials)
     start_best: list[float] = []
-    for k in range(restarts + 1):
+    for k in range(restarts + 1 + plateau_restarts):
+        if k > restarts and not search.best_value >= plateau:
+            break
         if search.out_of_time():
             break
         if k > 0:

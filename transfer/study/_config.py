@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import inspect
 import json
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import fields as dataclass_fields
 from pathlib import Path
@@ -54,6 +55,10 @@ PAPER_SETUPS: tuple[tuple[str, str], ...] = (
 TABULA_RASA = ("REAL-RAND", "RAND")
 
 _FORBID = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+_LATER_LEARNING_OPTIONS: dict[str, Any] = {"disturbance_std": {}}
+"""``learning`` options added after results were first committed, with their defaults: a study's identity
+(and hash) leaves each out while it has its default, so existing results keep their hashes."""
 
 
 class Setup(BaseModel):
@@ -205,6 +210,23 @@ class LearningOptions(BaseModel):
         "state does not carry), a list of state names, true (all) or false (none, as pilcoV0.9)",
     )
 
+    disturbance_std: dict[str, float] = Field(
+        default_factory=dict,
+        description="standard deviation per command period (state units: rad/s, rad, m) of a random "
+        "disturbance the predicted rollouts add to these state entries, e.g. {yaw_rate: 0.02}: the policy "
+        "search must then correct forces the model does not explain, and learns feedback "
+        "(LearnerConfig.disturbance_std); {}: none, as pilcoV0.9",
+    )
+
+    @field_validator("disturbance_std")
+    @classmethod
+    def _disturbance_entries(cls, value: dict[str, float]) -> dict[str, float]:
+        _check_state_names(list(value), "disturbance_std keys must be")
+        bad = {k: v for k, v in value.items() if not (math.isfinite(v) and v >= 0)}
+        if bad:
+            raise ValueError(f"disturbance_std values must be finite numbers >= 0, got {bad}")
+        return value
+
     @field_validator("gp")
     @classmethod
     def _known_gp_options(cls, value: dict[str, Any]) -> dict[str, Any]:
@@ -227,6 +249,7 @@ class LearningOptions(BaseModel):
             "max_seconds": self.optimiser.max_seconds,
             "gp_options": dict(self.gp),
             "init_var_floor": self.init_var_floor,
+            "disturbance_std": dict(self.disturbance_std),
         }
 
     @field_validator("process_noise", mode="before")
@@ -445,6 +468,10 @@ class Study(BaseModel):
         # how target episodes are scheduled does not change them
         data["target"].pop("single_robot")
         data["target"].pop("pace")
+        # options added later count only when set, so studies that leave them alone keep their hashes
+        for key, default in _LATER_LEARNING_OPTIONS.items():
+            if data["learning"].get(key) == default:
+                data["learning"].pop(key)
         return data
 
     def hash(self) -> str:
