@@ -10,7 +10,7 @@ Public surface:
 - :class:`PILCOLearner`, :class:`LearnerConfig`, :class:`IterationRecord`: the episodic learner.
 """
 
-from transfer.pilco._learner import IterationRecord, LearnerConfig, PILCOLearner
+from transfer.pilco._learner import IterationRecord, LearnerConfig, PILCOLearner, check_disturbance_std
 from transfer.pilco._loss import SaturatingLoss
 from transfer.pilco._optimise import OptimiseResult, optimise_policy
 from transfer.pilco._policy import BasePolicy, LinearPolicy, RBFPolicy
@@ -27,6 +27,7 @@ __all__ = [
     "RBFPolicy",
     "Rollout",
     "SaturatingLoss",
+    "check_disturbance_std",
     "optimise_policy",
     "rollout",
     "squash",

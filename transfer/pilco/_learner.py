@@ -41,6 +41,18 @@ _FORMAT = "swimgait.pilco_learner"
 _VERSION = 1
 
 
+def check_disturbance_std(value: dict[str, float]) -> dict[str, float]:
+    """``value`` when every standard deviation of a ``disturbance_std`` mapping is finite and >= 0.
+
+    Raises:
+        ValueError: naming the entries that are not.
+    """
+    bad = {k: v for k, v in value.items() if not (math.isfinite(v) and v >= 0)}
+    if bad:
+        raise ValueError(f"disturbance_std values must be finite and >= 0, got {bad}")
+    return value
+
+
 class LearnerConfig(BaseModel):
     """Settings of a :class:`PILCOLearner` (defaults follow pilcoV0.9 / the paper where they say).
 
@@ -76,10 +88,7 @@ class LearnerConfig(BaseModel):
     @field_validator("disturbance_std")
     @classmethod
     def _finite_std(cls, value: dict[str, float]) -> dict[str, float]:
-        bad = {k: v for k, v in value.items() if not (math.isfinite(v) and v >= 0)}
-        if bad:
-            raise ValueError(f"disturbance_std values must be finite and >= 0, got {bad}")
-        return value
+        return check_disturbance_std(value)
 
     @field_validator("gp_options")
     @classmethod

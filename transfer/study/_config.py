@@ -15,7 +15,6 @@ from __future__ import annotations
 import hashlib
 import inspect
 import json
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import fields as dataclass_fields
 from pathlib import Path
@@ -221,11 +220,10 @@ class LearningOptions(BaseModel):
     @field_validator("disturbance_std")
     @classmethod
     def _disturbance_entries(cls, value: dict[str, float]) -> dict[str, float]:
+        from transfer.pilco import check_disturbance_std
+
         _check_state_names(list(value), "disturbance_std keys must be")
-        bad = {k: v for k, v in value.items() if not (math.isfinite(v) and v >= 0)}
-        if bad:
-            raise ValueError(f"disturbance_std values must be finite numbers >= 0, got {bad}")
-        return value
+        return check_disturbance_std(value)
 
     @field_validator("gp")
     @classmethod
