@@ -1,8 +1,8 @@
 """Tabula rasa PILCO on the swimmer: does task 1 (U-turn) get learned with two flippers?
 
 Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1] [--out runs/learn]
-[--gp JSON] [--restarts R] [--max-iterations N] [--max-seconds S] [--body-state] [--rate-weight W]
-[--width W [W ...]] [--narrow AFTER WIDTH] [--velocity] [--sensors JSON]
+[--gp JSON] [--policy KIND] [--restarts R] [--max-iterations N] [--max-seconds S] [--body-state]
+[--rate-weight W] [--width W [W ...]] [--narrow AFTER WIDTH] [--velocity] [--sensors JSON]
 [--search-start-std STD] [--disturbance NAME=STD ...]
 [--process-noise [NAME ...] | --no-process-noise] [--no-command-phases]``.
 For each seed: J random bootstrap episodes on the source simulator, then N learning iterations. Prints the
@@ -64,6 +64,8 @@ def main() -> None:
     parser.add_argument("--task", default="1")
     parser.add_argument("--bootstrap", type=int, default=5)
     parser.add_argument("--n-basis", type=int, default=20)
+    parser.add_argument("--policy", choices=("rbf", "rbf_linear", "linear"), default="rbf",
+                        help="LearnerConfig.policy (rbf_linear: an RBF network plus a linear feedback)")
     parser.add_argument("--max-iterations", type=int, default=60, help="L-BFGS iterations per optimisation")
     parser.add_argument("--max-seconds", type=float, default=120.0, help="time budget per optimisation")
     parser.add_argument("--restarts", type=int, default=0, help="extra optimiser starts from random policies")
@@ -125,6 +127,7 @@ def main() -> None:
             horizon=20,
             n_bootstrap=args.bootstrap,
             n_basis=args.n_basis,
+            policy=args.policy,
             max_iterations=args.max_iterations,
             max_seconds=args.max_seconds,
             restarts=args.restarts,

@@ -15,6 +15,7 @@ from transfer.pilco import (
     LearnerConfig,
     LinearPolicy,
     PILCOLearner,
+    RBFLinearPolicy,
     RBFPolicy,
     SaturatingLoss,
     optimise_policy,
@@ -187,6 +188,21 @@ def test_restarts_follow_the_given_policy_family() -> None:
     rec = learner.iterate()
     assert learner.policy is given and len(rec.policy_params) == len(given.get_params())
     assert len(learner.last_optimisation.start_objectives) == 2
+
+
+def test_rbf_linear_policy_family_and_resume(tmp_path) -> None:
+    """``policy="rbf_linear"``: the random policy is an RBF network plus a zero linear part, restarts draw the
+    same family, and a save resumes with it (the gradients of the linear part: test_pilco_propagate)."""
+    config = TINY.model_copy(update={"policy": "rbf_linear", "restarts": 1, "plateau_restarts": 0})
+    learner = _learner(config=config)
+    learner.bootstrap()
+    assert isinstance(learner.policy, RBFLinearPolicy) and not learner.policy.weight.detach().any()
+    assert isinstance(learner._random_policy(like=learner.policy), RBFLinearPolicy)
+    learner.iterate()
+    assert len(learner.last_optimisation.start_objectives) == 2
+    again = PILCOLearner.load(learner.save(tmp_path / "run.json"), PendulumRobot())
+    assert isinstance(again.policy, RBFLinearPolicy)
+    assert np.array_equal(again.policy.get_params(), learner.policy.get_params())
 
 
 def test_plateau_restarts_only_while_the_prediction_is_saturated() -> None:

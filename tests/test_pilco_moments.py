@@ -8,7 +8,7 @@ import torch
 
 from dynamics_models import _fused
 from sim.interface import CommandSpace, StateSpace
-from transfer.pilco import LinearPolicy, RBFPolicy, SaturatingLoss, squash, squash_moments
+from transfer.pilco import LinearPolicy, RBFLinearPolicy, RBFPolicy, SaturatingLoss, squash, squash_moments
 from transfer.pilco._features import TrigFeatures
 from transfer.pilco._squash import _SquashMomentsFused, sin_moments, squash_moments_gain
 
@@ -216,6 +216,48 @@ def test_rbf_pre_moments_exact_vs_mc() -> None:
     _close(s @ V, Cm, 5e-3)
 
 
+def _rbf_linear(n_basis: int, seed: int, scale: float = 0.6) -> RBFLinearPolicy:
+    """A random RBF-plus-linear policy with a non-zero linear part (random() starts it at zero)."""
+    pol = RBFLinearPolicy.random(STATE, CMD, n_basis, seed=seed, init_state_std=[0.5, 0.8, 0.5])
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        pol.weight.copy_(scale * torch.randn(pol.weight.shape, generator=g, dtype=D64))
+        pol.bias.copy_(scale * torch.randn(pol.bias.shape, generator=g, dtype=D64))
+    return pol
+
+
+def test_rbf_linear_pre_moments_exact_vs_mc() -> None:
+    """RBF network plus linear map under a Gaussian input: exact, cross terms included."""
+    pol = _rbf_linear(6, seed=3)
+    m, s = _gaussian(pol.feature_dim, 8, scale=0.4)
+    with torch.no_grad():
+        M, S, V = pol.pre_moments(m, s)
+        x = _samples(m, s, 9)
+        Mm, Sm, Cm = _mc(x, pol.pre_command(x))
+        # without the cross terms the covariance would be off by far more than the MC error
+        _, S_rbf, V_rbf = RBFPolicy.pre_moments(pol, m, s)
+        A = pol.weight
+        assert float((S_rbf + A @ s @ A.T - Sm).abs().max()) > 0.05
+    _close(M, Mm, 5e-3)
+    _close(S, Sm, 5e-3)
+    _close(s @ V, Cm, 5e-3)
+    assert torch.allclose(S, S.T, atol=0)
+
+
+def test_rbf_linear_starts_as_its_rbf_network() -> None:
+    """random() starts the linear part at zero: the same commands and moments as the RBF policy drawn with
+    the same seed."""
+    a = RBFLinearPolicy.random(STATE, CMD, 5, seed=4)
+    b = RBFPolicy.random(STATE, CMD, 5, seed=4)
+    assert not a.weight.detach().any() and not a.bias.detach().any()
+    m = torch.tensor([0.1, 0.3, -0.2], dtype=D64)
+    s = torch.diag(torch.tensor([0.04, 0.03, 0.02], dtype=D64))
+    with torch.no_grad():
+        for x, y in zip(a.moments(m, s), b.moments(m, s), strict=True):
+            torch.testing.assert_close(x, y, rtol=0, atol=1e-15)
+    assert len(a.get_params()) == len(b.get_params()) + a.command_dim * (a.feature_dim + 1)
+
+
 def test_linear_policy_without_angles_is_exact_vs_mc() -> None:
     """No angles and a linear pre-command: the state-to-command chain is exact (Gaussian then gSat)."""
     state = StateSpace(("p", "q", "r"), ("m", "m", "m"))
@@ -230,11 +272,13 @@ def test_linear_policy_without_angles_is_exact_vs_mc() -> None:
     _close(C, Cm, 1e-2)
 
 
-@pytest.mark.parametrize("kind", ["rbf", "linear"])
+@pytest.mark.parametrize("kind", ["rbf", "rbf_linear", "linear"])
 def test_policy_moments_close_to_mc_with_angles(kind: str) -> None:
     """Full chain state -> sin/cos -> pre-command -> squash: moment-matched, close to MC at small spread."""
     if kind == "rbf":
         pol = RBFPolicy.random(STATE, CMD, 8, seed=2, init_state_std=[0.5, 0.5, 0.5])
+    elif kind == "rbf_linear":
+        pol = _rbf_linear(8, seed=2, scale=0.5)
     else:
         pol = LinearPolicy.random(STATE, CMD, seed=2, scale=1.0)
     m = torch.tensor([0.1, 0.3, -0.2], dtype=D64)

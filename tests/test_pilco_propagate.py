@@ -10,7 +10,7 @@ import torch
 
 from dynamics_models import GPMomentMatcher
 from sim.interface import CommandSpace, StateSpace
-from transfer.pilco import LinearPolicy, RBFPolicy, SaturatingLoss, rollout
+from transfer.pilco import LinearPolicy, RBFLinearPolicy, RBFPolicy, SaturatingLoss, rollout
 from transfer.pilco._propagate import step_moments
 
 D64 = torch.float64
@@ -65,8 +65,15 @@ def _functional(policy, flat: torch.Tensor):
     return pol
 
 
-def test_objective_gradient_gradcheck() -> None:
-    policy = RBFPolicy.random(STATE, CMD, 3, seed=0, init_state_std=[0.5, 0.5])
+@pytest.mark.parametrize("kind", ["rbf", "rbf_linear"])
+def test_objective_gradient_gradcheck(kind: str) -> None:
+    if kind == "rbf":
+        policy = RBFPolicy.random(STATE, CMD, 3, seed=0, init_state_std=[0.5, 0.5])
+    else:  # with a non-zero linear part, so its gradients and cross terms are exercised
+        policy = RBFLinearPolicy.random(STATE, CMD, 3, seed=0, init_state_std=[0.5, 0.5])
+        with torch.no_grad():
+            policy.weight.copy_(torch.tensor([[0.4, -0.3, 0.2]], dtype=D64)[:, : policy.feature_dim])
+            policy.bias.fill_(0.1)
     model, loss = RawGP(n=15), _loss()
     m0 = torch.tensor([0.1, 0.2], dtype=D64)
     s0 = torch.diag(torch.tensor([0.05, 0.05], dtype=D64))

@@ -219,3 +219,14 @@ def test_disturbance_option() -> None:
     msg = _error("learning:\n  disturbance_std: {speed: 0.1}\n")
     assert "bad.yaml:2" in msg and "speed" in msg and "yaw_rate" in msg
     assert ">= 0" in _error("learning:\n  disturbance_std: {yaw_rate: -0.1}\n")
+
+
+def test_policy_kind_option() -> None:
+    from transfer.study._worker import learner_config
+
+    assert learner_config(study_from_yaml("{}")).policy == "rbf"
+    study = study_from_yaml("learning: {policy: {kind: rbf_linear}}\n")
+    assert learner_config(study).policy == "rbf_linear"
+    assert study.hash() != study_from_yaml("{}").hash()
+    msg = _error("learning:\n  policy: {kind: rbf_lin}\n")
+    assert "bad.yaml:2" in msg and "rbf_linear" in msg

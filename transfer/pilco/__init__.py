@@ -13,7 +13,7 @@ Public surface:
 from transfer.pilco._learner import IterationRecord, LearnerConfig, PILCOLearner, check_disturbance_std
 from transfer.pilco._loss import SaturatingLoss
 from transfer.pilco._optimise import OptimiseResult, optimise_policy
-from transfer.pilco._policy import BasePolicy, LinearPolicy, RBFPolicy
+from transfer.pilco._policy import BasePolicy, LinearPolicy, RBFLinearPolicy, RBFPolicy
 from transfer.pilco._propagate import Rollout, rollout
 from transfer.pilco._squash import squash, squash_moments
 
@@ -24,6 +24,7 @@ __all__ = [
     "LinearPolicy",
     "OptimiseResult",
     "PILCOLearner",
+    "RBFLinearPolicy",
     "RBFPolicy",
     "Rollout",
     "SaturatingLoss",

@@ -32,7 +32,14 @@ from sim.errors import ConfigError, DataError
 from sim.interface import Episode, Robot, as_episodes, random_policy, run_episode
 from transfer.pilco._loss import SaturatingLoss
 from transfer.pilco._optimise import OptimiseResult, optimise_policy
-from transfer.pilco._policy import BasePolicy, LinearPolicy, RBFPolicy, _space_from_dict, _space_to_dict
+from transfer.pilco._policy import (
+    BasePolicy,
+    LinearPolicy,
+    RBFLinearPolicy,
+    RBFPolicy,
+    _space_from_dict,
+    _space_to_dict,
+)
 from transfer.pilco._propagate import Rollout, rollout
 
 log = logging.getLogger(__name__)
@@ -63,7 +70,9 @@ class LearnerConfig(BaseModel):
 
     horizon: int = Field(20, gt=0, description="T: control periods per episode and prediction horizon")
     n_bootstrap: int = Field(5, ge=0, description="J: random-command episodes run by bootstrap()")
-    policy: Literal["rbf", "linear"] = Field("rbf", description="policy family for the random initial policy")
+    policy: Literal["rbf", "rbf_linear", "linear"] = Field(
+        "rbf", description="policy family for the random initial policy (rbf_linear: an RBF network plus a "
+        "linear feedback, which starts at zero)")
     n_basis: int = Field(10, gt=0, description="RBF basis functions (pilcoV0.9 cart-pole: 10)")
     policy_centre_std: float | None = Field(
         1.0, gt=0, description="random RBF centres are the features of states drawn from N(initial mean, "
@@ -295,7 +304,8 @@ class PILCOLearner:
         mean, cov = self.initial_state_distribution()
         spread = self.config.policy_centre_std
         std = np.sqrt(np.clip(np.diag(cov), 0.0, None)) if spread is None else np.full(len(mean), spread)
-        return RBFPolicy.random(
+        family = RBFLinearPolicy if kind == "rbf_linear" else RBFPolicy
+        return family.random(
             ss, cs, n_basis, seed=rng, init_state_mean=mean, init_state_std=std,
             target_scale=self.config.policy_target_scale,
         )

@@ -166,7 +166,7 @@ class BasePolicy(nn.Module):
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> BasePolicy:
         """Rebuild a policy saved by :meth:`to_dict` (dispatches on ``kind`` when called on the base)."""
-        kinds = {"rbf": RBFPolicy, "linear": LinearPolicy}
+        kinds = {"rbf": RBFPolicy, "rbf_linear": RBFLinearPolicy, "linear": LinearPolicy}
         if data.get("kind") not in kinds:
             raise ConfigError(f"unknown policy kind {data.get('kind')!r}; valid: {', '.join(kinds)}")
         target = kinds[data["kind"]]
@@ -298,6 +298,66 @@ class RBFPolicy(BasePolicy):
 
     @classmethod
     def _empty(cls, state_space: StateSpace, command_space: CommandSpace, data: dict[str, Any]) -> RBFPolicy:
+        n = int(data["n_basis"])
+        D = TrigFeatures(state_space.dim, state_space.angle_indices).dim
+        return cls(state_space, command_space, np.zeros((n, D)), np.zeros((n, command_space.dim)))
+
+
+class RBFLinearPolicy(RBFPolicy):
+    """RBF network plus a linear map on the same features: ``p(x~) = rbf(x~) + A x~ + b``, squashed.
+
+    The RBF part (:class:`RBFPolicy`) shapes the commands where the state goes; the linear part is a
+    feedback that acts everywhere, also where the real robot strays from the predicted path and the
+    basis functions have faded (pilcoV0.9 sums controllers the same way). The moments stay exact:
+    ``Cov[x~, rbf] = cov @ V`` gives the cross terms, so ``S = S_rbf + A cov A^T + A cov V + (A cov V)^T``
+    and the gain is ``V + A^T``.
+
+    Args:
+        state_space, command_space, centres, targets, lengthscales: as :class:`RBFPolicy`.
+        weight: `F x D~` initial linear gain, pre-command units per feature unit (default zeros).
+        bias: `F` initial linear offset, pre-command units (default zeros).
+    """
+
+    kind = "rbf_linear"
+
+    def __init__(
+        self,
+        state_space: StateSpace,
+        command_space: CommandSpace,
+        centres: Any,
+        targets: Any,
+        lengthscales: Any | None = None,
+        weight: Any = None,
+        bias: Any = None,
+    ) -> None:
+        super().__init__(state_space, command_space, centres, targets, lengthscales)
+        D, F = self.feature_dim, self.command_dim
+        w = torch.as_tensor(np.zeros((F, D)) if weight is None else np.asarray(weight, dtype=np.float64))
+        b = torch.as_tensor(np.zeros(F) if bias is None else np.asarray(bias, dtype=np.float64))
+        if w.shape != (F, D) or b.shape != (F,):
+            raise ConfigError(
+                f"RBFLinearPolicy needs weight ({F}, {D}) and bias ({F},); got {tuple(w.shape)} and "
+                f"{tuple(b.shape)}"
+            )
+        self.weight = nn.Parameter(w.clone())
+        self.bias = nn.Parameter(b.clone())
+
+    def pre_command(self, feats: Tensor) -> Tensor:
+        """``rbf(x~) + A x~ + b``: `... x D~` → `... x F`."""
+        return super().pre_command(feats) + feats @ self.weight.T + self.bias
+
+    def pre_moments(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Exact moments of the sum (see the class docstring and :meth:`BasePolicy.pre_moments`)."""
+        M, S, V = super().pre_moments(mean, cov)
+        A = self.weight
+        cross = A @ cov @ V  # ... x F x F: Cov[A x~, rbf]
+        S = S + A @ cov @ A.T + cross + cross.transpose(-1, -2)
+        return M + mean @ A.T + self.bias, 0.5 * (S + S.transpose(-1, -2)), V + A.T
+
+    @classmethod
+    def _empty(
+        cls, state_space: StateSpace, command_space: CommandSpace, data: dict[str, Any]
+    ) -> RBFLinearPolicy:
         n = int(data["n_basis"])
         D = TrigFeatures(state_space.dim, state_space.angle_indices).dim
         return cls(state_space, command_space, np.zeros((n, D)), np.zeros((n, command_space.dim)))

@@ -153,7 +153,9 @@ class PolicyOptions(BaseModel):
 
     model_config = _FORBID
 
-    kind: Literal["rbf", "linear"] = Field("rbf", description="policy family (the paper: rbf)")
+    kind: Literal["rbf", "rbf_linear", "linear"] = Field(
+        "rbf", description="policy family (the paper: rbf; rbf_linear: an RBF network plus a linear feedback "
+        "on the same features, transfer.pilco.RBFLinearPolicy)")
     n_basis: int = Field(10, gt=0, description="RBF basis functions")
     target_scale: float = Field(
         1.0, gt=0, description="random RBF targets are uniform in +-this many pre-command units"
