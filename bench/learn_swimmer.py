@@ -52,8 +52,8 @@ def disturbance_std(items: list[str]) -> dict[str, float]:
 def incumbent_note(optimiser: dict) -> str:
     """What a ``keep_incumbent`` learner decided, for the iteration's line."""
     return (f" (ran the incumbent of iteration {optimiser['incumbent_iteration']}: searched "
-            f"{optimiser['search_objective']:.2f} x optimism {optimiser['optimism']:.2f} >= "
-            f"{optimiser['incumbent_loss']:.2f})")
+            f"{optimiser['search_objective']:.2f}, incumbent predicted "
+            f"{optimiser['incumbent_predicted']:.2f}, its error {optimiser['incumbent_error']:.2f})")
 
 
 def gp_options(args: argparse.Namespace, robot) -> dict:
@@ -72,8 +72,8 @@ def main() -> None:
     parser.add_argument("--bootstrap", type=int, default=5)
     parser.add_argument("--n-basis", type=int, default=20)
     parser.add_argument("--keep-incumbent", action="store_true",
-                        help="LearnerConfig.keep_incumbent: rerun the best policy so far unless the searched "
-                        "one's predicted loss, scaled by the model's recent optimism, beats it")
+                        help="LearnerConfig.keep_incumbent: rerun the best policy so far unless the model "
+                        "predicts the searched one to beat it by more than its error on the best one")
     parser.add_argument("--policy", choices=("rbf", "rbf_linear", "linear"), default="rbf",
                         help="LearnerConfig.policy (rbf_linear: an RBF network plus a linear feedback)")
     parser.add_argument("--max-iterations", type=int, default=60, help="L-BFGS iterations per optimisation")

@@ -205,52 +205,42 @@ def test_rbf_linear_policy_family_and_resume(tmp_path) -> None:
     assert np.array_equal(again.policy.get_params(), learner.policy.get_params())
 
 
-def test_keep_incumbent_runs_the_best_policy_unless_the_search_is_expected_to_beat_it(tmp_path) -> None:
-    """``keep_incumbent``: the searched policy runs when its predicted J times the model's recent optimism
-    (mean actual / predicted of the last three searched runs) is below the best actual loss so far;
-    otherwise the best policy runs again. Decisions survive save / load."""
+def test_keep_incumbent_runs_the_best_policy_unless_the_search_beats_the_models_error(tmp_path) -> None:
+    """``keep_incumbent``: each iteration runs the searched policy only when its predicted gain over the
+    incumbent (lowest actual loss so far) exceeds the model's error on the incumbent; both branches occur
+    in this run, and a resumed run makes the same decisions."""
     config = LearnerConfig(horizon=15, n_bootstrap=2, n_basis=5, max_iterations=20,
                            gp_options={"max_iter": 100}, keep_incumbent=True)
     a = _learner(config=config, seed=1)
     a.bootstrap()
+    a.iterate()
+    a.iterate()
+    path = a.save(tmp_path / "run.json")
     for _ in range(3):
         a.iterate()
-    assert a.records[0].optimiser["ran"] == "search" and "optimism" not in a.records[0].optimiser
+    ran = [r.optimiser.get("ran") for r in a.records]
+    assert ran[0] == "search" and "search_objective" not in a.records[0].optimiser  # nothing to compare with
+    assert {"search", "incumbent"} <= set(ran[1:]), ran
     for k, rec in enumerate(a.records[1:], start=1):
         o = rec.optimiser
-        runs = a.records[:k][-3:]
-        assert o["optimism"] == pytest.approx(np.mean([r.episode_loss / r.predicted_loss for r in runs]))
         best = min(a.records[:k], key=lambda r: r.episode_loss)
-        assert o["incumbent_iteration"] == best.iteration and o["incumbent_loss"] == best.episode_loss
-        assert o["expected_loss"] == pytest.approx(o["search_objective"] * o["optimism"])
-        assert (o["ran"] == "search") == (o["expected_loss"] < best.episode_loss)
-    path = a.save(tmp_path / "run.json")
-
-    # a model that had been ten times too optimistic: the search cannot promise a gain, the best one reruns
+        assert o["incumbent_iteration"] == best.iteration
+        assert o["incumbent_error"] == pytest.approx(abs(best.episode_loss - o["incumbent_predicted"]))
+        gain = o["incumbent_predicted"] - o["search_objective"]
+        if o["ran"] == "incumbent":
+            assert gain <= o["incumbent_error"]
+            assert rec.policy_params == best.policy_params and rec.predicted_loss == o["incumbent_predicted"]
+        else:
+            assert gain > o["incumbent_error"] and rec.predicted_loss == o["search_objective"]
     b = PILCOLearner.load(path, PendulumRobot())
-    for r in b.records:
-        r.predicted_loss = r.episode_loss / 10
-    best = min(b.records, key=lambda r: r.episode_loss)
-    rec = b.iterate()
-    o = rec.optimiser
-    assert o["ran"] == "incumbent" and o["optimism"] == pytest.approx(10.0)
-    assert o["expected_loss"] >= best.episode_loss and o["incumbent_iteration"] == best.iteration
-    assert rec.policy_params == best.policy_params
-    assert np.array_equal(b.policy.get_params(), best.policy_params)
-    assert rec.predicted_loss == o["incumbent_predicted"] and "params" not in o
-    # an incumbent rerun does not count towards the optimism
-    rec2 = b.iterate()
-    assert rec2.optimiser["optimism"] == pytest.approx(10.0)
-
-    c = PILCOLearner.load(path, PendulumRobot())
-    c.iterate()
-    a.iterate()
-    assert _numbers(c) == _numbers(a) and [r.optimiser for r in c.records] == [r.optimiser for r in a.records]
+    for _ in range(3):
+        b.iterate()
+    assert _numbers(b) == _numbers(a) and [r.optimiser for r in b.records] == [r.optimiser for r in a.records]
     # off by default: the searched policy always runs, no decision recorded
-    d = _learner(seed=1)
-    d.bootstrap()
-    d.iterate()
-    assert "ran" not in d.records[0].optimiser
+    c = _learner(seed=1)
+    c.bootstrap()
+    c.iterate()
+    assert "ran" not in c.records[0].optimiser
 
 
 def test_plateau_restarts_only_while_the_prediction_is_saturated() -> None:

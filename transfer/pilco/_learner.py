@@ -122,10 +122,10 @@ class LearnerConfig(BaseModel):
     init_var_floor: float = Field(
         1e-4, ge=0, description="variance added to an initial-state covariance estimated from experience")
     keep_incumbent: bool = Field(
-        False, description="run a searched policy only when its predicted J, scaled by the model's recent "
-        "optimism (mean actual / predicted loss of the last three searched policies that ran), is below the "
-        "actual loss of the incumbent (the policy of the lowest episode loss so far); otherwise run the "
-        "incumbent again and search from it next time. False: always run the searched policy (pilcoV0.9)")
+        False, description="run a searched policy only when the model predicts it to beat the incumbent (the "
+        "policy of the lowest actual episode loss so far) by more than the model's error on the "
+        "incumbent's own episodes (|actual - predicted| under the same model); otherwise run the incumbent "
+        "again, and search from it next time. False: always run the searched policy (pilcoV0.9)")
     search_start_std: float = Field(
         0.0, ge=0, description="standard deviation (state units) added to every entry of the start-state "
         "distribution the policy search propagates, so the search sees more spread than the robot's reset "
@@ -509,31 +509,27 @@ class PILCOLearner:
     def _incumbent_check(self, policy: BasePolicy, objective: Any, searched: float) -> dict[str, Any]:
         """Whether to run the searched policy or the incumbent (``config.keep_incumbent``).
 
-        The incumbent is the recorded policy with the lowest actual episode loss. The model's recent
-        optimism ``r`` is the mean ratio of actual to predicted loss over the last three iterations that
-        ran a searched policy (predicted before its episode was seen). The searched policy runs when its
-        predicted ``J`` times ``r`` is below the incumbent's actual loss; otherwise the incumbent runs again.
-        Returns the decision and its numbers (``params``: the incumbent's, when it is to run).
+        The incumbent is the recorded policy with the lowest actual episode loss. Its predicted ``J`` under
+        the current model (which has seen its episode) against that loss measures how far the model is off
+        even where it has data; a searched policy whose predicted gain over the incumbent is no larger is
+        not worth the episode. Returns the decision and its numbers (``params``: the incumbent's, when it
+        is to run).
         """
-        searched_runs = [r for r in self.records if r.iteration > 0 and r.predicted_loss
-                         and r.optimiser.get("ran", "search") == "search"][-3:]
-        if not searched_runs or not math.isfinite(searched):
+        if not self.records or not math.isfinite(searched):
             return {"ran": "search"}
         best = min(self.records, key=lambda r: r.episode_loss)
-        optimism = float(np.mean([r.episode_loss / r.predicted_loss for r in searched_runs]))
-        expected = searched * optimism
-        ran = "search" if expected < best.episode_loss else "incumbent"
-        out: dict[str, Any] = {"ran": ran, "search_objective": searched, "optimism": optimism,
-                               "expected_loss": expected, "incumbent_iteration": best.iteration,
-                               "incumbent_loss": best.episode_loss}
+        found = policy.get_params()
+        policy.set_params(best.policy_params)
+        try:
+            with torch.no_grad():
+                inc = float(objective())
+        finally:
+            policy.set_params(found)
+        error = abs(best.episode_loss - inc)
+        ran = "search" if math.isfinite(inc) and inc - searched > error else "incumbent"
+        out = {"ran": ran, "search_objective": searched, "incumbent_iteration": best.iteration,
+               "incumbent_predicted": inc, "incumbent_error": error}
         if ran == "incumbent":
-            found = policy.get_params()
-            policy.set_params(best.policy_params)
-            try:
-                with torch.no_grad():
-                    out["incumbent_predicted"] = float(objective())
-            finally:
-                policy.set_params(found)
             out["params"] = np.asarray(best.policy_params)
         return out
 

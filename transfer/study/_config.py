@@ -221,10 +221,9 @@ class LearningOptions(BaseModel):
 
     keep_incumbent: bool = Field(
         False,
-        description="run a searched policy only when its predicted loss, scaled by the model's recent "
-        "optimism (actual / predicted of the last three searched policies), beats the best policy so far; "
-        "otherwise run the best one again (LearnerConfig.keep_incumbent); false: always the searched "
-        "policy, as pilcoV0.9",
+        description="run a searched policy only when the model predicts it to beat the best policy so far "
+        "by more than the model's error on that policy's own episode; otherwise run the best one again "
+        "(LearnerConfig.keep_incumbent); false: always the searched policy, as pilcoV0.9",
     )
 
     @field_validator("disturbance_std")
