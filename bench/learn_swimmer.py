@@ -1,8 +1,8 @@
 """Tabula rasa PILCO on the swimmer: does task 1 (U-turn) get learned with two flippers?
 
 Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1] [--out runs/learn]
-[--gp JSON] [--policy KIND] [--keep-incumbent] [--restarts R] [--max-iterations N] [--max-seconds S]
-[--body-state] [--rate-weight W] [--width W [W ...]] [--narrow AFTER WIDTH] [--velocity] [--sensors JSON]
+[--gp JSON] [--policy KIND] [--restarts R] [--max-iterations N] [--max-seconds S] [--body-state]
+[--rate-weight W] [--width W [W ...]] [--narrow AFTER WIDTH] [--velocity] [--sensors JSON]
 [--search-start-std STD] [--disturbance NAME=STD ...]
 [--process-noise [NAME ...] | --no-process-noise] [--no-command-phases]``.
 For each seed: J random bootstrap episodes on the source simulator, then N learning iterations. Prints the
@@ -49,13 +49,6 @@ def disturbance_std(items: list[str]) -> dict[str, float]:
     return out
 
 
-def incumbent_note(optimiser: dict) -> str:
-    """What a ``keep_incumbent`` learner decided, for the iteration's line."""
-    return (f" (ran the incumbent of iteration {optimiser['incumbent_iteration']}: searched "
-            f"{optimiser['search_objective']:.2f}, incumbent predicted "
-            f"{optimiser['incumbent_predicted']:.2f}, its error {optimiser['incumbent_error']:.2f})")
-
-
 def gp_options(args: argparse.Namespace, robot) -> dict:
     """``LearnerConfig.gp_options`` from ``--gp`` and ``--no-command-phases``."""
     options = json.loads(args.gp)
@@ -71,9 +64,6 @@ def main() -> None:
     parser.add_argument("--task", default="1")
     parser.add_argument("--bootstrap", type=int, default=5)
     parser.add_argument("--n-basis", type=int, default=20)
-    parser.add_argument("--keep-incumbent", action="store_true",
-                        help="LearnerConfig.keep_incumbent: rerun the best policy so far unless the model "
-                        "predicts the searched one to beat it by more than its error on the best one")
     parser.add_argument("--policy", choices=("rbf", "rbf_linear", "linear"), default="rbf",
                         help="LearnerConfig.policy (rbf_linear: an RBF network plus a linear feedback)")
     parser.add_argument("--max-iterations", type=int, default=60, help="L-BFGS iterations per optimisation")
@@ -138,7 +128,6 @@ def main() -> None:
             n_bootstrap=args.bootstrap,
             n_basis=args.n_basis,
             policy=args.policy,
-            keep_incumbent=args.keep_incumbent,
             max_iterations=args.max_iterations,
             max_seconds=args.max_seconds,
             restarts=args.restarts,
@@ -183,15 +172,13 @@ def main() -> None:
                     fit_s=rec.fit_seconds,
                     optimise_s=rec.optimise_seconds,
                     final_yaw_deg=yaw,
-                    ran=rec.optimiser.get("ran", "search"),
                 )
             )
             print(
                 f"  iter {rec.iteration:2d}: loss {episode_loss:6.2f} "
                 f"predicted {rec.predicted_loss:6.2f} "
                 f"n={rec.n_data:3d} fit {rec.fit_seconds:5.1f}s opt {rec.optimise_seconds:6.1f}s "
-                f"final yaw {yaw:7.1f} deg"
-                + (incumbent_note(rec.optimiser) if rec.optimiser.get("ran") == "incumbent" else ""),
+                f"final yaw {yaw:7.1f} deg",
                 flush=True,
             )
         learned = [r["episode_loss"] for r in rows if r["kind"] == "learned"]

@@ -205,44 +205,6 @@ def test_rbf_linear_policy_family_and_resume(tmp_path) -> None:
     assert np.array_equal(again.policy.get_params(), learner.policy.get_params())
 
 
-def test_keep_incumbent_runs_the_best_policy_unless_the_search_beats_the_models_error(tmp_path) -> None:
-    """``keep_incumbent``: each iteration runs the searched policy only when its predicted gain over the
-    incumbent (lowest actual loss so far) exceeds the model's error on the incumbent; both branches occur
-    in this run, and a resumed run makes the same decisions."""
-    config = LearnerConfig(horizon=15, n_bootstrap=2, n_basis=5, max_iterations=20,
-                           gp_options={"max_iter": 100}, keep_incumbent=True)
-    a = _learner(config=config, seed=1)
-    a.bootstrap()
-    a.iterate()
-    a.iterate()
-    path = a.save(tmp_path / "run.json")
-    for _ in range(3):
-        a.iterate()
-    ran = [r.optimiser.get("ran") for r in a.records]
-    assert ran[0] == "search" and "search_objective" not in a.records[0].optimiser  # nothing to compare with
-    assert {"search", "incumbent"} <= set(ran[1:]), ran
-    for k, rec in enumerate(a.records[1:], start=1):
-        o = rec.optimiser
-        best = min(a.records[:k], key=lambda r: r.episode_loss)
-        assert o["incumbent_iteration"] == best.iteration
-        assert o["incumbent_error"] == pytest.approx(abs(best.episode_loss - o["incumbent_predicted"]))
-        gain = o["incumbent_predicted"] - o["search_objective"]
-        if o["ran"] == "incumbent":
-            assert gain <= o["incumbent_error"]
-            assert rec.policy_params == best.policy_params and rec.predicted_loss == o["incumbent_predicted"]
-        else:
-            assert gain > o["incumbent_error"] and rec.predicted_loss == o["search_objective"]
-    b = PILCOLearner.load(path, PendulumRobot())
-    for _ in range(3):
-        b.iterate()
-    assert _numbers(b) == _numbers(a) and [r.optimiser for r in b.records] == [r.optimiser for r in a.records]
-    # off by default: the searched policy always runs, no decision recorded
-    c = _learner(seed=1)
-    c.bootstrap()
-    c.iterate()
-    assert "ran" not in c.records[0].optimiser
-
-
 def test_plateau_restarts_only_while_the_prediction_is_saturated() -> None:
     """Fresh starts follow while the best predicted J is at or above plateau_level * T, and not otherwise."""
     always = TINY.model_copy(update={"plateau_level": 1e-6, "plateau_restarts": 2})

@@ -230,15 +230,3 @@ def test_policy_kind_option() -> None:
     assert study.hash() != study_from_yaml("{}").hash()
     msg = _error("learning:\n  policy: {kind: rbf_lin}\n")
     assert "bad.yaml:2" in msg and "rbf_linear" in msg
-
-
-def test_keep_incumbent_option() -> None:
-    from transfer.study._worker import learner_config
-
-    plain = study_from_yaml("{}")
-    assert learner_config(plain).keep_incumbent is False
-    assert study_from_yaml("learning: {keep_incumbent: false}\n").hash() == plain.hash()
-    on = study_from_yaml("learning: {keep_incumbent: true}\n")
-    assert learner_config(on).keep_incumbent is True and on.hash() != plain.hash()
-    assert study_from_yaml(on.to_yaml()) == on
-    assert "bad.yaml:2" in _error("learning:\n  keep_incumbent: maybe\n")

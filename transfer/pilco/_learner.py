@@ -121,11 +121,6 @@ class LearnerConfig(BaseModel):
         "model's own uncertainty is too small to ask for any; {}: none (pilcoV0.9)")
     init_var_floor: float = Field(
         1e-4, ge=0, description="variance added to an initial-state covariance estimated from experience")
-    keep_incumbent: bool = Field(
-        False, description="run a searched policy only when the model predicts it to beat the incumbent (the "
-        "policy of the lowest actual episode loss so far) by more than the model's error on the "
-        "incumbent's own episodes (|actual - predicted| under the same model); otherwise run the incumbent "
-        "again, and search from it next time. False: always run the searched policy (pilcoV0.9)")
     search_start_std: float = Field(
         0.0, ge=0, description="standard deviation (state units) added to every entry of the start-state "
         "distribution the policy search propagates, so the search sees more spread than the robot's reset "
@@ -484,54 +479,19 @@ class PILCOLearner:
             plateau=self.config.plateau_level * T, plateau_restarts=self.config.plateau_restarts,
         )
         self.last_optimisation = result
-        predicted = result.objective
-        choice: dict[str, Any] = {}
-        if self.config.keep_incumbent:
-            choice = self._incumbent_check(policy, objective, result.objective)
-            if choice["ran"] == "incumbent":
-                policy.set_params(choice.pop("params"))
-                predicted = choice["incumbent_predicted"]
         params = policy.get_params().tolist()
         ep, cost = self._run(iteration)
         rec = IterationRecord(
-            iteration, cost, _finite_or_none(predicted), n_data, fit_s, result.seconds, params, ep,
+            iteration, cost, _finite_or_none(result.objective), n_data, fit_s, result.seconds, params, ep,
             optimiser={"n_evaluations": result.n_evaluations, "best_start": result.best_start,
                        "initial_objective": _finite_or_none(result.initial_objective),
                        "start_objectives": [_finite_or_none(v) for v in result.start_objectives],
-                       "stopped_by_clock": result.stopped_by_clock, "n_bad_trials": result.n_bad_trials,
-                       **choice},
+                       "stopped_by_clock": result.stopped_by_clock, "n_bad_trials": result.n_bad_trials},
         )
         self.records.append(rec)
         log.info("iteration %d: loss %.4g (predicted %.4g), %d points, fit %.1f s, optimise %.1f s",
                  iteration, cost, result.objective, n_data, fit_s, result.seconds)
         return rec
-
-    def _incumbent_check(self, policy: BasePolicy, objective: Any, searched: float) -> dict[str, Any]:
-        """Whether to run the searched policy or the incumbent (``config.keep_incumbent``).
-
-        The incumbent is the recorded policy with the lowest actual episode loss. Its predicted ``J`` under
-        the current model (which has seen its episode) against that loss measures how far the model is off
-        even where it has data; a searched policy whose predicted gain over the incumbent is no larger is
-        not worth the episode. Returns the decision and its numbers (``params``: the incumbent's, when it
-        is to run).
-        """
-        if not self.records or not math.isfinite(searched):
-            return {"ran": "search"}
-        best = min(self.records, key=lambda r: r.episode_loss)
-        found = policy.get_params()
-        policy.set_params(best.policy_params)
-        try:
-            with torch.no_grad():
-                inc = float(objective())
-        finally:
-            policy.set_params(found)
-        error = abs(best.episode_loss - inc)
-        ran = "search" if math.isfinite(inc) and inc - searched > error else "incumbent"
-        out = {"ran": ran, "search_objective": searched, "incumbent_iteration": best.iteration,
-               "incumbent_predicted": inc, "incumbent_error": error}
-        if ran == "incumbent":
-            out["params"] = np.asarray(best.policy_params)
-        return out
 
     def learn(self, n_iterations: int) -> list[IterationRecord]:
         """Run ``n_iterations`` of :meth:`iterate` (bootstrapping first if there is no experience)."""

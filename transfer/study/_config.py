@@ -55,7 +55,7 @@ TABULA_RASA = ("REAL-RAND", "RAND")
 
 _FORBID = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
-_LATER_LEARNING_OPTIONS: dict[str, Any] = {"disturbance_std": {}, "keep_incumbent": False}
+_LATER_LEARNING_OPTIONS: dict[str, Any] = {"disturbance_std": {}}
 """``learning`` options added after results were first committed, with their defaults: a study's identity
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
 
@@ -219,13 +219,6 @@ class LearningOptions(BaseModel):
         "(LearnerConfig.disturbance_std); {}: none, as pilcoV0.9",
     )
 
-    keep_incumbent: bool = Field(
-        False,
-        description="run a searched policy only when the model predicts it to beat the best policy so far "
-        "by more than the model's error on that policy's own episode; otherwise run the best one again "
-        "(LearnerConfig.keep_incumbent); false: always the searched policy, as pilcoV0.9",
-    )
-
     @field_validator("disturbance_std")
     @classmethod
     def _disturbance_entries(cls, value: dict[str, float]) -> dict[str, float]:
@@ -257,7 +250,6 @@ class LearningOptions(BaseModel):
             "gp_options": dict(self.gp),
             "init_var_floor": self.init_var_floor,
             "disturbance_std": dict(self.disturbance_std),
-            "keep_incumbent": self.keep_incumbent,
         }
 
     @field_validator("process_noise", mode="before")
