@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from dynamics_models import _fused
+from sim.errors import ConfigError
 from sim.interface import CommandSpace, StateSpace
 from transfer.pilco import LinearPolicy, RBFLinearPolicy, RBFPolicy, SaturatingLoss, squash, squash_moments
 from transfer.pilco._features import TrigFeatures
@@ -256,6 +257,8 @@ def test_rbf_linear_starts_as_its_rbf_network() -> None:
         for x, y in zip(a.moments(m, s), b.moments(m, s), strict=True):
             torch.testing.assert_close(x, y, rtol=0, atol=1e-15)
     assert len(a.get_params()) == len(b.get_params()) + a.command_dim * (a.feature_dim + 1)
+    with pytest.raises(ConfigError, match=r"RBFLinearPolicy needs weight \(2, 4\) and bias \(2,\)"):
+        RBFLinearPolicy(STATE, CMD, b.centres.detach(), b.targets.detach(), weight=np.zeros((4, 2)))
 
 
 def test_linear_policy_without_angles_is_exact_vs_mc() -> None:

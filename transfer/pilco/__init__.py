@@ -3,7 +3,8 @@
 Public surface:
 
 - :class:`SaturatingLoss`: the task loss and its exact expectation under a Gaussian state;
-- :class:`RBFPolicy`, :class:`RBFLinearPolicy`, :class:`LinearPolicy`: squashed policies with analytic moments;
+- :class:`RBFPolicy`, :class:`RBFLinearPolicy`, :class:`LinearPolicy`: squashed policies with analytic
+  moments;
 - :func:`squash`, :func:`squash_moments`: pilco ``gSat`` into command bounds;
 - :func:`rollout`, :class:`Rollout`: the analytic T-step prediction and ``J = sum_t E[L(x_t)]``;
 - :func:`optimise_policy`, :class:`OptimiseResult`: L-BFGS with restarts and budgets;

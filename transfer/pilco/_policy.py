@@ -303,6 +303,19 @@ class RBFPolicy(BasePolicy):
         return cls(state_space, command_space, np.zeros((n, D)), np.zeros((n, command_space.dim)))
 
 
+def _linear_parameters(policy: BasePolicy, weight: Any, bias: Any) -> tuple[nn.Parameter, nn.Parameter]:
+    """The gain `F x D~` and offset `F` of a policy's linear part (zeros where None), shape-checked."""
+    D, F = policy.feature_dim, policy.command_dim
+    w = torch.as_tensor(np.zeros((F, D)) if weight is None else np.asarray(weight, dtype=np.float64))
+    b = torch.as_tensor(np.zeros(F) if bias is None else np.asarray(bias, dtype=np.float64))
+    if w.shape != (F, D) or b.shape != (F,):
+        raise ConfigError(
+            f"{type(policy).__name__} needs weight ({F}, {D}) and bias ({F},); got {tuple(w.shape)} and "
+            f"{tuple(b.shape)}"
+        )
+    return nn.Parameter(w.clone()), nn.Parameter(b.clone())
+
+
 class RBFLinearPolicy(RBFPolicy):
     """RBF network plus a linear map on the same features: ``p(x~) = rbf(x~) + A x~ + b``, squashed.
 
@@ -331,16 +344,7 @@ class RBFLinearPolicy(RBFPolicy):
         bias: Any = None,
     ) -> None:
         super().__init__(state_space, command_space, centres, targets, lengthscales)
-        D, F = self.feature_dim, self.command_dim
-        w = torch.as_tensor(np.zeros((F, D)) if weight is None else np.asarray(weight, dtype=np.float64))
-        b = torch.as_tensor(np.zeros(F) if bias is None else np.asarray(bias, dtype=np.float64))
-        if w.shape != (F, D) or b.shape != (F,):
-            raise ConfigError(
-                f"RBFLinearPolicy needs weight ({F}, {D}) and bias ({F},); got {tuple(w.shape)} and "
-                f"{tuple(b.shape)}"
-            )
-        self.weight = nn.Parameter(w.clone())
-        self.bias = nn.Parameter(b.clone())
+        self.weight, self.bias = _linear_parameters(self, weight, bias)
 
     def pre_command(self, feats: Tensor) -> Tensor:
         """``rbf(x~) + A x~ + b``: `... x D~` → `... x F`."""
@@ -353,14 +357,6 @@ class RBFLinearPolicy(RBFPolicy):
         cross = A @ cov @ V  # ... x F x F: Cov[A x~, rbf]
         S = S + A @ cov @ A.T + cross + cross.transpose(-1, -2)
         return M + mean @ A.T + self.bias, 0.5 * (S + S.transpose(-1, -2)), V + A.T
-
-    @classmethod
-    def _empty(
-        cls, state_space: StateSpace, command_space: CommandSpace, data: dict[str, Any]
-    ) -> RBFLinearPolicy:
-        n = int(data["n_basis"])
-        D = TrigFeatures(state_space.dim, state_space.angle_indices).dim
-        return cls(state_space, command_space, np.zeros((n, D)), np.zeros((n, command_space.dim)))
 
 
 class LinearPolicy(BasePolicy):
@@ -379,16 +375,7 @@ class LinearPolicy(BasePolicy):
         self, state_space: StateSpace, command_space: CommandSpace, weight: Any = None, bias: Any = None
     ) -> None:
         super().__init__(state_space, command_space)
-        D, F = self.feature_dim, self.command_dim
-        w = torch.as_tensor(np.zeros((F, D)) if weight is None else np.asarray(weight, dtype=np.float64))
-        b = torch.as_tensor(np.zeros(F) if bias is None else np.asarray(bias, dtype=np.float64))
-        if w.shape != (F, D) or b.shape != (F,):
-            raise ConfigError(
-                f"LinearPolicy needs weight ({F}, {D}) and bias ({F},); got {tuple(w.shape)} and "
-                f"{tuple(b.shape)}"
-            )
-        self.weight = nn.Parameter(w.clone())
-        self.bias = nn.Parameter(b.clone())
+        self.weight, self.bias = _linear_parameters(self, weight, bias)
 
     @classmethod
     def random(
