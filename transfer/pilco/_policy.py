@@ -321,7 +321,7 @@ class RBFLinearPolicy(RBFPolicy):
 
     The RBF part (:class:`RBFPolicy`) shapes the commands where the state goes; the linear part is a
     feedback that acts everywhere, also where the real robot strays from the predicted path and the
-    basis functions have faded (pilcoV0.9 sums controllers the same way). The moments stay exact:
+    basis functions have faded. The moments stay exact:
     ``Cov[x~, rbf] = cov @ V`` gives the cross terms, so ``S = S_rbf + A cov A^T + A cov V + (A cov V)^T``
     and the gain is ``V + A^T``.
 
