@@ -40,6 +40,16 @@ def yaw_error_deg(final_yaw_deg: pd.Series, target_deg: float) -> pd.Series:
     return np.abs((final_yaw_deg - target_deg + 180.0) % 360.0 - 180.0)
 
 
+def wilson_interval(passed: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval (95 % by default) of a pass rate from ``passed`` of ``n`` seeds."""
+    if n == 0:
+        return 0.0, 1.0
+    p = passed / n
+    centre = (p + z**2 / (2 * n)) / (1 + z**2 / n)
+    half = z / (1 + z**2 / n) * np.sqrt(p * (1 - p) / n + z**2 / (4 * n**2))
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("runs", nargs="+", metavar="NAME=DIR[,DIR]")
@@ -59,9 +69,12 @@ def main() -> None:
         first = min(6, last)
         late = x.iteration >= first
         per_iteration = " ".join(f"{ok[x.iteration == i].mean():.2f}" for i in range(1, last + 1))
+        n_last, k_last = int((x.iteration == last).sum()), int(ok[x.iteration == last].sum())
+        lo, hi = wilson_interval(k_last, n_last)
         print(
             f"{name}: {x.seed.nunique()} seeds; within {args.tolerance:g} deg at iteration {last} "
-            f"{ok[x.iteration == last].mean():.2f}, over iterations {first}-{last} {ok[late].mean():.2f} "
+            f"{k_last}/{n_last} = {k_last / n_last:.2f} (95 % Wilson {lo:.2f}-{hi:.2f}), "
+            f"over iterations {first}-{last} {ok[late].mean():.2f} "
             f"(median error {x.err[late].median():.1f} deg); mean loss of the last three "
             f"{x.episode_loss[x.iteration > last - 3].mean():.2f}\n  per iteration: {per_iteration}"
         )

@@ -7,9 +7,10 @@ Run: ``python bench/learn_swimmer.py [--seeds 0 1 2] [--iterations 10] [--task 1
 [--process-noise [NAME ...] | --no-process-noise] [--no-command-phases]``.
 For each seed: J random bootstrap episodes on the source simulator, then N learning iterations. Prints the
 learning curve (cumulative loss per episode, predicted loss, data size, fit/optimise seconds), the final
-yaw against the target, and the issue-3 criterion: mean loss of the last three iterations at most half
-the bootstrap episodes' mean, and final yaw within 20 degrees of the target. Writes one CSV per seed (the
-learning curve) and one of the learned episodes' states.
+yaw against the target and against the search's prediction of it (mean, standard deviation, and the
+largest |z| of the episode's yaw against the predicted marginals), and the issue-3 criterion: mean loss of
+the last three iterations at most half the bootstrap episodes' mean, and final yaw within 20 degrees of the
+target. Writes one CSV per seed (the learning curve) and one of the learned episodes' states.
 """
 
 from __future__ import annotations
@@ -55,6 +56,26 @@ def gp_options(args: argparse.Namespace, robot) -> dict:
     if not args.no_command_phases and "command_phases" not in options:
         options["command_phases"] = plc_command_phases(robot.command_space, robot.control_period)
     return options
+
+
+def predicted_yaw(learner: PILCOLearner, states: np.ndarray) -> dict[str, float]:
+    """How the search's prediction of the episode's yaw compares with what the robot did.
+
+    ``learner.predict()`` after ``iterate()`` is the analytic rollout of the policy just run under the model
+    it was optimised on (deterministic: it draws no random numbers, so the learning run is unchanged).
+    Returns the predicted final yaw's mean and standard deviation (degrees) and the largest ``|z|`` of the
+    episode's yaw against the predicted marginals over ``t = 1..T``: a calibrated model keeps it near 2-3.
+    """
+    i = learner.robot.state_space.index("yaw")
+    rollout = learner.predict()
+    mean = rollout.means[:, i].numpy()
+    sd = np.sqrt(np.clip(rollout.covs[:, i, i].numpy(), 1e-18, None))
+    z = (states[1:, i] - mean[1:]) / sd[1:]
+    return dict(
+        predicted_final_yaw_deg=float(np.degrees(mean[-1])),
+        predicted_final_yaw_sd_deg=float(np.degrees(sd[-1])),
+        yaw_max_abs_z=float(np.abs(z).max()),
+    )
 
 
 def main() -> None:
@@ -161,6 +182,7 @@ def main() -> None:
                 for t, x in enumerate(rec.episode.states)
             )
             yaw = float(np.degrees(rec.episode.states[-1, 5]))
+            pred = predicted_yaw(learner, rec.episode.states)
             rows.append(
                 dict(
                     seed=seed,
@@ -172,13 +194,15 @@ def main() -> None:
                     fit_s=rec.fit_seconds,
                     optimise_s=rec.optimise_seconds,
                     final_yaw_deg=yaw,
+                    **pred,
                 )
             )
             print(
                 f"  iter {rec.iteration:2d}: loss {episode_loss:6.2f} "
                 f"predicted {rec.predicted_loss:6.2f} "
                 f"n={rec.n_data:3d} fit {rec.fit_seconds:5.1f}s opt {rec.optimise_seconds:6.1f}s "
-                f"final yaw {yaw:7.1f} deg",
+                f"final yaw {yaw:7.1f} deg (predicted {pred['predicted_final_yaw_deg']:6.1f} "
+                f"+- {pred['predicted_final_yaw_sd_deg']:4.1f}, max |z| {pred['yaw_max_abs_z']:5.1f})",
                 flush=True,
             )
         learned = [r["episode_loss"] for r in rows if r["kind"] == "learned"]
