@@ -78,6 +78,16 @@ def main() -> None:
             f"(median error {x.err[late].median():.1f} deg); mean loss of the last three "
             f"{x.episode_loss[x.iteration > last - 3].mean():.2f}\n  per iteration: {per_iteration}"
         )
+        if "yaw_max_abs_z" in x and x.yaw_max_abs_z[late].notna().any():
+            y = x[late]
+            miss = np.abs(y.final_yaw_deg - y.predicted_final_yaw_deg)
+            print(
+                f"  the search's prediction, iterations {first}-{last}: predicted final-yaw sd median "
+                f"{y.predicted_final_yaw_sd_deg.median():.1f} deg against a median miss of "
+                f"{miss.median():.1f} deg; largest |z| of the yaw per episode median "
+                f"{y.yaw_max_abs_z.median():.1f}, above 3 in "
+                f"{(y.yaw_max_abs_z > 3).mean():.0%} of episodes"
+            )
 
 
 if __name__ == "__main__":
