@@ -181,7 +181,7 @@ def main() -> None:
                 dict(iteration=rec.iteration, t=t, **dict(zip(names, x.tolist(), strict=True)))
                 for t, x in enumerate(rec.episode.states)
             )
-            yaw = float(np.degrees(rec.episode.states[-1, 5]))
+            yaw = float(np.degrees(rec.episode.states[-1, robot.state_space.index("yaw")]))
             pred = predicted_yaw(learner, rec.episode.states)
             rows.append(
                 dict(
