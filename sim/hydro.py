@@ -1,18 +1,21 @@
 """Hydrodynamic and actuation parameters of the swimmer: one typed, documented parameter set.
 
 :class:`HydroParams` is what calibration fits and what target profiles perturb. Every entry has a unit,
-a default (the source simulator's value, from REFERENCE.md sections 1-3) and a plausible range; building
-a parameter set outside its range is an error that names the entry and the range.
+a default (the source simulator's value; sources in ``docs/reference.md`` sections 1-3) and a plausible
+range, wide enough on both sides of the default for calibration to move it; building a parameter set
+outside its range is an error that names the entry and the range.
 
-How each entry enters the MuJoCo model is written in :mod:`sim.swimmer`; in short:
+How each entry enters the model (``sim/models/aqua/README.md`` has the equations):
 
-- quadratic body drag: MuJoCo's inertia-box fluid model on the hull, whose box is sized so that each
-  face's drag is ``0.5 * rho * Cd * area`` (rotational quadratic drag follows from that box);
-- linear damping: body-frame site actuators (surge/sway/heave) and free-joint damping (roll/pitch/yaw);
-- added mass and inertia: folded into the mass matrix as free-joint armature (stable, implicit);
-- buoyancy and its restoring moment: ``gravcomp`` on a body at the centre of buoyancy;
-- thrust: the average-thrust model of REFERENCE section 2 through lagged site actuators at the hips;
-- current: MuJoCo's ``wind`` (the fluid's velocity) plus the damping actuators' reference velocity.
+- body: Fossen's 6-DOF model. Added mass and inertia are in the mass matrix (free-joint armature) and
+  in the Coriolis-centripetal terms ``C_A(nu_r) nu_r`` (the Munk moment); linear and quadratic damping
+  per body axis, relative to the water; hydrostatics from the hull volume with a free surface at
+  depth 0, the centre of buoyancy ``buoyancy_height`` above the centre of gravity;
+- flippers: a quasi-steady blade-element normal force on each plate (``flipper_drag_coef``), plus the
+  reactive thrust of a flapping fin, proportional to ``|hinge speed|^thrust_exponent``, so that its cycle
+  average is ``thrust_gain * (A f)^thrust_exponent`` at zero inflow, reduced with the advance ratio and
+  lagged by ``thrust_lag``; servos with velocity feedforward, a torque limit and a speed limit;
+- water: density, a mean current and an Ornstein-Uhlenbeck gust (``gust_std``, ``gust_time``).
 """
 
 from __future__ import annotations
@@ -46,47 +49,75 @@ class HydroParams:
     units, defaults and ranges, and :meth:`to_dict` / :meth:`from_dict` to store them.
     """
 
-    # Body drag.
-    drag_coef_surge: float = _p(0.90, "1", 0.6, 1.5, "quadratic drag coefficient on the box's front face")
-    drag_coef_sway: float = _p(1.08, "1", 0.6, 1.5, "quadratic drag coefficient on the box's side face")
-    drag_coef_heave: float = _p(1.28, "1", 0.6, 1.5, "quadratic drag coefficient on the box's top face")
+    # Body drag (quadratic: 0.5 rho Cd A on the box faces 0.64 x 0.21 x 0.12 m).
+    drag_coef_surge: float = _p(0.90, "1", 0.3, 2.0, "quadratic drag coefficient on the box's front face")
+    drag_coef_sway: float = _p(1.08, "1", 0.3, 2.0, "quadratic drag coefficient on the box's side face")
+    drag_coef_heave: float = _p(1.28, "1", 0.3, 2.0, "quadratic drag coefficient on the box's top face")
     linear_damping_surge: float = _p(1.0, "N*s/m", 0.0, 10.0, "linear damping along body x")
     linear_damping_sway: float = _p(1.0, "N*s/m", 0.0, 10.0, "linear damping along body y")
     linear_damping_heave: float = _p(1.0, "N*s/m", 0.0, 10.0, "linear damping along body z")
     rot_damping_roll: float = _p(0.3, "N*m*s/rad", 0.0, 2.0, "linear rotational damping about body x")
     rot_damping_pitch: float = _p(0.5, "N*m*s/rad", 0.0, 2.0, "linear rotational damping about body y")
-    rot_damping_yaw: float = _p(0.05, "N*m*s/rad", 0.0, 2.0, "linear rotational damping about body z")
-    # Added mass and inertia (Georgiades 2005).
-    added_mass_surge: float = _p(6.98, "kg", 0.7, 7.0, "added mass along body x")
-    added_mass_sway: float = _p(14.5, "kg", 4.0, 15.0, "added mass along body y")
-    added_mass_heave: float = _p(32.41, "kg", 12.0, 35.0, "added mass along body z")
-    added_inertia_roll: float = _p(0.40, "kg*m^2", 0.007, 0.4, "added inertia about body x")
-    added_inertia_pitch: float = _p(1.19, "kg*m^2", 0.2, 1.2, "added inertia about body y")
-    added_inertia_yaw: float = _p(0.55, "kg*m^2", 0.06, 0.55, "added inertia about body z")
+    rot_damping_yaw: float = _p(0.3, "N*m*s/rad", 0.0, 2.0, "linear rotational damping about body z")
+    rot_drag_roll: float = _p(0.027, "N*m*s^2", 0.005, 0.2, "quadratic rotational drag about body x")
+    rot_drag_pitch: float = _p(0.705, "N*m*s^2", 0.1, 3.0, "quadratic rotational drag about body y")
+    rot_drag_yaw: float = _p(0.343, "N*m*s^2", 0.05, 1.5, "quadratic rotational drag about body z")
+    # Added mass and inertia (Georgiades 2005), in the mass matrix and in the Coriolis terms.
+    added_mass_surge: float = _p(6.98, "kg", 0.7, 14.0, "added mass along body x")
+    added_mass_sway: float = _p(14.5, "kg", 4.0, 30.0, "added mass along body y")
+    added_mass_heave: float = _p(32.41, "kg", 12.0, 60.0, "added mass along body z")
+    added_inertia_roll: float = _p(0.40, "kg*m^2", 0.007, 0.8, "added inertia about body x")
+    added_inertia_pitch: float = _p(1.19, "kg*m^2", 0.2, 2.4, "added inertia about body y")
+    added_inertia_yaw: float = _p(0.55, "kg*m^2", 0.06, 1.1, "added inertia about body z")
+    added_mass_coriolis: float = _p(
+        1.0, "1", 0.0, 1.0, "scale on the added-mass Coriolis-centripetal terms (Munk moment); 0 leaves them out"
+    )
     # Hydrostatics.
-    net_buoyancy: float = _p(0.0, "N", -3.0, 3.0, "buoyancy minus weight (positive floats up)")
-    buoyancy_height: float = _p(0.001, "m", 0.0, 0.02, "centre of buoyancy above the centre of gravity")
+    net_buoyancy: float = _p(0.0, "N", -3.0, 3.0, "buoyancy minus weight of the whole robot (positive floats up)")
+    buoyancy_height: float = _p(
+        0.002, "m", 0.0, 0.03, "centre of buoyancy above the centre of gravity (flippers at 0 rad)"
+    )
+    cg_offset_x: float = _p(0.0, "m", -0.01, 0.01, "centre of gravity ahead of the centre of buoyancy (trim)")
+    flipper_net_buoyancy: float = _p(
+        0.0, "N", -0.6, 0.3, "buoyancy minus weight of each flipper (0: ballasted neutral, as the hull)"
+    )
     # Flippers.
-    flipper_drag_coef: float = _p(1.12, "1", 0.5, 2.0, "normal drag coefficient of a flipper plate")
-    thrust_gain: float = _p(0.33, "N/(rad*Hz)", 0.1, 2.0, "average thrust per unit amplitude*frequency")
-    thrust_exponent_amplitude: float = _p(1.0, "1", 1.0, 2.0, "exponent on amplitude in the thrust model")
-    thrust_exponent_frequency: float = _p(1.0, "1", 1.0, 2.0, "exponent on frequency in the thrust model")
-    thrust_lag: float = _p(0.1, "s", 0.05, 0.5, "time constant of the first-order thrust lag")
-    thrust_scale_front_left: float = _p(1.0, "1", 0.8, 1.2, "thrust gain factor, front left flipper")
-    thrust_scale_front_right: float = _p(1.0, "1", 0.8, 1.2, "thrust gain factor, front right flipper")
-    thrust_scale_middle_left: float = _p(1.0, "1", 0.8, 1.2, "thrust gain factor, middle left flipper")
-    thrust_scale_middle_right: float = _p(1.0, "1", 0.8, 1.2, "thrust gain factor, middle right flipper")
-    thrust_scale_back_left: float = _p(1.0, "1", 0.8, 1.2, "thrust gain factor, back left flipper")
-    thrust_scale_back_right: float = _p(1.0, "1", 0.8, 1.2, "thrust gain factor, back right flipper")
+    flipper_drag_coef: float = _p(1.12, "1", 0.5, 2.0, "normal force coefficient of a flipper plate")
+    thrust_gain: float = _p(0.33, "N/(rad*Hz)", 0.1, 2.0, "cycle-average thrust per unit (A f)^e at zero inflow")
+    thrust_exponent: float = _p(1.0, "1", 1.0, 2.0, "exponent e on the flap speed (A f) in the thrust model")
+    thrust_advance_limit: float = _p(
+        2.0, "1", 0.3, 5.0, "advance ratio (inflow / tip speed) at which a flipper's thrust vanishes"
+    )
+    thrust_advance_exponent: float = _p(
+        1.0, "1", 0.5, 3.0, "shape of the thrust's fall with advance ratio J: factor 1 - (J / limit)^this"
+    )
+    thrust_lag: float = _p(0.1, "s", 0.02, 0.5, "time constant of the first-order thrust lag")
+    thrust_scale_front_left: float = _p(1.0, "1", 0.7, 1.3, "thrust gain factor, front left flipper")
+    thrust_scale_front_right: float = _p(1.0, "1", 0.7, 1.3, "thrust gain factor, front right flipper")
+    thrust_scale_middle_left: float = _p(1.0, "1", 0.7, 1.3, "thrust gain factor, middle left flipper")
+    thrust_scale_middle_right: float = _p(1.0, "1", 0.7, 1.3, "thrust gain factor, middle right flipper")
+    thrust_scale_back_left: float = _p(1.0, "1", 0.7, 1.3, "thrust gain factor, back left flipper")
+    thrust_scale_back_right: float = _p(1.0, "1", 0.7, 1.3, "thrust gain factor, back right flipper")
+    mount_error_front_left: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error at the hinge, front left")
+    mount_error_front_right: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error at the hinge, front right")
+    mount_error_middle_left: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error at the hinge, middle left")
+    mount_error_middle_right: float = _p(
+        0.0, "rad", -0.15, 0.15, "plate angle error at the hinge, middle right"
+    )
+    mount_error_back_left: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error at the hinge, back left")
+    mount_error_back_right: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error at the hinge, back right")
     # Servos.
-    servo_gain: float = _p(20.0, "N*m/rad", 5.0, 50.0, "proportional gain of the flipper position servo")
-    servo_damping: float = _p(0.02, "N*m*s/rad", 0.0, 1.0, "derivative gain of the flipper servo")
-    servo_torque_limit: float = _p(10.0, "N*m", 5.0, 20.0, "servo torque limit")
+    servo_gain: float = _p(30.0, "N*m/rad", 5.0, 100.0, "proportional gain of the flipper position servo")
+    servo_damping: float = _p(0.6, "N*m*s/rad", 0.05, 3.0, "derivative gain of the flipper servo")
+    servo_torque_limit: float = _p(10.0, "N*m", 2.0, 20.0, "servo torque limit")
+    servo_speed_limit: float = _p(25.0, "rad/s", 8.0, 40.0, "largest speed of the servo's target")
     # Water.
     water_density: float = _p(999.97, "kg/m^3", 990.0, 1030.0, "water density (fresh 999.97, sea ~1025)")
-    current_x: float = _p(0.0, "m/s", -0.3, 0.3, "water current, world x")
-    current_y: float = _p(0.0, "m/s", -0.3, 0.3, "water current, world y")
-    current_z: float = _p(0.0, "m/s", -0.3, 0.3, "water current, world z")
+    current_x: float = _p(0.0, "m/s", -0.3, 0.3, "mean water current, world x")
+    current_y: float = _p(0.0, "m/s", -0.3, 0.3, "mean water current, world y")
+    current_z: float = _p(0.0, "m/s", -0.3, 0.3, "mean water current, world z")
+    gust_std: float = _p(0.0, "m/s", 0.0, 0.3, "standard deviation of the gust (OU) on each current axis")
+    gust_time: float = _p(5.0, "s", 0.5, 60.0, "correlation time of the gust (OU process)")
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -159,7 +190,11 @@ class HydroParams:
         """Per-flipper thrust gain factor of ``flipper``."""
         return getattr(self, f"thrust_scale_{flipper}")
 
+    def mount_error(self, flipper: str) -> float:
+        """Angle of ``flipper``'s plate relative to its hinge's zero, radians (tip down positive)."""
+        return getattr(self, f"mount_error_{flipper}")
+
     @property
     def current(self) -> tuple[float, float, float]:
-        """Water current velocity, world frame, m/s."""
+        """Mean water current velocity, world frame, m/s."""
         return (self.current_x, self.current_y, self.current_z)

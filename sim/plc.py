@@ -2,12 +2,17 @@
 
 A command for one flipper is ``u = (A, f, phi, b)``: the servo tracks the position target
 
-    phi_i(t) = A * sin(2 * pi * f * t + phi) + b        (radians)
+    theta(t) = A * sin(psi(t) + phi) + b        (radians),    d psi / dt = 2 * pi * f
 
-where ``t`` is the time in seconds since the command started (so a command is Markov: its effect does not
-depend on when in the episode it is issued). A command holds until the next one, one control period
-later. Positive angles turn the flipper tip down; ``b`` therefore also sets the direction of the
-flipper's average thrust (see :mod:`sim.hydro`).
+where ``psi`` is the flipper's oscillator phase. The phase is continuous across commands (it starts at 0
+at reset and advances at the commanded frequency), so a held command flaps as one smooth sinusoid, and a
+change of frequency does not jump the flipper. A change of amplitude, phase or offset moves the target,
+and the servo's speed limit (``HydroParams.servo_speed_limit``, :func:`sim.hydro_plugin.slew_limit`) turns
+that step into a ramp: no command jumps the flipper. The oscillator phase is state the next period
+depends on; the swimmer puts it in the learner's state (``<flipper>_phase``, an angle, unwrapped:
+``sim.sensors.swimmer_state_space``) so that the state stays Markov. A command holds until the next one,
+one control period later. Positive angles turn the flipper tip down; ``b`` therefore also sets the
+direction of the flipper's average thrust (see :mod:`sim.hydro`).
 """
 
 from __future__ import annotations
@@ -86,9 +91,10 @@ def plc_command_phases(command_space: CommandSpace, period: float) -> list[tuple
     """``(frequency index, phase index, period)`` of every flipper in a PLC command space: the GP input
     option ``dynamics_models.GPDynamicsModel(command_phases=...)``.
 
-    Each command restarts its oscillation, so a flipper reaches the phase ``2 pi f period + phi`` at the
-    next control instant, and its angle there is ``A sin(that) + b`` (servo lag aside): a function of the
-    command too fast in ``f`` for a GP to learn from ``f`` itself.
+    A flipper whose oscillator phase is ``psi`` at a control instant reaches the phase ``psi + 2 pi f period
+    + phi`` at the next, and its angle there is ``A sin(that) + b`` (servo lag aside): a function of the
+    command too fast in ``f`` for a GP to learn from ``f`` itself. These features give it ``2 pi f period +
+    phi``; the state's ``<flipper>_phase`` entries give it ``psi``.
 
     Args:
         command_space: names ``"<flipper>.<field>"`` (:func:`plc_command_space`).
@@ -126,20 +132,32 @@ def commands_from_mapping(
     return u
 
 
-def servo_targets(command: np.ndarray, n_flippers: int, times: np.ndarray) -> np.ndarray:
-    """Position targets of every active flipper over one period.
+def servo_targets(
+    command: np.ndarray, n_flippers: int, times: np.ndarray, oscillator_phase: np.ndarray | None = None
+) -> np.ndarray:
+    """Position targets of every active flipper over one period (before the speed limit).
 
     Args:
         command: `4 * n_flippers` command vector.
         n_flippers: number of active flippers.
         times: `n` times, seconds since the command started.
+        oscillator_phase: `n_flippers` oscillator phases ``psi`` when the command starts, radians
+            (None: 0).
 
     Returns:
         `n x n_flippers` targets, radians.
     """
     u = command.reshape(n_flippers, 4)
     amp, freq, phase, offset = u[:, 0], u[:, 1], u[:, 2], u[:, 3]
-    return amp * np.sin(2 * np.pi * freq * times[:, None] + phase) + offset
+    psi0 = 0.0 if oscillator_phase is None else np.asarray(oscillator_phase)
+    return amp * np.sin(psi0 + 2 * np.pi * freq * times[:, None] + phase) + offset
+
+
+def advance_phase(command: np.ndarray, n_flippers: int, oscillator_phase: np.ndarray, seconds: float
+                  ) -> np.ndarray:
+    """Oscillator phases after holding ``command`` for ``seconds`` (unwrapped), radians, `n_flippers`."""
+    freq = command.reshape(n_flippers, 4)[:, 1]
+    return oscillator_phase + 2 * np.pi * freq * seconds
 
 
 def check_command(command: np.ndarray, active_flippers: Sequence[str]) -> np.ndarray:

@@ -20,6 +20,7 @@ positions. The data from these sensors forms the state-space"):
  5    yaw           rad     angle, ZYX Euler, unwrapped, 0 at reset
  6    depth         m       below the surface, from pressure
  7..  <f>_encoder   rad     flipper f's hinge angle, one per active flipper, model order
+ ..   <f>_phase     rad     flipper f's PLC oscillator phase (an angle, unwrapped), one per active flipper
  ..   surge_velocity m/s    velocity log, body x (only with ``velocity=True``)
  ..   sway_velocity  m/s    velocity log, body y
  ..   heave_velocity m/s    velocity log, body z
@@ -69,42 +70,65 @@ def encoder_name(flipper: str) -> str:
     return f"{flipper}_encoder"
 
 
-def swimmer_state_space(flippers: Sequence[str], *, encoders: bool = True, velocity: bool = False
-                        ) -> StateSpace:
+def phase_name(flipper: str) -> str:
+    """State entry name of a flipper's PLC oscillator phase (``"back_left_phase"``)."""
+    return f"{flipper}_phase"
+
+
+def swimmer_state_space(
+    flippers: Sequence[str], *, encoders: bool = True, phases: bool = True, velocity: bool = False
+) -> StateSpace:
     """The learner's state of a swimmer whose commands drive ``flippers`` (in model order).
 
     Args:
         flippers: the active flippers, in model order.
         encoders: append one encoder angle per active flipper (rad, not an angle entry: a hinge angle
             within ±(pi/2 + 1) never wraps); False: no encoders.
+        phases: then append one PLC oscillator phase per active flipper (rad, an angle entry, unwrapped:
+            the command's oscillation continues from it, ``sim.plc``); False: none (the state is then not
+            Markov in the flippers' motion).
         velocity: then append the velocity log's :data:`VELOCITY_NAMES` (m/s).
 
     Returns:
-        ``BODY_STATE`` (7 entries), then ``<flipper>_encoder`` for each flipper when ``encoders``, then the
-        three velocities when ``velocity``.
+        ``BODY_STATE`` (7 entries), then ``<flipper>_encoder`` for each flipper when ``encoders``, then
+        ``<flipper>_phase`` when ``phases``, then the three velocities when ``velocity``.
     """
-    if not encoders and not velocity:
+    if not encoders and not phases and not velocity:
         return BODY_STATE
     enc = tuple(encoder_name(f) for f in flippers) if encoders else ()
+    pha = tuple(phase_name(f) for f in flippers) if phases else ()
     vel = VELOCITY_NAMES if velocity else ()
+    first_phase = BODY_STATE.dim + len(enc)
     return StateSpace(
-        names=BODY_STATE.names + enc + vel,
-        units=BODY_STATE.units + ("rad",) * len(enc) + ("m/s",) * len(vel),
-        angle_indices=BODY_STATE.angle_indices,
+        names=BODY_STATE.names + enc + pha + vel,
+        units=BODY_STATE.units + ("rad",) * (len(enc) + len(pha)) + ("m/s",) * len(vel),
+        angle_indices=BODY_STATE.angle_indices + tuple(range(first_phase, first_phase + len(pha))),
     )
 
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """Noise and latency of the swimmer's sensors.
+    """Noise, slow errors and latency of the swimmer's sensors.
+
+    Each reading is the true value, plus white noise (``*_noise``), plus a slowly varying error that is
+    the same from period to period (:class:`SensorErrors`): a gyro bias, drawn per episode and drifting as a
+    random walk, and the attitude estimator's error (roll and pitch: a Gauss-Markov error, as an estimator
+    that levels on gravity has; yaw: a random walk, as an estimator without a heading reference has). These
+    slow errors are hidden state for a learner (they are not in the state vector). The whole observation is
+    ``latency`` old.
 
     Args:
         orientation_noise: standard deviation of roll, pitch and yaw, radians.
         gyro_noise: standard deviation of each angular rate, rad/s.
         depth_noise: standard deviation of depth, metres.
         encoder_noise: standard deviation of each flipper encoder, radians.
-        velocity_noise: standard deviation of each velocity-log reading, m/s.
         latency: age of every reading when it is returned, seconds (at most one control period).
+        velocity_noise: standard deviation of each velocity-log reading, m/s.
+        gyro_bias_std: standard deviation of each gyro axis's bias at the start of an episode, rad/s.
+        gyro_bias_walk: random walk of the gyro bias, rad/s per square-root second.
+        attitude_error_std: stationary standard deviation of the roll and pitch estimates' error, radians.
+        attitude_error_time: correlation time of that error, seconds.
+        yaw_drift: random walk of the yaw estimate's error, radians per square-root second.
     """
 
     orientation_noise: float = 0.01
@@ -113,24 +137,73 @@ class SensorConfig:
     encoder_noise: float = 0.002
     latency: float = 0.0
     velocity_noise: float = 0.01
+    gyro_bias_std: float = 0.002
+    gyro_bias_walk: float = 0.0002
+    attitude_error_std: float = 0.005
+    attitude_error_time: float = 10.0
+    yaw_drift: float = 0.001
 
     def __post_init__(self) -> None:
         for name in ("orientation_noise", "gyro_noise", "depth_noise", "encoder_noise", "latency",
-                     "velocity_noise"):
+                     "velocity_noise", "gyro_bias_std", "gyro_bias_walk", "attitude_error_std", "yaw_drift"):
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise ConfigError(f"SensorConfig.{name} = {value!r}; it must be finite and >= 0")
+        if not np.isfinite(self.attitude_error_time) or self.attitude_error_time <= 0:
+            raise ConfigError(
+                f"SensorConfig.attitude_error_time = {self.attitude_error_time!r}; it must be finite and > 0 s"
+            )
 
-    def state_noise(self, n_encoders: int = 0, velocity: bool = False) -> np.ndarray:
-        """Per-entry noise standard deviation of the learner's state, shape `7 + n_encoders (+ 3)`.
+    def state_noise(self, n_encoders: int = 0, velocity: bool = False, n_phases: int = 0) -> np.ndarray:
+        """Per-entry white-noise standard deviation of the learner's state, shape
+        `7 + n_encoders + n_phases (+ 3)`.
 
         Args:
             n_encoders: encoder entries after :data:`BODY_STATE` (0: the body state alone).
             velocity: the three velocity-log entries follow.
+            n_phases: oscillator-phase entries after the encoders (the controller's own, noise-free).
         """
         g, o = self.gyro_noise, self.orientation_noise
         vel = [self.velocity_noise] * len(VELOCITY_NAMES) if velocity else []
-        return np.array([g, g, g, o, o, o, self.depth_noise] + [self.encoder_noise] * int(n_encoders) + vel)
+        return np.array(
+            [g, g, g, o, o, o, self.depth_noise] + [self.encoder_noise] * int(n_encoders) + [0.0] * int(n_phases)
+            + vel
+        )
+
+    def initial_error_std(self) -> np.ndarray:
+        """Standard deviation of the slow errors of the body state at reset, shape `7`."""
+        b, a = self.gyro_bias_std, self.attitude_error_std
+        return np.array([b, b, b, a, a, 0.0, 0.0])
+
+
+class SensorErrors:
+    """The slow errors of one episode's body-state readings (:class:`SensorConfig`), shape `7`.
+
+    Args:
+        config: their sizes.
+    """
+
+    def __init__(self, config: SensorConfig) -> None:
+        self.config = config
+        self.value = np.zeros(BODY_STATE.dim)
+        self._rng = np.random.default_rng()
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Draw the errors at the start of an episode (the gyro bias and the attitude error)."""
+        self._rng = rng
+        self.value = self.config.initial_error_std() * rng.normal(size=BODY_STATE.dim)
+
+    def advance(self, seconds: float) -> np.ndarray:
+        """Let the errors evolve for ``seconds``; returns them (gyro bias rad/s x3, roll, pitch, yaw
+        errors rad, depth 0)."""
+        c = self.config
+        xi = self._rng.normal(size=6)
+        root = np.sqrt(seconds)
+        self.value[0:3] += c.gyro_bias_walk * root * xi[0:3]
+        keep = np.exp(-seconds / c.attitude_error_time)
+        self.value[3:5] = self.value[3:5] * keep + c.attitude_error_std * np.sqrt(1 - keep**2) * xi[3:5]
+        self.value[5] += c.yaw_drift * root * xi[5]
+        return self.value
 
 
 def quat_to_euler(quat: np.ndarray) -> np.ndarray:

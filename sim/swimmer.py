@@ -4,40 +4,29 @@ Physics, task and observation are separate: this module holds the physics (model
 simulation) and the :class:`SwimmerRobot` that exposes it through :class:`sim.interface.Robot`; sensors
 are in :mod:`sim.sensors`, tasks in :mod:`sim.tasks`.
 
-How the hydrodynamics enter the model (everything runs natively inside MuJoCo; Python only prepares one
-control period's controls and reads the result):
+Everything runs natively inside MuJoCo: Python prepares one control period's servo controls (and the
+water's gust for the period) and reads the result. The water is the passive-force plugin
+``swimgait.hydrodynamics`` (:mod:`sim.hydro_plugin`; equations in ``sim/models/aqua/README.md``):
 
-- **Quadratic drag** (body): MuJoCo's inertia-box fluid model. It applies ``-2 rho r_j r_k |v_i| v_i``
-  per body axis for the box ``2r`` equivalent to the body's inertia, i.e. drag coefficient 1 on that box.
-  The hull's inertia is set so that its equivalent box has, on each face, ``2 rho r_j r_k =
-  0.5 rho Cd_i A_i`` with ``A_i`` the real face area (0.64 x 0.21 x 0.12 m). Rotational quadratic drag
-  follows from the same box (about 0.03 / 1.3 / 0.65 N m s^2 at the defaults).
-- **Mass and inertia**: the hull carries as much of the 16.4 kg as its drag box allows; the rest sits in
-  the buoyancy body. Whatever rigid inertia the drag box does not give, plus the added inertia, is
-  free-joint armature about the body axes (part of the mass matrix: no explicit added-mass instability).
-- **Added mass** (translational): free-joint armature. MuJoCo's free-joint translation is in world
-  axes, so the body-frame added-mass tensor ``R diag(m_a) R^T`` is projected on its diagonal and refreshed
-  at every control period (exact when the body axes are aligned with the world's; off-diagonal terms
-  are dropped).
-- **Linear damping**: surge/sway/heave by site actuators with force ``d (v_current - v)`` in body axes;
-  roll/pitch/yaw by free-joint damping (implicit in MuJoCo's integrators).
-- **Buoyancy**: ``gravcomp`` on a small body at the centre of buoyancy, lifting weight + net buoyancy;
-  its height above the centre of gravity gives the righting moment.
-- **Flippers**: hinge joints tracked by position servos (gain, damping, torque limit) at the 1 ms physics
-  step; plate drag by the inertia-box fluid model on each flipper; **thrust** by the average-thrust model
-  of REFERENCE section 2, ``T = gain_i * thrust_gain * A^ea * f^ef`` along the flipper's mean direction
-  ``(cos b, 0, sin b)`` at the hip, through actuators with first-order dynamics (the thrust lag). MuJoCo's
-  fluid model is not the thrust source (it predicts no or backward net thrust for oscillating fins).
-- **Current**: MuJoCo's ``wind`` (fluid velocity seen by the drag model) and the damping actuators'
-  reference velocity (projected into body axes once per period).
+- **Rigid body**: hull 16.4 kg with a uniform box's inertia, its centre of gravity ballasted
+  ``buoyancy_height`` below the hull's volume centre (and ``cg_offset_x`` ahead of it); flippers 0.065 kg.
+- **Added mass and inertia**: free-joint armature (in the mass matrix: no explicit added-mass
+  instability). Rotational armature is about the body axes (exact); MuJoCo's free-joint translation is in
+  world axes, so the body-frame tensor ``R diag(m_a) R^T`` is projected on its diagonal at every control
+  period (exact when the body axes are aligned with the world's). The Coriolis-centripetal added-mass
+  terms (Munk moment) are in the plugin, with the same coefficients.
+- **Damping, hydrostatics, free surface, plates, thrust**: the plugin.
+- **Servos**: a PD servo with velocity and inertia feedforward of a speed-limited target (the PLC of
+  :mod:`sim.plc`), torque-limited; the hinge carries the motor's armature and the water the plate moves.
 
 Inactive flippers have no joint and no body: they are plates welded to the hull at their hold angle (their
-mass joins the hull's; their drag is part of the hull's drag coefficients).
+mass joins the hull's; the plugin's plate forces act on them too).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -53,11 +42,14 @@ from mujoco import rollout as mj_rollout  # noqa: E402
 from sim.errors import ConfigError, SimulationDivergedError
 from sim.hydro import FLIPPERS, HydroParams
 from sim.interface import CommandSpace, Robot, StateSpace
-from sim.plc import check_command, plc_command_space, servo_targets, validate_flippers
+from sim import hydro_plugin
+from sim.hydro_plugin import slew_limit
+from sim.plc import advance_phase, check_command, plc_command_space, servo_targets, validate_flippers
 from sim.sensors import (
     BODY_STATE,
     VELOCITY_NAMES,
     SensorConfig,
+    SensorErrors,
     encoder_name,
     euler_to_quat,
     quat_to_euler,
@@ -75,13 +67,40 @@ HULL_SIZE = (0.64, 0.21, 0.12)
 HULL_MASS = 16.4
 """Shell plus hips, kg (flippers, 0.065 kg each, are their own bodies)."""
 HULL_RIGID_INERTIA = (0.080, 0.579, 0.620)
-"""Rigid inertia of the hull about its centre of gravity, kg m^2 (uniform 16.4 kg box, REFERENCE 1)."""
+"""Rigid inertia of the hull about its centre of gravity, kg m^2 (uniform 16.4 kg box, reference 1)."""
 FLIPPER_MASS = 0.065
 FLIPPER_PLATE = (0.16, 0.05, 0.003)
-"""Flipper plate, metres (length x chord x thickness); its centre is 0.088 m behind the hinge."""
-BUOYANCY_BODY_MIN_MASS = 0.05
+"""Flipper plate, metres (length x chord x thickness)."""
+PLATE_OFFSET = 0.088
+"""Distance from the hinge to the plate's centre, metres."""
+TIP_RADIUS = PLATE_OFFSET + FLIPPER_PLATE[0] / 2
+"""Distance from the hinge to the plate's tip, metres."""
+MOTOR_ARMATURE = 0.002
+"""Reflected rotor inertia of a flipper motor, kg m^2."""
+
+
+def plate_added_inertia(water_density: float) -> float:
+    """Added inertia of a flipper plate about its hinge, kg m^2.
+
+    Strip theory: each strip of the plate (chord ``c``) carries the water of a flat plate moving normal to
+    itself, ``rho pi c^2 / 4`` per metre, at its radius ``r``: ``rho pi c^2 / 4 * (r1^3 - r0^3) / 3``.
+    """
+    length, chord, _ = FLIPPER_PLATE
+    r0, r1 = PLATE_OFFSET - length / 2, PLATE_OFFSET + length / 2
+    return water_density * np.pi * chord**2 / 4 * (r1**3 - r0**3) / 3
+
+
+def hinge_inertia(water_density: float) -> float:
+    """Inertia the servo moves about a hinge (plate, rotor and entrained water), kg m^2."""
+    length, chord, thick = FLIPPER_PLATE
+    plate = FLIPPER_MASS * (PLATE_OFFSET**2 + (length**2 + thick**2) / 12)
+    return plate + MOTOR_ARMATURE + plate_added_inertia(water_density)
+
 
 _STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
+_GUST = slice(hydro_plugin.INDEX["gust_x"], hydro_plugin.INDEX["gust_x"] + 3)
+_GUST_RATE = slice(hydro_plugin.INDEX["gust_rate_x"], hydro_plugin.INDEX["gust_rate_x"] + 3)
+_GUST_T0 = hydro_plugin.INDEX["gust_t0"]
 
 
 def control_steps(control_period: float, timestep: float) -> int:
@@ -119,6 +138,9 @@ class SwimmerConfig:
         initial_rate_std: standard deviation of the initial angular rates, rad/s.
         encoders_in_state: the learner's state ends with the active flippers' encoder angles (the paper's
             state, ``sim.sensors.swimmer_state_space``); False: roll/pitch/yaw rates, angles and depth only.
+        phases_in_state: the learner's state then holds the active flippers' PLC oscillator phases
+            (``<flipper>_phase``, angles; :mod:`sim.plc`): the next period's flapping continues from them, so
+            without them the state is not Markov.
         velocity_in_state: the learner's state then ends with the body-frame surge, sway and heave velocity
             of a velocity log (``sim.sensors.VELOCITY_NAMES``, m/s; not on Aqua, so not the paper's state).
     """
@@ -132,6 +154,7 @@ class SwimmerConfig:
     initial_attitude_std: float = 0.02
     initial_rate_std: float = 0.02
     encoders_in_state: bool = True
+    phases_in_state: bool = True
     velocity_in_state: bool = False
 
     def __post_init__(self) -> None:
@@ -150,35 +173,33 @@ class SwimmerConfig:
         return control_steps(self.control_period, self.timestep)
 
 
-def _drag_box_half_sizes(hydro: HydroParams) -> np.ndarray:
-    """Half-sizes ``r`` of the box whose MuJoCo inertia-box drag matches the hull's drag coefficients."""
-    rho = hydro.water_density
-    length, width, height = HULL_SIZE
-    coef = np.array([hydro.drag_coef_surge, hydro.drag_coef_sway, hydro.drag_coef_heave])
-    area = np.array([width * height, length * height, length * width])
-    p = 0.5 * rho * coef * area / (2 * rho)  # p_i = r_j * r_k
-    rx = np.sqrt(p[1] * p[2] / p[0])
-    return np.array([rx, p[2] / rx, p[1] / rx])
-
-
-def _box_inertia(mass: float, half: np.ndarray) -> np.ndarray:
-    a2 = (2 * half) ** 2
+def _box_inertia(mass: float, size: Sequence[float]) -> np.ndarray:
+    """Inertia of a uniform box of full ``size`` (metres) about its centre, kg m^2."""
+    a2 = np.asarray(size, dtype=float) ** 2
     return mass / 12.0 * np.array([a2[1] + a2[2], a2[0] + a2[2], a2[0] + a2[1]])
 
 
 @dataclass
 class MassLayout:
-    """How the robot's mass and inertia are split between bodies and armature (for inspection/tests)."""
+    """Masses, centre of gravity and displaced volume of the built robot (for inspection and tests).
+
+    Positions are in the hull frame (origin: the hull box's centre, the centre of the hull's volume).
+    """
 
     hull_mass: float
-    hull_inertia: np.ndarray
+    """Hull body mass (shell, hips and welded plates), kg."""
     hull_com: np.ndarray
-    drag_half_sizes: np.ndarray
-    buoyancy_mass: float
-    buoyancy_pos: np.ndarray
-    angular_armature: np.ndarray
+    """Hull body's centre of mass, metres."""
+    hull_inertia: np.ndarray
+    """Hull body's diagonal inertia about its centre of mass, kg m^2."""
     total_mass: float
-    buoyancy_force: float
+    """The whole robot, kg."""
+    hull_volume: float
+    """Water the hull displaces when submerged, m^3."""
+    plate_buoyancy: float
+    """Buoyant force on each flipper plate when submerged, newtons."""
+    centre_of_gravity: np.ndarray
+    """The whole robot's centre of gravity, flippers at 0 rad (inactive ones at their hold angle), metres."""
 
 
 HIP_POSITIONS: dict[str, tuple[float, float, float]] = {
@@ -189,62 +210,62 @@ HIP_POSITIONS: dict[str, tuple[float, float, float]] = {
     "back_left": (-0.254, 0.162, 0.0),
     "back_right": (-0.254, -0.162, 0.0),
 }
-"""Hinge positions in the hull frame, metres (REFERENCE section 1)."""
+"""Hinge positions in the hull frame, metres (reference section 1)."""
 
 
 def _plate_centre(flipper: str, angle: float) -> np.ndarray:
     """Centre of a flipper plate at hinge ``angle`` (rad, tip down positive), hull frame, metres."""
     hip = np.array(HIP_POSITIONS[flipper])
-    return hip + 0.088 * np.array([-np.cos(angle), 0.0, -np.sin(angle)])
+    return hip + PLATE_OFFSET * np.array([-np.cos(angle), 0.0, -np.sin(angle)])
 
 
 def mass_layout(hydro: HydroParams, config: SwimmerConfig | None = None) -> MassLayout:
-    """Compute the mass split described in the module docstring.
+    """Ballast the robot: place the hull's centre of mass and size its volume.
 
-    Active flippers are bodies of their own (counted at angle 0 for the centre of gravity); inactive
-    flippers are welded plates whose mass joins the hull.
+    The hull's centre of mass is placed so that, with the flippers at 0 rad (inactive ones at their hold
+    angle), the robot's restoring moment for a small tilt is that of a centre of buoyancy
+    ``buoyancy_height`` above the centre of gravity (``total weight * buoyancy_height`` per radian), and so
+    that it trims level, with the centre of gravity ``cg_offset_x`` ahead of the centre of buoyancy. Each
+    plate's buoyancy is its weight plus ``flipper_net_buoyancy``; the hull displaces the rest of the
+    robot's weight plus ``net_buoyancy``.
     """
     config = config or SwimmerConfig()
     inactive = [f for f in FLIPPERS if f not in config.active_flippers]
-    half = _drag_box_half_sizes(hydro)
-    unit = _box_inertia(1.0, half)
-    plates = np.array([_plate_centre(f, config.inactive_angle) for f in inactive]).reshape(-1, 3)
-    plate_inertia = FLIPPER_MASS * np.array(
-        [
-            np.sum(plates[:, 1] ** 2 + plates[:, 2] ** 2),
-            np.sum(plates[:, 0] ** 2 + plates[:, 2] ** 2),
-            np.sum(plates[:, 0] ** 2 + plates[:, 1] ** 2),
-        ]
-    )
-    needed = (
-        np.array(HULL_RIGID_INERTIA)
-        + plate_inertia
-        + np.array([hydro.added_inertia_roll, hydro.added_inertia_pitch, hydro.added_inertia_yaw])
-    )
-    drag_mass = float(min(HULL_MASS - BUOYANCY_BODY_MIN_MASS, np.min(needed / unit)))
-    hull_inertia = _box_inertia(drag_mass, half)
-    buoy_mass = HULL_MASS - drag_mass
-    hull_mass = drag_mass + len(inactive) * FLIPPER_MASS
+    angles = {f: (config.inactive_angle if f in inactive else 0.0) + hydro.mount_error(f) for f in FLIPPERS}
+    plates = np.array([_plate_centre(f, angles[f]) for f in FLIPPERS])
     total = HULL_MASS + len(FLIPPERS) * FLIPPER_MASS
-    active_plates = np.array([_plate_centre(f, 0.0) for f in config.active_flippers])
-    first_moment = FLIPPER_MASS * (plates.sum(axis=0) + active_plates.sum(axis=0))
-    cg = first_moment / total  # hull's own drag-box mass sits at the origin
-    h = hydro.buoyancy_height
-    buoy_pos = np.array([cg[0], 0.0, cg[2] + h])
-    # Hull centre of mass: drag-box mass at the origin, welded plates at theirs, then shifted so the
-    # whole robot's centre of gravity sits directly below the buoyancy body by h.
-    hull_com = (FLIPPER_MASS * plates.sum(axis=0)) / hull_mass if inactive else np.zeros(3)
-    hull_com = hull_com - np.array([0.0, 0.0, buoy_mass * h / hull_mass])
+    weight = total * GRAVITY
+    shell_weight = HULL_MASS * GRAVITY
+    net = hydro.flipper_net_buoyancy
+    # Moments of the vertical forces about the hull origin (the hull volume's buoyancy acts there; each
+    # plate's weight and buoyancy, net `net`, at its centre; the shell's weight at its centre of mass):
+    #   restoring per radian of tilt:  net * sum(z_p) - W_shell * z_shell = W * buoyancy_height
+    #   trim:                          W_shell * x_shell - net * sum(x_p) = W * cg_offset_x
+    shell_com = np.array([
+        (weight * hydro.cg_offset_x + net * plates[:, 0].sum()) / shell_weight,
+        0.0,
+        (net * plates[:, 2].sum() - weight * hydro.buoyancy_height) / shell_weight,
+    ])
+    welded = np.array([plates[FLIPPERS.index(f)] for f in inactive]).reshape(-1, 3)
+    hull_mass = HULL_MASS + len(inactive) * FLIPPER_MASS
+    hull_com = (HULL_MASS * shell_com + FLIPPER_MASS * welded.sum(axis=0)) / hull_mass
+
+    def parallel(mass: float, d: np.ndarray) -> np.ndarray:
+        return mass * np.array([d[1] ** 2 + d[2] ** 2, d[0] ** 2 + d[2] ** 2, d[0] ** 2 + d[1] ** 2])
+
+    inertia = np.array(HULL_RIGID_INERTIA, dtype=float) + parallel(HULL_MASS, shell_com - hull_com)
+    for p in welded:
+        inertia += parallel(FLIPPER_MASS, p - hull_com)
+    plate_buoyancy = FLIPPER_MASS * GRAVITY + net
+    hull_buoyancy = weight + hydro.net_buoyancy - len(FLIPPERS) * plate_buoyancy
     return MassLayout(
         hull_mass=hull_mass,
-        hull_inertia=hull_inertia,
         hull_com=hull_com,
-        drag_half_sizes=half,
-        buoyancy_mass=buoy_mass,
-        buoyancy_pos=buoy_pos,
-        angular_armature=np.maximum(needed - hull_inertia, 0.0),
+        hull_inertia=inertia,
         total_mass=total,
-        buoyancy_force=total * GRAVITY + hydro.net_buoyancy,
+        hull_volume=hull_buoyancy / (hydro.water_density * GRAVITY),
+        plate_buoyancy=plate_buoyancy,
+        centre_of_gravity=(HULL_MASS * shell_com + FLIPPER_MASS * plates.sum(axis=0)) / total,
     )
 
 
@@ -253,26 +274,90 @@ def _flipper_quat(angle: float) -> list[float]:
     return [float(np.cos(angle / 2)), 0.0, float(-np.sin(angle / 2)), 0.0]
 
 
+def thrust_normaliser(exponent: float) -> float:
+    """``c_e`` with ``c_e * E[|2 pi A f cos(phi)|^e] = (A f)^e``: the plugin's thrust is ``gain * c_e *
+    |hinge speed|^e``, so that its cycle average over a sinusoidal flap is ``gain * (A f)^e``."""
+    mean_abs_cos = math.gamma((exponent + 1) / 2) / (math.sqrt(math.pi) * math.gamma(exponent / 2 + 1))
+    return 1.0 / ((2 * math.pi) ** exponent * mean_abs_cos)
+
+
+def plugin_parameters(hydro: HydroParams, layout: MassLayout) -> np.ndarray:
+    """The numeric ``swimgait_hydro`` for ``hydro`` (:data:`sim.hydro_plugin.PARAMS`)."""
+    rho = hydro.water_density
+    length, width, height = HULL_SIZE
+    faces = (width * height, length * height, length * width)
+    coefs = (hydro.drag_coef_surge, hydro.drag_coef_sway, hydro.drag_coef_heave)
+    values = {
+        "rho": rho,
+        "g": GRAVITY,
+        "hx": length / 2,
+        "hy": width / 2,
+        "hz": height / 2,
+        "volume": layout.hull_volume,
+        "am_u": hydro.added_mass_surge,
+        "am_v": hydro.added_mass_sway,
+        "am_w": hydro.added_mass_heave,
+        "ai_p": hydro.added_inertia_roll,
+        "ai_q": hydro.added_inertia_pitch,
+        "ai_r": hydro.added_inertia_yaw,
+        "coriolis": hydro.added_mass_coriolis,
+        "dl_u": hydro.linear_damping_surge,
+        "dl_v": hydro.linear_damping_sway,
+        "dl_w": hydro.linear_damping_heave,
+        "dl_p": hydro.rot_damping_roll,
+        "dl_q": hydro.rot_damping_pitch,
+        "dl_r": hydro.rot_damping_yaw,
+        "dq_u": 0.5 * rho * coefs[0] * faces[0],
+        "dq_v": 0.5 * rho * coefs[1] * faces[1],
+        "dq_w": 0.5 * rho * coefs[2] * faces[2],
+        "dq_p": hydro.rot_drag_roll,
+        "dq_q": hydro.rot_drag_pitch,
+        "dq_r": hydro.rot_drag_yaw,
+        "current_x": hydro.current_x,
+        "current_y": hydro.current_y,
+        "current_z": hydro.current_z,
+        "gust_x": 0.0,
+        "gust_y": 0.0,
+        "gust_z": 0.0,
+        "gust_rate_x": 0.0,
+        "gust_rate_y": 0.0,
+        "gust_rate_z": 0.0,
+        "gust_t0": 0.0,
+        "plate_cn": hydro.flipper_drag_coef,
+        "plate_buoyancy": layout.plate_buoyancy,
+        "thrust_gain": hydro.thrust_gain,
+        "thrust_exponent": hydro.thrust_exponent,
+        "thrust_norm": thrust_normaliser(hydro.thrust_exponent),
+        "thrust_j0": hydro.thrust_advance_limit,
+        "thrust_jexp": hydro.thrust_advance_exponent,
+        "thrust_lag": hydro.thrust_lag,
+        "tip_radius": TIP_RADIUS,
+    }
+    values.update({f"scale_{f}": hydro.thrust_scale(f) for f in FLIPPERS})
+    return hydro_plugin.parameter_vector(values)
+
+
 def build_model(hydro: HydroParams, config: SwimmerConfig) -> mujoco.MjModel:
     """Compile the swimmer's MuJoCo model for ``hydro`` and ``config``."""
+    hydro_plugin.load()
     spec = mujoco.MjSpec.from_file(str(SCENE_XML))
     active = set(config.active_flippers)
     hull = spec.body("aqua")
+    length, chord, thick = FLIPPER_PLATE
     for f in FLIPPERS:
         if f in active:
             continue
         # Inactive: no joint, no servo, no body: a welded plate on the hull (its mass is in the hull's).
         spec.delete(spec.actuator(f))
-        spec.delete(spec.actuator(f"{f}_thrust_x"))
-        spec.delete(spec.actuator(f"{f}_thrust_z"))
         spec.delete(spec.sensor(f"{f}_encoder"))
         spec.delete(spec.body(f"{f}_flipper"))
+        angle = config.inactive_angle + hydro.mount_error(f)
         hull.add_geom(
             name=f"{f}_plate",
             type=mujoco.mjtGeom.mjGEOM_BOX,
-            size=[FLIPPER_PLATE[0] / 2, FLIPPER_PLATE[1] / 2, FLIPPER_PLATE[2] / 2],
-            pos=_plate_centre(f, config.inactive_angle).tolist(),
-            quat=_flipper_quat(config.inactive_angle),
+            size=[length / 2, chord / 2, thick / 2],
+            pos=_plate_centre(f, angle).tolist(),
+            quat=_flipper_quat(angle),
             material="flipper",
             group=2,
             contype=0,
@@ -286,40 +371,24 @@ def build_model(hydro: HydroParams, config: SwimmerConfig) -> mujoco.MjModel:
     hull.mass = layout.hull_mass
     hull.inertia = layout.hull_inertia.tolist()
     hull.ipos = layout.hull_com.tolist()
-    buoy = spec.body("buoyancy")
-    buoy.pos = layout.buoyancy_pos.tolist()
-    buoy.explicitinertial = True
-    buoy.mass = layout.buoyancy_mass
-    buoy.gravcomp = layout.buoyancy_force / (layout.buoyancy_mass * GRAVITY)
-
-    length, chord, thick = FLIPPER_PLATE
-    half = np.array([length / 2, chord / 2 * hydro.flipper_drag_coef, thick / 2])
+    plate_inertia = _box_inertia(FLIPPER_MASS, FLIPPER_PLATE)
+    armature = MOTOR_ARMATURE + plate_added_inertia(hydro.water_density)
     for f in config.active_flippers:
         body = spec.body(f"{f}_flipper")
         body.explicitinertial = True
         body.mass = FLIPPER_MASS
-        body.ipos = [-0.088, 0.0, 0.0]
-        body.inertia = _box_inertia(FLIPPER_MASS, half).tolist()
-    for f in config.active_flippers:
+        body.ipos = (PLATE_OFFSET * np.array([-np.cos(hydro.mount_error(f)), 0, -np.sin(hydro.mount_error(f))])
+                     ).tolist()
+        body.inertia = plate_inertia.tolist()
+        plate = spec.geom(f"{f}_plate")
+        plate.pos = body.ipos
+        plate.quat = _flipper_quat(hydro.mount_error(f))
+        spec.joint(f).armature = armature
         act = spec.actuator(f)
-        act.gainprm[0] = hydro.servo_gain
+        act.gainprm[0] = 1.0
         act.biasprm[1] = -hydro.servo_gain
         act.biasprm[2] = -hydro.servo_damping
         act.forcerange = [-hydro.servo_torque_limit, hydro.servo_torque_limit]
-    for f in config.active_flippers:
-        for axis in ("x", "z"):
-            spec.actuator(f"{f}_thrust_{axis}").dynprm[0] = hydro.thrust_lag
-    for axis, d in zip(
-        "xyz",
-        (hydro.linear_damping_surge, hydro.linear_damping_sway, hydro.linear_damping_heave),
-        strict=True,
-    ):
-        act = spec.actuator(f"damping_{axis}")
-        act.gainprm[0] = d
-        act.biasprm[2] = -d
-
-    spec.option.density = hydro.water_density
-    spec.option.wind = list(hydro.current)
     spec.option.timestep = config.timestep
     spec.option.integrator = (
         mujoco.mjtIntegrator.mjINT_EULER
@@ -328,12 +397,13 @@ def build_model(hydro: HydroParams, config: SwimmerConfig) -> mujoco.MjModel:
     )
     spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
     model = spec.compile()
+    numeric = model.numeric(hydro_plugin.NUMERIC_NAME)
+    numeric.data[:] = plugin_parameters(hydro, layout)
     root = model.joint("root").dofadr[0]
-    model.dof_armature[root + 3 : root + 6] = layout.angular_armature
-    model.dof_damping[root + 3 : root + 6] = [
-        hydro.rot_damping_roll,
-        hydro.rot_damping_pitch,
-        hydro.rot_damping_yaw,
+    model.dof_armature[root + 3 : root + 6] = [
+        hydro.added_inertia_roll,
+        hydro.added_inertia_pitch,
+        hydro.added_inertia_yaw,
     ]
     model.dof_armature[root : root + 3] = [
         hydro.added_mass_surge,
@@ -348,10 +418,9 @@ class _Indices:
     root_qpos: int
     root_dof: int
     servo: np.ndarray
-    thrust_x: np.ndarray
-    thrust_z: np.ndarray
-    damping: np.ndarray
     flipper_qpos: np.ndarray
+    flipper_dof: np.ndarray
+    numeric: slice
     sensor_quat: slice
     sensor_gyro: slice
     sensor_pos: slice
@@ -365,14 +434,15 @@ def _indices(model: mujoco.MjModel, flippers: Sequence[str]) -> _Indices:
         return slice(adr, adr + n)
 
     enc0 = model.sensor(f"{flippers[0]}_encoder").adr[0]
+    num = model.numeric(hydro_plugin.NUMERIC_NAME)
+    adr = int(model.numeric_adr[num.id])
     return _Indices(
         root_qpos=model.joint("root").qposadr[0],
         root_dof=model.joint("root").dofadr[0],
         servo=np.array([model.actuator(f).id for f in flippers]),
-        thrust_x=np.array([model.actuator(f"{f}_thrust_x").id for f in flippers]),
-        thrust_z=np.array([model.actuator(f"{f}_thrust_z").id for f in flippers]),
-        damping=np.array([model.actuator(f"damping_{a}").id for a in "xyz"]),
         flipper_qpos=np.array([model.joint(f).qposadr[0] for f in flippers]),
+        flipper_dof=np.array([model.joint(f).dofadr[0] for f in flippers]),
+        numeric=slice(adr, adr + len(hydro_plugin.PARAMS)),
         sensor_quat=sens("orientation", 4),
         sensor_gyro=sens("angular_rate", 3),
         sensor_pos=sens("position", 3),
@@ -381,28 +451,12 @@ def _indices(model: mujoco.MjModel, flippers: Sequence[str]) -> _Indices:
     )
 
 
-def thrust_magnitude(hydro: HydroParams, flippers: Sequence[str], command: np.ndarray) -> np.ndarray:
-    """Average thrust of each active flipper for ``command``, newtons, shape `n_flippers`.
-
-    ``T_i = thrust_scale_i * thrust_gain * A^ea * f^ef`` (zero unless ``A * f > 0``).
-    """
-    u = command.reshape(len(flippers), 4)
-    amp, freq = u[:, 0], u[:, 1]
-    scale = np.array([hydro.thrust_scale(f) for f in flippers])
-    thrust = (
-        scale
-        * hydro.thrust_gain
-        * amp**hydro.thrust_exponent_amplitude
-        * freq**hydro.thrust_exponent_frequency
-    )
-    return np.where(amp * freq > 0, thrust, 0.0)
-
-
 @dataclass
 class _Period:
     """Everything one control period's rollout needs and returns."""
 
     controls: np.ndarray  # nstep x nu
+    command: np.ndarray | None = None
     states: np.ndarray | None = None  # nstep x nstate
     sensordata: np.ndarray | None = None  # nstep x nsensor
 
@@ -443,9 +497,11 @@ class SwimmerRobot(Robot):
         self._idx = _indices(self.model, self.flippers)
         encoders, velocity = self.config.encoders_in_state, self.config.velocity_in_state
         self.state_space: StateSpace = swimmer_state_space(
-            self.flippers, encoders=encoders, velocity=velocity
+            self.flippers, encoders=encoders, phases=self.config.phases_in_state, velocity=velocity
         )
         self._n_enc = len(self.flippers) if encoders else 0
+        self._n_phase = len(self.flippers) if self.config.phases_in_state else 0
+        self._phase = np.zeros(len(self.flippers))
         self.command_space: CommandSpace = plc_command_space(self.flippers)
         self.control_period = self.config.control_period
         self._nstep = self.config.steps_per_period
@@ -455,8 +511,13 @@ class SwimmerRobot(Robot):
         self._state = np.zeros(self._nstate)
         self._rng = np.random.default_rng()
         self._velocity_rng = np.random.default_rng()
+        self._gust_rng = np.random.default_rng()
+        self._gust = np.zeros(3)
+        self.sensor_errors = SensorErrors(self.sensor_config)
+        self._servo_target = np.zeros(len(self.flippers))
+        self._phase = np.zeros(len(self.flippers))
+        self._hinge_inertia = hinge_inertia(self.hydro.water_density)
         self._angles: np.ndarray | None = None  # unwrapped true (roll, pitch, yaw)
-        self._yaw0 = 0.0
         self._sensors: dict[str, float] = {}
         self._obs = np.zeros(self.state_space.dim)
         self._time = 0.0
@@ -471,10 +532,20 @@ class SwimmerRobot(Robot):
             attitude: ``(roll, pitch)`` in radians to start from instead of the random perturbation.
         """
         self._rng = np.random.default_rng(seed)
-        # the velocity log's noise has a stream of its own: the other readings do not depend on it
-        self._velocity_rng = np.random.default_rng(self._rng.bit_generator.seed_seq.spawn(1)[0])
+        # the velocity log's noise, the water's gusts and the sensors' slow errors have streams of their
+        # own: the other readings do not depend on them
+        velocity, gust, errors = self._rng.bit_generator.seed_seq.spawn(3)
+        self._velocity_rng = np.random.default_rng(velocity)
+        self._gust_rng = np.random.default_rng(gust)
+        self.sensor_errors.reset(np.random.default_rng(errors))
         cfg = self.config
         mujoco.mj_resetData(self.model, self.data)
+        self._gust = self.hydro.gust_std * self._gust_rng.normal(size=3)
+        params = self.model.numeric_data[self._idx.numeric]
+        params[_GUST] = 0.0
+        params[_GUST_RATE] = 0.0
+        self._servo_target = np.zeros(len(self.flippers))
+        self._phase = np.zeros(len(self.flippers))
         roll, pitch = self._rng.normal(0.0, cfg.initial_attitude_std, 2)
         if attitude is not None:
             roll, pitch = attitude
@@ -530,7 +601,8 @@ class SwimmerRobot(Robot):
         cfg = self.config
         mean = np.zeros(self.state_space.dim)
         mean[6] = cfg.start_depth
-        var = self.sensor_config.state_noise(self._n_enc, cfg.velocity_in_state) ** 2
+        var = self.sensor_config.state_noise(self._n_enc, cfg.velocity_in_state, self._n_phase) ** 2
+        var[: BODY_STATE.dim] += self.sensor_config.initial_error_std() ** 2
         var[0:3] += cfg.initial_rate_std**2
         var[3:5] += cfg.initial_attitude_std**2
         return mean, np.diag(var)
@@ -571,30 +643,44 @@ class SwimmerRobot(Robot):
         return mat.reshape(3, 3)
 
     def _prepare(self, command: np.ndarray) -> _Period:
-        """Validate the command and precompute the period's controls (and the added-mass projection)."""
+        """Validate the command and precompute the period's servo controls, the water's gust and the
+        added-mass projection."""
         u = check_command(command, self.flippers)
         n_f = len(self.flippers)
+        dt = self.config.timestep
+        hydro = self.hydro
+        target = servo_targets(u, n_f, self._times, self._phase)
+        self._phase = advance_phase(u, n_f, self._phase, self.control_period)
+        slew_limit(target, self._servo_target, hydro.servo_speed_limit, dt)
+        # feedforward of the target's speed and acceleration (one-sided at the ends of the period)
+        speed = np.gradient(target, dt, axis=0)
+        accel = np.gradient(speed, dt, axis=0)
         controls = np.zeros((self._nstep, self.model.nu))
-        controls[:, self._idx.servo] = servo_targets(u, n_f, self._times)
-        thrust = thrust_magnitude(self.hydro, self.flippers, u)
-        offset = u.reshape(n_f, 4)[:, 3]
-        controls[:, self._idx.thrust_x] = thrust * np.cos(offset)
-        controls[:, self._idx.thrust_z] = thrust * np.sin(offset)
-        rot = self._rotation()
-        controls[:, self._idx.damping] = rot.T @ np.array(self.hydro.current)
-        added = np.array(
-            [self.hydro.added_mass_surge, self.hydro.added_mass_sway, self.hydro.added_mass_heave]
+        controls[:, self._idx.servo] = (
+            hydro.servo_gain * target + hydro.servo_damping * speed + self._hinge_inertia * accel
         )
+        self._servo_target = target[-1].copy()
+        rot = self._rotation()
+        added = np.array([hydro.added_mass_surge, hydro.added_mass_sway, hydro.added_mass_heave])
         d = self._idx.root_dof
         self.model.dof_armature[d : d + 3] = np.einsum("ij,j,ij->i", rot, added, rot)
-        return _Period(controls)
+        if hydro.gust_std > 0:
+            keep = math.exp(-self.control_period / hydro.gust_time)
+            new = self._gust * keep + hydro.gust_std * math.sqrt(1 - keep**2) * self._gust_rng.normal(size=3)
+            params = self.model.numeric_data[self._idx.numeric]
+            params[_GUST] = self._gust
+            params[_GUST_RATE] = (new - self._gust) / self.control_period
+            params[_GUST_T0] = self._state[0]
+            self._gust = new
+        return _Period(controls, command=u)
 
     def _complete(self, period: _Period, states: np.ndarray, sensordata: np.ndarray) -> None:
         if not np.all(np.isfinite(states[-1])):
             bad = int(np.argmax(~np.all(np.isfinite(states), axis=1)))
             raise SimulationDivergedError(
                 f"{self.name}: physics diverged at t = {self._time + (bad + 1) * self.config.timestep:.3f} s "
-                f"(period {self._steps_taken}, step {bad}); check HydroParams {self.hydro.to_dict()}"
+                f"(period {self._steps_taken}, step {bad}) under command {period.command.tolist()}; "
+                f"check HydroParams {self.hydro.to_dict()}"
             )
         self._state = states[-1].copy()
         self.last_period_states = states  # `nstep x nstate` physics states of the period (for rendering)
@@ -616,11 +702,15 @@ class SwimmerRobot(Robot):
             [sensordata[k, idx.sensor_gyro], unwrapped[k], [-sensordata[k, idx.sensor_pos][2]]]
         )
         noise = self._rng.normal(0.0, 1.0, BODY_STATE.dim) * self.sensor_config.state_noise()
-        body = true + noise
+        if len(sensordata) > 1:  # a period has passed (not the reading at reset)
+            self.sensor_errors.advance(self.control_period)
+        body = true + noise + self.sensor_errors.value
         enc = sensordata[k, idx.sensor_encoders] + self._rng.normal(
             0.0, self.sensor_config.encoder_noise, len(self.flippers)
         )
         parts = [body, enc] if self._n_enc else [body]
+        if self._n_phase:
+            parts.append(self._phase.copy())
         self._sensors = dict(zip(BODY_STATE.names, body.tolist(), strict=True))
         self._sensors.update({encoder_name(f): float(v) for f, v in zip(self.flippers, enc, strict=True)})
         if self.config.velocity_in_state:
@@ -664,6 +754,9 @@ __all__ = [
     "build_model",
     "control_steps",
     "mass_layout",
+    "hinge_inertia",
+    "plate_added_inertia",
+    "plugin_parameters",
     "step_batch",
-    "thrust_magnitude",
+    "thrust_normaliser",
 ]

@@ -1,11 +1,16 @@
 <!--
-  Aqua-like hexapod swimmer (robot only; the water is in scene.xml).
+  Aqua-like hexapod swimmer (robot only; the still water it swims in is in scene.xml).
 
-  Frame: x forward, y left, z up; origin at the centre of gravity of the hull.
-  Dimensions and masses: REFERENCE.md section 1 (McGill aqua_description, Georgiades 2005).
-  Hydrodynamic quantities that calibration fits (drag box, added mass and inertia, buoyancy, damping,
-  thrust, servo gains) are written into this model at build time by sim/swimmer.py from HydroParams;
-  the values below are the placeholders they replace, so the file also loads on its own.
+  Frame: x forward, y left, z up; the hull body's origin is the centre of its box (the centre of
+  buoyancy); its centre of gravity sits below it by the ballast (HydroParams.buoyancy_height).
+  Dimensions and masses: docs/reference.md section 1 (McGill aqua_description, Georgiades 2005).
+
+  The water's forces are the plugin swimgait.hydrodynamics (hydrodynamics.c beside this file; equations
+  in README.md): buoyancy with a free surface, added-mass Coriolis terms, body damping, the plates'
+  blade-element forces and the flippers' thrust. Its parameters are the numeric swimgait_hydro, written
+  at build time by sim/swimmer.py from HydroParams, as are the masses, armatures and servo gains; the
+  values below are the source simulator's defaults with all six flippers active, so the file also loads
+  on its own (after sim.hydro_plugin.load() has registered the plugin).
 -->
 <mujoco model="aqua">
   <compiler angle="radian" autolimits="true"/>
@@ -20,25 +25,32 @@
         <geom group="3" contype="1" conaffinity="1"/>
       </default>
       <!-- One class per joint kind. Positive flipper angle turns the flipper tip down (axis -y). -->
+      <!-- armature: the motor's rotor (0.002) plus the water the plate carries (0.0031 kg m^2). -->
       <default class="flipper_hinge">
-        <joint type="hinge" axis="0 -1 0" range="-3.1416 3.1416" armature="0.002" damping="0.005"/>
+        <joint type="hinge" axis="0 -1 0" armature="0.0051"/>
       </default>
+      <!-- Servo with feedforward: torque = ctrl - kp * angle - kv * speed, ctrl = kp * target +
+           kv * target speed + inertia * target acceleration (sim.plc), clamped to the torque limit. -->
       <default class="flipper_servo">
-        <position kp="20" kv="0.02" forcerange="-10 10" ctrlrange="-3.1416 3.1416"/>
-      </default>
-      <!-- Thrust along a body axis at a hip, first-order lag (time constant dynprm, seconds). -->
-      <default class="thrust">
-        <general dyntype="filterexact" dynprm="0.1" gainprm="1" ctrlrange="-50 50" ctrllimited="true"/>
-      </default>
-      <!-- Body-frame linear damping against the water: force = d * (ctrl - v), ctrl = current. -->
-      <default class="damping">
-        <general gainprm="0" biastype="affine" biasprm="0 0 0" ctrlrange="-5 5" ctrllimited="true"/>
+        <general gainprm="1" biastype="affine" biasprm="0 -30 -0.6" forcerange="-10 10" ctrllimited="false"/>
       </default>
       <default class="flipper_plate">
         <geom type="box" size="0.08 0.025 0.0015" pos="-0.088 0 0" material="flipper"/>
       </default>
     </default>
   </default>
+
+  <extension>
+    <plugin plugin="swimgait.hydrodynamics">
+      <instance name="water"/>
+    </plugin>
+  </extension>
+
+  <custom>
+    <!-- The plugin's parameters, in the order of sim.hydro_plugin.PARAMS (generated; a test checks it). -->
+    <numeric name="swimgait_hydro" size="52"
+             data="2 52 999.97 9.81 0.32 0.105 0.06 0.01640049201 6.98 14.5 32.41 0.4 1.19 0.55 1 1 1 1 0.3 0.5 0.3 11.3396598 41.47075584 86.01341952 0.027 0.705 0.343 0 0 0 0 0 0 0 0 0 0 1.12 0.63765 0.33 1 0.25 0.5 1 0.1 0.168 1 1 1 1 1 1"/>
+  </custom>
 
   <asset>
     <material name="shell" rgba="0.95 0.75 0.1 1"/>
@@ -49,20 +61,14 @@
   <worldbody>
     <body name="aqua" pos="0 0 -2" childclass="aqua">
       <freejoint name="root"/>
-      <!-- Hull: its inertial is rewritten from HydroParams (the MuJoCo inertia-box fluid model reads
-           the hull's drag box from it; remaining rigid + added inertia goes to the root armature). -->
-      <inertial pos="0 0 0" mass="15.0" diaginertia="0.08 0.58 0.62"/>
+      <!-- Hull: shell and hips, 16.4 kg, a uniform box's inertia; the centre of gravity is placed
+           from HydroParams (ballast). Added mass and inertia are the root joint's armature. -->
+      <inertial pos="0 0 -0.002048" mass="16.4" diaginertia="0.080 0.579 0.620"/>
+      <plugin instance="water"/>
       <geom name="hull" class="collision" type="box" size="0.32 0.105 0.06" rgba="0.95 0.75 0.1 1"/>
       <geom name="hull_visual" class="visual" type="box" size="0.32 0.105 0.06"/>
       <geom name="nose_mark" class="visual" type="box" size="0.01 0.05 0.061" pos="0.31 0 0" material="mark"/>
       <site name="imu" pos="0 0 0"/>
-      <!-- Centre of buoyancy. Its gravcomp (> 1) lifts the whole robot from this point; it also carries
-           the ballast mass the hull's drag box cannot hold (its tiny inertia keeps its own drag negligible).
-           Hip masses are folded into the hull (hips are sites: thrust acts there). -->
-      <body name="buoyancy" pos="0 0 0.002" gravcomp="1">
-        <inertial pos="0 0 0" mass="0.05" diaginertia="1e-9 1e-9 1e-9"/>
-      </body>
-
       <site name="front_left_hip" pos="0.254 0.162 0"/>
       <body name="front_left_flipper" pos="0.254 0.162 0">
         <joint name="front_left" class="flipper_hinge"/>
@@ -97,30 +103,13 @@
   </worldbody>
 
   <actuator>
-    <!-- Servos, named to match their joints. -->
-    <position name="front_left" joint="front_left" class="flipper_servo"/>
-    <position name="front_right" joint="front_right" class="flipper_servo"/>
-    <position name="middle_left" joint="middle_left" class="flipper_servo"/>
-    <position name="middle_right" joint="middle_right" class="flipper_servo"/>
-    <position name="back_left" joint="back_left" class="flipper_servo"/>
-    <position name="back_right" joint="back_right" class="flipper_servo"/>
-    <!-- Average thrust of each oscillating flipper, body x and z components at its hip. -->
-    <general name="front_left_thrust_x" site="front_left_hip" gear="1 0 0 0 0 0" class="thrust"/>
-    <general name="front_left_thrust_z" site="front_left_hip" gear="0 0 1 0 0 0" class="thrust"/>
-    <general name="front_right_thrust_x" site="front_right_hip" gear="1 0 0 0 0 0" class="thrust"/>
-    <general name="front_right_thrust_z" site="front_right_hip" gear="0 0 1 0 0 0" class="thrust"/>
-    <general name="middle_left_thrust_x" site="middle_left_hip" gear="1 0 0 0 0 0" class="thrust"/>
-    <general name="middle_left_thrust_z" site="middle_left_hip" gear="0 0 1 0 0 0" class="thrust"/>
-    <general name="middle_right_thrust_x" site="middle_right_hip" gear="1 0 0 0 0 0" class="thrust"/>
-    <general name="middle_right_thrust_z" site="middle_right_hip" gear="0 0 1 0 0 0" class="thrust"/>
-    <general name="back_left_thrust_x" site="back_left_hip" gear="1 0 0 0 0 0" class="thrust"/>
-    <general name="back_left_thrust_z" site="back_left_hip" gear="0 0 1 0 0 0" class="thrust"/>
-    <general name="back_right_thrust_x" site="back_right_hip" gear="1 0 0 0 0 0" class="thrust"/>
-    <general name="back_right_thrust_z" site="back_right_hip" gear="0 0 1 0 0 0" class="thrust"/>
-    <!-- Body-frame linear damping (surge, sway, heave) at the centre of gravity. -->
-    <general name="damping_x" site="imu" gear="1 0 0 0 0 0" class="damping"/>
-    <general name="damping_y" site="imu" gear="0 1 0 0 0 0" class="damping"/>
-    <general name="damping_z" site="imu" gear="0 0 1 0 0 0" class="damping"/>
+    <!-- Servos, named to match their joints (general actuators of class flipper_servo). -->
+    <general name="front_left" joint="front_left" class="flipper_servo"/>
+    <general name="front_right" joint="front_right" class="flipper_servo"/>
+    <general name="middle_left" joint="middle_left" class="flipper_servo"/>
+    <general name="middle_right" joint="middle_right" class="flipper_servo"/>
+    <general name="back_left" joint="back_left" class="flipper_servo"/>
+    <general name="back_right" joint="back_right" class="flipper_servo"/>
   </actuator>
 
   <sensor>

@@ -2,10 +2,10 @@
 <mujoco model="aqua scene">
   <include file="aqua.xml"/>
 
-  <!-- density kg/m^3, viscosity Pa*s (water); wind = water current in m/s (world frame).
+  <!-- The water (its density, current, buoyancy, drag and added mass) is the robot's hydrodynamics
+       plugin (aqua.xml), so MuJoCo's own fluid model is off: density 0, viscosity 0.
        1 ms physics step: the servo loop of the real robot runs at 1 kHz. -->
-  <option timestep="0.001" integrator="implicitfast" density="999.97" viscosity="0.0"
-          wind="0 0 0" gravity="0 0 -9.81"/>
+  <option timestep="0.001" integrator="implicitfast" density="0" viscosity="0" gravity="0 0 -9.81"/>
 
   <visual>
     <headlight diffuse="0.6 0.6 0.6" ambient="0.3 0.3 0.3" specular="0 0 0"/>

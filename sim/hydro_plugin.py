@@ -1,0 +1,162 @@
+"""The swimmer's hydrodynamics plugin (``sim/models/aqua/hydrodynamics.c``): build, load, parameters.
+
+The water's forces on the swimmer (hydrostatics with a free surface, Fossen's added-mass Coriolis terms,
+body damping, the flipper plates' blade-element forces and the flippers' thrust) are a MuJoCo passive-force
+plugin, ``swimgait.hydrodynamics``, so they run inside the compiled physics step and batched
+``mujoco.rollout`` keeps working. Its equations are in ``sim/models/aqua/README.md``.
+
+The plugin is compiled on first use with the system C compiler (``$CC``, else ``cc``/``gcc``/``clang``)
+against the headers and library of the installed ``mujoco`` wheel, into the per-user cache that the fused
+moment-matching kernel uses (``$SWIMGAIT_CACHE`` or ``~/.cache/swimgait``), keyed by the source, the
+compiler and the MuJoCo version; later processes load the cached library. Without a compiler the swimmer
+cannot be built, and :func:`load` raises :class:`~sim.errors.ConfigError` saying so.
+
+The plugin reads its parameters from the model's numeric ``swimgait_hydro`` (:data:`PARAMS`, in the order
+of the C enum), so they can change between control periods without recompiling (the gusts of the water do).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from sim.errors import ConfigError
+
+SOURCE = Path(__file__).parent / "models" / "aqua" / "hydrodynamics.c"
+PLUGIN_NAME = "swimgait.hydrodynamics"
+NUMERIC_NAME = "swimgait_hydro"
+LAYOUT_VERSION = 2.0
+
+PARAMS: tuple[str, ...] = (
+    "version", "count", "rho", "g",
+    "hx", "hy", "hz", "volume",
+    "am_u", "am_v", "am_w", "ai_p", "ai_q", "ai_r", "coriolis",
+    "dl_u", "dl_v", "dl_w", "dl_p", "dl_q", "dl_r",
+    "dq_u", "dq_v", "dq_w", "dq_p", "dq_q", "dq_r",
+    "current_x", "current_y", "current_z",
+    "gust_x", "gust_y", "gust_z", "gust_rate_x", "gust_rate_y", "gust_rate_z", "gust_t0",
+    "plate_cn", "plate_buoyancy",
+    "thrust_gain", "thrust_exponent", "thrust_norm", "thrust_j0", "thrust_jexp", "thrust_lag", "tip_radius",
+    "scale_front_left", "scale_front_right", "scale_middle_left", "scale_middle_right",
+    "scale_back_left", "scale_back_right",
+)
+"""The plugin's parameter vector, in the order of the C enum (``P_*`` in ``hydrodynamics.c``)."""
+
+INDEX: dict[str, int] = {name: i for i, name in enumerate(PARAMS)}
+"""Position of each parameter in :data:`PARAMS`."""
+
+_FLAGS = ["-O2", "-std=gnu11", "-fPIC", "-shared", "-fno-math-errno"]
+
+
+def _compiler() -> str | None:
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _mujoco_paths() -> tuple[Path, Path]:
+    root = Path(mujoco.__file__).parent
+    libs = sorted(root.glob("libmujoco.so*")) + sorted(root.glob("libmujoco*.dylib"))
+    if not libs:
+        raise ConfigError(f"the mujoco package at {root} has no libmujoco shared library to link against")
+    return root / "include", libs[0]
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("SWIMGAIT_CACHE")
+    return Path(root) if root else Path.home() / ".cache" / "swimgait"
+
+
+def build(force: bool = False) -> Path:
+    """Compile the plugin for this machine (or find it in the cache); returns the shared library's path.
+
+    Raises:
+        ConfigError: no C compiler, or the compilation failed (with the compiler's message).
+    """
+    cc = _compiler()
+    if cc is None:
+        raise ConfigError(
+            "the swimmer's hydrodynamics plugin needs a C compiler ($CC, cc, gcc or clang) to be built once; "
+            "install one (Debian: apt-get install gcc)"
+        )
+    include, lib = _mujoco_paths()
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
+    key = hashlib.sha256(
+        SOURCE.read_bytes() + " ".join(_FLAGS).encode() + version.encode() + mujoco.__version__.encode()
+    ).hexdigest()[:16]
+    out = _cache_dir() / f"hydrodynamics-{key}.so"
+    if out.exists() and not force:
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    os.close(fd)
+    try:
+        cmd = [cc, *_FLAGS, f"-I{include}", str(SOURCE), "-o", tmp, str(lib), f"-Wl,-rpath,{lib.parent}", "-lm"]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            raise ConfigError(f"compiling {SOURCE.name} with {cc} failed:\n{res.stderr.strip()}")
+        os.replace(tmp, out)  # atomic: concurrent builders each write their own file
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def load() -> ctypes.CDLL:
+    """Build (once) and register the plugin with MuJoCo; returns the library (for its helpers)."""
+    path = build()
+    mujoco.mj_loadPluginLibrary(str(path))
+    lib = ctypes.CDLL(str(path))
+    lib.swimgait_slew_limit.restype = ctypes.c_long
+    lib.swimgait_slew_limit.argtypes = [
+        ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_double, ctypes.c_double, ctypes.c_double
+    ]
+    return lib
+
+
+def slew_limit(targets: np.ndarray, start: np.ndarray, max_speed: float, dt: float) -> np.ndarray:
+    """Limit the speed of servo targets, in place, each column starting from ``start``.
+
+    Args:
+        targets: `n x k` float64 C-contiguous targets, radians, one row per physics step.
+        start: `k` angles the targets start from, radians.
+        max_speed: largest target speed, rad/s.
+        dt: physics step, seconds.
+
+    Returns:
+        ``targets`` (limited).
+    """
+    lib = load()
+    n, k = targets.shape
+    assert targets.dtype == np.float64 and targets.flags.c_contiguous
+    base = targets.ctypes.data
+    for j in range(k):
+        lib.swimgait_slew_limit(base + 8 * j, n, k, float(start[j]), float(max_speed), float(dt))
+    return targets
+
+
+def parameter_vector(values: dict[str, float]) -> np.ndarray:
+    """The numeric ``swimgait_hydro`` from named values (every name of :data:`PARAMS` but the first two)."""
+    missing = [n for n in PARAMS[2:] if n not in values]
+    extra = [n for n in values if n not in INDEX]
+    if missing or extra:
+        raise ConfigError(f"plugin parameters: missing {missing}, unknown {extra}")
+    vec = np.zeros(len(PARAMS))
+    vec[0], vec[1] = LAYOUT_VERSION, len(PARAMS)
+    for name, value in values.items():
+        vec[INDEX[name]] = value
+    return vec
+
+
+__all__ = ["INDEX", "NUMERIC_NAME", "PARAMS", "PLUGIN_NAME", "build", "load", "parameter_vector", "slew_limit"]
