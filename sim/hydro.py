@@ -75,7 +75,7 @@ class HydroParams:
     # Hydrostatics.
     net_buoyancy: float = _p(0.0, "N", -3.0, 3.0, "buoyancy minus weight of the whole robot (positive floats up)")
     buoyancy_height: float = _p(
-        0.002, "m", 0.0, 0.03, "centre of buoyancy above the centre of gravity (flippers at 0 rad)"
+        0.0015, "m", 0.0, 0.03, "centre of buoyancy above the centre of gravity (flippers at 0 rad)"
     )
     cg_offset_x: float = _p(0.0, "m", -0.01, 0.01, "centre of gravity ahead of the centre of buoyancy (trim)")
     flipper_net_buoyancy: float = _p(
@@ -107,8 +107,8 @@ class HydroParams:
     mount_error_back_left: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error at the hinge, back left")
     mount_error_back_right: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error at the hinge, back right")
     # Servos.
-    servo_gain: float = _p(30.0, "N*m/rad", 5.0, 100.0, "proportional gain of the flipper position servo")
-    servo_damping: float = _p(0.6, "N*m*s/rad", 0.05, 3.0, "derivative gain of the flipper servo")
+    servo_gain: float = _p(50.0, "N*m/rad", 5.0, 100.0, "proportional gain of the flipper position servo")
+    servo_damping: float = _p(0.75, "N*m*s/rad", 0.05, 3.0, "derivative gain of the flipper servo")
     servo_torque_limit: float = _p(10.0, "N*m", 2.0, 20.0, "servo torque limit")
     servo_speed_limit: float = _p(25.0, "rad/s", 8.0, 40.0, "largest speed of the servo's target")
     # Water.

@@ -118,32 +118,46 @@ def load() -> ctypes.CDLL:
     path = build()
     mujoco.mj_loadPluginLibrary(str(path))
     lib = ctypes.CDLL(str(path))
-    lib.swimgait_slew_limit.restype = ctypes.c_long
-    lib.swimgait_slew_limit.argtypes = [
-        ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_double, ctypes.c_double, ctypes.c_double
+    lib.swimgait_servo_reference.restype = None
+    lib.swimgait_servo_reference.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_long] * 2 + [
+        ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_double
     ]
     return lib
 
 
-def slew_limit(targets: np.ndarray, start: np.ndarray, max_speed: float, dt: float) -> np.ndarray:
-    """Limit the speed of servo targets, in place, each column starting from ``start``.
+def servo_reference(target: np.ndarray, speed: np.ndarray, position: np.ndarray, velocity: np.ndarray,
+                    max_speed: float, max_accel: float, dt: float) -> np.ndarray:
+    """The servos' reference: the PLC target, followed within a speed and an acceleration limit.
+
+    Where the target moves within both limits the reference is the target itself; a step of the command
+    becomes a ramp that brakes to arrive without overshoot.
 
     Args:
-        targets: `n x k` float64 C-contiguous targets, radians, one row per physics step.
-        start: `k` angles the targets start from, radians.
-        max_speed: largest target speed, rad/s.
+        target: `n x k` float64 C-contiguous targets, radians, one row per physics step (overwritten with
+            the reference's position).
+        speed: `n x k` the targets' speed, rad/s (overwritten with the reference's speed).
+        position: `k` reference positions at the start, radians (updated to the end).
+        velocity: `k` reference speeds at the start, rad/s (updated to the end).
+        max_speed: rad/s.
+        max_accel: rad/s^2.
         dt: physics step, seconds.
 
     Returns:
-        ``targets`` (limited).
+        `n x k` the reference's acceleration, rad/s^2.
     """
     lib = load()
-    n, k = targets.shape
-    assert targets.dtype == np.float64 and targets.flags.c_contiguous
-    base = targets.ctypes.data
+    n, k = target.shape
+    for a in (target, speed, position, velocity):
+        assert a.dtype == np.float64 and a.flags.c_contiguous
+    accel = np.empty_like(target)
     for j in range(k):
-        lib.swimgait_slew_limit(base + 8 * j, n, k, float(start[j]), float(max_speed), float(dt))
-    return targets
+        y = ctypes.c_double(position[j])
+        v = ctypes.c_double(velocity[j])
+        lib.swimgait_servo_reference(target.ctypes.data + 8 * j, speed.ctypes.data + 8 * j,
+                                     accel.ctypes.data + 8 * j, n, k, ctypes.byref(y), ctypes.byref(v),
+                                     float(max_speed), float(max_accel), float(dt))
+        position[j], velocity[j] = y.value, v.value
+    return accel
 
 
 def parameter_vector(values: dict[str, float]) -> np.ndarray:
@@ -159,4 +173,4 @@ def parameter_vector(values: dict[str, float]) -> np.ndarray:
     return vec
 
 
-__all__ = ["INDEX", "NUMERIC_NAME", "PARAMS", "PLUGIN_NAME", "build", "load", "parameter_vector", "slew_limit"]
+__all__ = ["INDEX", "NUMERIC_NAME", "PARAMS", "PLUGIN_NAME", "build", "load", "parameter_vector", "servo_reference"]

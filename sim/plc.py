@@ -7,7 +7,7 @@ A command for one flipper is ``u = (A, f, phi, b)``: the servo tracks the positi
 where ``psi`` is the flipper's oscillator phase. The phase is continuous across commands (it starts at 0
 at reset and advances at the commanded frequency), so a held command flaps as one smooth sinusoid, and a
 change of frequency does not jump the flipper. A change of amplitude, phase or offset moves the target,
-and the servo's speed limit (``HydroParams.servo_speed_limit``, :func:`sim.hydro_plugin.slew_limit`) turns
+and the servo's speed limit (``HydroParams.servo_speed_limit``, :func:`sim.hydro_plugin.servo_reference`) turns
 that step into a ramp: no command jumps the flipper. The oscillator phase is state the next period
 depends on; the swimmer puts it in the learner's state (``<flipper>_phase``, an angle, unwrapped:
 ``sim.sensors.swimmer_state_space``) so that the state stays Markov. A command holds until the next one,
@@ -151,6 +151,17 @@ def servo_targets(
     amp, freq, phase, offset = u[:, 0], u[:, 1], u[:, 2], u[:, 3]
     psi0 = 0.0 if oscillator_phase is None else np.asarray(oscillator_phase)
     return amp * np.sin(psi0 + 2 * np.pi * freq * times[:, None] + phase) + offset
+
+
+def servo_speeds(
+    command: np.ndarray, n_flippers: int, times: np.ndarray, oscillator_phase: np.ndarray | None = None
+) -> np.ndarray:
+    """Speeds of :func:`servo_targets`, rad/s, `n x n_flippers` (same arguments)."""
+    u = command.reshape(n_flippers, 4)
+    amp, freq, phase = u[:, 0], u[:, 1], u[:, 2]
+    psi0 = 0.0 if oscillator_phase is None else np.asarray(oscillator_phase)
+    omega = 2 * np.pi * freq
+    return amp * omega * np.cos(psi0 + omega * times[:, None] + phase)
 
 
 def advance_phase(command: np.ndarray, n_flippers: int, oscillator_phase: np.ndarray, seconds: float

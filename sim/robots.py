@@ -1,18 +1,31 @@
 """Source and target robots: the simulator a study learns in, and the "real robot" it transfers to.
 
 The *source* is the simulator with default :class:`~sim.hydro.HydroParams` (plus any overrides a study
-gives). A *target* is the same simulator with a named perturbation of its hydrodynamics, sensors,
-latency, flipper asymmetry and current, standing in for the physical robot behind the same interface.
+gives). A *target* stands in for the physical robot behind the same interface: the same simulator with a
+named profile of differences. Some profiles differ in *structure*, not only in the values of parameters
+the source uses: they switch on terms the source does not have (a gusting current, flipper mounting
+errors, heavier-than-water flippers, sensor biases that drift), change the shape of a law (the thrust's
+fall with inflow, its growth with flap speed), or make a limit bind that the source never reaches (a
+slower servo clips the flapping). Each profile's ``hydro`` and ``sensors`` list exactly what differs from
+the source; :func:`describe_profile` prints them.
 
 Target profiles (:data:`TARGET_PROFILES`):
 
 =================  ==========================================================================================
-``real``           the default "real robot" of studies: weaker, lagging and asymmetric thrust, more drag and
-                   added inertia, a stronger righting moment, positive buoyancy, a 0.1 m/s cross current,
-                   noisier sensors and 30 ms latency. Different enough that naive sim transfer suffers.
-``mild``           small, symmetric miscalibration (thrust -10 %, drag +10 %, 10 ms latency).
+``real``           the default "real robot" of studies. Structure: thrust that grows faster than linearly
+                   with flap speed and holds up longer with inflow before it collapses (exponents 1.25 and
+                   2, limit 0.8), a slower servo (18 rad/s, so fast flapping is clipped), plates mounted
+                   0.1 / -0.06 rad off, flippers 20 g heavier than water (the trim moves with the flippers),
+                   a gusting current (0.06 m/s, 4 s), larger and drifting gyro biases and attitude errors.
+                   Values: asymmetric, weaker thrust (scales 0.85 / 1.1, gain 0.25), more lag (0.25 s),
+                   more drag and added inertia, slightly buoyant (0.3 N) and nose-heavy, a 0.05 m/s cross
+                   current, noisier sensors and 30 ms latency.
+``parametric``     known changes of parameters the source uses and calibration fits (thrust gain and lag,
+                   drag, damping, added mass, centre of buoyancy, servo gain), no structural difference:
+                   the profile where calibration can be exact.
+``mild``           small, symmetric miscalibration (thrust -10 %, drag +10-20 %, 10 ms latency).
 ``asymmetric``     mostly a flipper asymmetry (back left 0.8, back right 1.2) and its yaw bias.
-``current``        the source robot in a 0.25 m/s cross current with a slight downward flow.
+``current``        the source robot in a 0.25 m/s cross current with a slight downward flow and gusts.
 ``identical``      exactly the source simulator (a control: transfer should then be lossless).
 =================  ==========================================================================================
 """
@@ -50,25 +63,69 @@ TARGET_PROFILES: dict[str, TargetProfile] = {
     for p in (
         TargetProfile(
             "real",
-            "the default real robot: weak lagging asymmetric thrust, more drag and inertia, current, latency",
+            "the default real robot: a different thrust law, slower servos, mounting errors, heavy flippers, "
+            "gusts, drifting sensor biases, and miscalibrated values",
             hydro={
-                "thrust_gain": 0.28,
-                "thrust_lag": 0.3,
+                # structure: laws and terms the source does not have
+                "thrust_exponent": 1.25,
+                "thrust_advance_exponent": 2.0,
+                "thrust_advance_limit": 0.8,
+                "servo_speed_limit": 18.0,
+                "mount_error_back_left": 0.1,
+                "mount_error_back_right": -0.06,
+                "flipper_net_buoyancy": -0.2,
+                "gust_std": 0.06,
+                "gust_time": 4.0,
+                # values
+                "thrust_gain": 0.25,
+                "thrust_lag": 0.25,
                 "thrust_scale_back_left": 0.85,
                 "thrust_scale_back_right": 1.1,
                 "drag_coef_surge": 1.15,
                 "drag_coef_sway": 1.35,
-                "drag_coef_heave": 1.45,
+                "drag_coef_heave": 1.6,
                 "linear_damping_surge": 3.0,
-                "rot_damping_roll": 0.45,
-                "rot_damping_yaw": 0.15,
-                "added_inertia_roll": 0.3,
-                "added_inertia_yaw": 0.45,
-                "buoyancy_height": 0.0015,
-                "net_buoyancy": 1.0,
-                "current_y": 0.1,
+                "rot_drag_roll": 0.04,
+                "rot_drag_pitch": 0.9,
+                "rot_drag_yaw": 0.45,
+                "added_inertia_roll": 0.5,
+                "added_inertia_yaw": 0.7,
+                "buoyancy_height": 0.001,
+                "cg_offset_x": 0.0003,
+                "net_buoyancy": 0.3,
+                "current_y": 0.05,
+                "servo_gain": 35.0,
+                "servo_damping": 0.6,
             },
-            sensors={"orientation_noise": 0.02, "gyro_noise": 0.02, "depth_noise": 0.015, "latency": 0.03},
+            sensors={
+                "orientation_noise": 0.015,
+                "gyro_noise": 0.015,
+                "depth_noise": 0.015,
+                "latency": 0.03,
+                "gyro_bias_std": 0.005,
+                "gyro_bias_walk": 0.0005,
+                "attitude_error_std": 0.01,
+                "yaw_drift": 0.003,
+            },
+        ),
+        TargetProfile(
+            "parametric",
+            "known changes of calibratable parameters only (no structural difference)",
+            hydro={
+                "thrust_gain": 0.27,
+                "thrust_lag": 0.2,
+                "drag_coef_surge": 1.15,
+                "drag_coef_sway": 1.3,
+                "drag_coef_heave": 1.5,
+                "linear_damping_surge": 2.5,
+                "rot_drag_pitch": 0.9,
+                "rot_drag_yaw": 0.45,
+                "added_mass_heave": 38.0,
+                "added_inertia_roll": 0.5,
+                "added_inertia_yaw": 0.7,
+                "buoyancy_height": 0.0025,
+                "servo_gain": 35.0,
+            },
         ),
         TargetProfile(
             "mild",
@@ -86,11 +143,25 @@ TARGET_PROFILES: dict[str, TargetProfile] = {
             "flipper asymmetry: back left weak, back right strong",
             hydro={"thrust_scale_back_left": 0.8, "thrust_scale_back_right": 1.2},
         ),
-        TargetProfile("current", "a 0.25 m/s cross current", hydro={"current_y": 0.25, "current_z": -0.05}),
+        TargetProfile(
+            "current",
+            "a 0.25 m/s cross current with gusts",
+            hydro={"current_y": 0.25, "current_z": -0.05, "gust_std": 0.05},
+        ),
         TargetProfile("identical", "exactly the source simulator"),
     )
 }
 DEFAULT_TARGET_PROFILE = "real"
+
+
+def describe_profile(name: str) -> str:
+    """What target profile ``name`` changes from the source, one line per entry (``entry: source -> target``)."""
+    p = get_target_profile(name)
+    source_h, source_s = HydroParams(), SensorConfig()
+    lines = [f"{name}: {p.description}"]
+    lines += [f"  hydro.{k}: {getattr(source_h, k):g} -> {v:g}" for k, v in p.hydro.items()]
+    lines += [f"  sensor.{k}: {getattr(source_s, k):g} -> {v:g}" for k, v in p.sensors.items()]
+    return "\n".join(lines)
 
 
 def get_target_profile(name: str) -> TargetProfile:

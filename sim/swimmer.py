@@ -43,8 +43,15 @@ from sim.errors import ConfigError, SimulationDivergedError
 from sim.hydro import FLIPPERS, HydroParams
 from sim.interface import CommandSpace, Robot, StateSpace
 from sim import hydro_plugin
-from sim.hydro_plugin import slew_limit
-from sim.plc import advance_phase, check_command, plc_command_space, servo_targets, validate_flippers
+from sim.hydro_plugin import servo_reference
+from sim.plc import (
+    advance_phase,
+    check_command,
+    plc_command_space,
+    servo_speeds,
+    servo_targets,
+    validate_flippers,
+)
 from sim.sensors import (
     BODY_STATE,
     VELOCITY_NAMES,
@@ -395,7 +402,9 @@ def build_model(hydro: HydroParams, config: SwimmerConfig) -> mujoco.MjModel:
         if config.integrator == "euler"
         else mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     )
-    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    # no contacts (the robot never meets the floor in a study); no automatic reset on a bad acceleration,
+    # so that a diverging simulation shows as non-finite states and raises SimulationDivergedError
+    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_AUTORESET
     model = spec.compile()
     numeric = model.numeric(hydro_plugin.NUMERIC_NAME)
     numeric.data[:] = plugin_parameters(hydro, layout)
@@ -411,6 +420,23 @@ def build_model(hydro: HydroParams, config: SwimmerConfig) -> mujoco.MjModel:
         hydro.added_mass_heave,
     ]
     return model
+
+
+def write_model_defaults(path: Path | None = None) -> None:
+    """Rewrite the placeholders in ``aqua.xml`` (the plugin's numeric and the hull's centre of mass) with
+    the source defaults for six active flippers, so that the file loads on its own as that robot."""
+    import re
+
+    path = path or MODEL_DIR / "aqua.xml"
+    hydro, config = HydroParams(), SwimmerConfig(active_flippers=FLIPPERS)
+    layout = mass_layout(hydro, config)
+    data = " ".join(f"{v:.10g}" for v in plugin_parameters(hydro, layout))
+    text = path.read_text()
+    text = re.sub(r'(<numeric name="swimgait_hydro" size=")\d+("\s+data=")[^"]*"',
+                  lambda m: f'{m.group(1)}{len(hydro_plugin.PARAMS)}{m.group(2)}{data}"', text)
+    com = " ".join(f"{v:.6g}" for v in layout.hull_com)
+    text = re.sub(r'<inertial pos="[^"]*" mass="16.4"', f'<inertial pos="{com}" mass="16.4"', text)
+    path.write_text(text)
 
 
 @dataclass
@@ -515,8 +541,11 @@ class SwimmerRobot(Robot):
         self._gust = np.zeros(3)
         self.sensor_errors = SensorErrors(self.sensor_config)
         self._servo_target = np.zeros(len(self.flippers))
+        self._servo_speed = np.zeros(len(self.flippers))
         self._phase = np.zeros(len(self.flippers))
         self._hinge_inertia = hinge_inertia(self.hydro.water_density)
+        # the reference's acceleration: what the torque limit can give the hinge with 20 % to spare
+        self._servo_accel_limit = 0.8 * self.hydro.servo_torque_limit / self._hinge_inertia
         self._angles: np.ndarray | None = None  # unwrapped true (roll, pitch, yaw)
         self._sensors: dict[str, float] = {}
         self._obs = np.zeros(self.state_space.dim)
@@ -545,6 +574,7 @@ class SwimmerRobot(Robot):
         params[_GUST] = 0.0
         params[_GUST_RATE] = 0.0
         self._servo_target = np.zeros(len(self.flippers))
+        self._servo_speed = np.zeros(len(self.flippers))
         self._phase = np.zeros(len(self.flippers))
         roll, pitch = self._rng.normal(0.0, cfg.initial_attitude_std, 2)
         if attitude is not None:
@@ -629,6 +659,47 @@ class SwimmerRobot(Robot):
         assert self._angles is not None
         return self._angles.copy()
 
+    def true_state(self) -> np.ndarray:
+        """Ground truth of the body state (:data:`~sim.sensors.BODY_STATE`: body rates rad/s, unwrapped
+        angles rad, depth m), without noise, slow errors or latency (simulator only), shape `7`."""
+        d = self._idx.root_dof
+        rates = self._qvel()[d + 3 : d + 6]  # free joint: angular velocity in body axes (the gyro's)
+        return np.concatenate([rates, self.true_attitude(), [-self.true_position()[2]]])
+
+    def snapshot(self) -> dict[str, Any]:
+        """Everything the next periods depend on: the physics state (``mjSTATE_FULLPHYSICS``), the servos'
+        reference and the oscillator phases, the gust, the unwrapped angles and the episode clock (not
+        the random streams). :meth:`restore` puts it back, on this robot or on another built with the same
+        flippers (a target profile, say), to compare their responses from the same state."""
+        assert self._angles is not None, "reset the robot first"
+        return {
+            "physics": self._state.copy(),
+            "servo_target": self._servo_target.copy(),
+            "servo_speed": self._servo_speed.copy(),
+            "phase": self._phase.copy(),
+            "gust": self._gust.copy(),
+            "angles": self._angles.copy(),
+            "time": self._time,
+            "steps": self._steps_taken,
+        }
+
+    def restore(self, snapshot: dict[str, Any]) -> None:
+        """Continue from a :meth:`snapshot` (of this robot or one with the same flippers)."""
+        if snapshot["physics"].shape != self._state.shape or snapshot["phase"].shape != self._phase.shape:
+            raise ConfigError(
+                f"snapshot of a robot with {snapshot['phase'].shape[0]} active flippers and "
+                f"{snapshot['physics'].shape[0]} physics state entries; this one has {len(self.flippers)} and "
+                f"{self._state.shape[0]}"
+            )
+        self._state = snapshot["physics"].copy()
+        self._servo_target = snapshot["servo_target"].copy()
+        self._servo_speed = snapshot["servo_speed"].copy()
+        self._phase = snapshot["phase"].copy()
+        self._gust = snapshot["gust"].copy()
+        self._angles = snapshot["angles"].copy()
+        self._time = snapshot["time"]
+        self._steps_taken = snapshot["steps"]
+
     # ------------------------------------------------------------------------------------ internals
     def _qpos(self) -> np.ndarray:
         return self._state[1 : 1 + self.model.nq]
@@ -650,16 +721,14 @@ class SwimmerRobot(Robot):
         dt = self.config.timestep
         hydro = self.hydro
         target = servo_targets(u, n_f, self._times, self._phase)
+        speed = servo_speeds(u, n_f, self._times, self._phase)
         self._phase = advance_phase(u, n_f, self._phase, self.control_period)
-        slew_limit(target, self._servo_target, hydro.servo_speed_limit, dt)
-        # feedforward of the target's speed and acceleration (one-sided at the ends of the period)
-        speed = np.gradient(target, dt, axis=0)
-        accel = np.gradient(speed, dt, axis=0)
+        accel = servo_reference(target, speed, self._servo_target, self._servo_speed,
+                                hydro.servo_speed_limit, self._servo_accel_limit, dt)
         controls = np.zeros((self._nstep, self.model.nu))
         controls[:, self._idx.servo] = (
             hydro.servo_gain * target + hydro.servo_damping * speed + self._hinge_inertia * accel
         )
-        self._servo_target = target[-1].copy()
         rot = self._rotation()
         added = np.array([hydro.added_mass_surge, hydro.added_mass_sway, hydro.added_mass_heave])
         d = self._idx.root_dof
@@ -759,4 +828,5 @@ __all__ = [
     "plugin_parameters",
     "step_batch",
     "thrust_normaliser",
+    "write_model_defaults",
 ]

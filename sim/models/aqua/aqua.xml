@@ -32,7 +32,7 @@
       <!-- Servo with feedforward: torque = ctrl - kp * angle - kv * speed, ctrl = kp * target +
            kv * target speed + inertia * target acceleration (sim.plc), clamped to the torque limit. -->
       <default class="flipper_servo">
-        <general gainprm="1" biastype="affine" biasprm="0 -30 -0.6" forcerange="-10 10" ctrllimited="false"/>
+        <general gainprm="1" biastype="affine" biasprm="0 -50 -0.75" forcerange="-10 10" ctrllimited="false"/>
       </default>
       <default class="flipper_plate">
         <geom type="box" size="0.08 0.025 0.0015" pos="-0.088 0 0" material="flipper"/>
@@ -49,7 +49,7 @@
   <custom>
     <!-- The plugin's parameters, in the order of sim.hydro_plugin.PARAMS (generated; a test checks it). -->
     <numeric name="swimgait_hydro" size="52"
-             data="2 52 999.97 9.81 0.32 0.105 0.06 0.01640049201 6.98 14.5 32.41 0.4 1.19 0.55 1 1 1 1 0.3 0.5 0.3 11.3396598 41.47075584 86.01341952 0.027 0.705 0.343 0 0 0 0 0 0 0 0 0 0 1.12 0.63765 0.33 1 0.25 0.5 1 0.1 0.168 1 1 1 1 1 1"/>
+             data="2 52 999.97 9.81 0.32 0.105 0.06 0.01640049201 6.98 14.5 32.41 0.4 1.19 0.55 1 1 1 1 0.3 0.5 0.3 11.3396598 41.47075584 86.01341952 0.027 0.705 0.343 0 0 0 0 0 0 0 0 0 0 1.12 0.63765 0.33 1 0.25 2 1 0.1 0.168 1 1 1 1 1 1"/>
   </custom>
 
   <asset>
@@ -63,7 +63,7 @@
       <freejoint name="root"/>
       <!-- Hull: shell and hips, 16.4 kg, a uniform box's inertia; the centre of gravity is placed
            from HydroParams (ballast). Added mass and inertia are the root joint's armature. -->
-      <inertial pos="0 0 -0.002048" mass="16.4" diaginertia="0.080 0.579 0.620"/>
+      <inertial pos="0 0 -0.00153567" mass="16.4" diaginertia="0.080 0.579 0.620"/>
       <plugin instance="water"/>
       <geom name="hull" class="collision" type="box" size="0.32 0.105 0.06" rgba="0.95 0.75 0.1 1"/>
       <geom name="hull_visual" class="visual" type="box" size="0.32 0.105 0.06"/>

@@ -362,24 +362,31 @@ mjPLUGIN_LIB_INIT(swimgait_hydrodynamics) {
   mjp_registerPlugin(&plugin);
 }
 
-// Servo position targets with a slew-rate limit (rad/s), starting from `start`: the PLC transition.
-// x: n targets in (overwritten with the limited ones), one per physics step of length dt.
-// Returns the number of steps spent limited.
-long swimgait_slew_limit(double* x, long n, long stride, double start, double max_speed, double dt) {
-  double y = start, step = max_speed * dt;
-  long limited = 0;
+// The servo's reference: the PLC target x (n steps of dt, column `stride` apart; its speed xdot) followed
+// with at most max_speed (rad/s) and max_accel (rad/s^2), starting at position *y and speed *v (updated
+// to the end). Where the target moves within both limits the reference is the target itself; after a
+// step of the command it ramps over, braking so that it arrives without overshoot. x, xdot are
+// overwritten with the reference's position and speed, accel (same layout) gets its acceleration.
+void swimgait_servo_reference(double* x, double* xdot, double* accel, long n, long stride, double* y,
+                              double* v, double max_speed, double max_accel, double dt) {
+  double pos = *y, vel = *v, dv = max_accel * dt;
   for (long k = 0; k < n; k++) {
-    double want = x[k * stride], delta = want - y;
-    if (delta > step) {
-      y += step;
-      limited++;
-    } else if (delta < -step) {
-      y -= step;
-      limited++;
-    } else {
-      y = want;
-    }
-    x[k * stride] = y;
+    long i = k * stride;
+    double e = x[i] - pos, want;
+    double brake = sqrt(2 * max_accel * fabs(e));
+    double direct = fabs(e) / dt;
+    want = xdot[i] + (e > 0 ? 1 : -1) * (brake < direct ? brake : direct);
+    if (want > max_speed) want = max_speed;
+    if (want < -max_speed) want = -max_speed;
+    double change = want - vel;
+    if (change > dv) change = dv;
+    if (change < -dv) change = -dv;
+    vel += change;
+    pos += vel * dt;
+    accel[i] = change / dt;
+    x[i] = pos;
+    xdot[i] = vel;
   }
-  return limited;
+  *y = pos;
+  *v = vel;
 }
