@@ -70,10 +70,10 @@ class HydroParams:
     added_inertia_pitch: float = _p(1.19, "kg*m^2", 0.2, 2.4, "added inertia about body y")
     added_inertia_yaw: float = _p(0.55, "kg*m^2", 0.06, 1.1, "added inertia about body z")
     added_mass_coriolis: float = _p(
-        1.0, "1", 0.0, 1.0, "scale on the added-mass Coriolis-centripetal terms (Munk moment); 0 leaves them out"
+        1.0, "1", 0.0, 1.0, "scale on the added-mass Coriolis-centripetal terms (Munk moment); 0: none"
     )
     # Hydrostatics.
-    net_buoyancy: float = _p(0.0, "N", -3.0, 3.0, "buoyancy minus weight of the whole robot (positive floats up)")
+    net_buoyancy: float = _p(0.0, "N", -3.0, 3.0, "buoyancy minus weight of the robot (positive floats up)")
     buoyancy_height: float = _p(
         0.0015, "m", 0.0, 0.03, "centre of buoyancy above the centre of gravity (flippers at 0 rad)"
     )
@@ -81,9 +81,9 @@ class HydroParams:
     flipper_net_buoyancy: float = _p(
         0.0, "N", -0.6, 0.3, "buoyancy minus weight of each flipper (0: ballasted neutral, as the hull)"
     )
-    # Flippers.
+    # Flippers. A mount error is the angle of a plate to its hinge's zero (tip down positive).
     flipper_drag_coef: float = _p(1.12, "1", 0.5, 2.0, "normal force coefficient of a flipper plate")
-    thrust_gain: float = _p(0.33, "N/(rad*Hz)", 0.1, 2.0, "cycle-average thrust per unit (A f)^e at zero inflow")
+    thrust_gain: float = _p(0.33, "N/(rad*Hz)", 0.1, 2.0, "mean thrust per unit (A f)^e at zero inflow")
     thrust_exponent: float = _p(1.0, "1", 1.0, 2.0, "exponent e on the flap speed (A f) in the thrust model")
     thrust_advance_limit: float = _p(
         2.0, "1", 0.3, 5.0, "advance ratio (inflow / tip speed) at which a flipper's thrust vanishes"
@@ -98,14 +98,12 @@ class HydroParams:
     thrust_scale_middle_right: float = _p(1.0, "1", 0.7, 1.3, "thrust gain factor, middle right flipper")
     thrust_scale_back_left: float = _p(1.0, "1", 0.7, 1.3, "thrust gain factor, back left flipper")
     thrust_scale_back_right: float = _p(1.0, "1", 0.7, 1.3, "thrust gain factor, back right flipper")
-    mount_error_front_left: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error at the hinge, front left")
-    mount_error_front_right: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error at the hinge, front right")
-    mount_error_middle_left: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error at the hinge, middle left")
-    mount_error_middle_right: float = _p(
-        0.0, "rad", -0.15, 0.15, "plate angle error at the hinge, middle right"
-    )
-    mount_error_back_left: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error at the hinge, back left")
-    mount_error_back_right: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error at the hinge, back right")
+    mount_error_front_left: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error, front left")
+    mount_error_front_right: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error, front right")
+    mount_error_middle_left: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error, middle left")
+    mount_error_middle_right: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error, middle right")
+    mount_error_back_left: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error, back left")
+    mount_error_back_right: float = _p(0.0, "rad", -0.15, 0.15, "plate angle error, back right")
     # Servos.
     servo_gain: float = _p(50.0, "N*m/rad", 5.0, 100.0, "proportional gain of the flipper position servo")
     servo_damping: float = _p(0.75, "N*m*s/rad", 0.05, 3.0, "derivative gain of the flipper servo")

@@ -101,7 +101,8 @@ def build(force: bool = False) -> Path:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
     try:
-        cmd = [cc, *_FLAGS, f"-I{include}", str(SOURCE), "-o", tmp, str(lib), f"-Wl,-rpath,{lib.parent}", "-lm"]
+        cmd = [cc, *_FLAGS, f"-I{include}", str(SOURCE), "-o", tmp, str(lib), f"-Wl,-rpath,{lib.parent}",
+               "-lm"]
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:
             raise ConfigError(f"compiling {SOURCE.name} with {cc} failed:\n{res.stderr.strip()}")
@@ -173,4 +174,5 @@ def parameter_vector(values: dict[str, float]) -> np.ndarray:
     return vec
 
 
-__all__ = ["INDEX", "NUMERIC_NAME", "PARAMS", "PLUGIN_NAME", "build", "load", "parameter_vector", "servo_reference"]
+__all__ = ["INDEX", "NUMERIC_NAME", "PARAMS", "PLUGIN_NAME", "build", "load", "parameter_vector",
+           "servo_reference"]

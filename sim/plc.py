@@ -7,12 +7,12 @@ A command for one flipper is ``u = (A, f, phi, b)``: the servo tracks the positi
 where ``psi`` is the flipper's oscillator phase. The phase is continuous across commands (it starts at 0
 at reset and advances at the commanded frequency), so a held command flaps as one smooth sinusoid, and a
 change of frequency does not jump the flipper. A change of amplitude, phase or offset moves the target,
-and the servo's speed limit (``HydroParams.servo_speed_limit``, :func:`sim.hydro_plugin.servo_reference`) turns
-that step into a ramp: no command jumps the flipper. The oscillator phase is state the next period
-depends on; the swimmer puts it in the learner's state (``<flipper>_phase``, an angle, unwrapped:
-``sim.sensors.swimmer_state_space``) so that the state stays Markov. A command holds until the next one,
-one control period later. Positive angles turn the flipper tip down; ``b`` therefore also sets the
-direction of the flipper's average thrust (see :mod:`sim.hydro`).
+and the servo's reference (:func:`sim.hydro_plugin.servo_reference`: ``HydroParams.servo_speed_limit`` and
+an acceleration limit) turns that step into a ramp: no command jumps the flipper. The oscillator phase is
+state the next period depends on; the swimmer puts it in the learner's state (``<flipper>_phase``, an
+angle, unwrapped: ``sim.sensors.swimmer_state_space``) so that the state stays Markov. A command holds
+until the next one, one control period later. Positive angles turn the flipper tip down; ``b``
+therefore also sets the direction of the flipper's average thrust (see :mod:`sim.hydro`).
 """
 
 from __future__ import annotations

@@ -155,7 +155,7 @@ DEFAULT_TARGET_PROFILE = "real"
 
 
 def describe_profile(name: str) -> str:
-    """What target profile ``name`` changes from the source, one line per entry (``entry: source -> target``)."""
+    """What profile ``name`` changes from the source, a line per entry (``entry: source -> target``)."""
     p = get_target_profile(name)
     source_h, source_s = HydroParams(), SensorConfig()
     lines = [f"{name}: {p.description}"]

@@ -151,7 +151,8 @@ class SensorConfig:
                 raise ConfigError(f"SensorConfig.{name} = {value!r}; it must be finite and >= 0")
         if not np.isfinite(self.attitude_error_time) or self.attitude_error_time <= 0:
             raise ConfigError(
-                f"SensorConfig.attitude_error_time = {self.attitude_error_time!r}; it must be finite and > 0 s"
+                f"SensorConfig.attitude_error_time = {self.attitude_error_time!r}; it must be finite and "
+                "> 0 s"
             )
 
     def state_noise(self, n_encoders: int = 0, velocity: bool = False, n_phases: int = 0) -> np.ndarray:
@@ -166,7 +167,9 @@ class SensorConfig:
         g, o = self.gyro_noise, self.orientation_noise
         vel = [self.velocity_noise] * len(VELOCITY_NAMES) if velocity else []
         return np.array(
-            [g, g, g, o, o, o, self.depth_noise] + [self.encoder_noise] * int(n_encoders) + [0.0] * int(n_phases)
+            [g, g, g, o, o, o, self.depth_noise]
+            + [self.encoder_noise] * int(n_encoders)
+            + [0.0] * int(n_phases)
             + vel
         )
 

@@ -39,11 +39,11 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import rollout as mj_rollout  # noqa: E402
 
+from sim import hydro_plugin
 from sim.errors import ConfigError, SimulationDivergedError
 from sim.hydro import FLIPPERS, HydroParams
-from sim.interface import CommandSpace, Robot, StateSpace
-from sim import hydro_plugin
 from sim.hydro_plugin import servo_reference
+from sim.interface import CommandSpace, Robot, StateSpace
 from sim.plc import (
     advance_phase,
     check_command,
@@ -384,8 +384,8 @@ def build_model(hydro: HydroParams, config: SwimmerConfig) -> mujoco.MjModel:
         body = spec.body(f"{f}_flipper")
         body.explicitinertial = True
         body.mass = FLIPPER_MASS
-        body.ipos = (PLATE_OFFSET * np.array([-np.cos(hydro.mount_error(f)), 0, -np.sin(hydro.mount_error(f))])
-                     ).tolist()
+        mount = hydro.mount_error(f)
+        body.ipos = (PLATE_OFFSET * np.array([-np.cos(mount), 0, -np.sin(mount)])).tolist()
         body.inertia = plate_inertia.tolist()
         plate = spec.geom(f"{f}_plate")
         plate.pos = body.ipos
@@ -688,8 +688,8 @@ class SwimmerRobot(Robot):
         if snapshot["physics"].shape != self._state.shape or snapshot["phase"].shape != self._phase.shape:
             raise ConfigError(
                 f"snapshot of a robot with {snapshot['phase'].shape[0]} active flippers and "
-                f"{snapshot['physics'].shape[0]} physics state entries; this one has {len(self.flippers)} and "
-                f"{self._state.shape[0]}"
+                f"{snapshot['physics'].shape[0]} physics state entries; this one has {len(self.flippers)} "
+                f"and {self._state.shape[0]}"
             )
         self._state = snapshot["physics"].copy()
         self._servo_target = snapshot["servo_target"].copy()

@@ -58,7 +58,8 @@ def attitude_controller(target: np.ndarray):
     """PD on the body-frame attitude error to ``target``: ``policy(state, t) -> command``."""
     def policy(x: np.ndarray, t: int) -> np.ndarray:
         e = attitude_error(x, target)
-        return body_command(np.array([1.3 * e[0] - 1.0 * x[0], 1.3 * e[1] - 1.0 * x[1], 1.5 * e[2] - 1.5 * x[2]]))
+        torque = [1.3 * e[0] - 1.0 * x[0], 1.3 * e[1] - 1.0 * x[1], 1.5 * e[2] - 1.5 * x[2]]
+        return body_command(np.array(torque))
     return policy
 
 

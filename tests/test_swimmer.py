@@ -9,9 +9,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim import CommandError, ConfigError, SimulationDivergedError, run_episode
+from sim import CommandError, ConfigError, SimulationDivergedError, hydro_plugin, run_episode
 from sim.hydro import FLIPPERS, HydroParams
-from sim.plc import PLC_HIGH, PLC_LOW, PeriodicLegCommand, commands_from_mapping
+from sim.plc import PLC_HIGH, PLC_LOW, commands_from_mapping
 from sim.robots import TARGET_PROFILES, make_source_robot, make_target_robot
 from sim.sensors import (
     BODY_STATE,
@@ -21,7 +21,6 @@ from sim.sensors import (
     quat_to_euler,
     swimmer_state_space,
 )
-from sim import hydro_plugin
 from sim.steady import mean_thrust, reference_thrust, steady_surge_speed
 from sim.swimmer import MODEL_DIR, SwimmerConfig, SwimmerRobot, mass_layout, plugin_parameters, step_batch
 
@@ -76,7 +75,7 @@ def test_the_robot_file_holds_the_default_plugin_parameters():
     config = SwimmerConfig(active_flippers=FLIPPERS)
     expected = plugin_parameters(HydroParams(), mass_layout(HydroParams(), config))
     np.testing.assert_allclose(model.numeric(hydro_plugin.NUMERIC_NAME).data, expected, rtol=1e-9,
-                               err_msg="stale: run python -c 'import sim.swimmer as s; s.write_model_defaults()'")
+                               err_msg="stale: python -c 'import sim.swimmer as s; s.write_model_defaults()'")
     assert model.opt.density == 0  # the water is the plugin, not MuJoCo's fluid model
 
 
@@ -139,14 +138,18 @@ def test_six_flippers_reach_the_reference_plausibility_speed():
 def test_cycle_average_thrust_is_the_reference_model_at_zero_inflow():
     hydro = HydroParams()
     for amp, freq in ((0.5, 2.5), (1.0, 3.5), (0.3, 1.0)):
-        assert mean_thrust(hydro, "back_left", amp, freq) == pytest.approx(reference_thrust(amp, freq), rel=0.01)
+        expected = reference_thrust(amp, freq)
+        assert mean_thrust(hydro, "back_left", amp, freq) == pytest.approx(expected, rel=0.01)
     assert reference_thrust(0.5, 2.5) == pytest.approx(0.41, abs=0.01)  # reference: 0.41 N at 0.5 rad, 2.5 Hz
     # and it falls with inflow, to nothing at the advance-ratio limit
     slower = [mean_thrust(hydro, "back_left", 0.5, 2.5, u) for u in (0.0, 0.2, 0.5, 5.0)]
     assert slower[0] > slower[1] > slower[2] > slower[3] == 0.0
 
 
-@pytest.mark.parametrize("offsets", [(np.pi / 2, np.pi / 2), (-np.pi / 2, -np.pi / 2), (np.pi / 2, -np.pi / 2)])
+EXTREMES = [(np.pi / 2, np.pi / 2), (-np.pi / 2, -np.pi / 2), (np.pi / 2, -np.pi / 2)]
+
+
+@pytest.mark.parametrize("offsets", EXTREMES, ids=["both down", "both up", "opposite"])
 def test_flippers_held_at_their_extreme_offsets_leave_the_trim_level(offsets):
     robot = quiet_robot()
     states = swim(robot, pair((0, 0, 0, offsets[0]), (0, 0, 0, offsets[1])), 60)
@@ -496,7 +499,8 @@ def test_a_diverging_simulation_names_the_step_and_the_command():
     robot.step(np.zeros(8))
     robot.model.numeric(hydro_plugin.NUMERIC_NAME).data[hydro_plugin.INDEX["volume"]] = 1e306  # broken water
     command = pair((0.5, 2.0, 0, 0), (0.5, 2.0, 0, 0))
-    with pytest.raises(SimulationDivergedError, match=r"t = 1\.001 s \(period 1, step 0\) under command \[0\.5, 2\.0"):
+    message = r"t = 1\.001 s \(period 1, step 0\) under command \[0\.5, 2\.0"
+    with pytest.raises(SimulationDivergedError, match=message):
         robot.step(command)
 
 
