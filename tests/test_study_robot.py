@@ -57,6 +57,6 @@ def test_a_study_can_give_both_robots_the_velocity_log() -> None:
     source, target = build_source_robot(study), build_target_robot(study)
     assert source.state_space.names == target.state_space.names
     assert source.state_space.names[-3:] == VELOCITY_NAMES
-    assert target.reset(1).shape == (12,)
+    assert target.reset(1).shape == (14,)  # body 7, encoders 2, oscillator phases 2, velocity 3
     plain = study_from_yaml("robot: {episode_length: 3}")
     assert not set(VELOCITY_NAMES) & set(build_source_robot(plain).state_space.names)
