@@ -16,7 +16,7 @@ Target profiles (:data:`TARGET_PROFILES`):
                    with flap speed and holds up longer with inflow before it collapses (exponents 1.25 and
                    2, limit 0.8), a slower servo (18 rad/s, so fast flapping is clipped), plates mounted
                    0.1 / -0.06 rad off, flippers 20 g heavier than water (the trim moves with the flippers),
-                   a gusting current (0.06 m/s, 4 s), larger and drifting gyro biases and attitude errors.
+                   a gusting current (0.04 m/s, 4 s), larger and drifting gyro biases and attitude errors.
                    Values: asymmetric, weaker thrust (scales 0.85 / 1.1, gain 0.25), more lag (0.25 s),
                    more drag and added inertia, slightly buoyant (0.3 N) and nose-heavy, a 0.05 m/s cross
                    current, noisier sensors and 30 ms latency.
@@ -74,7 +74,7 @@ TARGET_PROFILES: dict[str, TargetProfile] = {
                 "mount_error_back_left": 0.1,
                 "mount_error_back_right": -0.06,
                 "flipper_net_buoyancy": -0.2,
-                "gust_std": 0.06,
+                "gust_std": 0.04,
                 "gust_time": 4.0,
                 # values
                 "thrust_gain": 0.25,
@@ -91,7 +91,7 @@ TARGET_PROFILES: dict[str, TargetProfile] = {
                 "added_inertia_roll": 0.5,
                 "added_inertia_yaw": 0.7,
                 "buoyancy_height": 0.001,
-                "cg_offset_x": 0.0003,
+                "cg_offset_x": 0.0001,
                 "net_buoyancy": 0.3,
                 "current_y": 0.05,
                 "servo_gain": 35.0,
