@@ -2,11 +2,12 @@
 
 Run: ``python bench/bench_learning.py [--points 300] [--horizon 20] [--source auto|swimmer|synthetic]
 [--max-iterations 100] [--threads N] [--task 1] [--seed 0] [--max-exact-points 300] [--n-inducing M]
-[--inducing-iter K] [--body-state] [--no-command-phases] [--steady]``.
+[--inducing-iter K] [--body-state] [--no-phases] [--no-command-phases] [--steady]``.
 
-Setup: the swimmer learner state (``S = 9``: three rates, three angles, depth, two flipper encoders; the
-angles enter the GP and the policy as sin/cos, and the GP also sees sin/cos of the two flippers' command
-phases, as a study's default ``learning.command_phases``: ``9 + 3 + 8 + 4 = 24`` inputs) and ``F = 8``
+Setup: the swimmer learner state (``S = 11``: three rates, three angles, depth, two flipper encoders, two
+PLC oscillator phases; the angles and phases enter the GP and the policy as sin/cos, and the GP also sees
+sin/cos of the two flippers' command phases, as a study's default ``learning.command_phases``:
+``11 + 5 + 8 + 4 = 28`` inputs) and ``F = 8``
 commands (two back flippers' PLC parameters); the synthetic stand-in has the body state only (``S = 7``).
 Experience: ``points / horizon`` random-command episodes of ``horizon``
 control periods from the MuJoCo source simulator (``sim.robots.make_source_robot``) or, when that cannot
@@ -98,14 +99,14 @@ class SyntheticSwimmer(Robot):
         return self._x.copy()
 
 
-def make_robot(source: str, encoders: bool = True) -> tuple[Robot, str]:
-    """The swimmer simulator (``encoders``: with the flipper encoders in its state), or the synthetic
-    stand-in; returns the robot and a description."""
+def make_robot(source: str, encoders: bool = True, phases: bool = True) -> tuple[Robot, str]:
+    """The swimmer simulator (``encoders``, ``phases``: with the flipper encoders, the PLC oscillator
+    phases in its state), or the synthetic stand-in; returns the robot and a description."""
     if source in ("auto", "swimmer"):
         try:
             from sim.robots import make_source_robot
 
-            return (make_source_robot(encoders_in_state=encoders),
+            return (make_source_robot(encoders_in_state=encoders, phases_in_state=phases),
                     "MuJoCo swimmer source simulator (sim.robots.make_source_robot)")
         except Exception as exc:  # noqa: BLE001 - any failure to build the simulator means: fall back
             if source == "swimmer":
@@ -134,6 +135,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     ap.add_argument("--task", type=int, default=1, help="paper task number for the loss")
     ap.add_argument("--body-state", action="store_true", help="swimmer state without the flipper encoders")
+    ap.add_argument("--no-phases", action="store_true",
+                    help="swimmer state without the PLC oscillator phases (not Markov; for comparison)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-exact-points", type=int, default=None, help="GP: FITC above this many points")
     ap.add_argument("--n-inducing", type=int, default=None, help="GP: FITC pseudo-inputs")
@@ -155,7 +158,7 @@ def main() -> None:
     print(f"python {platform.python_version()} on {platform.platform()}; torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads; numpy {np.__version__}")
 
-    robot, description = make_robot(args.source, encoders=not args.body_state)
+    robot, description = make_robot(args.source, encoders=not args.body_state, phases=not args.no_phases)
     print(f"data source: {description}")
     n_episodes = max(1, args.points // args.horizon)
     rng = np.random.default_rng(args.seed)

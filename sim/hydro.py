@@ -70,7 +70,7 @@ class HydroParams:
     added_inertia_pitch: float = _p(1.19, "kg*m^2", 0.2, 2.4, "added inertia about body y")
     added_inertia_yaw: float = _p(0.55, "kg*m^2", 0.06, 1.1, "added inertia about body z")
     added_mass_coriolis: float = _p(
-        1.0, "1", 0.0, 1.0, "scale on the added-mass Coriolis-centripetal terms (Munk moment); 0: none"
+        1.0, "1", 0.0, 1.5, "scale on the added-mass Coriolis-centripetal terms (Munk moment); 0: none"
     )
     # Hydrostatics.
     net_buoyancy: float = _p(0.0, "N", -3.0, 3.0, "buoyancy minus weight of the robot (positive floats up)")
@@ -84,7 +84,7 @@ class HydroParams:
     # Flippers. A mount error is the angle of a plate to its hinge's zero (tip down positive).
     flipper_drag_coef: float = _p(1.12, "1", 0.5, 2.0, "normal force coefficient of a flipper plate")
     thrust_gain: float = _p(0.33, "N/(rad*Hz)", 0.1, 2.0, "mean thrust per unit (A f)^e at zero inflow")
-    thrust_exponent: float = _p(1.0, "1", 1.0, 2.0, "exponent e on the flap speed (A f) in the thrust model")
+    thrust_exponent: float = _p(1.0, "1", 0.5, 2.0, "exponent e on the flap speed (A f) in the thrust model")
     thrust_advance_limit: float = _p(
         2.0, "1", 0.3, 5.0, "advance ratio (inflow / tip speed) at which a flipper's thrust vanishes"
     )

@@ -504,6 +504,17 @@ def test_a_diverging_simulation_names_the_step_and_the_command():
         robot.step(command)
 
 
+def test_every_parameter_range_leaves_calibration_room_on_both_sides_of_its_default():
+    at_a_physical_bound = {"gust_std"}  # a standard deviation of 0: no gusts
+    for row in HydroParams.spec():
+        assert row["unit"] and row["description"], row["name"]
+        if row["name"] in at_a_physical_bound:
+            assert row["default"] == row["low"] == 0.0
+            continue
+        span = row["high"] - row["low"]
+        assert row["low"] + 0.05 * span <= row["default"] <= row["high"] - 0.05 * span, row
+
+
 def test_command_bounds_are_named_and_documented():
     space = quiet_robot().command_space
     assert space.names[:4] == (

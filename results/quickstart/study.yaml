@@ -32,6 +32,7 @@ learning:
   init_var_floor: 0.0001
   command_phases: true
   process_noise: encoders
+  disturbance_std: {}
 source:
   hydro: {}
   kwargs: {}
