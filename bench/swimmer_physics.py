@@ -9,8 +9,9 @@ said:
 - both flippers held at their extreme offsets (zero amplitude): the pitch and roll they settle at;
 - the servo: step overshoot, tracking error at A = 1 rad, largest hinge speed against its limit;
 - each task's loss under the hand-written controllers of ``tests/task_controllers.py`` (20 s episodes,
-  default sensors) against the zero-command loss, on the source and on the default ``real`` target (a
-  controller written for the source, run on the target: the transfer gap of a fixed controller).
+  default sensors, seeds 3 on: the controllers were tuned on seeds 0-2) against the zero-command loss, on
+  the source and on the default ``real`` target (a controller written for the source, run on the target:
+  the transfer gap of a fixed controller).
 """
 
 from __future__ import annotations
@@ -59,7 +60,8 @@ def swimming() -> None:
         states = hold(robot, np.tile([amp, freq, 0, 0], 2), 30)
         speed = robot.true_velocity()[0]
         balance = steady_surge_speed(robot.hydro, robot.flippers, amp, freq)
-        print(f"  {amp:6.1f} {freq:5.1f} {amp * freq:5.2f} {speed:10.3f} {balance:8.3f} {speed / balance:6.2f} "
+        print(f"  {amp:6.1f} {freq:5.1f} {amp * freq:5.2f} {speed:10.3f} {balance:8.3f} "
+              f"{speed / balance:6.2f} "
               f"{np.degrees(np.abs(states[:, 4]).max()):16.2f} {np.abs(states[:, 6] - 2).max():16.3f}")
     robot = SwimmerRobot(HydroParams(), QUIET, SwimmerConfig(active_flippers=FLIPPERS, **STILL))
     hold(robot, np.tile([0.5, 2.5, 0, 0], 6), 30)
@@ -85,7 +87,8 @@ def servo() -> None:
     overshoot = (robot.last_period_states[:, q].max() - 0.5) / 0.5
     robot.step(np.array([0, 0, 0, -1.5, 0, 0, 0, 1.5]))
     top = np.abs(robot.last_period_states[:, v]).max()
-    print(f"servo: step overshoot {100 * overshoot:.2f} %, largest hinge speed on a 2 rad step {top:.2f} rad/s "
+    print(f"servo: step overshoot {100 * overshoot:.2f} %, largest hinge speed on a 2 rad step {top:.2f} "
+          f"rad/s "
           f"(limit {robot.hydro.servo_speed_limit:g})")
     for freq in (1.0, 2.5, 3.5):
         robot.reset(0)
@@ -99,7 +102,7 @@ def servo() -> None:
 
 
 def tasks(seeds: int) -> None:
-    print(f"hand-written controllers, 20 s episodes, seeds 0-{seeds - 1} (loss / zero-command loss):")
+    print(f"hand-written controllers, 20 s episodes, seeds 3-{seeds + 2} (loss / zero-command loss):")
     print(f"  {'task':24s} {'source':>8s} {'real':>8s}")
     robots = {"source": make_source_robot(), "real": make_target_robot("real")}
     for task in TASKS:
@@ -107,7 +110,7 @@ def tasks(seeds: int) -> None:
         for robot in robots.values():
             policy = controller(task, robot.state_space)
             losses, still = [], []
-            for seed in range(seeds):
+            for seed in range(3, 3 + seeds):
                 ep = run_episode(robot, policy, 20, seed=seed)
                 losses.append(task.loss(ep.states[1:], robot.state_space).sum())
                 ep = run_episode(robot, lambda x, t: np.zeros(8), 20, seed=seed)

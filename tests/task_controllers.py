@@ -85,7 +85,7 @@ def rate_controller(rate: float):
     """Hold the roll rate ``rate`` (rad/s): feedforward of the damping and the righting moment, feedback
     of the rate error; pitch and yaw held near 0 (world) by PD laws."""
     def policy(x: np.ndarray, t: int) -> np.ndarray:
-        torque = ROLL_DAMPING * rate + RIGHTING * math.sin(x[3]) + 0.6 * (rate - x[0])
+        torque = ROLL_DAMPING * rate + RIGHTING * math.sin(x[3]) + 0.25 * (rate - x[0])
         roll = math.asin(float(np.clip(torque / ROLL_AUTHORITY, -1.0, 1.0))) / (math.pi / 2)
         e = attitude_error(x, rotation(x[3], 0.0, 0.0))  # pitch and yaw errors, in the body frame
         return body_command(np.array([roll, 1.0 * e[1] - 0.8 * x[1], 1.0 * e[2] - 1.0 * x[2]]))

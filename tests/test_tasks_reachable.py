@@ -1,6 +1,6 @@
 """Each of the paper's seven tasks is physically reachable with the two back flippers: a hand-written
 feedback controller (``tests/task_controllers.py``) brings its loss to at most half the zero-command loss
-on the source simulator (20 s episodes, three seeds)."""
+on the source simulator (20 s episodes; seeds 3-5, not the seeds 0-2 the controllers were tuned on)."""
 
 from __future__ import annotations
 
@@ -13,8 +13,7 @@ from sim.robots import make_source_robot
 from sim.tasks import TASKS
 
 NOT_YET = {
-    5: "the slow corkscrew's rate swings with the righting moment: 1.0 of the zero-command loss",
-    7: "the U-turn then a 180 degree roll takes most of the 20 s episode: 0.7 of the zero-command loss",
+    7: "the U-turn then a 180 degree roll takes most of the 20 s episode: 0.73 of the zero-command loss",
 }
 
 
@@ -28,7 +27,7 @@ def test_a_hand_written_controller_halves_the_zero_command_loss(task):
     robot = make_source_robot()
     policy = controller(task, robot.state_space)
     losses, still = [], []
-    for seed in range(3):
+    for seed in (3, 4, 5):
         episode = run_episode(robot, policy, 20, seed=seed)
         losses.append(task.loss(episode.states[1:], robot.state_space).sum())
         episode = run_episode(robot, lambda x, t: np.zeros(8), 20, seed=seed)
