@@ -25,17 +25,17 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import hashlib
 import logging
 import os
 import platform
-import shutil
-import subprocess
-import tempfile
 from pathlib import Path
 
 import torch
 from torch import Tensor
+
+from sim._cbuild import build_library, compiler_version
+from sim._cbuild import cache_dir as cache_dir
+from sim._cbuild import compiler as _compiler
 
 log = logging.getLogger(__name__)
 
@@ -54,13 +54,6 @@ _D = ctypes.c_void_p
 _I = ctypes.c_int64
 
 
-def _compiler() -> str | None:
-    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
-        if name and shutil.which(name):
-            return shutil.which(name)
-    return None
-
-
 def _cpu_id() -> str:
     try:
         text = Path("/proc/cpuinfo").read_text()
@@ -69,12 +62,6 @@ def _cpu_id() -> str:
         return model + flags
     except OSError:
         return platform.processor()
-
-
-def cache_dir() -> Path:
-    """Where compiled kernels are kept (``$SWIMGAIT_CACHE`` or ``~/.cache/swimgait``)."""
-    root = os.environ.get("SWIMGAIT_CACHE")
-    return Path(root) if root else Path.home() / ".cache" / "swimgait"
 
 
 def build(force: bool = False) -> Path:
@@ -86,32 +73,18 @@ def build(force: bool = False) -> Path:
     cc = _compiler()
     if cc is None:
         raise RuntimeError("no C compiler found ($CC, cc, gcc or clang): the fused kernel cannot be built")
-    version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
-    key = hashlib.sha256(
-        _SOURCE.read_bytes() + " ".join([*_FLAGS, _OPENMP, *_LIBS]).encode() + version.encode()
-        + _cpu_id().encode()
-    ).hexdigest()[:16]
-    out = cache_dir() / f"qcontract-{key}.so"
-    if out.exists() and not force:
-        return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
-    os.close(fd)
-    try:
-        res = subprocess.run([cc, *_FLAGS, _OPENMP, str(_SOURCE), "-o", tmp, *_LIBS], capture_output=True,
-                             text=True)
-        if res.returncode != 0:
-            log.warning("compiling %s with OpenMP failed, building it single-threaded:\n%s", _SOURCE.name,
-                        res.stderr.strip())
-            res = subprocess.run([cc, *_FLAGS, str(_SOURCE), "-o", tmp, *_LIBS], capture_output=True,
-                                 text=True)
-        if res.returncode != 0:
-            raise RuntimeError(f"compiling {_SOURCE.name} with {cc} failed:\n{res.stderr.strip()}")
-        os.replace(tmp, out)  # atomic: concurrent builders each write their own file
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return out
+    key = (_SOURCE.read_bytes() + " ".join([*_FLAGS, _OPENMP, *_LIBS]).encode()
+           + compiler_version(cc).encode() + _cpu_id().encode())
+
+    def single_threaded(message: str) -> None:
+        log.warning("compiling %s with OpenMP failed, building it single-threaded:\n%s", _SOURCE.name,
+                    message)
+
+    return build_library(
+        cc, _SOURCE, "qcontract", key,
+        [[*_FLAGS, _OPENMP, str(_SOURCE), *_LIBS], [*_FLAGS, str(_SOURCE), *_LIBS]],
+        force=force, on_retry=single_threaded,
+    )
 
 
 class Kernel:

@@ -19,16 +19,12 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
+from sim._cbuild import build_library, compiler, compiler_version
 from sim.errors import ConfigError
 
 SOURCE = Path(__file__).parent / "models" / "aqua" / "hydrodynamics.c"
@@ -57,13 +53,6 @@ INDEX: dict[str, int] = {name: i for i, name in enumerate(PARAMS)}
 _FLAGS = ["-O2", "-std=gnu11", "-fPIC", "-shared", "-fno-math-errno"]
 
 
-def _compiler() -> str | None:
-    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
-        if name and shutil.which(name):
-            return shutil.which(name)
-    return None
-
-
 def _mujoco_paths() -> tuple[Path, Path]:
     root = Path(mujoco.__file__).parent
     libs = sorted(root.glob("libmujoco.so*")) + sorted(root.glob("libmujoco*.dylib"))
@@ -72,45 +61,26 @@ def _mujoco_paths() -> tuple[Path, Path]:
     return root / "include", libs[0]
 
 
-def _cache_dir() -> Path:
-    root = os.environ.get("SWIMGAIT_CACHE")
-    return Path(root) if root else Path.home() / ".cache" / "swimgait"
-
-
 def build(force: bool = False) -> Path:
     """Compile the plugin for this machine (or find it in the cache); returns the shared library's path.
 
     Raises:
         ConfigError: no C compiler, or the compilation failed (with the compiler's message).
     """
-    cc = _compiler()
+    cc = compiler()
     if cc is None:
         raise ConfigError(
             "the swimmer's hydrodynamics plugin needs a C compiler ($CC, cc, gcc or clang) to be built once; "
             "install one (Debian: apt-get install gcc)"
         )
     include, lib = _mujoco_paths()
-    version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
-    key = hashlib.sha256(
-        SOURCE.read_bytes() + " ".join(_FLAGS).encode() + version.encode() + mujoco.__version__.encode()
-    ).hexdigest()[:16]
-    out = _cache_dir() / f"hydrodynamics-{key}.so"
-    if out.exists() and not force:
-        return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
-    os.close(fd)
+    key = (SOURCE.read_bytes() + " ".join(_FLAGS).encode() + compiler_version(cc).encode()
+           + mujoco.__version__.encode())
+    args = [*_FLAGS, f"-I{include}", str(SOURCE), str(lib), f"-Wl,-rpath,{lib.parent}", "-lm"]
     try:
-        cmd = [cc, *_FLAGS, f"-I{include}", str(SOURCE), "-o", tmp, str(lib), f"-Wl,-rpath,{lib.parent}",
-               "-lm"]
-        res = subprocess.run(cmd, capture_output=True, text=True)
-        if res.returncode != 0:
-            raise ConfigError(f"compiling {SOURCE.name} with {cc} failed:\n{res.stderr.strip()}")
-        os.replace(tmp, out)  # atomic: concurrent builders each write their own file
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return out
+        return build_library(cc, SOURCE, "hydrodynamics", key, [args], force=force)
+    except RuntimeError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 @functools.lru_cache(maxsize=1)

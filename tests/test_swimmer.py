@@ -547,3 +547,9 @@ def test_gymnasium_wrapper_drives_the_swimmer():
     obs, _ = env.reset(seed=0)
     obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
     assert obs.shape == (11,) and -1.0 <= reward <= 0.0 and not terminated and not truncated
+
+
+def test_without_a_compiler_the_plugin_says_how_to_get_one(monkeypatch):
+    monkeypatch.setattr(hydro_plugin, "compiler", lambda: None)
+    with pytest.raises(ConfigError, match="needs a C compiler.*apt-get install gcc"):
+        hydro_plugin.build(force=True)
