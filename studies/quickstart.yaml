@@ -1,13 +1,13 @@
-# A small transfer study: about five minutes on two cores. One seed: its ranking is one draw of a noisy
-# learner (results/README.md).
+# A small transfer study: about 17 minutes on two cores (AMD EPYC). One seed: its ranking is one draw of
+# a noisy learner (results/README.md).
 #
 #   swimgait run studies/quickstart.yaml
 #
 # The U-turn (task 1), one seed, three of the paper's setups: tabula rasa (REAL-RAND/RAND), simulated
 # random experience in place of real (SIM-RAND/RAND), and the simulator's own policy as the starting
-# iterate (REAL-RAND/SIM-FROM-SIM). The target is the default "real" profile (weaker, lagging, asymmetric
-# thrust; more drag; a cross current). Table I, learning curves and trajectories land in
-# results/quickstart/report/.
+# iterate (REAL-RAND/SIM-FROM-SIM). The target is the default "real" profile (sim.robots: a different
+# thrust law, slower servos, mounting errors, heavy flippers, gusts, sensor biases, miscalibrated values).
+# Table I, learning curves and trajectories land in results/quickstart/report/.
 # Precedence: built-in defaults < this file < command-line flags (--set key.path=value, --workers, ...).
 name: quickstart
 description: Quick look at Table I - tabula rasa against two ways of using the simulator, on the U-turn.
