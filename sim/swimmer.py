@@ -137,9 +137,9 @@ class SwimmerConfig:
         inactive_angle: hold angle of the other flippers, radians (0 = pointing straight back).
         control_period: seconds each command holds (paper: 1 s).
         timestep: physics step, seconds (1 ms: the servo loop runs at 1 kHz).
-        integrator: MuJoCo integrator. ``"euler"`` is the default: added mass is in the mass matrix and
-            damping is implicit, so it is stable, and it is about 1.7x faster than ``"implicitfast"``
-            (which also differentiates the fluid forces).
+        integrator: MuJoCo integrator. ``"euler"`` is the default: added mass is in the mass matrix
+            (armature), so the water's explicit forces (the plugin's) are stable at the 1 ms step, and it is
+            about 1.1x faster than ``"implicitfast"`` (AMD EPYC, 2026-12-16).
         start_depth: depth of every episode's start, metres.
         initial_attitude_std: standard deviation of the initial roll and pitch, radians (yaw starts at 0).
         initial_rate_std: standard deviation of the initial angular rates, rad/s.
