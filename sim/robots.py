@@ -36,7 +36,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from sim.errors import ConfigError
-from sim.hydro import HydroParams
+from sim.hydro import FLIPPERS, HydroParams
 from sim.sensors import SensorConfig
 from sim.swimmer import SwimmerConfig, SwimmerRobot
 
@@ -153,14 +153,40 @@ TARGET_PROFILES: dict[str, TargetProfile] = {
 }
 DEFAULT_TARGET_PROFILE = "real"
 
+STRUCTURAL_ENTRIES: frozenset[str] = frozenset(
+    {
+        # the shape of a law: how thrust grows with flap speed and falls with inflow
+        "hydro.thrust_exponent",
+        "hydro.thrust_advance_exponent",
+        # terms that are zero in the source
+        *(f"hydro.mount_error_{f}" for f in FLIPPERS),
+        "hydro.flipper_net_buoyancy",
+        "hydro.cg_offset_x",
+        "hydro.gust_std",
+        "sensor.latency",
+        # a limit that binds on the target but not on the source (fast flapping is clipped)
+        "hydro.servo_speed_limit",
+    }
+)
+"""Profile entries that change the model's structure rather than the value of a term the source uses
+(``"hydro.<name>"`` / ``"sensor.<name>"``): the ``parametric`` profile has none of them, ``real`` several."""
+
+
+def profile_entries(name: str) -> dict[str, float]:
+    """Everything profile ``name`` sets, as ``{"hydro.<entry>" or "sensor.<entry>": value}``."""
+    p = get_target_profile(name)
+    hydro = {f"hydro.{k}": v for k, v in p.hydro.items()}
+    return {**hydro, **{f"sensor.{k}": v for k, v in p.sensors.items()}}
+
 
 def describe_profile(name: str) -> str:
     """What profile ``name`` changes from the source, a line per entry (``entry: source -> target``)."""
-    p = get_target_profile(name)
-    source_h, source_s = HydroParams(), SensorConfig()
-    lines = [f"{name}: {p.description}"]
-    lines += [f"  hydro.{k}: {getattr(source_h, k):g} -> {v:g}" for k, v in p.hydro.items()]
-    lines += [f"  sensor.{k}: {getattr(source_s, k):g} -> {v:g}" for k, v in p.sensors.items()]
+    source = {"hydro": HydroParams(), "sensor": SensorConfig()}
+    lines = [f"{name}: {get_target_profile(name).description}"]
+    for entry, value in profile_entries(name).items():
+        kind, _, field = entry.partition(".")
+        mark = " (structure)" if entry in STRUCTURAL_ENTRIES else ""
+        lines.append(f"  {entry}: {getattr(source[kind], field):g} -> {value:g}{mark}")
     return "\n".join(lines)
 
 

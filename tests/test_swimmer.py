@@ -439,6 +439,38 @@ def test_every_target_profile_builds_and_the_default_differs_from_the_source():
             assert gap > 0.3  # radians: naive transfer must visibly suffer
 
 
+def test_the_real_profile_differs_in_structure_and_the_parametric_one_only_in_values():
+    from sim.robots import STRUCTURAL_ENTRIES, describe_profile, profile_entries
+
+    assert not set(profile_entries("parametric")) & STRUCTURAL_ENTRIES
+    assert len(set(profile_entries("real")) & STRUCTURAL_ENTRIES) >= 6
+    assert profile_entries("identical") == {}
+    text = describe_profile("real")
+    for entry in profile_entries("real"):
+        assert entry in text  # the description lists exactly what differs
+
+
+def test_snapshot_restores_the_robot_and_moves_to_another_profile():
+    robot, other = make_source_robot(), make_target_robot("identical")
+    rng = np.random.default_rng(2)
+    robot.reset(1)
+    for _ in range(3):
+        robot.step(robot.command_space.sample(rng))
+    snap = robot.snapshot()
+    u = robot.command_space.sample(rng)
+    robot.step(u)
+    first = robot.true_state()
+    robot.restore(snap)
+    robot.step(u)
+    np.testing.assert_array_equal(robot.true_state(), first)
+    other.reset(0)
+    other.restore(snap)
+    other.step(u)
+    np.testing.assert_allclose(other.true_state(), first, atol=1e-12)
+    with pytest.raises(ConfigError, match="active flippers"):
+        make_source_robot(active_flippers=FLIPPERS).restore(snap)
+
+
 def test_euler_round_trip():
     for angles in [(0.3, -0.2, 2.5), (-2.0, 0.5, -1.0)]:
         np.testing.assert_allclose(quat_to_euler(euler_to_quat(*angles)), angles, atol=1e-12)
