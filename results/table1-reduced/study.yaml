@@ -38,6 +38,9 @@ learning:
     n_inducing: 200
     inducing_iter: 50
   init_var_floor: 0.0001
+  command_phases: true
+  process_noise: encoders
+  disturbance_std: {}
 source:
   hydro: {}
   kwargs: {}
@@ -54,4 +57,4 @@ executor:
   workers: 2
   address: null
   threads_per_worker: 1
-output: runs/table1
+output: results/table1-reduced
