@@ -8,10 +8,11 @@ said:
   excursions over the 30 s; six flippers at (0.5 rad, 2.5 Hz) against the reference's 0.4 m/s;
 - both flippers held at their extreme offsets (zero amplitude): the pitch and roll they settle at;
 - the servo: step overshoot, tracking error at A = 1 rad, largest hinge speed against its limit;
-- each task's loss under the hand-written controllers of ``tests/task_controllers.py`` (20 s episodes,
-  default sensors, seeds 3 on: the controllers were tuned on seeds 0-2) against the zero-command loss, on
-  the source and on the default ``real`` target (a controller written for the source, run on the target:
-  the transfer gap of a fixed controller).
+- each task's loss under the hand-written controllers of ``tests/task_controllers.py`` (episodes of
+  each task's ``episode_length``, and 20 s for the tasks that need longer; default sensors, seeds 3 on:
+  the controllers were tuned on seeds 0-2) against the zero-command loss, on the source and on the
+  default ``real`` target (a controller written for the source, run on the target: the transfer gap of a
+  fixed controller).
 """
 
 from __future__ import annotations
@@ -101,22 +102,27 @@ def servo() -> None:
         print(f"  tracking at A = 1 rad, {freq} Hz: largest error {error:.3f} rad")
 
 
+def _ratio(robot, task, length: int, seeds: int) -> float:
+    policy = controller(task, robot.state_space)
+    losses, still = [], []
+    for seed in range(3, 3 + seeds):
+        ep = run_episode(robot, policy, length, seed=seed)
+        losses.append(task.loss(ep.states[1:], robot.state_space).sum())
+        ep = run_episode(robot, lambda x, t: np.zeros(8), length, seed=seed)
+        still.append(task.loss(ep.states[1:], robot.state_space).sum())
+    return float(np.mean(losses) / np.mean(still))
+
+
 def tasks(seeds: int) -> None:
-    print(f"hand-written controllers, 20 s episodes, seeds 3-{seeds + 2} (loss / zero-command loss):")
-    print(f"  {'task':24s} {'source':>8s} {'real':>8s}")
+    print(f"hand-written controllers, seeds 3-{seeds + 2} (loss / zero-command loss):")
+    print(f"  {'task':24s} {'episode':>8s} {'source':>8s} {'real':>8s}")
     robots = {"source": make_source_robot(), "real": make_target_robot("real")}
     for task in TASKS:
-        ratios = []
-        for robot in robots.values():
-            policy = controller(task, robot.state_space)
-            losses, still = [], []
-            for seed in range(3, 3 + seeds):
-                ep = run_episode(robot, policy, 20, seed=seed)
-                losses.append(task.loss(ep.states[1:], robot.state_space).sum())
-                ep = run_episode(robot, lambda x, t: np.zeros(8), 20, seed=seed)
-                still.append(task.loss(ep.states[1:], robot.state_space).sum())
-            ratios.append(np.mean(losses) / np.mean(still))
-        print(f"  {task.number} {task.name:22s} {ratios[0]:8.2f} {ratios[1]:8.2f}")
+        lengths = sorted({task.episode_length, 20}, reverse=True)
+        for length in lengths:
+            ratios = [_ratio(robot, task, length, seeds) for robot in robots.values()]
+            label = f"{task.number} {task.name}" if length == task.episode_length else "  (in 20 s)"
+            print(f"  {label:24s} {length:7d}s {ratios[0]:8.2f} {ratios[1]:8.2f}")
 
 
 def main() -> None:

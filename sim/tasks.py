@@ -18,17 +18,24 @@ chord, which is rad² for small errors), 1/(rad/s)² on rates, 1/m² on depth. `
 
 Targets and weights (our choices; the paper gives the manoeuvres, not numbers):
 
-=====  ======================  =====  ======================================  =====================
- no.   name                    kind   target                                  weights
-=====  ======================  =====  ======================================  =====================
- 1     ``u_turn``              angle  yaw pi, roll 0, pitch 0                 angles 1
- 2     ``knife_edge``          angle  roll pi/2, pitch 0, yaw 0               angles 1
- 3     ``belly_up``            angle  roll pi, pitch 0, yaw 0                 angles 1
- 4     ``fast_corkscrew``      rate   roll_rate +0.5 rad/s, pitch 0, yaw 0    roll_rate 8.0, angles 1
- 5     ``slow_corkscrew``      rate   roll_rate -0.2 rad/s, pitch 0, yaw 0    roll_rate 50.0, angles 1
- 6     ``u_turn_knife_edge``   angle  yaw pi, roll pi/2, pitch 0              angles 1
- 7     ``u_turn_belly_up``     angle  yaw pi, roll pi, pitch 0                angles 1
-=====  ======================  =====  ======================================  =====================
+=====  ======================  =====  ====================================  ========================  =======
+ no.   name                    kind   target                                weights                   episode
+=====  ======================  =====  ====================================  ========================  =======
+ 1     ``u_turn``              angle  yaw pi, roll 0, pitch 0               angles 1                  20 s
+ 2     ``knife_edge``          angle  roll pi/2, pitch 0, yaw 0             angles 1                  20 s
+ 3     ``belly_up``            angle  roll pi, pitch 0, yaw 0               angles 1                  20 s
+ 4     ``fast_corkscrew``      rate   roll_rate +0.5 rad/s, pitch 0, yaw 0  roll_rate 8.0, angles 1   20 s
+ 5     ``slow_corkscrew``      rate   roll_rate -0.2 rad/s, pitch 0, yaw 0  roll_rate 50.0, angles 1  20 s
+ 6     ``u_turn_knife_edge``   angle  yaw pi, roll pi/2, pitch 0            angles 1                  20 s
+ 7     ``u_turn_belly_up``     angle  yaw pi, roll pi, pitch 0              angles 1                  30 s
+=====  ======================  =====  ====================================  ========================  =======
+
+The episode column is :attr:`Task.episode_length` at the paper's 1 Hz commands. Task 7 needs longer: its
+target attitude (yaw pi and roll pi) is half a turn about the pitch axis, and with two back flippers the
+swimmer gets there either by 2 pi rad of roll-then-yaw path at 0.4-0.6 rad/s or by half a loop in pitch
+against the righting moment, which stalls near vertical. Either takes 12-15 s, so in a 20 s episode the
+saturating loss cannot halve (the best found, an open-loop search over the 20 commands, reaches 0.62 of the
+zero-command loss; ``docs/swimmer-v2.md``); in 30 s a hand-written controller reaches 0.46.
 
 Every task also holds the start depth (``depth`` target :data:`START_DEPTH`, weight 0.1 per m², a weak
 term: a 1 m depth error costs as much as a 0.32 rad angle error).
@@ -105,6 +112,10 @@ class Task:
         width: the saturating loss width (pilcoV0.9 ``cost.width``), dimensionless, > 0: the quadratic form
             is divided by ``width²``. A sequence of widths (stored as a tuple) makes the loss the mean of one
             saturating loss per width (pilcoV0.9's scale mixture).
+        episode_length: the control periods (1 s each at the paper's 1 Hz) an episode of this task needs:
+            long enough for the manoeuvre and some time holding it, so that a loss that halves means the
+            task was done (see :data:`TASKS`). Benches and the reachability test use it; a study's
+            ``robot.episode_length`` may differ.
 
     Raises:
         ConfigError: if any field is out of range, with the task, the field and what is valid.
@@ -117,6 +128,7 @@ class Task:
     target: Mapping[str, float] = field(hash=False)
     weights: Mapping[str, float] = field(hash=False)
     width: float | tuple[float, ...] = 1.0
+    episode_length: int = 20
 
     def __post_init__(self) -> None:
         where = f"task {self.number!r} ({self.name!r})"
@@ -147,6 +159,12 @@ class Task:
                 f"{where}: width must be a finite number > 0 or a non-empty list of them, got {self.width!r}"
             )
         width = widths[0] if np.ndim(self.width) == 0 else widths
+        length = self.episode_length
+        if isinstance(length, bool) or not isinstance(length, int | np.integer) or length < 1:
+            raise ConfigError(
+                f"{where}: episode_length must be a positive int (control periods), got {length!r}"
+            )
+        object.__setattr__(self, "episode_length", int(length))
         object.__setattr__(self, "target", MappingProxyType(target))
         object.__setattr__(self, "weights", MappingProxyType(weights))
         object.__setattr__(self, "width", width)
@@ -156,7 +174,7 @@ class Task:
         return (
             type(self),
             (self.number, self.name, self.description, self.kind, dict(self.target), dict(self.weights),
-             self.width),
+             self.width, self.episode_length),
         )
 
     @property
@@ -323,7 +341,7 @@ TASKS: tuple[Task, ...] = (
     Task(6, "u_turn_knife_edge", "180 degree yaw and 90 degree roll (knife-edge plus U-turn) at fixed depth",
          "angle", _hold(yaw=math.pi, roll=math.pi / 2), _angle_weights(*_ATTITUDE)),
     Task(7, "u_turn_belly_up", "180 degree yaw and 180 degree roll (belly-up plus U-turn) at fixed depth",
-         "angle", _hold(yaw=math.pi, roll=math.pi), _angle_weights(*_ATTITUDE)),
+         "angle", _hold(yaw=math.pi, roll=math.pi), _angle_weights(*_ATTITUDE), episode_length=30),
 )
 """The paper's seven tasks, in paper order (``TASKS[i].number == i + 1``)."""
 

@@ -7,7 +7,9 @@ the right one's down (roll), a common offset tilts both (pitch: thrust up at the
 down), and flapping one flipper harder than the other turns the nose away from it (yaw). An attitude task
 feeds back the rotation from the body to the target attitude (axis times angle, body frame); a rate task
 feeds back the roll rate (with a feedforward of the damping and the righting moment) and holds pitch and
-yaw the same way. Tasks that combine a U-turn with a roll do the U-turn first, flat.
+yaw the same way. Tasks that combine a U-turn with a roll do the U-turn first, flat; for the belly-up the
+roll starts before the U-turn ends (the yaw rate carries on), at full roll authority until the roll is
+nearly done.
 """
 
 from __future__ import annotations
@@ -105,8 +107,22 @@ def controller(task: Task, state_space: StateSpace):
     if roll == 0.0:
         return turn
 
-    def sequence(x: np.ndarray, t: int) -> np.ndarray:  # the U-turn flat first, then the roll
-        done = abs(math.remainder(yaw - x[5], 2 * math.pi)) < 0.35 or abs(x[3]) > 0.5
-        return final(x, t) if done else turn(x, t)
+    if abs(roll) < math.pi / 2 + 0.1:
+        def sequence(x: np.ndarray, t: int) -> np.ndarray:  # the U-turn flat first, then the roll
+            done = abs(math.remainder(yaw - x[5], 2 * math.pi)) < 0.35 or abs(x[3]) > 0.5
+            return final(x, t) if done else turn(x, t)
 
-    return sequence
+        return sequence
+
+    def half_roll(x: np.ndarray, t: int) -> np.ndarray:
+        # the U-turn until the yaw is within 1.2 rad (its rate carries it on), then full roll torque while
+        # the roll is more than 0.8 rad away, then the attitude PD law
+        turning = abs(math.remainder(yaw - x[5], 2 * math.pi)) > 1.2 and abs(x[3]) < 0.5
+        if turning:
+            return turn(x, t)
+        if abs(math.remainder(roll - x[3], 2 * math.pi)) > 0.8:
+            direction = math.copysign(1.0, math.remainder(roll - x[3], 2 * math.pi))
+            return body_command(np.array([direction, 0.0, 0.0]))
+        return final(x, t)
+
+    return half_roll

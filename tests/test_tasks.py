@@ -155,6 +155,12 @@ def test_tasks_are_frozen_and_picklable():
     clone = pickle.loads(pickle.dumps(task))
     assert clone == task and hash(clone) == hash(task)
     assert dict(clone.weights) == dict(task.weights)
+    long = get_task(7)
+    assert long.episode_length == 30 and pickle.loads(pickle.dumps(long)).episode_length == 30
+
+
+def test_episode_lengths_are_20_s_except_the_u_turn_belly_up():
+    assert {t.number: t.episode_length for t in TASKS} == {1: 20, 2: 20, 3: 20, 4: 20, 5: 20, 6: 20, 7: 30}
 
 
 @pytest.mark.parametrize(
@@ -172,6 +178,9 @@ def test_tasks_are_frozen_and_picklable():
         ({"weights": {"yaw": 0.0, "depth": 0.0}}, "at least one weight"),
         ({"target": {"yaw": "pi", "depth": 2.0}}, "target\\['yaw'\\] must be a number"),
         ({"target": {"yaw": float("nan"), "depth": 2.0}}, "must be finite"),
+        ({"episode_length": 0}, "episode_length must be a positive int"),
+        ({"episode_length": 2.5}, "episode_length must be a positive int"),
+        ({"episode_length": True}, "episode_length must be a positive int"),
     ],
 )
 def test_invalid_task_fields_raise(kwargs, match):
