@@ -1,13 +1,13 @@
 """Demo: simulate a few hand-written two-flipper maneuvers and plot them.
 
-Run: ``python -m sim.demo [OUT_DIR]`` (default ``runs/demo``). Writes ``demo_swim.png`` (yaw, roll,
-pitch, depth and the path seen from above for each maneuver) and ``demo_swim.parquet`` (the episode
-logs, schema in :mod:`sim.logs`).
+Run: ``python -m sim.demo [OUT_DIR] [--seconds N]`` (default ``runs/demo``, 20 s). Writes
+``demo_swim.png`` (yaw, roll, pitch, depth and the path seen from above for each maneuver) and
+``demo_swim.parquet`` (the episode logs, schema in :mod:`sim.logs`).
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
 from pathlib import Path
 
 import matplotlib
@@ -69,5 +69,16 @@ def main(out_dir: str = "runs/demo", seconds: int = 20) -> Path:
     return figure
 
 
+def cli(argv: list[str] | None = None) -> Path:
+    """Parse the command line (``--help`` prints what the demo does) and run :func:`main`."""
+    parser = argparse.ArgumentParser(prog="python -m sim.demo", description=__doc__.split("\n\n")[0])
+    parser.add_argument("out_dir", nargs="?", default="runs/demo", help="folder for the figure and the log")
+    parser.add_argument("--seconds", type=int, default=20, help="control periods per maneuver")
+    args = parser.parse_args(argv)
+    if args.seconds < 1:
+        parser.error(f"--seconds must be a positive number of control periods (got {args.seconds})")
+    return main(args.out_dir, args.seconds)
+
+
 if __name__ == "__main__":
-    main(*sys.argv[1:2])
+    cli()

@@ -16,6 +16,30 @@ from sim.errors import ConfigError
 from sim.swimmer import SwimmerRobot
 
 
+def check_video_backend(path: str | Path) -> None:
+    """Raise unless imageio can write a video to ``path``: ``.gif`` needs Pillow (a matplotlib dependency),
+    ``.mp4`` (and other ffmpeg formats) an ffmpeg plugin (``pip install 'swimgait[video]'``, which installs
+    imageio-ffmpeg, or PyAV).
+
+    Raises:
+        ConfigError: naming what to install, or the formats that work.
+    """
+    import importlib.util
+
+    suffix = Path(path).suffix.lower()
+    if suffix == ".gif":
+        if importlib.util.find_spec("PIL") is None:
+            raise ConfigError(f"writing {path} needs Pillow: pip install pillow")
+        return
+    if suffix not in (".mp4", ".mkv", ".webm", ".avi", ".mov"):
+        raise ConfigError(f"video {path}: unknown format {suffix!r}; write .mp4 or .gif")
+    if importlib.util.find_spec("imageio_ffmpeg") is None and importlib.util.find_spec("av") is None:
+        raise ConfigError(
+            f"writing {path} needs ffmpeg for imageio: pip install 'swimgait[video]' (imageio-ffmpeg), or "
+            "write a .gif instead (Pillow is installed with matplotlib)"
+        )
+
+
 def render_episode(
     robot: SwimmerRobot,
     commands: Sequence[np.ndarray] | np.ndarray,
@@ -52,6 +76,8 @@ def render_episode(
     import matplotlib.pyplot as plt
     import mujoco
 
+    if video_path is not None:
+        check_video_backend(video_path)
     commands = np.asarray(commands, dtype=np.float64)
     if commands.ndim != 2 or commands.shape[1] != robot.command_space.dim:
         raise ConfigError(f"commands must be (T, {robot.command_space.dim}); got {commands.shape}")

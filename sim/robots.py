@@ -248,6 +248,56 @@ def make_target_robot(
     )
 
 
+def check_robot_options(options: dict[str, Any], *, target: bool, fixed: tuple[str, ...] = ()) -> None:
+    """Check keyword arguments meant for :func:`make_source_robot` (``target=False``) or
+    :func:`make_target_robot` (``target=True``) without building a model: every name is known, every value
+    is one the robot accepts.
+
+    Args:
+        options: the extra keyword arguments (``sensor_overrides``, ``hydro_overrides``, ``config`` or
+            :class:`SwimmerConfig` fields).
+        target: check against the target factory's arguments (which adds ``source_overrides``).
+        fixed: names the caller sets itself, refused here (a study sets ``active_flippers`` and
+            ``control_period`` from its ``robot`` section).
+
+    Raises:
+        ConfigError: naming the unknown or invalid entry and listing the valid names.
+    """
+    if not isinstance(options, dict):
+        raise ConfigError(f"robot options are a mapping of argument names to values (got {options!r})")
+    factory = ["hydro_overrides", "sensor_overrides", "config"] + (["source_overrides"] if target else [])
+    fields = list(SwimmerConfig.__dataclass_fields__)
+    valid = [n for n in factory + fields if n not in fixed]
+    unknown = [k for k in options if k not in valid]
+    refused = [k for k in options if k in fixed]
+    if refused:
+        raise ConfigError(f"{refused} cannot be given here: the caller sets them itself")
+    if unknown:
+        raise ConfigError(f"unknown robot argument(s) {unknown}; valid: {', '.join(valid)}")
+    for name in ("hydro_overrides", "source_overrides"):
+        if name in options:
+            value = options[name]
+            if not isinstance(value, dict):
+                raise ConfigError(f"{name} is a mapping of HydroParams names to numbers (got {value!r})")
+            HydroParams().replace(**value)
+    if "sensor_overrides" in options:
+        value = options["sensor_overrides"]
+        if not isinstance(value, dict):
+            raise ConfigError(f"sensor_overrides maps SensorConfig names to values (got {value!r})")
+        try:
+            _sensor_config(SensorConfig(), value)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"sensor_overrides: {exc}") from None
+    config = options.get("config")
+    if config is not None and not isinstance(config, SwimmerConfig):
+        raise ConfigError(f"config must be a sim.swimmer.SwimmerConfig (got {type(config).__name__})")
+    settings = {k: v for k, v in options.items() if k in fields}
+    try:
+        _swimmer_config(config, settings)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"swimmer settings {settings}: {exc}") from None
+
+
 def _sensor_config(base: SensorConfig, overrides: dict[str, Any]) -> SensorConfig:
     valid = SensorConfig.__dataclass_fields__
     unknown = [k for k in overrides if k not in valid]

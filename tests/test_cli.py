@@ -31,6 +31,18 @@ def test_help_and_version() -> None:
         assert command in res.output
     res = runner.invoke(app, ["--version"])
     assert res.exit_code == 0 and "swimgait" in res.output
+    assert "<bool>" not in runner.invoke(app, ["--help"]).output  # flags take no value
+    assert "--allow-import" in runner.invoke(app, ["run", "--help"]).output
+
+
+def test_the_demo_has_help_and_makes_no_directory_of_it(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-m", "sim.demo", "--help"], cwd=tmp_path, capture_output=True, text=True, check=True
+    )
+    assert "usage: python -m sim.demo" in out.stdout and list(tmp_path.iterdir()) == []
 
 
 def test_validate_prints_the_resolved_study() -> None:
@@ -93,14 +105,33 @@ def test_table_and_plot(results: Path, tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     assert "Table I" in res.output and "7.84" in res.output and "REAL-RAND" in res.output
     assert (results / "report" / "table1.md").exists() and (results / "report" / "table1.csv").exists()
+    elsewhere = tmp_path / "tables"
+    before = (results / "report" / "table1.md").stat().st_mtime_ns
+    res = runner.invoke(app, ["table", str(results), "--n-boot", "200", "-o", str(elsewhere)])
+    assert res.exit_code == 0, res.output
+    assert (elsewhere / "table1.md").exists() and (elsewhere / "table1.csv").exists()
+    assert (results / "report" / "table1.md").stat().st_mtime_ns == before  # the results' report untouched
     res = runner.invoke(app, ["plot", str(results), "--iterations", "1,2", "--output", str(tmp_path)])
     assert res.exit_code == 0, res.output
     assert (tmp_path / "learning_curves.png").stat().st_size > 10_000
-    assert (tmp_path / "trajectories_task1.png").exists()
+    assert (tmp_path / "trajectories_task1.png").exists() and (tmp_path / "setups_task1.png").exists()
     res = runner.invoke(app, ["plot", str(results), "--iterations", "1,99", "--output", str(tmp_path)])
     assert res.exit_code == 2 and "not recorded" in res.output
     res = runner.invoke(app, ["plot", str(results), "--setup", "SIM-ALL/RAND", "--output", str(tmp_path)])
     assert res.exit_code == 2 and "not in these results" in res.output
+
+
+def test_plot_says_what_it_cannot_draw_from_records_only(results: Path, tmp_path: Path) -> None:
+    import shutil
+
+    bare = tmp_path / "records-only"
+    shutil.copytree(results, bare, ignore=shutil.ignore_patterns("episodes", "report"))
+    res = runner.invoke(app, ["plot", str(bare)])
+    assert res.exit_code == 0, res.output
+    assert (bare / "report" / "learning_curves.png").exists()
+    assert "not drawn: trajectories_task1.png" in res.output and "keeps no episode logs" in res.output
+    res = runner.invoke(app, ["table", str(bare), "--n-boot", "100"])
+    assert res.exit_code == 0, res.output
 
 
 def test_render(results: Path, tmp_path: Path) -> None:
@@ -131,3 +162,33 @@ def test_render(results: Path, tmp_path: Path) -> None:
         app, ["render", str(results), "--task", "5", "--setup", "REAL-RAND/RAND", "--iteration", "1"]
     )
     assert res.exit_code == 2 and "not in this study" in res.output
+    named = tmp_path / "named.png"
+    res = runner.invoke(
+        app,
+        ["render", str(results), "--task", "u_turn", "--setup", "REAL-RAND/RAND", "--iteration", "1", "-o",
+         str(named)],
+    )
+    assert res.exit_code == 0 and named.exists(), res.output
+    res = runner.invoke(
+        app,
+        ["render", str(results), "--task", "no_such_task", "--setup", "REAL-RAND/RAND", "--iteration", "1"],
+    )
+    assert res.exit_code == 2 and "valid tasks" in res.output
+
+
+def test_a_video_without_its_backend_is_a_clear_error(tmp_path: Path, monkeypatch) -> None:
+    import importlib.util
+
+    from sim.errors import ConfigError
+    from sim.render import check_video_backend
+
+    real = importlib.util.find_spec
+    def find_spec(name: str, *args):
+        return None if name in ("imageio_ffmpeg", "av") else real(name, *args)
+
+    monkeypatch.setattr(importlib.util, "find_spec", find_spec)
+    with pytest.raises(ConfigError, match=r"pip install 'swimgait\[video\]'"):
+        check_video_backend(tmp_path / "x.mp4")
+    check_video_backend(tmp_path / "x.gif")  # Pillow comes with matplotlib
+    with pytest.raises(ConfigError, match="unknown format"):
+        check_video_backend(tmp_path / "x.flv")

@@ -83,10 +83,12 @@ def test_table1_statistics_are_exact() -> None:
 
 
 def test_markdown_and_files(tmp_path: Path) -> None:
-    tab = table1(_records(), n_boot=100)
+    tab = table1(_records(), n_boot=100, episode_length=20)
     md = tab.to_markdown()
-    assert "| 1 | REAL-RAND | RAND | 3 |" in md
-    assert "7.84" in md  # the paper's first-iteration loss of tabula rasa
+    assert "| 1 | REAL-RAND/RAND | 3 |" in md
+    assert "averaged over tasks 1 and 3" in md
+    assert "7.84†" in md  # the paper's first-iteration loss of tabula rasa, marked: other tasks than its
+    assert "not comparable with ours: it averages tasks 1 and 3, the paper tasks 1, 3, 4 and 6" in md
     paths = tab.write(tmp_path)
     back = pd.read_csv(paths["csv"])
     assert list(back["setup"]) == [TR, SIM, INFORMED]
@@ -126,3 +128,34 @@ def test_setup_without_learning_iterations_yet() -> None:
     s = table1(partial, n_boot=50).summary.set_index("setup")
     assert s.loc[INFORMED, "n_seeds"] == 0 and np.isnan(s.loc[INFORMED, "mean"])
     assert pd.isna(s.loc[INFORMED, "rank"]) and s.loc[TR, "rank"] == 1
+
+
+def _subset(records: pd.DataFrame, **keep) -> pd.DataFrame:
+    out = records
+    for column, values in keep.items():
+        out = out[out[column].isin(values)]
+    return out.reset_index(drop=True)
+
+
+def test_the_paper_columns_compare_only_at_the_papers_protocol() -> None:
+    records = _records().assign(task=lambda f: f["task"].map({1: 1, 3: 3}))
+    four = pd.concat([records, records.assign(task=records["task"] + 1)], ignore_index=True)  # 1, 2, 3, 4
+    four["task"] = four["task"].map({1: 1, 3: 3, 2: 4, 4: 6})
+    same = table1(four, n_boot=50, episode_length=20)
+    assert same.paper_differences() == [] and "†" not in same.to_markdown()
+    short = table1(four, n_boot=50, episode_length=4)
+    assert short.paper_differences() == ["its episodes are 4 control periods, the paper's 20 s"]
+    assert "7.84†" in short.to_markdown()
+
+
+def test_no_interval_or_probability_the_seeds_cannot_support() -> None:
+    one_task_two_seeds = _subset(_records(), task=[1], seed=[0, 1])
+    tab = table1(one_task_two_seeds, n_boot=50, episode_length=20)
+    s = tab.summary.set_index("setup")
+    assert np.isnan(s.loc[TR, "mean_lo"]) and np.isnan(s.loc[SIM, "p_improve"])
+    assert s.loc[SIM, "n_pairs"] == 2
+    md = tab.to_markdown()
+    assert "averaged over task 1\n" in md
+    assert "No confidence intervals: 2 seed(s) per setup; an interval over seeds needs at least 3" in md
+    assert "No P(beats tabula rasa): 2 (task, seed) pair(s) per setup; it needs at least 5" in md
+    assert "[" not in md.split("## Per seed")[0].split("|---")[1]  # no interval in the table's rows

@@ -25,6 +25,7 @@ from transfer.study import (
     plan_units,
     resume_study,
     run_study,
+    study_from_yaml,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,6 +85,23 @@ def test_smoke_study_records_every_setup(full: Path) -> None:
         assert (full / "report" / name).exists(), name
     assert (full / "run.log").read_text().count("finished") >= len(units)
     assert target["episode_loss"].notna().all() and (target["episode_loss"] >= 0).all()
+
+
+def test_every_learning_iteration_keeps_what_the_search_predicted(full: Path) -> None:
+    from sim.robots import make_source_robot
+
+    study = study_from_yaml((full / "study.yaml").read_text(), check_output=False)
+    T = study.robot.episode_length
+    names = list(make_source_robot().state_space.names)
+    folders = sorted((full / "units").glob("target_*"))
+    assert folders
+    for folder in folders:
+        for k in range(1, study.learning.target_iterations + 1):
+            frame = pd.read_parquet(folder / "predictions" / f"iter_{k:03d}.parquet")
+            assert list(frame["entry"].unique()) == names
+            assert list(frame["step"].unique()) == list(range(T + 1)) and len(frame) == (T + 1) * len(names)
+            assert (frame["sd"] >= 0).all() and frame["mean"].notna().all()
+            assert (frame.loc[frame["step"] == T, "sd"] > 0).any()  # the prediction is uncertain
 
 
 def test_rerun_skips_finished_work(full: Path) -> None:
@@ -207,5 +225,5 @@ def test_missing_robot_factory_fails_before_writing(tmp_path: Path) -> None:
     out = tmp_path / "imp"
     study = load_study(SMOKE, overrides={"output": str(out), "target": {"import": "no_such_module:make"}})
     with pytest.raises(ConfigError, match="no_such_module"):
-        run_study(study, progress=False)
+        run_study(study, progress=False, allow_import=True)
     assert not out.exists()

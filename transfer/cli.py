@@ -30,6 +30,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # plain click help: typer's rich help shows every flag as taking a <bool>
 )
 
 
@@ -83,6 +84,14 @@ def run(
     ] = False,
     report: Annotated[bool, typer.Option(help="Write Table I and the figures at the end.")] = True,
     progress: Annotated[bool, typer.Option(help="Live progress display.")] = True,
+    allow_import: Annotated[
+        bool,
+        typer.Option(
+            "--allow-import",
+            help="Let the study import and run the code its target.import names (a study file is data: "
+            "without this, such a study is refused).",
+        ),
+    ] = False,
 ) -> None:
     """Run a study (re-running, or --resume, skips finished work)."""
     from sim.errors import ConfigError, SwimgaitError
@@ -96,7 +105,8 @@ def run(
                 raise ConfigError(f"--resume expects a results directory; {study_file} is not a directory")
             store = ResultsStore(study_file)
             study = study_from_yaml(
-                store.study_yaml(), source=str(study_file / "study.yaml"), overrides=overrides or None
+                store.study_yaml(), source=str(study_file / "study.yaml"), overrides=overrides or None,
+                check_output=False,
             )
             output = output or study_file
         else:
@@ -111,6 +121,7 @@ def run(
             address=address,
             progress=progress,
             report=report,
+            allow_import=allow_import,
         )
     except ConfigError as exc:
         raise _fail(exc, 2) from None
@@ -183,6 +194,9 @@ def table(
     results: Annotated[Path, typer.Argument(help="Results directory.", show_default=False)],
     confidence: Annotated[float, typer.Option(help="Level of the bootstrap intervals.")] = 0.95,
     n_boot: Annotated[int, typer.Option(help="Bootstrap resamples.")] = 2000,
+    output: Annotated[
+        Path | None, typer.Option("--output", "-o", help="Folder for the tables (default RESULTS/report).")
+    ] = None,
 ) -> None:
     """Table I: first, min, mean and max loss per setup, beside the paper's; Markdown + CSV written."""
     from sim.errors import ConfigError
@@ -192,7 +206,7 @@ def table(
         _results_check(results)
         if not 0 < confidence < 1:
             raise ConfigError(f"--confidence must be in (0, 1) (got {confidence})")
-        tab, paths = write_report(results, confidence=confidence, n_boot=n_boot)
+        tab, paths = write_report(results, confidence=confidence, n_boot=n_boot, folder=output)
     except (ConfigError, ValueError) as exc:
         raise _fail(exc, 2) from None
     typer.echo(tab.to_markdown())
@@ -232,17 +246,20 @@ def plot(
                 raise ConfigError(
                     f"--iterations is a comma-separated list of integers (got {iterations!r})"
                 ) from None
-        paths = plot_study(results, setup=setup, seed=seed, iterations=iters, folder=output)
+        skipped: list[str] = []
+        paths = plot_study(results, setup=setup, seed=seed, iterations=iters, folder=output, skipped=skipped)
     except (ConfigError, ValueError, FileNotFoundError) as exc:
         raise _fail(exc, 2) from None
     for p in paths:
         typer.echo(f"written: {p}")
+    for note in skipped:
+        typer.echo(f"not drawn: {note}")
 
 
 @app.command()
 def render(
     results: Annotated[Path, typer.Argument(help="Results directory.", show_default=False)],
-    task: Annotated[int, typer.Option("--task", "-t", help="Task number.")],
+    task: Annotated[str, typer.Option("--task", "-t", help="Task number or name (1, u_turn).")],
     setup: Annotated[str, typer.Option("--setup", help="Setup, EXPERIENCE/POLICY.")],
     iteration: Annotated[int, typer.Option("--iteration", "-k", help="Target iteration.")],
     seed: Annotated[int, typer.Option(help="Seed of the run.")] = 0,
@@ -251,12 +268,14 @@ def render(
 ) -> None:
     """A filmstrip (and optionally a video) of the target robot running one iteration's policy."""
     from sim.errors import ConfigError
+    from sim.tasks import get_task
     from transfer.study._render import render_iteration
 
     try:
         _results_check(results)
+        number = get_task(task).number
         paths = render_iteration(
-            results, task=task, setup=setup, iteration=iteration, seed=seed, video=video, output=output
+            results, task=number, setup=setup, iteration=iteration, seed=seed, video=video, output=output
         )
     except (ConfigError, FileNotFoundError) as exc:
         raise _fail(exc, 2) from None

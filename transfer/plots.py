@@ -1,17 +1,24 @@
 """Figures of a study (seaborn): learning curves per setup and state trajectories per task.
 
 - :func:`plot_learning_curves`: cumulative loss per iteration per setup (the paper's Fig. 4 and 6), one
-  panel per task plus the average over tasks, the band a 95% interval over seeds.
-- :func:`plot_trajectories`: for one task and setup, the state entries the task targets (yaw, roll, their
-  rates, ...) over an episode, for chosen iterations, against the target (dashed).
+  panel per task plus the average over tasks: every seed as a thin line, the mean over seeds bold, and from
+  :data:`MIN_SEEDS_FOR_BAND` seeds on a 95 % bootstrap band of that mean.
+- :func:`plot_trajectories`: for one task and setup, the state entries the task targets over an episode,
+  for chosen iterations, against labelled target lines; the last iteration's search prediction (mean
+  ± 2 sd) beside what the robot did.
+- :func:`plot_setup_comparison`: for one task, seed and iteration, one row per setup: what the robot did,
+  what the search predicted (mean ± 2 sd) and the targets, side by side.
 
-Both read only a results directory (``transfer.study`` layout) and write PNG files.
+They read only a results directory (``transfer.study`` layout) and write PNG files. A directory whose
+episode logs were not kept (only its records, like ``results/table1-reduced``) still gets its learning
+curves; :func:`plot_study` says which figures it could not draw and why.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -19,6 +26,9 @@ import pandas as pd
 from transfer.study._store import ResultsStore, atomic_write
 
 ANGLE_ENTRIES = ("roll", "pitch", "yaw")
+
+MIN_SEEDS_FOR_BAND = 3
+"""Fewest seeds a learning curve's confidence band is drawn from (with fewer: the seeds and their mean)."""
 
 
 def _pyplot():
@@ -36,6 +46,14 @@ def _save(fig, path: Path, dpi: int = 120) -> Path:
         path, lambda p: fig.savefig(p, dpi=dpi, bbox_inches="tight", format=path.suffix[1:] or "png")
     )
     return path
+
+
+def _finish(fig, path: str | Path) -> Path:
+    """Lay the figure out, write it atomically, close it; returns the path."""
+    fig.tight_layout()
+    out = _save(fig, Path(path))
+    _pyplot().close(fig)
+    return out
 
 
 def plot_learning_curves(
@@ -77,15 +95,28 @@ def plot_learning_curves(
     from matplotlib.ticker import MaxNLocator
 
     order = list(setups) if setups is not None else list(dict.fromkeys(sel["setup"]))
+    n_seeds = int(sel.groupby("setup")["seed"].nunique().min())
+    band = ("ci", 95) if n_seeds >= MIN_SEEDS_FOR_BAND else None
+    palette = dict(zip(order, sns.color_palette(n_colors=len(order)), strict=False))
     for ax, panel in zip(axes.flat, panels, strict=False):
+        part = data[data["panel"] == panel]
+        if n_seeds > 1:  # every seed, thin
+            sns.lineplot(
+                data=part, x="iteration", y="episode_loss", hue="setup", hue_order=order, palette=palette,
+                units="seed", estimator=None, lw=0.7, alpha=0.35, ax=ax, legend=False,
+            )
         sns.lineplot(
-            data=data[data["panel"] == panel],
+            data=part,
             x="iteration",
             y="episode_loss",
             hue="setup",
             hue_order=order,
+            palette=palette,
             marker="o",
-            errorbar=("ci", 95),
+            errorbar=band,
+            n_boot=1000,
+            seed=0,
+            lw=2,
             ax=ax,
             legend=panel == panels[0],
         )
@@ -108,6 +139,12 @@ def plot_learning_curves(
         else:
             fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=2, **legend)
     title = "Target learning curves" + (" (iteration 0: initial policy as is)" if include_initial else "")
+    if band:
+        title += f"; {n_seeds} seeds: each thin, their mean bold, band 95 % CI of the mean"
+    elif n_seeds > 1:
+        title += f"; {n_seeds} seeds: each thin, their mean bold (no band below {MIN_SEEDS_FOR_BAND} seeds)"
+    else:
+        title += f"; one seed (no band below {MIN_SEEDS_FOR_BAND} seeds)"
     fig.suptitle(title, y=1.0 + 0.08 / nrow)
     out = _save(fig, Path(path))
     plt.close(fig)
@@ -118,20 +155,79 @@ GRID = (("yaw", "roll", "pitch"), ("yaw_rate", "roll_rate", "pitch_rate"))
 """Trajectory panels: attitude angles on top, their rates below."""
 
 
-def target_episodes(results: str | Path, task: int, setup: str, seed: int) -> dict[int, object]:
-    """The target episodes of one learning run, by iteration (``sim.interface.Episode`` values)."""
-    from sim.logs import read_episodes
+def _unit_folder(results: str | Path, task: int, setup: str, seed: int) -> tuple[str, Path]:
     from transfer.study._config import Setup
     from transfer.study._units import Unit
 
     unit = Unit("target", int(task), int(seed), Setup.model_validate(setup))
-    folder = ResultsStore(results).unit_dir(unit.id) / "episodes"
-    out: dict[int, object] = {}
+    return unit.id, ResultsStore(results).unit_dir(unit.id)
+
+
+def target_episodes(results: str | Path, task: int, setup: str, seed: int) -> dict[int, object]:
+    """The target episodes of one learning run, by iteration (``sim.interface.Episode`` values).
+
+    Raises:
+        FileNotFoundError: the run's episode logs are not in the results directory.
+    """
+    from transfer.study._worker import read_episodes
+
+    unit, folder = _unit_folder(results, task, setup, seed)
+    folder = folder / "episodes"
     if not folder.exists():
-        raise FileNotFoundError(f"no episodes for {unit.id} under {folder}")
-    for path in sorted(folder.glob("iter_*.parquet")):
-        out[int(path.stem.split("_")[1])] = read_episodes(path)[0]
-    return out
+        raise FileNotFoundError(
+            f"no episodes for {unit} under {folder}: this results directory keeps no episode logs for it "
+            "(only its records), so its trajectories cannot be drawn"
+        )
+    return {int(p.stem.split("_")[1]): read_episodes(p)[0] for p in sorted(folder.glob("iter_*.parquet"))}
+
+
+def search_prediction(
+    results: str | Path, task: int, setup: str, seed: int, iteration: int
+) -> pd.DataFrame | None:
+    """What the search predicted for one iteration's episode: rows ``step, entry, mean, sd``, or ``None`` if
+    the results do not hold it (iteration 0, or results written before predictions were recorded)."""
+    from transfer.study._store import read_parquet
+
+    _, folder = _unit_folder(results, task, setup, seed)
+    path = folder / "predictions" / f"iter_{int(iteration):03d}.parquet"
+    if not path.exists():
+        return None
+    return read_parquet(path, "the search's predicted states", "Plot without it, or rerun the unit")
+
+
+def _target_label(name: str, value: float) -> str:
+    if name in ANGLE_ENTRIES and abs(abs(value) - np.pi) < 1e-9:
+        return f"target {name} = ±π"
+    if name in ANGLE_ENTRIES and abs(abs(value) - np.pi / 2) < 1e-9:
+        return f"target {name} = {'-' if value < 0 else ''}π/2"
+    unit = " rad/s" if name.endswith("_rate") else (" m" if name == "depth" else " rad")
+    return f"target {name} = {value:g}{unit}"
+
+
+def _draw_target(ax, name: str, target: dict[str, float]) -> None:
+    if name not in target:
+        return
+    value = float(target[name])
+    ax.axhline(value, color="k", ls="--", lw=1, label=_target_label(name, value))
+    if name in ANGLE_ENTRIES and abs(abs(value) - np.pi) < 1e-9:
+        ax.axhline(-value, color="k", ls="--", lw=1)  # the same angle the other way round
+
+
+def _draw_prediction(ax, prediction: pd.DataFrame | None, name: str, dt: float, color: Any) -> bool:
+    if prediction is None:
+        return False
+    part = prediction[prediction["entry"] == name].sort_values("step")
+    if part.empty:
+        return False
+    t = part["step"].to_numpy() * dt
+    m, sd = part["mean"].to_numpy(), part["sd"].to_numpy()
+    ax.plot(t, m, color=color, ls=":", lw=1.5, label="predicted mean")
+    ax.fill_between(t, m - 2 * sd, m + 2 * sd, color=color, alpha=0.15, lw=0, label="predicted ± 2 sd")
+    return True
+
+
+def _unit_of(name: str) -> str:
+    return "rad/s" if name.endswith("_rate") else ("m" if name == "depth" else "rad")
 
 
 def plot_trajectories(
@@ -143,7 +239,8 @@ def plot_trajectories(
     seed: int = 0,
     iterations: Sequence[int] | None = None,
 ) -> Path:
-    """State trajectories of one task and setup for chosen iterations, against the task's target.
+    """State trajectories of one task and setup for chosen iterations, against the task's target; the
+    last chosen iteration's search prediction (mean ± 2 sd) is drawn beside it when recorded.
 
     Args:
         results: a results directory.
@@ -155,6 +252,10 @@ def plot_trajectories(
 
     Returns:
         ``path``.
+
+    Raises:
+        FileNotFoundError: the run's episode logs are not in the results directory.
+        ValueError: an iteration was not recorded.
     """
     import seaborn as sns
 
@@ -174,15 +275,9 @@ def plot_trajectories(
     t_obj = get_task(task)
     first = episodes[iterations[0]]
     names = list(first.metadata.get("state_names") or [])
-    rows = []
-    for k in iterations:
-        ep = episodes[k]
-        dt = float(ep.metadata.get("control_period") or 1.0)
-        for j, name in enumerate(names):
-            for step, value in enumerate(ep.states[:, j]):
-                rows.append({"iteration": str(k), "time": step * dt, "entry": name, "value": value})
-    data = pd.DataFrame(rows)
-    fig, axes = plt.subplots(2, 3, figsize=(11, 5.2), squeeze=False, sharex=True)
+    dt = float(first.metadata.get("control_period") or 1.0)
+    prediction = search_prediction(results, task, setup, seed, iterations[-1])
+    fig, axes = plt.subplots(2, 3, figsize=(11.5, 5.6), squeeze=False, sharex=True)
     palette = sns.color_palette("viridis", n_colors=len(iterations))
     for r, row in enumerate(GRID):
         for c, name in enumerate(row):
@@ -190,27 +285,91 @@ def plot_trajectories(
             if name not in names:
                 ax.set_visible(False)
                 continue
-            sns.lineplot(
-                data=data[data["entry"] == name],
-                x="time",
-                y="value",
-                hue="iteration",
-                palette=palette,
-                ax=ax,
-                legend=(r, c) == (0, 0),
-            )
-            if name in t_obj.target:
-                ax.axhline(t_obj.target[name], color="k", ls="--", lw=1)
-                if name in ANGLE_ENTRIES and abs(t_obj.target[name]) > 1e-9:
-                    ax.axhline(-t_obj.target[name], color="k", ls=":", lw=0.8)  # same angle, other way
-            ax.set_title(name + (" (target dashed)" if name in t_obj.target else ""))
+            j = names.index(name)
+            for color, k in zip(palette, iterations, strict=True):
+                states = episodes[k].states[:, j]
+                ax.plot(np.arange(len(states)) * dt, states, color=color, lw=1.6, label=f"iteration {k}")
+            _draw_prediction(ax, prediction, name, dt, palette[-1])
+            _draw_target(ax, name, t_obj.target)
+            ax.set_title(name)
             ax.set_xlabel("time (s)")
-            ax.set_ylabel("rad/s" if name.endswith("_rate") else "rad")
-    fig.suptitle(f"task {task} ({t_obj.name}), {setup}, seed {seed}: iterations {list(iterations)}")
-    fig.tight_layout()
-    out = _save(fig, Path(path))
-    plt.close(fig)
-    return out
+            ax.set_ylabel(_unit_of(name))
+            ax.legend(fontsize="x-small", loc="best")
+    predicted = "" if prediction is None else f"; dotted: the search's prediction for {iterations[-1]}"
+    fig.suptitle(
+        f"task {task} ({t_obj.name}), {setup}, seed {seed}: iterations {list(iterations)}{predicted}"
+    )
+    return _finish(fig, path)
+
+
+def plot_setup_comparison(
+    results: str | Path,
+    path: str | Path,
+    *,
+    task: int,
+    setups: Sequence[str],
+    seed: int = 0,
+    iteration: int | None = None,
+) -> Path:
+    """One task, seed and iteration under several setups side by side (a row per setup): what the robot
+    did (solid), what the search predicted (dotted mean, band ± 2 sd) and the targets (dashed, labelled),
+    for the entries the task's loss weighs.
+
+    Args:
+        results: a results directory.
+        path: the image to write.
+        task: task number.
+        setups: the setups, one row each (``"EXPERIENCE/POLICY"``).
+        seed: which seed's runs.
+        iteration: which iteration (default: the last one every setup recorded).
+
+    Returns:
+        ``path``.
+
+    Raises:
+        FileNotFoundError: a run's episode logs are not in the results directory.
+        ValueError: the iteration was not recorded for every setup.
+    """
+    import seaborn as sns
+
+    from sim.tasks import get_task
+
+    plt = _pyplot()
+    t_obj = get_task(task)
+    runs = {s: target_episodes(results, task, s, seed) for s in setups}
+    common = sorted(set.intersection(*(set(eps) for eps in runs.values())))
+    if not common:
+        raise ValueError(f"no iteration recorded for every setup of task {task}, seed {seed}")
+    k = common[-1] if iteration is None else int(iteration)
+    if k not in common:
+        raise ValueError(f"iteration {k} is not recorded for every setup; common iterations: {common}")
+    first = runs[setups[0]][k]
+    names = list(first.metadata.get("state_names") or [])
+    dt = float(first.metadata.get("control_period") or 1.0)
+    entries = [n for n in names if n in t_obj.target and t_obj.weights.get(n, 0) > 0 and n != "depth"]
+    colors = sns.color_palette(n_colors=len(setups))
+    fig, axes = plt.subplots(
+        len(setups), len(entries), figsize=(3.8 * len(entries), 2.6 * len(setups)), squeeze=False,
+        sharex=True, sharey="col",
+    )
+    for i, (setup, color) in enumerate(zip(setups, colors, strict=True)):
+        episode = runs[setup][k]
+        prediction = search_prediction(results, task, setup, seed, k)
+        for j, name in enumerate(entries):
+            ax = axes[i, j]
+            states = episode.states[:, names.index(name)]
+            ax.plot(np.arange(len(states)) * dt, states, color=color, lw=1.8, label="robot")
+            _draw_prediction(ax, prediction, name, dt, color)
+            _draw_target(ax, name, t_obj.target)
+            ax.set_title(f"{setup}: {name}" if j == 0 else name, fontsize="small")
+            ax.set_ylabel(_unit_of(name))
+            if i == len(setups) - 1:
+                ax.set_xlabel("time (s)")
+            if i == 0:
+                ax.legend(fontsize="x-small", loc="best")
+    fig.suptitle(f"task {task} ({t_obj.name}), seed {seed}, iteration {k}: the robot against the search's "
+                 "prediction, per setup")
+    return _finish(fig, path)
 
 
 def plot_study(
@@ -220,8 +379,10 @@ def plot_study(
     seed: int | None = None,
     iterations: Sequence[int] | None = None,
     folder: str | Path | None = None,
+    skipped: list[str] | None = None,
 ) -> list[Path]:
-    """All figures of a study: ``learning_curves.png`` and ``trajectories_task<T>.png`` per task.
+    """All figures of a study: ``learning_curves.png``; per task ``trajectories_task<T>.png`` (one setup,
+    several iterations) and, with several setups, ``setups_task<T>.png`` (the setups side by side).
 
     Args:
         results: a results directory.
@@ -229,16 +390,21 @@ def plot_study(
         seed: seed of the trajectory figures (default the first).
         iterations: iterations drawn in the trajectory figures.
         folder: where to write (default ``RESULTS/report``).
+        skipped: if given, one line is appended per figure that could not be drawn, saying why (a results
+            directory that keeps only its records has no trajectories).
 
     Returns:
         The files written.
+
+    Raises:
+        ValueError: ``setup`` is not in the results, or ``iterations`` were not recorded.
     """
     store = ResultsStore(results)
     records = store.records()
     folder = Path(folder) if folder is not None else store.root / "report"
     from transfer.study._config import study_from_yaml
 
-    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"))
+    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
     target = records[records["kind"] == "target"]
     setups = [s.name for s in study.setups if s.name in set(target["setup"])]
     out = [plot_learning_curves(records, folder / "learning_curves.png", setups=setups)]
@@ -246,15 +412,30 @@ def plot_study(
     if chosen not in setups:
         raise ValueError(f"setup {chosen!r} not in these results; they have {setups}")
     seed = int(target["seed"].min()) if seed is None else seed
+    notes = skipped if skipped is not None else []
     for task in sorted(int(t) for t in target["task"].unique()):
-        out.append(
-            plot_trajectories(
-                results,
-                folder / f"trajectories_task{task}.png",
-                task=task,
-                setup=chosen,
-                seed=seed,
-                iterations=iterations,
+        try:
+            out.append(
+                plot_trajectories(
+                    results,
+                    folder / f"trajectories_task{task}.png",
+                    task=task,
+                    setup=chosen,
+                    seed=seed,
+                    iterations=iterations,
+                )
             )
-        )
+        except FileNotFoundError as exc:
+            notes.append(f"trajectories_task{task}.png: {exc}")
+            continue
+        if len(setups) > 1:
+            try:
+                out.append(
+                    plot_setup_comparison(
+                        results, folder / f"setups_task{task}.png", task=task, setups=setups, seed=seed,
+                        iteration=iterations[-1] if iterations else None,
+                    )
+                )
+            except (FileNotFoundError, ValueError) as exc:
+                notes.append(f"setups_task{task}.png: {exc}")
     return out

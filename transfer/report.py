@@ -14,7 +14,13 @@ How the numbers are made (the paper ran one seed; this reports every seed):
    count one half), with a bootstrap interval over pairs (Agarwal et al. 2021).
 
 Absolute losses depend on the loss function, the episode length and the robots; the paper's values are
-printed beside ours for the ordering of the setups (``rank``), not for equality.
+printed beside ours for the ordering of the setups (``rank``), not for equality. Where the study's protocol
+differs from the paper's (its tasks are not 1, 3, 4 and 6, or its episodes are not 20 s), the paper's
+columns are marked as not comparable and the table says why.
+
+What the seeds can support: bootstrap intervals need at least :data:`MIN_SEEDS_FOR_INTERVAL` seeds, and
+the probability of improvement at least :data:`MIN_PAIRS_FOR_PROBABILITY` (task, seed) pairs; with fewer the
+table prints no interval or probability and says so.
 """
 
 from __future__ import annotations
@@ -41,6 +47,18 @@ PAPER_TABLE1: dict[tuple[str, str], dict[str, float]] = {
 
 STATS = ("first", "min", "mean", "max")
 
+PAPER_TASKS = (1, 3, 4, 6)
+"""The tasks the paper's Table I averages over."""
+
+PAPER_EPISODE_LENGTH = 20
+"""Control periods per episode we take the paper to have used (its figures span about 20 s at 1 Hz)."""
+
+MIN_SEEDS_FOR_INTERVAL = 3
+"""Fewest seeds a bootstrap interval of a mean over seeds is computed from."""
+
+MIN_PAIRS_FOR_PROBABILITY = 5
+"""Fewest (task, seed) pairs a probability of improvement over tabula rasa is computed from."""
+
 
 @dataclass
 class Table1:
@@ -55,6 +73,7 @@ class Table1:
         curves: one row per (setup, seed, iteration): ``loss`` averaged over tasks.
         confidence: level of the intervals.
         tasks: the tasks averaged over.
+        episode_length: control periods per episode of the study (``None``: not known).
     """
 
     summary: pd.DataFrame
@@ -62,33 +81,67 @@ class Table1:
     curves: pd.DataFrame
     confidence: float
     tasks: tuple[int, ...]
+    episode_length: int | None = None
+
+    def paper_differences(self) -> list[str]:
+        """How this study's protocol differs from the paper's Table I (empty: the paper's columns compare)."""
+        out = []
+        if self.tasks != PAPER_TASKS:
+            out.append(f"it averages {_tasks_phrase(self.tasks)}, the paper tasks 1, 3, 4 and 6")
+        if self.episode_length is None:
+            out.append("its episode length is not known")
+        elif self.episode_length != PAPER_EPISODE_LENGTH:
+            out.append(f"its episodes are {self.episode_length} control periods, the paper's 20 s")
+        return out
 
     def to_markdown(self) -> str:
         """The three tables as Markdown."""
         pct = int(round(self.confidence * 100))
+        differences = self.paper_differences()
+        mark = "†" if differences else ""
+        seeds = int(self.summary["n_seeds"].max()) if len(self.summary) else 0
         lines = [
-            "# Table I: cumulative loss per learning iteration, averaged over tasks "
-            + ", ".join(str(t) for t in self.tasks),
+            f"# Table I: cumulative loss per learning iteration, averaged over {_tasks_phrase(self.tasks)}",
             "",
-            f"Ours: mean over seeds [{pct}% bootstrap CI]; paper: Meger et al. 2015, Table I (one seed, the "
-            "real Aqua). Lower is better. `rank` orders setups by mean loss (1 = best).",
+            f"Ours: mean over seeds{f' [{pct}% bootstrap CI]' if seeds >= MIN_SEEDS_FOR_INTERVAL else ''}; "
+            "paper: Meger et al. 2015, Table I (one seed, the real Aqua). Lower is better. `rank` orders "
+            "setups by mean loss (1 = best).",
             "",
         ]
-        head = ["setup", "seed experience", "initial policy", "seeds"]
-        head += [f"{s} (ours)" for s in STATS] + [f"{s} (paper)" for s in STATS]
-        head += ["rank (ours / paper)", "iteration 0", "P(beats tabula rasa)"]
+        if differences:
+            lines += [
+                f"{mark} The paper's columns are not comparable with ours: " + "; ".join(differences) + ". "
+                "They are shown for the paper's ordering of the setups only.",
+                "",
+            ]
+        if seeds < MIN_SEEDS_FOR_INTERVAL:
+            lines += [
+                f"No confidence intervals: {seeds} seed(s) per setup; an interval over seeds needs at least "
+                f"{MIN_SEEDS_FOR_INTERVAL}.",
+                "",
+            ]
+        pairs = self.summary["n_pairs"].dropna() if "n_pairs" in self.summary else pd.Series(dtype=float)
+        if len(pairs) and pairs.max() < MIN_PAIRS_FOR_PROBABILITY:
+            lines += [
+                f"No P(beats tabula rasa): {int(pairs.max())} (task, seed) pair(s) per setup; it needs at "
+                f"least {MIN_PAIRS_FOR_PROBABILITY}.",
+                "",
+            ]
+        head = ["paper row", "setup", "seeds"]
+        head += [f"{s} (ours)" for s in STATS] + [f"{s} (paper{mark})" for s in STATS]
+        head += [f"rank (ours / paper{mark})", "iteration 0", "P(beats tabula rasa)"]
         rows = []
         for r in self.summary.itertuples(index=False):
             row = [
-                str(r.paper_row) if not pd.isna(r.paper_row) else "-",
-                r.experience,
-                r.policy,
+                str(int(r.paper_row)) if not pd.isna(r.paper_row) else "-",
+                f"{r.experience}/{r.policy}",
                 str(r.n_seeds),
             ]
             for s in STATS:
                 row.append(_with_ci(getattr(r, s), getattr(r, f"{s}_lo"), getattr(r, f"{s}_hi")))
             for s in STATS:
-                row.append(_num(getattr(r, f"paper_{s}")))
+                paper = getattr(r, f"paper_{s}")
+                row.append(_num(paper) + (mark if not pd.isna(paper) else ""))
             row.append(f"{_int(r.rank)} / {_int(r.paper_rank)}")
             row.append(_num(r.iteration0))
             row.append(_with_ci(r.p_improve, r.p_improve_lo, r.p_improve_hi))
@@ -120,6 +173,14 @@ class Table1:
         write_text(out["per_seed"], self.per_seed.to_csv(index=False))
         write_text(out["curves"], self.curves.to_csv(index=False))
         return out
+
+
+def _tasks_phrase(tasks: tuple[int, ...]) -> str:
+    """``task 1`` / ``tasks 1 and 3`` / ``tasks 1, 3, 4 and 6``."""
+    names = [str(t) for t in tasks]
+    if len(names) == 1:
+        return f"task {names[0]}"
+    return "tasks " + ", ".join(names[:-1]) + " and " + names[-1]
 
 
 def _num(value: Any) -> str:
@@ -242,6 +303,7 @@ def table1(
     n_boot: int = 2000,
     seed: int = 0,
     setups: list[str] | None = None,
+    episode_length: int | None = None,
 ) -> Table1:
     """Compute Table I from iteration records (see the module docstring for the method).
 
@@ -251,6 +313,7 @@ def table1(
         n_boot: bootstrap resamples.
         seed: bootstrap seed.
         setups: the order of the rows (default: as they first appear in the records, the study's order).
+        episode_length: the study's control periods per episode (whether the paper's columns compare).
 
     Returns:
         The :class:`Table1`.
@@ -313,21 +376,32 @@ def table1(
         for stat in STATS:
             vals = ps[stat].to_numpy(float)
             row[stat] = float(vals.mean()) if vals.size else np.nan
-            row[f"{stat}_lo"], row[f"{stat}_hi"] = bootstrap_ci(
-                vals, confidence=confidence, n_boot=n_boot, seed=seed
+            row[f"{stat}_lo"], row[f"{stat}_hi"] = (
+                bootstrap_ci(vals, confidence=confidence, n_boot=n_boot, seed=seed)
+                if vals.size >= MIN_SEEDS_FOR_INTERVAL
+                else (np.nan, np.nan)
             )
         paper = PAPER_TABLE1.get((exp, pol), {})
         for stat in STATS:
             row[f"paper_{stat}"] = paper.get(stat, np.nan)
         row["iteration0"] = float(init_mean.get(setup, np.nan))
+        known = setup in p_imp.index and setup != baseline
+        row["n_pairs"] = int(p_imp["n_pairs"].get(setup, 0)) if known else np.nan
+        enough = known and row["n_pairs"] >= MIN_PAIRS_FOR_PROBABILITY
         for col in ("p_improve", "p_improve_lo", "p_improve_hi"):
-            known = setup in p_imp.index and setup != baseline
-            row[col] = float(p_imp[col].get(setup, np.nan)) if known else np.nan
+            row[col] = float(p_imp[col].get(setup, np.nan)) if enough else np.nan
         rows.append(row)
     summary = pd.DataFrame(rows)
     summary["rank"] = summary["mean"].rank(method="min").astype("Int64")
     summary["paper_rank"] = summary["paper_mean"].rank(method="min")
-    return Table1(summary=summary, per_seed=per_seed, curves=curves, confidence=confidence, tasks=tasks)
+    return Table1(
+        summary=summary,
+        per_seed=per_seed,
+        curves=curves,
+        confidence=confidence,
+        tasks=tasks,
+        episode_length=episode_length,
+    )
 
 
 def robot_utilisation(results: str | Path) -> dict[str, float] | None:
@@ -370,13 +444,17 @@ def load_records(results: str | Path) -> pd.DataFrame:
     return ResultsStore(results).records()
 
 
-def write_report(results: str | Path, *, confidence: float = 0.95, n_boot: int = 2000) -> tuple[Table1, dict]:
-    """Compute Table I for a results directory and write it under ``RESULTS/report/``.
+def write_report(
+    results: str | Path, *, confidence: float = 0.95, n_boot: int = 2000, folder: str | Path | None = None
+) -> tuple[Table1, dict]:
+    """Compute Table I for a results directory and write it under ``RESULTS/report/`` (or ``folder``).
 
     Args:
         results: a results directory.
         confidence: interval level.
         n_boot: bootstrap resamples.
+        folder: where the table files go (default ``RESULTS/report``); the results are never touched
+            outside it.
 
     Returns:
         The table and the paths written (plus ``robot.json`` data under ``"robot"`` when available).
@@ -384,18 +462,25 @@ def write_report(results: str | Path, *, confidence: float = 0.95, n_boot: int =
     from transfer.study._config import study_from_yaml
 
     store = ResultsStore(results)
-    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"))
+    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
     records = store.records()
-    table = table1(records, confidence=confidence, n_boot=n_boot, setups=[s.name for s in study.setups])
-    paths: dict[str, Any] = table.write(store.root / "report")
+    table = table1(
+        records,
+        confidence=confidence,
+        n_boot=n_boot,
+        setups=[s.name for s in study.setups],
+        episode_length=study.robot.episode_length,
+    )
+    out = Path(folder) if folder is not None else store.root / "report"
+    paths: dict[str, Any] = table.write(out)
     util = robot_utilisation(store.root)
     if util is not None:
         paths["robot"] = util
         write_text(
-            store.root / "report" / "robot.md",
+            out / "robot.md",
             "# Target robot utilisation (single-robot mode)\n\n"
             + "\n".join(f"- {k}: {v:.3g}" if isinstance(v, float) else f"- {k}: {v}" for k, v in util.items())
             + "\n",
         )
-    write_parquet(store.root / "report" / "table1.parquet", table.summary)
+    write_parquet(out / "table1.parquet", table.summary)
     return table, paths

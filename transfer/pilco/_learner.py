@@ -271,6 +271,9 @@ class PILCOLearner:
         # the last fit's hyperparameters (raw units): the next fit's warm start; saved, so resuming reproduces
         self._model_hyperparameters: dict[str, torch.Tensor] | None = None
         self.last_optimisation: OptimiseResult | None = None
+        # iteration -> the analytic rollout of the policy the search chose, under the model it searched on:
+        # what the search predicted the episode would do (the iterations run in this process)
+        self.search_predictions: dict[int, Rollout] = {}
 
     # ---------------------------------------------------------------------------------------------------
     def _check_policy(self, policy: BasePolicy) -> None:
@@ -479,6 +482,8 @@ class PILCOLearner:
             plateau=self.config.plateau_level * T, plateau_restarts=self.config.plateau_restarts,
         )
         self.last_optimisation = result
+        with torch.no_grad():
+            self.search_predictions[iteration] = rollout(policy, model, self.loss, m0, s0, T, *noises)
         params = policy.get_params().tolist()
         ep, cost = self._run(iteration)
         rec = IterationRecord(

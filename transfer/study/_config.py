@@ -53,6 +53,9 @@ PAPER_SETUPS: tuple[tuple[str, str], ...] = (
 
 TABULA_RASA = ("REAL-RAND", "RAND")
 
+MAX_SEEDS = 10_000
+"""The most seeds a study may have (each is a learning run per task and setup)."""
+
 _FORBID = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
 _LATER_LEARNING_OPTIONS: dict[str, Any] = {"disturbance_std": {}}
@@ -135,7 +138,7 @@ class RobotOptions(BaseModel):
     active_flippers: tuple[Flipper, ...] = Field(
         ("back_left", "back_right"), description="flippers the policy drives; the others are held still"
     )
-    episode_length: int = Field(20, gt=0, description="control periods per episode T")
+    episode_length: int = Field(20, gt=0, le=100_000, description="control periods per episode T")
     command_period: float = Field(1.0, gt=0, description="seconds each periodic leg command is held")
 
     @field_validator("active_flippers")
@@ -156,7 +159,7 @@ class PolicyOptions(BaseModel):
     kind: Literal["rbf", "rbf_linear", "linear"] = Field(
         "rbf", description="policy family (the paper: rbf; rbf_linear: an RBF network plus a linear feedback "
         "on the same features, transfer.pilco.RBFLinearPolicy)")
-    n_basis: int = Field(10, gt=0, description="RBF basis functions")
+    n_basis: int = Field(10, gt=0, le=10_000, description="RBF basis functions")
     target_scale: float = Field(
         1.0, gt=0, description="random RBF targets are uniform in +-this many pre-command units"
     )
@@ -167,8 +170,8 @@ class OptimiserOptions(BaseModel):
 
     model_config = _FORBID
 
-    max_iterations: int = Field(100, gt=0, description="L-BFGS iterations per optimiser start")
-    restarts: int = Field(0, ge=0, description="extra optimiser starts from fresh random policies")
+    max_iterations: int = Field(100, gt=0, le=100_000, description="L-BFGS iterations per optimiser start")
+    restarts: int = Field(0, ge=0, le=100, description="extra optimiser starts from fresh random policies")
     max_seconds: float = Field(
         600.0,
         gt=0,
@@ -182,9 +185,13 @@ class LearningOptions(BaseModel):
 
     model_config = _FORBID
 
-    bootstrap_episodes: int = Field(5, gt=0, description="random-command episodes J (REAL-RAND, SIM-RAND)")
-    target_iterations: int = Field(10, gt=0, description="learning iterations N on the target robot")
-    sim_iterations: int = Field(10, gt=0, description="learning iterations of each shared simulated run")
+    bootstrap_episodes: int = Field(
+        5, gt=0, le=1000, description="random-command episodes J (REAL-RAND, SIM-RAND)"
+    )
+    target_iterations: int = Field(10, gt=0, le=1000, description="learning iterations N on the target robot")
+    sim_iterations: int = Field(
+        10, gt=0, le=1000, description="learning iterations of each shared simulated run"
+    )
     sim_policy: Literal["best", "final"] = Field(
         "best",
         description="which policy of a simulated run seeds the target: the one whose simulated episode "
@@ -236,6 +243,7 @@ class LearningOptions(BaseModel):
             raise ValueError(f"unknown GP option(s) {unknown}; valid: {', '.join(sorted(valid))}")
         if "ignored_states" in value:
             _check_state_names(value["ignored_states"], "ignored_states must be")
+        _check_gp_values(value)
         return value
 
     def learner_options(self) -> dict[str, Any]:
@@ -280,6 +288,11 @@ class SourceOptions(BaseModel):
     @classmethod
     def _hydro_names(cls, value: dict[str, float]) -> dict[str, float]:
         return _check_hydro_names(value)
+
+    @field_validator("kwargs")
+    @classmethod
+    def _robot_arguments(cls, value: dict[str, Any]) -> dict[str, Any]:
+        return _check_robot_arguments(value, target=False)
 
 
 class TargetOptions(BaseModel):
@@ -327,6 +340,11 @@ class TargetOptions(BaseModel):
     def _hydro_names(cls, value: dict[str, float]) -> dict[str, float]:
         return _check_hydro_names(value)
 
+    @field_validator("overrides")
+    @classmethod
+    def _robot_arguments(cls, value: dict[str, Any]) -> dict[str, Any]:
+        return _check_robot_arguments(value, target=True)
+
     @field_validator("import_")
     @classmethod
     def _import_form(cls, value: str | None) -> str | None:
@@ -356,9 +374,9 @@ class ExecutorOptions(BaseModel):
     kind: Literal["process", "ray", "serial"] = Field(
         "process", description="local process pool, Ray (local or --address), or in-process serial"
     )
-    workers: int = Field(2, gt=0, description="work units run at once")
+    workers: int = Field(2, gt=0, le=4096, description="work units run at once")
     address: str | None = Field(None, description="Ray cluster address (None: start a local Ray)")
-    threads_per_worker: int = Field(1, gt=0, description="torch threads inside each worker")
+    threads_per_worker: int = Field(1, gt=0, le=1024, description="torch threads inside each worker")
 
 
 class Study(BaseModel):
@@ -443,7 +461,18 @@ class Study(BaseModel):
         if isinstance(value, int):
             if value <= 0:
                 raise ValueError(f"seed count must be positive (got {value})")
+            if value > MAX_SEEDS:
+                raise ValueError(f"seed count must be at most {MAX_SEEDS} (got {value})")
             return list(range(value))
+        if isinstance(value, Sequence) and not isinstance(value, str) and len(value) > MAX_SEEDS:
+            raise ValueError(f"at most {MAX_SEEDS} seeds (got {len(value)})")
+        return value
+
+    @field_validator("output", mode="before")
+    @classmethod
+    def _output_named(cls, value: Any) -> Any:
+        if isinstance(value, str) and not value.strip():
+            raise ValueError("output must name a results directory (got an empty path)")
         return value
 
     @field_validator("seeds")
@@ -523,9 +552,37 @@ def _check_hydro_names(value: dict[str, float]) -> dict[str, float]:
     return value
 
 
+_STUDY_SET_ROBOT_ARGUMENTS = (
+    "active_flippers", "control_period", "hydro_overrides", "source_overrides", "config"
+)
+"""make_*_robot arguments a study sets itself (``robot`` section, ``source.hydro``, ``target.hydro``)."""
+
+
+def _check_robot_arguments(value: dict[str, Any], *, target: bool) -> dict[str, Any]:
+    from sim.robots import check_robot_options
+
+    try:
+        check_robot_options(value, target=target, fixed=_STUDY_SET_ROBOT_ARGUMENTS)
+    except ConfigError as exc:
+        raise ValueError(str(exc)) from None
+    return value
+
+
 def hydro_param_names() -> list[str]:
     """Field names of ``sim.hydro.HydroParams``."""
     return [f.name for f in dataclass_fields(HydroParams)]
+
+
+def _check_gp_values(options: dict[str, Any]) -> None:
+    """Raise unless ``GPDynamicsModel`` accepts ``options``' values (tried on the swimmer's full state with
+    all six flippers, so that any ``ignored_states`` a study may name exists)."""
+    from sim.sensors import swimmer_state_space
+
+    space = swimmer_state_space(get_args(Flipper))
+    try:
+        GPDynamicsModel(space, 4 * len(get_args(Flipper)), **options)
+    except (ConfigError, TypeError, ValueError) as exc:
+        raise ValueError(f"GP options {options}: {exc}") from None
 
 
 def gp_option_names() -> set[str]:
@@ -622,7 +679,8 @@ def _validation_message(
         if cut in marks:
             where = f"{source}:{marks[cut]}"
         if any(
-            dotted == k or dotted.startswith(k + ".") or dotted.startswith(k + "[") for k in override_keys
+            dotted == k or dotted.startswith((k + ".", k + "[")) or k.startswith(dotted + ".")
+            for k in override_keys
         ):
             where = "command line --set"
         lines.append(f"{where}: {dotted}: {msg}")
@@ -673,6 +731,11 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, value
 
 
+MAX_YAML_NODES = 100_000
+"""The most YAML nodes a study file may expand to, counting every use of an alias (a study is a few
+hundred; a "billion laughs" file of nested aliases is refused instead of expanded)."""
+
+
 def load_study(path: str | Path, overrides: Mapping[str, Any] | None = None) -> Study:
     """Load and validate a study YAML.
 
@@ -690,27 +753,120 @@ def load_study(path: str | Path, overrides: Mapping[str, Any] | None = None) -> 
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read study file ({exc.strerror})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ConfigError(
+            f"{path}:{line}: the study file is not UTF-8 text (byte {raw[exc.start]:#04x} at offset "
+            f"{exc.start}); save it as UTF-8"
+        ) from None
+    try:
+        empty = yaml.compose(text) is None
+    except yaml.YAMLError:
+        empty = False  # study_from_yaml reports where it breaks
+    except RecursionError:
+        raise ConfigError(f"{path}: the YAML nests too deeply to be a study") from None
+    if empty:
+        raise ConfigError(
+            f"{path}: the study file is empty; write the fields you mean (at least tasks, seeds and output). "
+            "`swimgait validate` on a one-line study prints every default, and studies/ has examples"
+        )
     return study_from_yaml(text, source=str(path), overrides=overrides)
 
 
+def _check_nodes(root: yaml.Node, source: str) -> None:
+    """Refuse duplicate keys and files that expand past :data:`MAX_YAML_NODES` (aliases counted at every
+    use); linear in the file's size (each node is visited once)."""
+    sizes: dict[int, int] = {}
+    stack: list[tuple[yaml.Node, bool]] = [(root, False)]
+    while stack:
+        node, done = stack.pop()
+        if id(node) in sizes:
+            continue
+        children: list[yaml.Node] = []
+        if isinstance(node, yaml.MappingNode):
+            children = [n for pair in node.value for n in pair]
+        elif isinstance(node, yaml.SequenceNode):
+            children = list(node.value)
+        if not done:
+            stack.append((node, True))
+            stack.extend((c, False) for c in children if id(c) not in sizes)
+            continue
+        total = 1 + sum(sizes[id(c)] for c in children)
+        if total > MAX_YAML_NODES:
+            raise ConfigError(
+                f"{source}:{node.start_mark.line + 1}: the study expands to more than {MAX_YAML_NODES} YAML "
+                "values (nested aliases?); a study file is a few hundred"
+            )
+        sizes[id(node)] = total
+        if isinstance(node, yaml.MappingNode):
+            seen: dict[Any, int] = {}
+            for key_node, _ in node.value:
+                key = key_node.value if isinstance(key_node, yaml.ScalarNode) else None
+                if key is None:
+                    continue
+                if key in seen:
+                    raise ConfigError(
+                        f"{source}:{key_node.start_mark.line + 1}: duplicate key {key!r} (first on line "
+                        f"{seen[key]}); each field may be given once"
+                    )
+                seen[key] = key_node.start_mark.line + 1
+
+
+def _check_output_from_file(data: Mapping[str, Any], source: str, marks: Mapping[tuple, int]) -> None:
+    """A study file may only put results in a relative directory below the working directory: it is
+    data someone may have sent. (``--output`` and ``run_study(output=...)`` may name any directory.)"""
+    if "output" not in data:
+        return
+    value = data["output"]
+    where = f"{source}:{marks[('output',)]}" if ("output",) in marks else source
+    if not isinstance(value, str) or not value.strip():
+        raise ConfigError(f"{where}: output: a results directory is a non-empty path (got {value!r})")
+    path = Path(value)
+    if path.is_absolute() or ".." in path.parts or value.startswith("~"):
+        raise ConfigError(
+            f"{where}: output: a study file may only name a relative directory below the working directory "
+            f"(got {value!r}, which leads outside it); give another place with --output on the command line"
+        )
+
+
 def study_from_yaml(
-    text: str, *, source: str = "<string>", overrides: Mapping[str, Any] | None = None
+    text: str,
+    *,
+    source: str = "<string>",
+    overrides: Mapping[str, Any] | None = None,
+    check_output: bool = True,
 ) -> Study:
-    """Validate a study given as YAML text (see :func:`load_study`)."""
+    """Validate a study given as YAML text (see :func:`load_study`).
+
+    ``check_output=False`` accepts any ``output`` (a results directory's own resolved study, whose output
+    the person running chose on the command line); otherwise it must be a relative path below the working
+    directory.
+    """
     try:
         node = yaml.compose(text)
+        if node is not None:
+            _check_nodes(node, source)
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
         where = f"{source}:{mark.line + 1}" if mark is not None else source
         problem = getattr(exc, "problem", None) or str(exc)
         raise ConfigError(f"{where}: broken YAML: {problem}") from None
-    marks = _line_marks(node) if node is not None else {}
+    except RecursionError:
+        raise ConfigError(f"{source}: the YAML nests too deeply to be a study") from None
+    try:
+        marks = _line_marks(node) if node is not None else {}
+    except RecursionError:
+        raise ConfigError(f"{source}: the YAML nests too deeply to be a study") from None
     if data is not None and not isinstance(data, dict):
         raise ConfigError(f"{source}: a study is a YAML mapping of fields (got {type(data).__name__})")
+    if check_output:
+        _check_output_from_file(data or {}, source, marks)
     data = dict(data or {})
     if overrides:
         _apply_overrides(data, overrides)

@@ -18,9 +18,9 @@ from typing import Any
 
 import pandas as pd
 
-from sim.errors import SwimgaitError
+from sim.errors import ConfigError, SwimgaitError
 from transfer.study._config import Study, study_from_yaml
-from transfer.study._executors import Executor, make_executor
+from transfer.study._executors import Executor, check_executor, make_executor
 from transfer.study._store import ResultsStore, read_json, write_parquet
 from transfer.study._units import Unit, plan_units
 from transfer.study._worker import resolve_factory, run_unit
@@ -128,6 +128,7 @@ def run_study(
     progress: bool = True,
     report: bool = False,
     poll_seconds: float = 0.5,
+    allow_import: bool = False,
 ) -> StudyRun:
     """Run (or continue) a study.
 
@@ -142,12 +143,17 @@ def run_study(
         progress: show the live display (rich, on stderr).
         report: when every unit has finished, write Table I and the figures under ``RESULTS/report``.
         poll_seconds: how often the display and the scheduler look at the workers.
+        allow_import: let the study import and run the code its ``target.import`` names (the command
+            line's ``--allow-import``). A study file is data someone may have sent; without this, a study
+            that names code to import is refused before anything is imported.
 
     Returns:
         A :class:`StudyRun`.
 
     Raises:
-        ResultsError: ``output`` holds another study (nothing is written).
+        ConfigError: the study names code to import and ``allow_import`` is false, or the executor cannot
+            be used (Ray missing, ``address`` without Ray); nothing is written.
+        ResultsError: ``output`` holds another study, or another run is using it (nothing is written).
         StudyError: some units failed; the finished ones are kept, and running again retries the rest.
     """
     overrides: dict[str, Any] = {}
@@ -161,8 +167,11 @@ def run_study(
         overrides["executor.address"] = address
     if overrides:
         study = study.with_overrides(overrides)
+    check_import_allowed(study, allow_import)
     if study.target.import_ is not None:
         resolve_factory(study.target.import_)  # fail before anything is written
+    if not isinstance(executor, Executor):
+        check_executor(study.executor.kind, study.executor.address)
     store = ResultsStore(study.output)
     resumed = store.claim(study.hash(), study.to_yaml(), study.name)
     handler = _setup_log_file(store.root / "run.log")
@@ -172,9 +181,9 @@ def run_study(
         _run(study, store, executor, run, progress, poll_seconds, resumed)
         run.seconds = time.time() - started
         if run.failed:
-            names = ", ".join(sorted(run.failed))
+            causes = "\n".join(f"  {uid}: {_first_line(why)}" for uid, why in sorted(run.failed.items()))
             raise StudyError(
-                f"{len(run.failed)} unit(s) failed: {names}. Tracebacks: {store.root / 'run.log'}. The "
+                f"{len(run.failed)} unit(s) failed:\n{causes}\nTracebacks: {store.root / 'run.log'}. The "
                 f"finished units are kept; run the study again to retry."
             )
         if report:
@@ -183,13 +192,35 @@ def run_study(
     finally:
         log.removeHandler(handler)
         handler.close()
+        store.release()
     return run
+
+
+def _first_line(text: str, limit: int = 400) -> str:
+    line = text.strip().splitlines()[0] if text.strip() else text
+    return line if len(line) <= limit else line[: limit - 3] + "..."
+
+
+def check_import_allowed(study: Study, allow_import: bool) -> None:
+    """Refuse a study that names code to import (``target.import``) unless the person running it allowed
+    it (``--allow-import``).
+
+    Raises:
+        ConfigError: naming the import and how to allow it.
+    """
+    if study.target.import_ is not None and not allow_import:
+        raise ConfigError(
+            f"the study imports and runs code: target.import = {study.target.import_!r}"
+            + (f" with kwargs {dict(study.target.kwargs)}" if study.target.kwargs else "")
+            + ". A study file is data and may come from anyone, so this needs your explicit opt-in: run "
+            "with --allow-import (Python: run_study(..., allow_import=True)) if you trust that code"
+        )
 
 
 def resume_study(results: str | Path, **kwargs: Any) -> StudyRun:
     """Continue the study of a results directory (its ``study.yaml``); arguments as :func:`run_study`."""
     store = ResultsStore(results)
-    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"))
+    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
     kwargs.setdefault("output", store.root)
     return run_study(study, **kwargs)
 
@@ -200,7 +231,10 @@ def make_report(results: str | Path) -> dict[str, Any]:
     from transfer.report import write_report
 
     _, paths = write_report(results)
-    paths["figures"] = plot_study(results)
+    skipped: list[str] = []
+    paths["figures"] = plot_study(results, skipped=skipped)
+    if skipped:
+        paths["not_drawn"] = skipped
     return paths
 
 
@@ -336,7 +370,7 @@ def _append_robot_log(store: ResultsStore, rows: list[dict[str, Any]]) -> None:
 def study_status(results: str | Path) -> pd.DataFrame:
     """Per unit of a results directory: ``unit, done, iterations, planned``."""
     store = ResultsStore(results)
-    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"))
+    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
     rows = []
     for unit in plan_units(study):
         prog = store.progress(unit.id) or {}

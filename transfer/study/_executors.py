@@ -18,6 +18,8 @@ from __future__ import annotations
 import abc
 import multiprocessing
 import os
+import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from typing import Any
@@ -25,8 +27,26 @@ from typing import Any
 from sim.errors import ConfigError
 
 
-def init_worker(threads: int) -> None:
-    """Set up a worker process: ``threads`` torch / BLAS threads."""
+def _exit_with_parent(parent: int, seconds: float = 1.0) -> None:
+    """Watch the process that started this worker; when it is gone (the engine was killed), exit, so that
+    no worker outlives its study (a killed study resumes from its files)."""
+    while True:
+        time.sleep(seconds)
+        if os.getppid() != parent:
+            os._exit(1)
+
+
+def watch_parent(parent: int) -> None:
+    """Start a daemon thread that ends this process once process ``parent`` (the pid that started it) is
+    gone: a process-pool initializer."""
+    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True, name="parent-watch").start()
+
+
+def init_worker(threads: int, parent: int | None = None) -> None:
+    """Set up a worker process: ``threads`` torch / BLAS threads; with ``parent`` (the pid that started
+    it), a watchdog that ends the worker when that process is gone (:func:`watch_parent`)."""
+    if parent is not None:
+        watch_parent(parent)
     os.environ["OMP_NUM_THREADS"] = str(threads)
     os.environ["MKL_NUM_THREADS"] = str(threads)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -108,7 +128,7 @@ class ProcessExecutor(Executor):
             max_workers=workers,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=init_worker,
-            initargs=(threads_per_worker,),
+            initargs=(threads_per_worker, os.getpid()),
         )
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> Future:
@@ -164,6 +184,25 @@ class RayExecutor(Executor):
             self._ray.shutdown()
 
 
+def check_executor(kind: str, address: str | None = None) -> None:
+    """Raise what :func:`make_executor` would raise for these settings, without starting anything.
+
+    Raises:
+        ConfigError: an unknown kind, ``address`` without Ray, or Ray not installed.
+    """
+    if kind not in ("process", "ray", "serial"):
+        raise ConfigError(f"unknown executor {kind!r}; valid executors: process, ray, serial")
+    if address is not None and kind != "ray":
+        raise ConfigError(f"--address is a Ray cluster address; it needs --executor ray (got {kind!r})")
+    if kind == "ray":
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            raise ConfigError(
+                "the ray executor needs Ray: pip install 'swimgait[ray]' (or use --executor process)"
+            )
+
+
 def make_executor(
     kind: str, workers: int, threads_per_worker: int = 1, address: str | None = None
 ) -> Executor:
@@ -172,8 +211,7 @@ def make_executor(
     Raises:
         ConfigError: an unknown kind, or ``address`` given for a non-Ray executor.
     """
-    if address is not None and kind != "ray":
-        raise ConfigError(f"--address is a Ray cluster address; it needs --executor ray (got {kind!r})")
+    check_executor(kind, address)
     if kind == "process":
         return ProcessExecutor(workers, threads_per_worker)
     if kind == "ray":

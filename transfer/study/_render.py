@@ -46,7 +46,7 @@ def render_iteration(
     """
     os.environ.setdefault("MUJOCO_GL", "egl")
     store = ResultsStore(results)
-    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"))
+    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
     try:
         setup_obj = Setup.model_validate(setup)
     except Exception as exc:  # pydantic's message lists the valid values

@@ -16,7 +16,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from multiprocessing.managers import BaseManager
+from multiprocessing.managers import BaseManager, RemoteError
 from typing import Any
 
 import numpy as np
@@ -143,6 +143,15 @@ class _RobotManager(BaseManager):
     pass
 
 
+def _remote_cause(exc: RemoteError) -> str:
+    """The last ``Type: message`` line of a traceback sent by a manager's process."""
+    lines = [ln for ln in str(exc).splitlines() if ln.strip() and not ln.startswith((" ", "-"))]
+    for line in reversed(lines):
+        if ": " in line and not line.startswith("Traceback"):
+            return line.split(": ", 1)[1] if line.split(": ", 1)[0].endswith(("Error", "Exception")) else line
+    return str(exc).strip()
+
+
 _RobotManager.register("robot", callable=_get_service)
 
 
@@ -201,14 +210,21 @@ class RobotHost:
             self.channel.call("describe")  # fail early if the robot cannot be built
         else:
             import multiprocessing
+            import os
             import secrets
+
+            from transfer.study._executors import watch_parent
 
             key = secrets.token_bytes(16)
             self._mgr = _RobotManager(
                 address=("127.0.0.1", 0), authkey=key, ctx=multiprocessing.get_context("spawn")
             )
-            self._mgr.start()
-            self._mgr.robot(study, pace)  # build the service (and the robot) now
+            self._mgr.start(watch_parent, (os.getpid(),))  # the robot's process ends with the engine
+            try:
+                self._mgr.robot(study, pace)  # build the service (and the robot) now
+            except RemoteError as exc:  # the robot's process sends the traceback as text
+                self._mgr.shutdown()
+                raise ConfigError(f"the target robot could not be built: {_remote_cause(exc)}") from None
             self.channel = ManagerChannel(self._mgr.address, key)
 
     def log(self) -> list[dict[str, Any]]:

@@ -14,6 +14,7 @@ Layout (``RESULTS`` is the study's ``output``)::
         episodes.parquet    random units: the J random-command episodes (sim.logs schema)
         experience.parquet  learning units: all experience at the end (the final GP's data)
         episodes/iter_KKK.parquet  iteration K's episode (sim.logs schema)
+        predictions/iter_KKK.parquet  what the search predicted for it: step, entry, mean, sd
         policies/iter_KKK.json   the policy that produced iteration K's episode
         gp/iter_KKK.json    the GP iteration K's policy was optimised on (data and hyperparameters)
         policy.json         the policy a simulated run hands to the target (SIM-FROM-*)
@@ -32,11 +33,15 @@ Records (one row per episode of a unit): ``unit, kind, setup, experience, policy
 ``optimise_seconds``, ``episode_seconds``.
 
 Every file is written to a temporary name in its folder and moved into place with :func:`os.replace`,
-so a killed study never leaves a half-written file under a real name.
+so a killed study never leaves a half-written file under a real name; files get the usual permissions of
+the process's umask (readable by the group and others unless the umask says otherwise), so that shared
+file systems and other users can read results. A running study holds an exclusive lock on ``RESULTS/.lock``
+(released when its process ends, however it ends): a second run on the same directory is refused.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -53,6 +58,7 @@ from sim.errors import ConfigError
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 STUDY_FILE = "study.yaml"
+LOCK_FILE = ".lock"
 
 
 class ResultsError(ConfigError):
@@ -72,10 +78,32 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     os.close(fd)
     try:
         write(Path(tmp))
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file a normal file's mode
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+_UMASK: int | None = None
+
+
+def _umask() -> int:
+    """The process's umask (read once; ``os.umask`` can only be read by setting it)."""
+    global _UMASK
+    if _UMASK is None:
+        _UMASK = os.umask(0o022)
+        os.umask(_UMASK)
+    return _UMASK
+
+
+def read_parquet(path: Path, what: str, recover: str) -> pd.DataFrame:
+    """Read a Parquet file of a results directory; a damaged one is a :class:`ResultsError` naming the file,
+    what it holds and ``recover`` (what the user can do)."""
+    try:
+        return pd.read_parquet(path)
+    except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
+        raise ResultsError(f"{path} ({what}) cannot be read: {exc}. {recover}") from None
 
 
 def write_text(path: Path, text: str) -> None:
@@ -115,6 +143,7 @@ class ResultsStore:
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
+        self._lock: int | None = None
 
     # ------------------------------------------------------------------ identity
 
@@ -124,8 +153,57 @@ class ResultsStore:
         return self.root / MANIFEST
 
     def manifest(self) -> dict[str, Any] | None:
-        """The manifest, or ``None`` if the directory holds none."""
-        return read_json(self.manifest_path) if self.manifest_path.exists() else None
+        """The manifest, or ``None`` if the directory holds none.
+
+        Raises:
+            ResultsError: the manifest is damaged (naming the file and how to recover).
+        """
+        if not self.manifest_path.exists():
+            return None
+        try:
+            data = read_json(self.manifest_path)
+        except (OSError, ValueError) as exc:
+            data, problem = None, str(exc)
+        else:
+            problem = "" if isinstance(data, dict) and "hash" in data else "it holds no study hash"
+        if problem:
+            raise ResultsError(
+                f"{self.manifest_path} is damaged ({problem}); nothing was changed. It records which study "
+                f"the directory holds: if {self.root / STUDY_FILE} is intact, delete {MANIFEST} and run "
+                f"`swimgait run --resume {self.root}`, which rebuilds it from the study file"
+            )
+        return data
+
+    def lock(self) -> None:
+        """Take the directory's exclusive lock (``RESULTS/.lock``) for as long as this process runs the
+        study, or until :meth:`release`.
+
+        Raises:
+            ResultsError: another process holds it (naming its pid and start time); nothing is touched.
+        """
+        if self._lock is not None:
+            return
+        self.root.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.root / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 200).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise ResultsError(
+                f"{self.root} is in use by another swimgait run ({holder}); nothing was written. Wait for "
+                "it to finish or stop it, then run again (finished work is kept)"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"pid {os.getpid()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n".encode())
+        self._lock = fd
+
+    def release(self) -> None:
+        """Release the lock taken by :meth:`lock` (a no-op if not held)."""
+        if self._lock is not None:
+            fcntl.flock(self._lock, fcntl.LOCK_UN)
+            os.close(self._lock)
+            self._lock = None
 
     def claim(self, study_hash: str, study_yaml: str, study_name: str) -> bool:
         """Make this directory the home of a study, or check that it already is.
@@ -138,25 +216,82 @@ class ResultsStore:
         Returns:
             ``True`` if the directory already held this study (a resume), ``False`` if it was new.
 
+        The directory's lock (:meth:`lock`) is taken first and held until :meth:`release` or the end of
+        the process.
+
         Raises:
-            ResultsError: the directory holds another study, or files that are not a study's results;
-                nothing in it is touched.
+            ResultsError: the directory holds another study, or files that are not a study's results, or
+                another run holds its lock; nothing in it is touched.
         """
+        manifest = self.manifest()
+        if manifest is not None and manifest.get("hash") != study_hash:
+            raise self._another_study(manifest, study_hash, study_name)
+        if manifest is None and self.root.exists() and self._foreign_files():
+            rebuilt = self._manifest_from_study_file(study_hash, study_name)
+            if not rebuilt:
+                raise ResultsError(
+                    f"{self.root} is not empty and holds no {MANIFEST}: it is not a swimgait results "
+                    "directory. Nothing was written. Choose a fresh directory (--output DIR)."
+                )
+        created = not self.root.exists()
+        try:
+            self.lock()
+        except OSError as exc:
+            raise ResultsError(f"cannot create the results directory {self.root}: {exc.strerror}") from None
+        try:
+            return self._claim_locked(study_hash, study_yaml, study_name)
+        except BaseException:
+            self.release()
+            if created:
+                shutil.rmtree(self.root, ignore_errors=True)
+            raise
+
+    def _another_study(self, manifest: dict[str, Any], study_hash: str, study_name: str) -> ResultsError:
+        return ResultsError(
+            f"results directory {self.root} holds another study ({manifest.get('name')!r}, hash "
+            f"{manifest.get('hash')}); this study ({study_name!r}) has hash {study_hash}. Nothing "
+            "was written. Choose a fresh directory (--output DIR) or remove the old results."
+        )
+
+    def _foreign_files(self) -> bool:
+        return any(p.name != LOCK_FILE for p in self.root.iterdir())
+
+    def _manifest_from_study_file(self, study_hash: str, study_name: str) -> bool:
+        """With the manifest gone but this very study's ``study.yaml`` in place, write the manifest again
+        (the recovery :meth:`manifest` suggests). Returns whether it did."""
+        path = self.root / STUDY_FILE
+        if not path.exists():
+            return False
+        from transfer.study._config import study_from_yaml
+
+        try:
+            found = study_from_yaml(path.read_text(), source=str(path), check_output=False).hash()
+        except (ConfigError, OSError, UnicodeDecodeError):
+            return False
+        if found != study_hash:
+            raise ResultsError(
+                f"{self.root} holds the study file of another study (hash {found}; this study's is "
+                f"{study_hash}) and no {MANIFEST}. Nothing was written. Choose a fresh directory "
+                "(--output DIR)."
+            )
+        write_json(
+            self.manifest_path,
+            {"hash": study_hash, "name": study_name, "format": FORMAT_VERSION, "created": time.time(),
+             "rebuilt": True},
+        )
+        return True
+
+    def _claim_locked(self, study_hash: str, study_yaml: str, study_name: str) -> bool:
         manifest = self.manifest()
         if manifest is not None:
             if manifest.get("hash") != study_hash:
-                raise ResultsError(
-                    f"results directory {self.root} holds another study ({manifest.get('name')!r}, hash "
-                    f"{manifest.get('hash')}); this study ({study_name!r}) has hash {study_hash}. Nothing "
-                    "was written. Choose a fresh directory (--output DIR) or remove the old results."
-                )
+                raise self._another_study(manifest, study_hash, study_name)
             return True
-        if self.root.exists() and any(self.root.iterdir()):
+        if self._foreign_files():
             raise ResultsError(
                 f"{self.root} is not empty and holds no {MANIFEST}: it is not a swimgait results directory. "
                 "Nothing was written. Choose a fresh directory (--output DIR)."
             )
-        self.root.mkdir(parents=True, exist_ok=True)
         write_text(self.root / STUDY_FILE, study_yaml)
         write_json(
             self.manifest_path,
@@ -206,7 +341,7 @@ class ResultsStore:
     def unit_records(self, unit_id: str) -> pd.DataFrame | None:
         """A unit's iteration records, or ``None`` if it has written none."""
         path = self.unit_dir(unit_id) / "records.parquet"
-        return pd.read_parquet(path) if path.exists() else None
+        return read_parquet(path, "the unit's records", _redo(self, unit_id)) if path.exists() else None
 
     # ------------------------------------------------------------------ study-level tables
 
@@ -218,7 +353,10 @@ class ResultsStore:
         """
         path = self.root / "records.parquet"
         if path.exists():
-            return pd.read_parquet(path)
+            return read_parquet(
+                path, "the study's records", "It is rebuilt from the units' records: delete it and run "
+                f"`swimgait run --resume {self.root}` (or `swimgait table`)"
+            )
         frame = self.collect_records()
         if frame.empty:
             raise ResultsError(f"{self.root} holds no iteration records yet; run the study first")
@@ -230,7 +368,8 @@ class ResultsStore:
         units = self.root / "units"
         if units.exists():
             for path in sorted(units.glob("**/records.parquet")):
-                frames.append(pd.read_parquet(path))
+                unit = path.parent.relative_to(units).as_posix()
+                frames.append(read_parquet(path, "a unit's records", _redo(self, unit)))
         if not frames:
             return pd.DataFrame()
         frame = pd.concat(frames, ignore_index=True)
@@ -242,3 +381,11 @@ class ResultsStore:
         if not frame.empty:
             write_parquet(self.root / "records.parquet", frame)
         return frame
+
+
+def _redo(store: ResultsStore, unit_id: str) -> str:
+    """How to recover from a damaged file of a unit: run the unit again."""
+    return (
+        f"Its unit is run again if you delete {store.unit_dir(unit_id)} and run `swimgait run --resume "
+        f"{store.root}` (units that read it are run again too only if you delete them as well)"
+    )

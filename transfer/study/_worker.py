@@ -22,7 +22,15 @@ import pandas as pd
 from sim.errors import ConfigError
 from sim.interface import Robot
 from transfer.study._config import Study, study_from_dict
-from transfer.study._store import ResultsStore, atomic_write, read_json, write_json, write_parquet, write_text
+from transfer.study._store import (
+    ResultsError,
+    ResultsStore,
+    atomic_write,
+    read_json,
+    write_json,
+    write_parquet,
+    write_text,
+)
 from transfer.study._units import Unit
 
 RECORD_COLUMNS = (
@@ -134,10 +142,23 @@ def make_learner(robot: Robot, task: Any, study: Study, seed: int, **kwargs: Any
 
 
 def load_learner(path: Path, robot: Robot) -> Any:
-    """A learner checkpoint (``learner.ckpt``) on ``robot``."""
+    """A learner checkpoint (``learner.ckpt``) on ``robot``.
+
+    Raises:
+        ResultsError: the checkpoint cannot be read (naming it and how to recover).
+    """
     from transfer.pilco import PILCOLearner
 
-    return PILCOLearner.load(path, robot)
+    try:
+        return PILCOLearner.load(path, robot)
+    except (ConfigError, MemoryError):
+        raise
+    except Exception as exc:  # a damaged file fails inside torch or pickle in many ways
+        raise ResultsError(
+            f"{path} (the unit's checkpoint) cannot be read: {type(exc).__name__}: {exc}. The unit's "
+            f"episodes are kept in {path.parent}; to redo the unit from its start, move that folder away and "
+            "run the study again (it is seeded, so it repeats the same episodes on a simulator)"
+        ) from None
 
 
 # ---------------------------------------------------------------------- episode logs
@@ -167,10 +188,20 @@ def write_episodes(
 
 
 def read_episodes(path: Path) -> list[Any]:
-    """Read a log written by :func:`write_episodes`."""
+    """Read a log written by :func:`write_episodes`.
+
+    Raises:
+        ResultsError: the file is damaged (naming it and how to recover).
+    """
     from sim.logs import read_episodes as _read
 
-    return _read(path)
+    try:
+        return _read(path)
+    except (OSError, ValueError, KeyError) as exc:
+        raise ResultsError(
+            f"{path} (episode log) cannot be read: {type(exc).__name__}: {exc}. The unit that wrote it runs "
+            f"again if you move {path.parent} away and run the study again"
+        ) from None
 
 
 # ---------------------------------------------------------------------- the unit function
@@ -430,7 +461,26 @@ def _checkpoint(
     if model is not None and learner.records and hasattr(model, "to_dict"):
         # the GP this iteration's policy was optimised on: training data and hyperparameters
         write_json(folder / "gp" / f"iter_{int(learner.records[-1].iteration):03d}.json", model.to_dict())
+    if learner.records:
+        k = int(learner.records[-1].iteration)
+        prediction = getattr(learner, "search_predictions", {}).get(k)
+        if prediction is not None:
+            write_parquet(
+                folder / "predictions" / f"iter_{k:03d}.parquet",
+                prediction_frame(prediction, robot.state_space.names),
+            )
     _write_iterations(unit, learner, robot, store, timing, planned, only_last=True)
+
+
+def prediction_frame(prediction: Any, names: Any) -> pd.DataFrame:
+    """A search's predicted state marginals as a table: one row per (step, entry) with ``mean`` and ``sd``
+    (step 0 is the initial distribution; state units)."""
+    means = prediction.means.detach().cpu().numpy().reshape(-1, len(names))
+    sds = np.sqrt(np.clip(np.diagonal(prediction.covs.detach().cpu().numpy(), axis1=-2, axis2=-1), 0, None))
+    sds = sds.reshape(-1, len(names))
+    steps = np.repeat(np.arange(means.shape[0]), len(names))
+    entries = np.tile(list(names), means.shape[0])
+    return pd.DataFrame({"step": steps, "entry": entries, "mean": means.ravel(), "sd": sds.ravel()})
 
 
 def _write_iterations(
