@@ -145,6 +145,18 @@ class Robot(abc.ABC):
         """Facts about this robot recorded in episode logs (name, profile, parameters)."""
         return {"robot": self.name, "control_period": self.control_period}
 
+    def safe_command(self) -> np.ndarray:
+        """The `F` command that brings the robot to a safe standstill (flippers still). Default: zero in
+        every entry, clipped into the command bounds; a robot whose zero command moves overrides it."""
+        cs = self.command_space
+        return np.clip(np.zeros(cs.dim), cs.low, cs.high)
+
+    def stop(self) -> None:
+        """Bring the robot to a safe standstill now: a server calls it when a learner goes silent or a step
+        overruns its deadline. Default: one control period of :meth:`safe_command`. A physical robot's
+        driver overrides it to act at once (stop the flippers without waiting for a period)."""
+        self.step(self.safe_command())
+
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release resources (renderers, connections). Default: nothing."""
 

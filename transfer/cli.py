@@ -9,6 +9,7 @@
     swimgait table results/quickstart               # Table I (Markdown + CSV under RESULTS/report)
     swimgait plot results/quickstart                # learning curves and state trajectories
     swimgait render results/quickstart --task 1 --setup REAL-RAND/RAND --iteration 5
+    swimgait robot-server --robot real --listen 127.0.0.1:50051 --new-token   # a robot for remote studies
 
 Precedence: built-in defaults < the study YAML < flags (``--output``, ``--executor``, ``--workers``,
 ``--address``, and ``--set key.path=value`` for any field, e.g. ``--set learning.target_iterations=3``).
@@ -281,6 +282,62 @@ def render(
         raise _fail(exc, 2) from None
     for p in paths:
         typer.echo(f"written: {p}")
+
+
+@app.command("robot-server")
+def robot_server(
+    robot: Annotated[
+        str,
+        typer.Option(
+            "--robot", help="A target profile (real, parametric, ...) or import:module:factory for a driver."
+        ),
+    ] = "real",
+    listen: Annotated[str, typer.Option("--listen", help="HOST:PORT to serve on.")] = "127.0.0.1:50051",
+    token_file: Annotated[
+        Path, typer.Option("--token-file", help="The shared token (mode 0600).")
+    ] = Path("~/.config/swimgait/robot.token"),
+    new_token: Annotated[
+        bool, typer.Option("--new-token", help="Create the token file with a fresh token first.")
+    ] = False,
+    tls_cert: Annotated[Path | None, typer.Option(help="PEM certificate (needed off loopback).")] = None,
+    tls_key: Annotated[Path | None, typer.Option(help="PEM private key of the certificate.")] = None,
+    step_deadline: Annotated[
+        float, typer.Option(help="Seconds of learner silence after which the robot is stopped.")
+    ] = 10.0,
+) -> None:
+    """Serve one robot to the learners of any number of studies (target: {remote: {address: ...}})."""
+    from sim.errors import ConfigError
+    from sim.remote import RobotServer, read_token, write_token
+
+    try:
+        token = write_token(token_file) if new_token else read_token(token_file)
+        if robot.startswith("import:"):
+            from transfer.study._worker import resolve_factory
+
+            spec = robot[len("import:") :]
+            if spec.count(":") != 1:
+                raise ConfigError(f"--robot import:module:factory (got {robot!r})")
+            target = resolve_factory(spec)()
+        else:
+            from sim.robots import make_target_robot
+
+            target = make_target_robot(robot)
+        server = RobotServer(
+            target,
+            token=token,
+            listen=listen,
+            step_deadline=step_deadline,
+            tls_cert=None if tls_cert is None else str(tls_cert),
+            tls_key=None if tls_key is None else str(tls_key),
+        ).start()
+    except ConfigError as exc:
+        raise _fail(exc, 2) from None
+    typer.echo(f"serving {target.name} on {server.address} (token: {token_file.expanduser()}); Ctrl-C stops")
+    try:
+        server.wait()
+    except KeyboardInterrupt:
+        server.stop()
+        typer.echo("stopped")
 
 
 if __name__ == "__main__":  # pragma: no cover

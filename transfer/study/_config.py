@@ -295,8 +295,48 @@ class SourceOptions(BaseModel):
         return _check_robot_arguments(value, target=False)
 
 
+class RemoteOptions(BaseModel):
+    """A target robot behind a ``swimgait robot-server`` (``sim.remote``). Only the fact that the target is
+    remote is part of the study's identity: a new address or token does not change its results."""
+
+    model_config = _FORBID
+
+    address: str = Field(description="HOST:PORT of the robot server")
+    token_file: str = Field(
+        "~/.config/swimgait/robot.token", description="file holding the server's shared token (mode 0600)"
+    )
+    tls_ca: str | None = Field(
+        None, description="PEM file of the CA that signed the server's certificate (required off loopback)"
+    )
+    tls_server_name: str | None = Field(
+        None, description="the name in the server's certificate, if not the host"
+    )
+    call_timeout: float = Field(
+        30.0, gt=0, le=3600, description="seconds one step may take before it is retried"
+    )
+    step_retries: int = Field(3, ge=0, le=100, description="retries of a step while the link is down")
+    unit_retries: int = Field(
+        3, ge=0, le=100,
+        description="times a unit whose episode broke (link down, server abandoned it) runs again from its "
+        "last checkpoint; the broken episode is discarded",
+    )
+    retry_wait: float = Field(5.0, ge=0, le=3600, description="seconds before such a unit runs again")
+
+    @field_validator("address")
+    @classmethod
+    def _address_form(cls, value: str) -> str:
+        from sim.remote._common import split_address
+
+        try:
+            split_address(value)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        return value
+
+
 class TargetOptions(BaseModel):
-    """The target robot: a named target profile with overrides, or a robot given by import path."""
+    """The target robot: a named target profile with overrides, a robot given by import path, or a robot
+    behind a robot server (``remote``)."""
 
     model_config = _FORBID
 
@@ -311,6 +351,9 @@ class TargetOptions(BaseModel):
         description="'module:factory' returning a Robot (a real robot's hook); excludes profile/hydro",
     )
     kwargs: dict[str, Any] = Field(default_factory=dict, description="arguments of the import factory")
+    remote: RemoteOptions | None = Field(
+        None, description="a robot served by `swimgait robot-server` (excludes profile, hydro, import)"
+    )
     single_robot: bool | None = Field(
         None,
         description="one physical target: its episodes queue for it while learning runs in parallel "
@@ -323,7 +366,12 @@ class TargetOptions(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _default_profile(cls, value: Any) -> Any:
-        if isinstance(value, dict) and value.get("import") is None and value.get("profile") is None:
+        if (
+            isinstance(value, dict)
+            and value.get("import") is None
+            and value.get("profile") is None
+            and value.get("remote") is None
+        ):
             value = {**value, "profile": DEFAULT_TARGET_PROFILE}
         return value
 
@@ -358,11 +406,20 @@ class TargetOptions(BaseModel):
             raise ValueError("give either import (a robot factory) or profile/hydro/overrides, not both")
         if self.import_ is None and self.kwargs:
             raise ValueError("kwargs are arguments of an import factory; use overrides with a profile")
+        if self.remote is not None and (
+            self.import_ is not None or self.profile is not None or self.hydro or self.overrides
+        ):
+            raise ValueError("give either remote (a robot server) or profile / hydro / overrides / import")
+        if self.remote is not None and self.single_robot:
+            raise ValueError("a remote robot's server queues its episodes itself; leave single_robot unset")
         return self
 
     @property
     def is_single_robot(self) -> bool:
-        """Whether target episodes go through the one-robot queue."""
+        """Whether target episodes go through the engine's one-robot queue (a remote robot's server has its
+        own queue, shared by every learner of the server)."""
+        if self.remote is not None:
+            return False
         return self.single_robot if self.single_robot is not None else self.import_ is not None
 
 
@@ -497,6 +554,10 @@ class Study(BaseModel):
         # how target episodes are scheduled does not change them
         data["target"].pop("single_robot")
         data["target"].pop("pace")
+        # where a remote robot is reached, and how patiently, does not change its episodes
+        remote = data["target"].pop("remote", None)
+        if remote is not None:
+            data["target"]["remote"] = True
         # options added later count only when set, so studies that leave them alone keep their hashes
         for key, default in _LATER_LEARNING_OPTIONS.items():
             if data["learning"].get(key) == default:

@@ -21,7 +21,7 @@ import pandas as pd
 from sim.errors import ConfigError, SwimgaitError
 from transfer.study._config import Study, study_from_yaml
 from transfer.study._executors import Executor, check_executor, make_executor
-from transfer.study._store import ResultsStore, read_json, write_parquet
+from transfer.study._store import ResultsStore, read_json, write_json, write_parquet
 from transfer.study._units import Unit, plan_units
 from transfer.study._worker import resolve_factory, run_unit
 
@@ -44,6 +44,8 @@ class StudyRun:
         failed: unit id → error, for units that failed (or whose inputs failed).
         seconds: wall time of the run.
         report: paths written by the report (empty if no report was made).
+        faults: a remote robot's broken episodes (each discarded, its unit run again), also appended to
+            ``RESULTS/faults.json``.
     """
 
     study: Study
@@ -53,6 +55,7 @@ class StudyRun:
     failed: dict[str, str] = field(default_factory=dict)
     seconds: float = 0.0
     report: dict[str, Any] = field(default_factory=dict)
+    faults: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def records(self) -> pd.DataFrame:
@@ -172,6 +175,8 @@ def run_study(
         resolve_factory(study.target.import_)  # fail before anything is written
     if not isinstance(executor, Executor):
         check_executor(study.executor.kind, study.executor.address)
+    if study.target.remote is not None:
+        _check_remote(study)  # an unreachable server or a wrong token fails before anything is written
     store = ResultsStore(study.output)
     resumed = store.claim(study.hash(), study.to_yaml(), study.name)
     handler = _setup_log_file(store.root / "run.log")
@@ -194,6 +199,36 @@ def run_study(
         handler.close()
         store.release()
     return run
+
+
+def _check_remote(study: Study) -> None:
+    from transfer.study._worker import build_target_robot
+
+    robot = build_target_robot(study, client=f"{study.hash()}/check")
+    robot.close()
+
+
+def _remote_log(study: Study) -> list[dict[str, Any]]:
+    """This study's rows of its robot server's episode log (empty if the server is gone)."""
+    from sim.remote import LinkError
+    from transfer.study._worker import build_target_robot
+
+    try:
+        robot = build_target_robot(study, client=f"{study.hash()}/log")
+    except (LinkError, SwimgaitError):
+        log.warning("the robot server could not be reached for its episode log")
+        return []
+    try:
+        rows = robot.episode_log()
+    finally:
+        robot.close()
+    prefix = f"{study.hash()}/"
+    out = []
+    for r in rows:
+        if not r["client"].startswith(prefix) or r["client"].endswith(("/check", "/log")):
+            continue
+        out.append({**r, "unit": r["client"][len(prefix):]})
+    return out
 
 
 def _first_line(text: str, limit: int = 400) -> str:
@@ -296,7 +331,10 @@ def _run(
             channel = host.channel
             log.info("single-robot mode: target episodes queue for one robot (pace %.2f)", study.target.pace)
         seen_iters: dict[str, int] = {}
-        while pending or running:
+        remote = study.target.remote
+        attempts: dict[str, int] = {}
+        retry_at: dict[Unit, float] = {}
+        while pending or running or retry_at:
             for unit in list(pending):
                 if len(running) >= ex.workers:
                     break
@@ -311,10 +349,16 @@ def _run(
                     log.info("%s started", unit.id)
                     fut = ex.submit(run_unit, unit.to_dict(), study_data, str(store.root), channel)
                     running[fut] = unit
-            if not running:
+            if not running and not retry_at:
                 for unit in pending:  # cannot happen in a valid plan; never spin
                     run.failed[unit.id] = "skipped: its inputs never finished"
                 break
+            for unit in [u for u, at in list(retry_at.items()) if at <= time.time()]:
+                del retry_at[unit]
+                pending.insert(0, unit)
+            if not running and retry_at:
+                time.sleep(min(poll_seconds, max(0.0, min(retry_at.values()) - time.time())))
+                continue
             finished, _ = wait(list(running), timeout=poll_seconds, return_when=FIRST_COMPLETED)
             for fut in finished:
                 unit = running.pop(fut)
@@ -323,6 +367,8 @@ def _run(
                 except BaseException as exc:  # noqa: BLE001 - a unit's failure is reported, not fatal
                     error = store.unit_dir(unit.id) / "error.txt"
                     detail = error.read_text() if error.exists() else repr(exc)
+                    if _retry_later(unit, exc, remote, attempts, retry_at, run):
+                        continue
                     run.failed[unit.id] = f"{type(exc).__name__}: {exc}"
                     log.error("%s failed:\n%s", unit.id, detail)
                     continue
@@ -353,9 +399,50 @@ def _run(
         if host is not None:
             _append_robot_log(store, host.log())
             host.close()
+        if study.target.remote is not None and any(u.uses_target for u in units):
+            _write_robot_log(store, _remote_log(study))
+        if run.faults:
+            _append_faults(store, run.faults)
         if own_executor:
             ex.shutdown(cancel=interrupted or bool(running))
         store.write_records()
+
+
+def _retry_later(
+    unit: Unit,
+    exc: BaseException,
+    remote: Any,
+    attempts: dict[str, int],
+    retry_at: dict[Unit, float],
+    run: StudyRun,
+) -> bool:
+    """A remote robot's broken episode: note the fault and schedule the unit to run again from its last
+    checkpoint (the episode's states are discarded); returns whether it did."""
+    from sim.remote import LinkError
+
+    if remote is None or not isinstance(exc, LinkError) or attempts.get(unit.id, 0) >= remote.unit_retries:
+        return False
+    attempts[unit.id] = attempts.get(unit.id, 0) + 1
+    why = _first_line(str(exc))
+    run.faults.append({"unit": unit.id, "time": time.time(), "error": why, "retry": attempts[unit.id]})
+    log.warning(
+        "%s: an episode broke and was discarded (%s); the unit runs again from its last checkpoint in %.0f s "
+        "(retry %d of %d)", unit.id, why, remote.retry_wait, attempts[unit.id], remote.unit_retries,
+    )
+    retry_at[unit] = time.time() + remote.retry_wait
+    return True
+
+
+def _write_robot_log(store: ResultsStore, rows: list[dict[str, Any]]) -> None:
+    """A remote robot: the server's log of this study's episodes, in full (it holds earlier runs too)."""
+    if rows:
+        write_parquet(store.root / "robot.parquet", pd.DataFrame(rows))
+
+
+def _append_faults(store: ResultsStore, faults: list[dict[str, Any]]) -> None:
+    path = store.root / "faults.json"
+    old = read_json(path) if path.exists() else []
+    write_json(path, old + faults)
 
 
 def _append_robot_log(store: ResultsStore, rows: list[dict[str, Any]]) -> None:

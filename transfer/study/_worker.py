@@ -68,9 +68,24 @@ def build_source_robot(study: Study) -> Robot:
     )
 
 
-def build_target_robot(study: Study) -> Robot:
-    """The target robot: a named profile with overrides, or the ``import`` factory's robot."""
+def build_target_robot(study: Study, client: str = "study") -> Robot:
+    """The target robot: a named profile with overrides, the ``import`` factory's robot, or a
+    :class:`~sim.remote.RemoteRobot` (``client`` names this learner in the robot server's log)."""
     target = study.target
+    if target.remote is not None:
+        from sim.remote import RemoteRobot
+
+        r = target.remote
+        return RemoteRobot(
+            r.address,
+            token_file=r.token_file,
+            episode_length=study.robot.episode_length,
+            tls_ca=r.tls_ca,
+            tls_server_name=r.tls_server_name,
+            client=client,
+            call_timeout=r.call_timeout,
+            step_retries=r.step_retries,
+        )
     if target.import_ is not None:
         robot = resolve_factory(target.import_)(**dict(target.kwargs))
         if not isinstance(robot, Robot):
@@ -271,7 +286,13 @@ def _robot_for(unit: Unit, study: Study, channel: Any) -> Robot:
         from transfer.study._robot import QueuedRobot
 
         return QueuedRobot(channel, study.robot.episode_length, unit.id)
-    return build_target_robot(study)
+    return build_target_robot(study, client=remote_client(study, unit.id))
+
+
+def remote_client(study: Study, unit_id: str) -> str:
+    """The name a unit's learner gives a robot server: the study's hash and the unit (the engine keeps the
+    server's log rows of its own study by it)."""
+    return f"{study.hash()}/{unit_id}"
 
 
 def _extra(unit: Unit, **facts: Any) -> dict[str, Any]:
