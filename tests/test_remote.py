@@ -4,6 +4,7 @@ messages, a wrong token, another schema version, and 1000+ malformed messages th
 
 from __future__ import annotations
 
+import signal
 import socket
 import subprocess
 import sys
@@ -455,3 +456,53 @@ def test_the_generated_modules_match_the_schema(tmp_path: Path) -> None:
         assert path.read_text() == committed.read_text(), (
             f"{committed} is stale: python -m sim.remote.generate"
         )
+
+
+def test_the_robot_server_command(tmp_path: Path) -> None:
+    token_file = tmp_path / "robot.token"
+    port = _free_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "transfer.cli",
+            "robot-server",
+            "--robot",
+            "identical",
+            "--listen",
+            f"127.0.0.1:{port}",
+            "--token-file",
+            str(token_file),
+            "--new-token",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=ROOT,
+    )
+    try:
+        line = proc.stdout.readline()
+        assert f"on 127.0.0.1:{port}" in line, line
+        remote = RemoteRobot(f"127.0.0.1:{port}", token_file=token_file, episode_length=3)
+        assert run_episode(remote, _policy, 3, seed=0).length == 3
+        remote.close()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(20) == 0 and "stopped" in proc.stdout.read()
+    finally:
+        proc.kill()
+    refused = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "transfer.cli",
+            "robot-server",
+            "--listen",
+            "0.0.0.0:0",
+            "--token-file",
+            str(token_file),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert refused.returncode == 2 and "needs TLS" in refused.stderr

@@ -200,10 +200,14 @@ class RemoteRobot(Robot):
         """Wait up to ``call_timeout`` for the channel to (re)connect (after a server restart the channel
         backs off; this waits for it instead of failing at once)."""
         try:
-            grpc.channel_ready_future(self._channel).result(timeout=self.call_timeout)
-        except grpc.FutureTimeoutError:
+            self._stub.Describe(
+                pb.DescribeRequest(client=self.client), timeout=self.call_timeout, metadata=self._metadata,
+                wait_for_ready=True,
+            )
+        except grpc.RpcError as exc:
             raise LinkError(
-                f"robot server {self.address} is unreachable (no connection in {self.call_timeout:g} s)"
+                f"robot server {self.address} is unreachable (no answer in {self.call_timeout:g} s: "
+                f"{exc.code().name})"
             ) from None
 
     def _call(self, method: str, request: Any, timeout: float) -> Any:
