@@ -181,6 +181,11 @@ def test_a_server_killed_mid_episode_loses_nothing(local: Path, tmp_path: Path, 
     assert faults and all(f"127.0.0.1:{port}" in f["error"] for f in faults), faults
     assert any("broke at step" in f["error"] for f in faults), faults  # one episode was cut mid-way
     pd.testing.assert_frame_equal(_records(out), _records(local))  # the same table, nothing corrupted
+    from transfer.report import write_report
+
+    _, paths = write_report(out, n_boot=100)
+    assert paths["robot"]["episodes_discarded"] >= 1
+    assert "episodes_discarded" in (out / "report" / "robot.md").read_text()
     broken = sum("broke at step" in f["error"] for f in faults)
     print(
         f"faults injected: 1 server kill; episodes discarded: {broken}; unit starts refused while the server "

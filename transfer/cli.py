@@ -137,12 +137,14 @@ def run(
     )
     if result.report:
         typer.echo(f"table: {result.report['markdown']}")
-        if "robot" in result.report:
-            util = result.report["robot"]
+        util = result.report.get("robot") or {}
+        if "utilisation" in util:
             typer.echo(
                 f"robot utilisation: {util['utilisation']:.0%} ({util['episodes']} episodes, "
                 f"mean wait {util['mean_wait_seconds']:.1f} s)"
             )
+    if result.faults:
+        typer.echo(f"link faults: {len(result.faults)} unit restart(s) (RESULTS/faults.json)")
 
 
 @app.command()
@@ -211,12 +213,17 @@ def table(
     except (ConfigError, ValueError) as exc:
         raise _fail(exc, 2) from None
     typer.echo(tab.to_markdown())
-    if "robot" in paths:
-        util = paths["robot"]
+    util = paths.get("robot") or {}
+    if "utilisation" in util:
         typer.echo(
             f"robot utilisation: {util['utilisation']:.0%} of {util['span_seconds']:.0f} s "
             f"({util['episodes']} episodes; mean wait {util['mean_wait_seconds']:.1f} s; "
             f"longest queue {util['max_queue']})"
+        )
+    if "episodes_discarded" in util:
+        typer.echo(
+            f"link faults: {util['episodes_discarded']} episode(s) discarded, "
+            f"{util['unit_restarts_after_link_faults']} unit restart(s)"
         )
     typer.echo(f"written: {paths['markdown']}, {paths['csv']}, {paths['per_seed']}")
 

@@ -474,11 +474,19 @@ def write_report(
     out = Path(folder) if folder is not None else store.root / "report"
     paths: dict[str, Any] = table.write(out)
     util = robot_utilisation(store.root)
-    if util is not None:
+    faults = store.root / "faults.json"
+    if faults.exists():
+        import json
+
+        broken = json.loads(faults.read_text())
+        util = dict(util or {})
+        util["episodes_discarded"] = sum("broke at step" in f.get("error", "") for f in broken)
+        util["unit_restarts_after_link_faults"] = len(broken)
+    if util:
         paths["robot"] = util
         write_text(
             out / "robot.md",
-            "# Target robot utilisation (single-robot mode)\n\n"
+            "# Target robot utilisation (one robot: single-robot mode or a robot server)\n\n"
             + "\n".join(f"- {k}: {v:.3g}" if isinstance(v, float) else f"- {k}: {v}" for k, v in util.items())
             + "\n",
         )
