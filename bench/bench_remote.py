@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import subprocess
 import sys
 import tempfile
 import time
@@ -28,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import cpu_model  # noqa: E402
 
 from sim.interface import run_episode  # noqa: E402
-from sim.remote import RemoteRobot, RobotServer, write_token  # noqa: E402
+from sim.remote import RemoteRobot, RobotServer, self_signed_certificate, write_token  # noqa: E402
 from sim.robots import make_target_robot  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,29 +49,7 @@ def per_step(episodes: int, folder: Path) -> None:
     local = _per_step(make_target_robot("real"), episodes)
     with RobotServer(make_target_robot("real"), token=token) as server:
         plain = _per_step(RemoteRobot(server.address, token=token, episode_length=20), episodes)
-    key, cert = folder / "key.pem", folder / "cert.pem"
-    subprocess.run(
-        [
-            "openssl",
-            "req",
-            "-x509",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-keyout",
-            str(key),
-            "-out",
-            str(cert),
-            "-days",
-            "1",
-            "-subj",
-            "/CN=localhost",
-            "-addext",
-            "subjectAltName=DNS:localhost",
-        ],
-        check=True,
-        capture_output=True,
-    )
+    cert, key = self_signed_certificate(folder)
     with RobotServer(make_target_robot("real"), token=token, tls_cert=str(cert), tls_key=str(key)) as server:
         port = server.address.rsplit(":", 1)[1]
         tls = _per_step(

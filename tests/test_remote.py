@@ -18,7 +18,15 @@ import pytest
 
 from sim.errors import CommandError, ConfigError
 from sim.interface import Robot, run_episode
-from sim.remote import EpisodeInterrupted, LinkError, RemoteRobot, RobotServer, read_token, write_token
+from sim.remote import (
+    EpisodeInterrupted,
+    LinkError,
+    RemoteRobot,
+    RobotServer,
+    read_token,
+    self_signed_certificate,
+    write_token,
+)
 from sim.remote import robot_pb2 as pb
 from sim.remote._common import AUTH_KEY, SCHEMA_KEY
 from sim.robots import make_target_robot
@@ -106,29 +114,7 @@ def test_wrong_token_other_schema_and_no_tls_off_loopback_are_refused() -> None:
 
 
 def test_tls_link(tmp_path: Path) -> None:
-    key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
-    subprocess.run(
-        [
-            "openssl",
-            "req",
-            "-x509",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-keyout",
-            str(key),
-            "-out",
-            str(cert),
-            "-days",
-            "1",
-            "-subj",
-            "/CN=localhost",
-            "-addext",
-            "subjectAltName=DNS:localhost",
-        ],
-        check=True,
-        capture_output=True,
-    )
+    cert, key = self_signed_certificate(tmp_path)
     robot = make_target_robot("identical")
     with RobotServer(
         robot, token=TOKEN, listen="127.0.0.1:0", tls_cert=str(cert), tls_key=str(key)

@@ -16,6 +16,7 @@ from sim.remote._common import (
     EpisodeInterrupted,
     LinkError,
     read_token,
+    self_signed_certificate,
     write_token,
 )
 from sim.remote.client import RemoteRobot
@@ -28,5 +29,6 @@ __all__ = [
     "RemoteRobot",
     "RobotServer",
     "read_token",
+    "self_signed_certificate",
     "write_token",
 ]

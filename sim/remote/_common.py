@@ -69,6 +69,31 @@ def write_token(path: str | Path) -> str:
     return token
 
 
+def self_signed_certificate(folder: str | Path, name: str = "localhost", days: int = 1) -> tuple[Path, Path]:
+    """Make a self-signed TLS certificate and key for ``name`` in ``folder`` with the ``openssl`` command
+    (for trying TLS on one machine; a lab uses certificates from its own CA). Returns ``(cert, key)``; the
+    certificate is also the client's ``tls_ca``.
+
+    Raises:
+        ConfigError: no ``openssl`` command, or it failed.
+    """
+    import shutil
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        raise ConfigError("making a certificate needs the openssl command (Debian: apt-get install openssl)")
+    folder = Path(folder)
+    cert, key = folder / f"{name}.pem", folder / f"{name}.key"
+    done = subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert),
+         "-days", str(days), "-subj", f"/CN={name}", "-addext", f"subjectAltName=DNS:{name}"],
+        capture_output=True, text=True,
+    )
+    if done.returncode != 0:
+        raise ConfigError(f"openssl failed to make a certificate: {done.stderr.strip()}")
+    return cert, key
+
+
 def is_loopback(address: str) -> bool:
     """Whether ``HOST:PORT`` names this machine only (127.0.0.0/8, ::1 or localhost)."""
     host = address.rsplit(":", 1)[0].strip("[]")
