@@ -219,9 +219,18 @@ def main() -> None:
         except ImportError as exc:
             print(f"torchrl not importable ({exc}); skipping the TorchRL comparison")
     Base = load_baseline(args.baseline) if args.baseline else None
-    kernel_fn = _fused.kernel
-    kern = kernel_fn()
+    kern = _fused.built_kernel()  # the kernel itself, whichever path is this machine's default
     print(f"fused Q-contraction kernel: {kern.path if kern else 'unavailable (torch path only)'}")
+    if kern is not None:
+        choice = _fused.choose(kern)
+        print(f"default path here ({choice['threads']} thread(s), measured once and recorded): "
+              f"{'fused kernel' if choice['use_fused'] else 'torch'} (fused {choice['fused_ms']} ms, torch "
+              f"{choice['torch_ms']} ms per step at {choice['sizes']})")
+
+    def kernel_fn():
+        return kern
+
+    _fused.kernel = kernel_fn  # the "ms/step" column: through the kernel
     torch_path = kern is not None and not args.no_torch_path
     print("one step = moment matching + backward to (mean, cov); times: median [min] ms\n")
     header = f"{'config':<9}{'model':<12}{'n':>5}{'c':>5}{'ms/step':>17}{'GFLOP/s':>9}{'% matmul':>9}"

@@ -16,7 +16,14 @@ The kernel is compiled on first use with the system C compiler (``$CC``, else ``
 flags ``-O3 -march=native``) into a per-user cache (``$SWIMGAIT_CACHE`` or ``~/.cache/swimgait``), keyed by
 the source, the compiler and the CPU; later processes load the cached library. Without a compiler, or with
 ``SWIMGAIT_FUSED=0`` in the environment, :func:`kernel` returns ``None`` and moment matching uses the torch
-implementation (same results, slower; the reason is logged once). Pairs are shared among OpenMP threads:
+implementation (same results; the reason is logged once).
+
+**The default is never the slower path.** The kernel was tuned on a Xeon with AVX-512, where it is 2-3x
+faster than torch; on an AMD EPYC with only AVX2 it measured 0.4-0.5x. So the first use on a machine
+times one exact moment-matching step with its gradient (the swimmer's sizes, ``n`` = 200, at the process's
+torch thread count) both ways and keeps the faster, recording the figures next to the library
+(``<library>.choice.json``, one entry per thread count); later processes read the decision.
+``SWIMGAIT_FUSED=1`` forces the kernel, ``0`` the torch path. Pairs are shared among OpenMP threads:
 loaded into a torch process the library binds to torch's own ``libgomp.so.1``, so it uses torch's thread
 pool and ``torch.set_num_threads`` (a second pool would compete with torch's spinning workers).
 """
@@ -33,7 +40,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from sim._cbuild import build_library, compiler_version
+from sim._cbuild import build_library, compiler_version, load_library
 from sim._cbuild import cache_dir as cache_dir
 from sim._cbuild import compiler as _compiler
 
@@ -312,14 +319,134 @@ def _wc_args(Wc: Tensor | None, nd: int, m: int) -> tuple[int | None, int]:
     return Wc.data_ptr(), (0 if Wc.shape[0] == 1 else nd * m * m)
 
 
-@functools.cache
+_MEASURING: list[Kernel | None] = []
+"""While :func:`choose` times the two paths, the path :func:`kernel` hands out."""
+
+
 def kernel() -> Kernel | None:
-    """The fused kernel, built on first use; None when disabled (``SWIMGAIT_FUSED=0``) or not buildable."""
-    if os.environ.get("SWIMGAIT_FUSED", "1").strip().lower() in ("0", "false", "no", "off"):
-        log.info("fused Q-contraction kernel disabled by SWIMGAIT_FUSED")
-        return None
+    """The fused kernel when it is the faster path here (built, and the choice measured, on first use);
+    None when disabled (``SWIMGAIT_FUSED=0``), not buildable, or slower than torch on this machine."""
+    if _MEASURING:
+        return _MEASURING[-1]
+    return _chosen_kernel()
+
+
+@functools.cache
+def built_kernel() -> Kernel | None:
+    """The kernel itself, built and loaded (a damaged cached library is rebuilt), whichever path is faster
+    here; None when it cannot be built (the reason is logged). Tests of the kernel use this."""
     try:
-        return Kernel(build())
+        return load_library(build, Kernel)
     except (RuntimeError, OSError) as exc:
         log.warning("fused Q-contraction kernel unavailable, using the torch implementation: %s", exc)
         return None
+
+
+@functools.cache
+def _chosen_kernel() -> Kernel | None:
+    setting = os.environ.get("SWIMGAIT_FUSED", "").strip().lower()
+    if setting in ("0", "false", "no", "off"):
+        log.info("fused Q-contraction kernel disabled by SWIMGAIT_FUSED")
+        return None
+    k = built_kernel()
+    if k is None:
+        return None
+    if setting in ("1", "true", "yes", "on"):
+        return k
+    choice = choose(k)
+    if not choice["use_fused"]:
+        log.warning(
+            "the torch path is faster than the fused kernel on this CPU (%.1f ms against %.1f ms per step, "
+            "%d thread(s)); using it (SWIMGAIT_FUSED=1 forces the kernel)",
+            choice["torch_ms"], choice["fused_ms"], choice["threads"],
+        )
+        return None
+    return k
+
+
+def _clear_caches() -> None:
+    built_kernel.cache_clear()
+    _chosen_kernel.cache_clear()
+
+
+kernel.cache_clear = _clear_caches  # type: ignore[attr-defined]
+
+
+def choose(k: Kernel, *, remeasure: bool = False) -> dict:
+    """Which path is faster here, at this process's torch thread count: the recorded decision, or (first
+    time, or ``remeasure``) a measurement, recorded next to the library.
+
+    Returns:
+        ``{"use_fused", "fused_ms", "torch_ms", "threads", "cpu", "sizes"}``.
+    """
+    import json
+
+    threads = torch.get_num_threads()
+    record = k.path.with_suffix(".choice.json")
+    try:
+        known = json.loads(record.read_text()) if record.exists() else {}
+    except ValueError:
+        known = {}
+    if str(threads) in known and not remeasure:
+        return known[str(threads)]
+    fused_ms, torch_ms = (1e3 * t for t in _time_paths(k))
+    entry = {"use_fused": fused_ms <= torch_ms, "fused_ms": round(fused_ms, 3),
+             "torch_ms": round(torch_ms, 3), "threads": threads, "cpu": _cpu_name(),
+             "sizes": "exact GP, n = 200, E = 9 outputs, D = 20 inputs"}
+    known[str(threads)] = entry
+    tmp = record.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(known, indent=1))
+    os.replace(tmp, record)
+    log.info("fused kernel %.1f ms, torch path %.1f ms per step here: using %s", fused_ms, torch_ms,
+             "the kernel" if entry["use_fused"] else "torch")
+    return entry
+
+
+def _time_paths(
+    k: Kernel, n: int = 200, E: int = 9, D: int = 20, repeats: int = 7
+) -> tuple[float, float]:
+    """Fastest of ``repeats`` timings of one exact moment-matching step with its gradient, through ``k`` and
+    through torch (the minimum: the best estimate of the uncontended cost on a shared machine)."""
+    import time
+
+    from dynamics_models.moment_match import GPMomentMatcher
+
+    g = torch.Generator().manual_seed(0)
+    dt = torch.float64
+    X = torch.randn(n, D, generator=g, dtype=dt)
+    Y = torch.sin(X @ torch.randn(D, E, generator=g, dtype=dt) / D**0.5)
+    ell = 1.5 + 2.0 * torch.rand(E, D, generator=g, dtype=dt)
+    sf2 = 0.5 + torch.rand(E, generator=g, dtype=dt)
+    mm = GPMomentMatcher(X, Y, ell, sf2, 0.01 * torch.ones(E, dtype=dt))
+    A = torch.randn(D, D, generator=g, dtype=dt)
+    mean = 0.1 * torch.randn(D, generator=g, dtype=dt)
+    cov = 0.05 * A @ A.T / D + 0.01 * torch.eye(D, dtype=dt)
+
+    def step() -> None:
+        m, c = mean.clone().requires_grad_(True), cov.clone().requires_grad_(True)
+        M, S, C = mm(m, c)
+        (M.sum() + S.sum() + C.sum()).backward()
+
+    out = []
+    for path in (k, None):
+        _MEASURING.append(path)
+        try:
+            step()  # warm-up
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                step()
+                times.append(time.perf_counter() - t0)
+        finally:
+            _MEASURING.pop()
+        out.append(min(times))
+    return out[0], out[1]
+
+
+def _cpu_name() -> str:
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor()
+    model = next((ln for ln in lines if ln.startswith("model name")), "")
+    return model.split(":", 1)[1].strip() if ":" in model else platform.processor()

@@ -3,19 +3,27 @@ moment-matching kernel).
 
 The system C compiler (``$CC``, else ``cc``/``gcc``/``clang``) builds it into a per-user cache
 (``$SWIMGAIT_CACHE`` or ``~/.cache/swimgait``), under a name keyed by whatever the caller says decides
-the result (source, flags, compiler version, CPU, ...); later processes find it there. Concurrent builders
-each write their own temporary file and move it into place atomically.
+the result (source, flags, compiler version, CPU, ...); later processes find it there. Builders take a
+lock on ``<library>.lock`` (two processes starting at once compile it once: the second waits and finds it
+built), write a temporary file and move it into place atomically, and say on stderr that they are compiling
+(once per machine and source). :func:`load_library` loads a cached library and rebuilds it once when the
+cached file is damaged.
 """
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TypeVar
+
+T = TypeVar("T")
 
 
 def compiler() -> str | None:
@@ -66,17 +74,37 @@ def build_library(
     if out.exists() and not force:
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
-    os.close(fd)
+    with open(out.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # another process may be compiling it: wait for it
+        if out.exists() and not force:
+            return out
+        sys.stderr.write(f"swimgait: compiling {source.name} once for this machine, into {out.parent}\n")
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+        os.close(fd)
+        try:
+            for i, args in enumerate(attempts):
+                res = subprocess.run([cc, *args, "-o", tmp], capture_output=True, text=True)
+                if res.returncode == 0:
+                    os.replace(tmp, out)
+                    return out
+                if i + 1 < len(attempts) and on_retry is not None:
+                    on_retry(res.stderr.strip())
+            raise RuntimeError(f"compiling {source.name} with {cc} failed:\n{res.stderr.strip()}")
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+
+def load_library(build: Callable[[bool], Path], load: Callable[[Path], T]) -> T:
+    """``load(build(False))``; when loading the cached file fails (a damaged or truncated library), build it
+    again (``build(True)``) and load that.
+
+    Raises:
+        OSError: the fresh library does not load either.
+    """
+    path = build(False)
     try:
-        for i, args in enumerate(attempts):
-            res = subprocess.run([cc, *args, "-o", tmp], capture_output=True, text=True)
-            if res.returncode == 0:
-                os.replace(tmp, out)
-                return out
-            if i + 1 < len(attempts) and on_retry is not None:
-                on_retry(res.stderr.strip())
-        raise RuntimeError(f"compiling {source.name} with {cc} failed:\n{res.stderr.strip()}")
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        return load(path)
+    except OSError as exc:
+        sys.stderr.write(f"swimgait: the cached {path.name} does not load ({exc}); compiling it again\n")
+        return load(build(True))

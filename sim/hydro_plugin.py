@@ -24,7 +24,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from sim._cbuild import build_library, compiler, compiler_version
+from sim._cbuild import build_library, compiler, compiler_version, load_library
 from sim.errors import ConfigError
 
 SOURCE = Path(__file__).parent / "models" / "aqua" / "hydrodynamics.c"
@@ -86,9 +86,8 @@ def build(force: bool = False) -> Path:
 @functools.lru_cache(maxsize=1)
 def load() -> ctypes.CDLL:
     """Build (once) and register the plugin with MuJoCo; returns the library (for its helpers)."""
-    path = build()
-    mujoco.mj_loadPluginLibrary(str(path))
-    lib = ctypes.CDLL(str(path))
+    lib = load_library(build, lambda path: ctypes.CDLL(str(path)))  # a damaged cached file is rebuilt
+    mujoco.mj_loadPluginLibrary(lib._name)
     lib.swimgait_servo_reference.restype = None
     lib.swimgait_servo_reference.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_long] * 2 + [
         ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_double

@@ -27,8 +27,11 @@ def contract_path(request, monkeypatch):
 
     if request.param == "torch":
         monkeypatch.setattr(_fused, "kernel", lambda: None)
-    elif _fused.kernel() is None:
-        if _fused._compiler() is not None:
-            pytest.fail("a C compiler is present but the fused kernel did not build (see the log)")
-        pytest.skip("no C compiler: the fused kernel cannot be built here")
+    else:
+        k = _fused.built_kernel()  # the kernel itself, even where the torch path is the faster default
+        if k is None:
+            if _fused._compiler() is not None:
+                pytest.fail("a C compiler is present but the fused kernel did not build (see the log)")
+            pytest.skip("no C compiler: the fused kernel cannot be built here")
+        monkeypatch.setattr(_fused, "kernel", lambda: k)
     return request.param

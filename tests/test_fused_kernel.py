@@ -29,9 +29,20 @@ DT = torch.float64
 EPS = torch.finfo(DT).eps
 
 
+REAL_KERNEL = _fused.kernel  # the module's own chooser (tests below patch the attribute)
+
+
+@pytest.fixture(autouse=True)
+def _through_the_kernel(monkeypatch):
+    """The kernel's own tests run through it, even on a CPU where torch is the faster default."""
+    k = _fused.built_kernel()
+    if k is not None:
+        monkeypatch.setattr(_fused, "kernel", lambda: k)
+
+
 @pytest.fixture(scope="module")
 def kern():
-    k = _fused.kernel()
+    k = _fused.built_kernel()
     if k is None:
         if _fused._compiler() is not None:
             pytest.fail("a C compiler is present but the fused kernel did not build (see the log)")
@@ -400,12 +411,12 @@ def test_inputs_wider_than_the_kernel_fall_back_to_torch(kern):
 
 def test_disabled_by_the_environment(monkeypatch):
     monkeypatch.setenv("SWIMGAIT_FUSED", "0")
-    _fused.kernel.cache_clear()
+    REAL_KERNEL.cache_clear()
     try:
-        assert _fused.kernel() is None
+        assert REAL_KERNEL() is None
     finally:
         monkeypatch.delenv("SWIMGAIT_FUSED")
-        _fused.kernel.cache_clear()
+        REAL_KERNEL.cache_clear()
 
 
 def test_a_failing_compiler_gives_a_clear_error_and_the_torch_path(monkeypatch, tmp_path, caplog):
@@ -413,12 +424,53 @@ def test_a_failing_compiler_gives_a_clear_error_and_the_torch_path(monkeypatch, 
     monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
     with pytest.raises(RuntimeError, match="compiling _qcontract.c with .*false failed"):
         _fused.build(force=True)
-    assert list(tmp_path.iterdir()) == []  # no half-written library left behind
-    _fused.kernel.cache_clear()
+    assert [p.suffix for p in tmp_path.iterdir()] == [".lock"]  # no half-written library left behind
+    REAL_KERNEL.cache_clear()
+    monkeypatch.setattr(_fused, "kernel", REAL_KERNEL)
     try:
-        assert _fused.kernel() is None
+        assert REAL_KERNEL() is None
         assert "using the torch implementation" in caplog.text
         args = _contract_args(5, (), 3, 1, 7, 4)
         assert torch.isfinite(_value_and_grads(args)[0]).all()
     finally:
-        _fused.kernel.cache_clear()
+        REAL_KERNEL.cache_clear()
+
+
+def _copy_of(kern, folder):
+    import shutil
+
+    path = folder / kern.path.name
+    shutil.copy(kern.path, path)
+    return _fused.Kernel(path)
+
+
+def test_the_default_is_the_faster_path_measured_once_and_recorded(kern, tmp_path, monkeypatch, caplog):
+    import json
+
+    k = _copy_of(kern, tmp_path)
+    entry = _fused.choose(k)  # a real measurement on this CPU
+    assert entry["fused_ms"] > 0 and entry["torch_ms"] > 0
+    assert entry["use_fused"] == (entry["fused_ms"] <= entry["torch_ms"])
+    record = json.loads(k.path.with_suffix(".choice.json").read_text())
+    assert record[str(torch.get_num_threads())] == entry and entry["cpu"]
+    print(f"{entry['cpu']}: fused {entry['fused_ms']} ms, torch {entry['torch_ms']} ms per step")
+    monkeypatch.setattr(_fused, "_time_paths", lambda *a, **kw: pytest.fail("measured again"))
+    assert _fused.choose(k) == entry  # later processes read the decision
+    for fused_s, torch_s, chosen in ((2e-3, 1e-3, None), (1e-3, 2e-3, k)):
+        monkeypatch.setattr(_fused, "_time_paths", lambda *a, f=fused_s, t=torch_s, **kw: (f, t))
+        monkeypatch.setattr(_fused, "built_kernel", lambda: k)
+        _fused.choose(k, remeasure=True)
+        _fused._chosen_kernel.cache_clear()
+        try:
+            assert _fused._chosen_kernel() is chosen
+        finally:
+            _fused._chosen_kernel.cache_clear()
+    assert "the torch path is faster than the fused kernel on this CPU" in caplog.text
+    monkeypatch.setenv("SWIMGAIT_FUSED", "1")  # forcing the kernel skips the choice
+    monkeypatch.setattr(_fused, "_time_paths", lambda *a, **kw: (2e-3, 1e-3))
+    _fused.choose(k, remeasure=True)
+    _fused._chosen_kernel.cache_clear()
+    try:
+        assert _fused._chosen_kernel() is k
+    finally:
+        _fused._chosen_kernel.cache_clear()

@@ -329,10 +329,12 @@ def test_squash_moments_in_c_equal_the_formulas_and_gradcheck(batch, scale, monk
     """The C squash moments (scale 1.5 reaches the large-variance branch) against the torch formulas,
     values and gradients, and against finite differences; an unbatched mean broadcasts against batched
     covariances."""
-    if _fused.kernel() is None:
+    k = _fused.built_kernel()
+    if k is None:
         if _fused._compiler() is not None:
             pytest.fail("a C compiler is present but the fused kernel did not build (see the log)")
         pytest.skip("no C compiler: the fused kernel cannot be built here")
+    monkeypatch.setattr(_fused, "kernel", lambda: k)  # the kernel, even where torch is the faster default
     g = torch.Generator().manual_seed(len(batch))
     F = 8
     low = torch.tensor([0.0, 0.0, -np.pi, -1.0] * 2, dtype=D64)
