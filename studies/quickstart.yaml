@@ -1,5 +1,6 @@
-# A small transfer study: about 17 minutes on two cores (AMD EPYC). One seed: its ranking is one draw of
-# a noisy learner (results/README.md).
+# A small transfer study: MEASURED_TIME. One seed: its ranking is one draw of a noisy learner
+# (results/README.md). Every policy search ends on its iteration budget (the 1800 s clock is a guard that
+# never binds), so the results do not depend on the machine's speed.
 #
 #   swimgait run studies/quickstart.yaml
 #
@@ -25,7 +26,7 @@ learning:
   target_iterations: 8
   sim_iterations: 6
   policy: {n_basis: 10}
-  optimiser: {max_iterations: 40, max_seconds: 60}
+  optimiser: {max_iterations: 20, max_seconds: 1800}
 target:
   profile: real
 executor:

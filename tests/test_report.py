@@ -159,3 +159,12 @@ def test_no_interval_or_probability_the_seeds_cannot_support() -> None:
     assert "No confidence intervals: 2 seed(s) per setup; an interval over seeds needs at least 3" in md
     assert "No P(beats tabula rasa): 2 (task, seed) pair(s) per setup; it needs at least 5" in md
     assert "[" not in md.split("## Per seed")[0].split("|---")[1]  # no interval in the table's rows
+
+
+def test_per_task_episode_lengths_are_named_when_they_differ_from_the_papers() -> None:
+    records = _records()
+    tab = table1(records, n_boot=50, episode_length=(20, 30))
+    assert tab.paper_differences()[-1] == (
+        "its episodes are each task's own (task 1: 20, task 3: 30 control periods), the paper's 20 s"
+    )
+    assert all("episodes" not in d for d in table1(records, n_boot=50, episode_length=(20, 20)).paper_differences())

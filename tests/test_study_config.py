@@ -230,3 +230,20 @@ def test_policy_kind_option() -> None:
     assert study.hash() != study_from_yaml("{}").hash()
     msg = _error("learning:\n  policy: {kind: rbf_lin}\n")
     assert "bad.yaml:2" in msg and "rbf_linear" in msg
+
+
+def test_each_task_may_keep_its_own_episode_length() -> None:
+    from sim.errors import ConfigError
+    from transfer.study._worker import learner_config
+
+    study = study_from_yaml("tasks: [1, 7]\nrobot: {episode_length: task}\n")
+    assert study.episode_length(1) == 20 and study.episode_length(7) == 30
+    assert learner_config(study, 7).horizon == 30 and learner_config(study, 1).horizon == 20
+    with pytest.raises(ConfigError, match="needs the task"):
+        learner_config(study)
+    fixed = study_from_yaml("tasks: [1, 7]\n")
+    assert fixed.episode_length(7) == 20 and fixed.hash() != study.hash()
+    assert study_from_yaml(study.to_yaml()) == study
+    for bad in ("tasks", 0, -3):
+        with pytest.raises(ConfigError, match="episode_length"):
+            study_from_yaml(f"robot: {{episode_length: {bad}}}\n")

@@ -73,7 +73,8 @@ class Table1:
         curves: one row per (setup, seed, iteration): ``loss`` averaged over tasks.
         confidence: level of the intervals.
         tasks: the tasks averaged over.
-        episode_length: control periods per episode of the study (``None``: not known).
+        episode_length: control periods per episode of the study (``None``: not known; a tuple: each
+            task's own, in the order of ``tasks``).
     """
 
     summary: pd.DataFrame
@@ -81,7 +82,7 @@ class Table1:
     curves: pd.DataFrame
     confidence: float
     tasks: tuple[int, ...]
-    episode_length: int | None = None
+    episode_length: int | tuple[int, ...] | None = None
 
     def paper_differences(self) -> list[str]:
         """How this study's protocol differs from the paper's Table I (empty: the paper's columns compare)."""
@@ -90,6 +91,11 @@ class Table1:
             out.append(f"it averages {_tasks_phrase(self.tasks)}, the paper tasks 1, 3, 4 and 6")
         if self.episode_length is None:
             out.append("its episode length is not known")
+        elif isinstance(self.episode_length, tuple):
+            if set(self.episode_length) != {PAPER_EPISODE_LENGTH}:
+                pairs = zip(self.tasks, self.episode_length, strict=False)
+                lengths = ", ".join(f"task {t}: {n}" for t, n in pairs)
+                out.append(f"its episodes are each task's own ({lengths} control periods), the paper's 20 s")
         elif self.episode_length != PAPER_EPISODE_LENGTH:
             out.append(f"its episodes are {self.episode_length} control periods, the paper's 20 s")
         return out
@@ -303,7 +309,7 @@ def table1(
     n_boot: int = 2000,
     seed: int = 0,
     setups: list[str] | None = None,
-    episode_length: int | None = None,
+    episode_length: int | tuple[int, ...] | None = None,
 ) -> Table1:
     """Compute Table I from iteration records (see the module docstring for the method).
 
@@ -439,6 +445,14 @@ def robot_utilisation(results: str | Path) -> dict[str, float] | None:
     }
 
 
+def _episode_lengths(study: Any, records: pd.DataFrame) -> int | tuple[int, ...]:
+    """The study's episode length, or each reported task's own (``robot.episode_length: task``)."""
+    if study.robot.episode_length != "task":
+        return int(study.robot.episode_length)
+    tasks = sorted(int(t) for t in learning_records(records)["task"].unique())
+    return tuple(study.episode_length(t) for t in tasks)
+
+
 def load_records(results: str | Path) -> pd.DataFrame:
     """The iteration records of a results directory (see :class:`transfer.study.ResultsStore`)."""
     return ResultsStore(results).records()
@@ -469,7 +483,7 @@ def write_report(
         confidence=confidence,
         n_boot=n_boot,
         setups=[s.name for s in study.setups],
-        episode_length=study.robot.episode_length,
+        episode_length=_episode_lengths(study, records),
     )
     out = Path(folder) if folder is not None else store.root / "report"
     paths: dict[str, Any] = table.write(out)

@@ -138,8 +138,19 @@ class RobotOptions(BaseModel):
     active_flippers: tuple[Flipper, ...] = Field(
         ("back_left", "back_right"), description="flippers the policy drives; the others are held still"
     )
-    episode_length: int = Field(20, gt=0, le=100_000, description="control periods per episode T")
+    episode_length: int | Literal["task"] = Field(
+        20,
+        description="control periods per episode T, or 'task': each task's own "
+        "(sim.tasks.Task.episode_length: 20, and 30 for task 7, whose manoeuvre does not fit in 20 s)",
+    )
     command_period: float = Field(1.0, gt=0, description="seconds each periodic leg command is held")
+
+    @field_validator("episode_length")
+    @classmethod
+    def _length(cls, value: int | str) -> int | str:
+        if value != "task" and not 0 < int(value) <= 100_000:
+            raise ValueError(f"episode_length is 1..100000 control periods or 'task' (got {value!r})")
+        return value
 
     @field_validator("active_flippers")
     @classmethod
@@ -580,6 +591,14 @@ class Study(BaseModel):
         data = self.model_dump(mode="json", by_alias=True)
         _apply_overrides(data, overrides)
         return _validate(data, source="<overrides>", marks={}, override_keys=set(overrides))
+
+    def episode_length(self, task: int | None = None) -> int | None:
+        """Control periods per episode of ``task``: the study's ``robot.episode_length``, or with ``'task'``
+        the task's own (``None`` for ``task=None`` then)."""
+        length = self.robot.episode_length
+        if length != "task":
+            return int(length)
+        return None if task is None else get_task(task).episode_length
 
     @property
     def sim_runs_needed(self) -> frozenset[str]:

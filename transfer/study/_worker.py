@@ -68,7 +68,7 @@ def build_source_robot(study: Study) -> Robot:
     )
 
 
-def build_target_robot(study: Study, client: str = "study") -> Robot:
+def build_target_robot(study: Study, client: str = "study", task: int | None = None) -> Robot:
     """The target robot: a named profile with overrides, the ``import`` factory's robot, or a
     :class:`~sim.remote.RemoteRobot` (``client`` names this learner in the robot server's log)."""
     target = study.target
@@ -79,7 +79,7 @@ def build_target_robot(study: Study, client: str = "study") -> Robot:
         return RemoteRobot(
             r.address,
             token_file=r.token_file,
-            episode_length=study.robot.episode_length,
+            episode_length=study.episode_length(task),
             tls_ca=r.tls_ca,
             tls_server_name=r.tls_server_name,
             client=client,
@@ -130,8 +130,9 @@ def _robot_fields(study: Study) -> dict[str, Any]:
     }
 
 
-def learner_config(study: Study) -> Any:
-    """The ``LearnerConfig`` of every learning run of the study."""
+def learner_config(study: Study, task: int | None = None) -> Any:
+    """The ``LearnerConfig`` of the study's learning runs of ``task`` (its episode length may be the task's
+    own: ``robot.episode_length: task``)."""
     from sim.plc import plc_command_phases, plc_command_space
     from transfer.pilco import LearnerConfig
 
@@ -141,11 +142,18 @@ def learner_config(study: Study) -> Any:
         options["gp_options"] = {**options["gp_options"],
                                  "command_phases": plc_command_phases(space, study.robot.command_period)}
     return LearnerConfig(
-        horizon=study.robot.episode_length,
+        horizon=_horizon(study, task),
         n_bootstrap=study.learning.bootstrap_episodes,
         process_noise=study.learning.process_noise_entries(study.robot.active_flippers),
         **options,
     )
+
+
+def _horizon(study: Study, task: int | None) -> int:
+    length = study.episode_length(task)
+    if length is None:
+        raise ConfigError("robot.episode_length is 'task': the learner config needs the task")
+    return length
 
 
 def make_learner(robot: Robot, task: Any, study: Study, seed: int, **kwargs: Any) -> Any:
@@ -153,7 +161,7 @@ def make_learner(robot: Robot, task: Any, study: Study, seed: int, **kwargs: Any
     from transfer.pilco import PILCOLearner, SaturatingLoss
 
     loss = SaturatingLoss.from_task(task, robot.state_space)
-    return PILCOLearner(robot, loss, config=learner_config(study), seed=seed, **kwargs)
+    return PILCOLearner(robot, loss, config=learner_config(study, task.number), seed=seed, **kwargs)
 
 
 def load_learner(path: Path, robot: Robot) -> Any:
@@ -285,8 +293,8 @@ def _robot_for(unit: Unit, study: Study, channel: Any) -> Robot:
     if channel is not None:
         from transfer.study._robot import QueuedRobot
 
-        return QueuedRobot(channel, study.robot.episode_length, unit.id)
-    return build_target_robot(study, client=remote_client(study, unit.id))
+        return QueuedRobot(channel, _horizon(study, unit.task), unit.id)
+    return build_target_robot(study, client=remote_client(study, unit.id), task=unit.task)
 
 
 def remote_client(study: Study, unit_id: str) -> str:
