@@ -167,4 +167,5 @@ def test_per_task_episode_lengths_are_named_when_they_differ_from_the_papers() -
     assert tab.paper_differences()[-1] == (
         "its episodes are each task's own (task 1: 20, task 3: 30 control periods), the paper's 20 s"
     )
-    assert all("episodes" not in d for d in table1(records, n_boot=50, episode_length=(20, 20)).paper_differences())
+    same = table1(records, n_boot=50, episode_length=(20, 20))
+    assert all("episodes" not in d for d in same.paper_differences())
