@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from transfer.report import wilson_interval
+
 
 def load_runs(dirs: list[Path]) -> pd.DataFrame:
     """The learned iterations of every per-seed CSV (``task*_seed*.csv``, not the states) under ``dirs``."""
@@ -38,16 +40,6 @@ def load_runs(dirs: list[Path]) -> pd.DataFrame:
 def yaw_error_deg(final_yaw_deg: pd.Series, target_deg: float) -> pd.Series:
     """Absolute heading error, degrees in [0, 180] (headings wrap)."""
     return np.abs((final_yaw_deg - target_deg + 180.0) % 360.0 - 180.0)
-
-
-def wilson_interval(passed: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval (95 % by default) of a pass rate from ``passed`` of ``n`` seeds."""
-    if n == 0:
-        return 0.0, 1.0
-    p = passed / n
-    centre = (p + z**2 / (2 * n)) / (1 + z**2 / n)
-    half = z / (1 + z**2 / n) * np.sqrt(p * (1 - p) / n + z**2 / (4 * n**2))
-    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
 
 
 def main() -> None:

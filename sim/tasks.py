@@ -64,9 +64,12 @@ from sim.errors import ConfigError
 from sim.interface import StateSpace
 
 __all__ = [
+    "ANGLE_TOLERANCE",
     "ANGLE_WEIGHT",
     "DEPTH_WEIGHT",
     "FAST_ROLL_RATE",
+    "HOLD_PERIODS",
+    "RATE_TOLERANCE",
     "SLOW_ROLL_RATE",
     "START_DEPTH",
     "TASKS",
@@ -78,6 +81,16 @@ __all__ = [
 START_DEPTH = 2.0
 """Depth at which every episode starts and which every task holds, metres below the surface (positive
 down). The simulator places the robot here at reset."""
+
+ANGLE_TOLERANCE = math.radians(20.0)
+"""Success of an angle task: every targeted angle within this of its target (radians, 20 degrees)..."""
+
+HOLD_PERIODS = 3
+"""... at each of the last this many control periods' end states and the one before them (3 s at 1 Hz)."""
+
+RATE_TOLERANCE = 0.3
+"""Success of a rate task: the rate's mean over the second half of the episode within this fraction of
+the target rate."""
 
 ANGLE_WEIGHT = 1.0
 """Loss weight on each targeted angle (roll, pitch, yaw), 1/rad² (applied to the squared chord)."""
@@ -245,6 +258,49 @@ class Task:
         quad = np.sum(self.loss_weights(state_space) * d * d, axis=-1)
         terms = [1.0 - np.exp(-0.5 * quad / w**2) for w in self.widths]
         return terms[0] if len(terms) == 1 else np.asarray(sum(terms) / len(terms))
+
+    def success(self, states: np.ndarray, state_space: StateSpace) -> bool:
+        """Whether an episode's states (`(T + 1) x S`, the reset state first) did the task:
+        :meth:`success_margins` all within their tolerance (see :data:`ANGLE_TOLERANCE`,
+        :data:`HOLD_PERIODS`, :data:`RATE_TOLERANCE`)."""
+        return all(m <= 1.0 for m in self.success_margins(states, state_space).values())
+
+    def success_margins(self, states: np.ndarray, state_space: StateSpace) -> dict[str, float]:
+        """How far an episode was from doing the task, per criterion, as a fraction of its tolerance
+        (``<= 1`` passes).
+
+        An angle task passes when every targeted angle (roll, pitch, yaw) is within
+        :data:`ANGLE_TOLERANCE` of its target (on the circle) at each of the last :data:`HOLD_PERIODS` + 1
+        states (held over the last 3 s at 1 Hz); a rate task when the mean of its rate entry over the
+        second half of the episode is within :data:`RATE_TOLERANCE` of the target rate (relative).
+
+        Args:
+            states: `(T + 1) x S`, laid out by ``state_space``.
+            state_space: the layout.
+
+        Returns:
+            Criterion name (``"roll"``, ``"yaw"``, ``"roll_rate"``, ...) → error / tolerance.
+        """
+        x = np.asarray(states, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != state_space.dim or x.shape[0] < 2:
+            raise ConfigError(
+                f"task {self.name!r}: success needs an episode's (T + 1) x {state_space.dim} states, got "
+                f"shape {x.shape}"
+            )
+        out: dict[str, float] = {}
+        if self.kind == "rate":
+            for name, target in self.target.items():
+                if name.endswith("_rate"):
+                    half = x[x.shape[0] // 2 :, state_space.index(name)]
+                    out[name] = abs(float(half.mean()) - target) / (RATE_TOLERANCE * abs(target))
+            return out
+        held = x[-(HOLD_PERIODS + 1) :]
+        for name in ("roll", "pitch", "yaw"):
+            if name in self.target and self.weights.get(name, 0.0) > 0:
+                error = np.abs(np.remainder(held[:, state_space.index(name)] - self.target[name] + np.pi,
+                                            2 * np.pi) - np.pi)
+                out[name] = float(error.max()) / ANGLE_TOLERANCE
+        return out
 
     def _layout(self, state_space: StateSpace | Sequence[str], values: Mapping[str, float]) -> np.ndarray:
         names = tuple(state_space.names if isinstance(state_space, StateSpace) else state_space)

@@ -1,4 +1,4 @@
-# A small transfer study: MEASURED_TIME. One seed: its ranking is one draw of a noisy learner
+# A small transfer study: 4 minutes on a 2-core Intel Xeon. One seed: its ranking is one draw of a noisy learner
 # (results/README.md). Every policy search ends on its iteration budget (the 1800 s clock is a guard that
 # never binds), so the results do not depend on the machine's speed.
 #

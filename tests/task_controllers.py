@@ -56,11 +56,16 @@ def body_command(torque: np.ndarray) -> np.ndarray:
     return np.array([left_a, FREQUENCY, 0.0, left_b, right_a, FREQUENCY, 0.0, right_b])
 
 
-def attitude_controller(target: np.ndarray):
-    """PD on the body-frame attitude error to ``target``: ``policy(state, t) -> command``."""
+def attitude_controller(target: np.ndarray, righting: bool = False):
+    """PD on the body-frame attitude error to ``target``: ``policy(state, t) -> command``; with
+    ``righting``, plus a feedforward of the righting moment at the current roll (so that a held roll away
+    from level has no steady-state error)."""
     def policy(x: np.ndarray, t: int) -> np.ndarray:
         e = attitude_error(x, target)
         torque = [1.3 * e[0] - 1.0 * x[0], 1.3 * e[1] - 1.0 * x[1], 1.5 * e[2] - 1.5 * x[2]]
+        if righting:
+            hold = RIGHTING * math.sin(x[3]) / ROLL_AUTHORITY
+            torque[0] += math.asin(float(np.clip(hold, -1.0, 1.0))) / (math.pi / 2)
         return body_command(np.array(torque))
     return policy
 
@@ -72,6 +77,9 @@ RIGHTING = 16.79 * 9.81 * 0.0015
 """The source's righting moment per unit sin(roll), N m (weight times buoyancy height)."""
 ROLL_DAMPING = 0.3
 """The source's linear roll damping, N m s/rad."""
+
+
+RIGHTING_FEEDFORWARD = True
 
 
 def yaw_controller(target: float):
@@ -100,7 +108,7 @@ def controller(task: Task, state_space: StateSpace):
     if task.kind == "rate":
         return rate_controller(target["roll_rate"])
     roll, yaw = target.get("roll", 0.0), target.get("yaw", 0.0)
-    final = attitude_controller(rotation(roll, target.get("pitch", 0.0), yaw))
+    final = attitude_controller(rotation(roll, target.get("pitch", 0.0), yaw), righting=RIGHTING_FEEDFORWARD)
     if yaw == 0.0:
         return final
     turn = yaw_controller(yaw)

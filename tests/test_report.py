@@ -169,3 +169,28 @@ def test_per_task_episode_lengths_are_named_when_they_differ_from_the_papers() -
     )
     same = table1(records, n_boot=50, episode_length=(20, 20))
     assert all("episodes" not in d for d in same.paper_differences())
+
+
+def test_wilson_interval() -> None:
+    from transfer.report import wilson_interval
+
+    lo, hi = wilson_interval(9, 12)
+    assert lo == pytest.approx(0.4677, abs=1e-3) and hi == pytest.approx(0.9111, abs=1e-3)
+    assert wilson_interval(0, 0) == (0.0, 1.0) and wilson_interval(12, 12)[1] == 1.0
+
+
+def test_task_success_and_pass_rates_from_episode_logs(tmp_path_factory: pytest.TempPathFactory) -> None:
+    from transfer.report import pass_rates, task_success
+    from transfer.study import load_study, run_study
+
+    out = tmp_path_factory.getbasetemp() / "smoke-full"  # shared with the engine and CLI tests
+    run_study(load_study(Path(__file__).resolve().parents[1] / "studies" / "smoke.yaml",
+                         overrides={"output": str(out)}), progress=False)
+    success = task_success(out)
+    assert list(success["iteration"]) == [1, 2] and set(success["task"]) == {1}
+    assert {"margin_roll", "margin_pitch", "margin_yaw"} <= set(success.columns)
+    within = (success[["margin_roll", "margin_pitch", "margin_yaw"]] <= 1).all(axis=1)
+    assert (success["success"] == within).all()
+    assert not success["loss_half"].any()  # two iterations: no last-three mean
+    rates = pass_rates(success)
+    assert list(rates["n"]) == [1, 1] and rates["learned"].notna().sum() == 1

@@ -188,3 +188,28 @@ def test_invalid_task_fields_raise(kwargs, match):
                 weights={"yaw": 1.0, "depth": 0.1})
     with pytest.raises(ConfigError, match=match):
         Task(**{**base, **kwargs})
+
+
+def test_success_criteria_on_constructed_episodes() -> None:
+    space = SPACE
+    n = len(space.names)
+
+    def episode(**values):
+        x = np.zeros((21, n))
+        for name, v in values.items():
+            x[:, space.names.index(name)] = v
+        return x
+
+    u_turn = get_task(1)
+    assert u_turn.success(episode(yaw=math.pi - math.radians(19)), space)
+    assert u_turn.success(episode(yaw=-math.pi + math.radians(5)), space)  # the other way round
+    assert not u_turn.success(episode(yaw=math.pi - math.radians(21)), space)
+    early = episode(yaw=math.pi)
+    early[-2, space.names.index("yaw")] = 0.0  # lost it within the last 3 s
+    assert not u_turn.success(early, space)
+    fast = get_task(4)
+    assert fast.success(episode(roll_rate=0.5 * 1.29), space)
+    assert not fast.success(episode(roll_rate=0.5 * 1.31), space)
+    assert fast.success_margins(episode(roll_rate=0.5), space) == {"roll_rate": 0.0}
+    with pytest.raises(ConfigError, match="success needs"):
+        u_turn.success(np.zeros(n), space)

@@ -372,6 +372,47 @@ def plot_setup_comparison(
     return _finish(fig, path)
 
 
+def plot_pass_rates(rates: Any, path: str | Path, title: str = "") -> Path:
+    """Pass rate of each task's criterion per learning iteration with its 95 % Wilson band (one panel per
+    robot when ``rates`` has a ``robot`` column), from :func:`transfer.report.pass_rates` tables.
+
+    Args:
+        rates: a pass-rate table (``task, iteration, rate, lo, hi``; optionally ``robot``).
+        path: the image to write.
+        title: the figure's title.
+
+    Returns:
+        ``path``.
+    """
+    import seaborn as sns
+
+    plt = _pyplot()
+    frame = rates.copy()
+    if "robot" not in frame:
+        frame["robot"] = ""
+    robots = list(dict.fromkeys(frame["robot"]))
+    fig, axes = plt.subplots(1, len(robots), figsize=(5.5 * len(robots), 3.8), squeeze=False, sharey=True)
+    tasks = sorted(int(t) for t in frame["task"].unique())
+    colors = dict(zip(tasks, sns.color_palette(n_colors=len(tasks)), strict=False))
+    for ax, robot in zip(axes.flat, robots, strict=True):
+        part = frame[frame["robot"] == robot]
+        for task in tasks:
+            t = part[part["task"] == task].sort_values("iteration")
+            if t.empty:
+                continue
+            ax.plot(t["iteration"], t["rate"], marker="o", color=colors[task], label=f"task {task}")
+            ax.fill_between(t["iteration"], t["lo"], t["hi"], color=colors[task], alpha=0.12, lw=0)
+        ax.axhline(0.75, color="k", ls="--", lw=0.8, label="3/4 (the goal)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_xlabel("learning iteration")
+        ax.set_title(robot or "pass rate")
+        ax.set_ylabel("share of seeds meeting the task's criterion")
+    axes.flat[0].legend(fontsize="x-small", ncol=2)
+    if title:
+        fig.suptitle(title)
+    return _finish(fig, path)
+
+
 def plot_study(
     results: str | Path,
     *,

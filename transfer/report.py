@@ -453,6 +453,88 @@ def _episode_lengths(study: Any, records: pd.DataFrame) -> int | tuple[int, ...]
     return tuple(study.episode_length(t) for t in tasks)
 
 
+def wilson_interval(passed: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval (95 % by default) of a pass rate from ``passed`` of ``n`` trials; ``(0, 1)``
+    for ``n = 0``."""
+    if n == 0:
+        return 0.0, 1.0
+    p = passed / n
+    centre = (p + z**2 / (2 * n)) / (1 + z**2 / n)
+    half = z / (1 + z**2 / n) * np.sqrt(p * (1 - p) / n + z**2 / (4 * n**2))
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def task_success(results: str | Path, setup: str = f"{TABULA_RASA[0]}/{TABULA_RASA[1]}") -> pd.DataFrame:
+    """Did each learning iteration's episode do its task? One row per target iteration of ``setup``:
+    ``task, seed, iteration, episode_loss, success`` and one ``margin_<criterion>`` column per criterion
+    (error / tolerance, ``sim.tasks.Task.success_margins``), plus per run ``random_mean`` (the mean loss of
+    its random episodes) and ``loss_half`` (the mean of the last three iterations' losses at most half of
+    ``random_mean``, the same value on every row of the run).
+
+    Raises:
+        ResultsError: the results keep no episode logs for a run (the criteria need the states).
+    """
+    from sim.interface import StateSpace
+    from sim.tasks import get_task
+    from transfer.study._config import Setup, study_from_yaml
+    from transfer.study._store import ResultsError
+    from transfer.study._units import Unit
+    from transfer.study._worker import read_episodes
+
+    store = ResultsStore(results)
+    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
+    records = store.records()
+    chosen = Setup.model_validate(setup)
+    rows = []
+    for task_number in study.tasks:
+        task = get_task(task_number)
+        for seed in study.seeds:
+            unit = Unit("target", task_number, seed, chosen)
+            sel = records[(records["unit"] == unit.id) & (records["iteration"] >= 1)].sort_values("iteration")
+            if sel.empty:
+                continue
+            rand = records[(records["unit"] == Unit("target-rand", task_number, seed).id)]
+            random_mean = float(rand["episode_loss"].mean()) if len(rand) else float("nan")
+            losses = sel["episode_loss"].to_numpy()
+            loss_half = bool(len(losses) >= 3 and losses[-3:].mean() <= 0.5 * random_mean)
+            for rec in sel.itertuples(index=False):
+                path = store.unit_dir(unit.id) / "episodes" / f"iter_{int(rec.iteration):03d}.parquet"
+                if not path.exists():
+                    raise ResultsError(f"{path} is missing: the task criteria need the episodes' states")
+                episode = read_episodes(path)[0]
+                names = tuple(episode.metadata["state_names"])
+                space = StateSpace(names, ("",) * len(names), ())
+                margins = task.success_margins(episode.states, space)
+                rows.append({
+                    "task": task_number, "seed": seed, "iteration": int(rec.iteration),
+                    "episode_loss": float(rec.episode_loss), "success": all(m <= 1 for m in margins.values()),
+                    **{f"margin_{k}": v for k, v in margins.items()},
+                    "random_mean": random_mean, "loss_half": loss_half,
+                })
+    return pd.DataFrame(rows)
+
+
+def pass_rates(success: pd.DataFrame, z: float = 1.96) -> pd.DataFrame:
+    """Pass rate of the task criterion per task and iteration over seeds, with Wilson intervals; the last
+    iteration's row also carries the runs' criterion (task criterion at the last iteration and the loss
+    half). Columns ``task, iteration, n, passed, rate, lo, hi`` and ``learned, learned_lo, learned_hi``
+    (only on each task's last iteration)."""
+    rows = []
+    for (task, k), grp in success.groupby(["task", "iteration"]):
+        n, passed = len(grp), int(grp["success"].sum())
+        lo, hi = wilson_interval(passed, n, z)
+        rows.append({"task": int(task), "iteration": int(k), "n": n, "passed": passed, "rate": passed / n,
+                     "lo": lo, "hi": hi})
+    out = pd.DataFrame(rows)
+    for task, grp in success.groupby("task"):
+        last = grp[grp["iteration"] == grp["iteration"].max()]
+        learned = int((last["success"] & last["loss_half"]).sum())
+        lo, hi = wilson_interval(learned, len(last), z)
+        idx = out.index[(out["task"] == task) & (out["iteration"] == grp["iteration"].max())]
+        out.loc[idx, ["learned", "learned_lo", "learned_hi"]] = [learned / len(last), lo, hi]
+    return out
+
+
 def load_records(results: str | Path) -> pd.DataFrame:
     """The iteration records of a results directory (see :class:`transfer.study.ResultsStore`)."""
     return ResultsStore(results).records()

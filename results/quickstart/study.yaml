@@ -25,9 +25,9 @@ learning:
     n_basis: 10
     target_scale: 1.0
   optimiser:
-    max_iterations: 40
+    max_iterations: 20
     restarts: 0
-    max_seconds: 60.0
+    max_seconds: 1800.0
   gp: {}
   init_var_floor: 0.0001
   command_phases: true
@@ -42,6 +42,7 @@ target:
   overrides: {}
   import: null
   kwargs: {}
+  remote: null
   single_robot: null
   pace: 0.0
 executor:

@@ -1,0 +1,107 @@
+"""All seven tasks learned tabula rasa, on the source simulator and on the default ``real`` target: pass
+rates of each task's criterion per learning iteration, with 95 % Wilson intervals.
+
+Runs ``studies/seven_tasks.yaml`` twice through the study engine (so it is resumable: run it again after a
+kill and it continues), once with the source simulator as the robot (profile ``identical``) and once on the
+``real`` target, then writes ``pass_rates.csv`` (task, iteration, robot, n, passed, rate, lo, hi, and the
+run criterion ``learned`` on each task's last iteration), ``success.csv`` (every run and iteration with the
+criterion margins) and ``pass_rates.png`` into ``--output``.
+
+A run "learned" its task when its last iteration's episode meets the task's criterion
+(``sim.tasks.Task.success``: every targeted angle within 20 degrees over the last 3 s, or the mean rate
+within 30 % over the second half) and the mean loss of its last three iterations is at most half of its
+random episodes' mean.
+
+    python bench/seven_tasks.py [--seeds 12 | --seeds 8-11] [--tasks 1 2 3 4 5 6 7] [--robots source real]
+    nohup python bench/seven_tasks.py > seven_tasks.log 2>&1 &      # in the background; resumable
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import cpu_model  # noqa: E402
+
+from transfer.plots import plot_pass_rates  # noqa: E402
+from transfer.report import pass_rates, task_success  # noqa: E402
+from transfer.study import load_study, run_study  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+PROFILE = {"source": "identical", "real": "real"}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--seeds", default="12", help="seeds per task: N (0..N-1) or A-B (A..B)")
+    parser.add_argument("--tasks", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6, 7])
+    parser.add_argument("--robots", nargs="+", default=["source", "real"], choices=sorted(PROFILE))
+    parser.add_argument("--workers", type=int, default=2, help="learning runs at once")
+    parser.add_argument("--output", type=Path, default=ROOT / "results" / "seven-tasks")
+    parser.add_argument("--set", dest="sets", action="append", default=[], help="extra study override k=v")
+    args = parser.parse_args()
+    print(f"machine: {cpu_model()}, {os.cpu_count()} cores, python {platform.python_version()}", flush=True)
+    from transfer.study import parse_override
+
+    extra = dict(parse_override(s) for s in args.sets)
+    if "-" in args.seeds:
+        first, last = (int(v) for v in args.seeds.split("-"))
+        seeds: int | list[int] = list(range(first, last + 1))
+    else:
+        seeds = int(args.seeds)
+    tables = []
+    successes = []
+    for robot in args.robots:
+        out = args.output / robot
+        study = load_study(
+            ROOT / "studies" / "seven_tasks.yaml",
+            overrides={
+                "output": str(out),
+                "seeds": seeds,
+                "tasks": args.tasks,
+                "executor.workers": args.workers,
+                "target.profile": PROFILE[robot],
+                **extra,
+            },
+        )
+        started = time.time()
+        run = run_study(study, progress=False)
+        print(
+            f"{robot}: {len(run.completed)} units run, {len(run.skipped)} already finished, "
+            f"{time.time() - started:.0f} s -> {out}",
+            flush=True,
+        )
+        success = task_success(out).assign(robot=robot)
+        successes.append(success)
+        tables.append(pass_rates(success).assign(robot=robot))
+    rates = pd.concat(tables, ignore_index=True)
+    args.output.mkdir(parents=True, exist_ok=True)
+    rates.to_csv(args.output / "pass_rates.csv", index=False)
+    pd.concat(successes, ignore_index=True).to_csv(args.output / "success.csv", index=False)
+    plot_pass_rates(
+        rates,
+        args.output / "pass_rates.png",
+        title="Tabula rasa, two back flippers: pass rate "
+        "of each task's criterion over seeds (95 % Wilson band)",
+    )
+    last = rates.dropna(subset=["learned"])
+    print("\nper task, after the last iteration (learned = criterion met and loss halved):")
+    for r in last.itertuples(index=False):
+        print(
+            f"  {r.robot:6s} task {r.task}: criterion {r.passed}/{r.n}, learned {r.learned:.2f} "
+            f"(95 % Wilson {r.learned_lo:.2f}-{r.learned_hi:.2f})"
+        )
+    print(f"written: {args.output / 'pass_rates.csv'}, {args.output / 'pass_rates.png'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,23 @@
+# All seven tasks learned tabula rasa with the two back flippers, as the paper claims (issue 18):
+# 5 random episodes, then 10 learning iterations, each task with its own episode length (20 s; 30 s for
+# task 7), 12 seeds per task. The target here is the source simulator itself (profile "identical");
+# `bench/seven_tasks.py` also runs it on the default "real" target and writes the pass rates.
+#
+#   python bench/seven_tasks.py            # both robots, resumable, CSV + figure under results/seven-tasks/
+name: seven-tasks
+description: Tabula rasa learning of the paper's seven tasks; pass rates of each task's criterion.
+tasks: [1, 2, 3, 4, 5, 6, 7]
+setups: [REAL-RAND/RAND]
+seeds: 12
+robot:
+  episode_length: task
+learning:
+  bootstrap_episodes: 5
+  target_iterations: 10
+  policy: {n_basis: 10}
+  optimiser: {max_iterations: 20, max_seconds: 1800}
+target:
+  profile: identical
+executor:
+  workers: 2
+output: results/seven-tasks/source
