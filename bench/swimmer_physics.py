@@ -102,27 +102,31 @@ def servo() -> None:
         print(f"  tracking at A = 1 rad, {freq} Hz: largest error {error:.3f} rad")
 
 
-def _ratio(robot, task, length: int, seeds: int) -> float:
+def _ratio(robot, task, length: int, seeds: int) -> tuple[float, int]:
+    """Loss against the zero-command loss, and on how many seeds the task's criterion was met."""
     policy = controller(task, robot.state_space)
-    losses, still = [], []
+    losses, still, met = [], [], 0
     for seed in range(3, 3 + seeds):
         ep = run_episode(robot, policy, length, seed=seed)
         losses.append(task.loss(ep.states[1:], robot.state_space).sum())
+        met += task.success(ep.states, robot.state_space)
         ep = run_episode(robot, lambda x, t: np.zeros(8), length, seed=seed)
         still.append(task.loss(ep.states[1:], robot.state_space).sum())
-    return float(np.mean(losses) / np.mean(still))
+    return float(np.mean(losses) / np.mean(still)), met
 
 
 def tasks(seeds: int) -> None:
-    print(f"hand-written controllers, seeds 3-{seeds + 2} (loss / zero-command loss):")
-    print(f"  {'task':24s} {'episode':>8s} {'source':>8s} {'real':>8s}")
+    print(f"hand-written controllers, seeds 3-{seeds + 2} (loss / zero-command loss; the task's "
+          "criterion met on k of the seeds):")
+    print(f"  {'task':24s} {'episode':>8s} {'source':>12s} {'real':>12s}")
     robots = {"source": make_source_robot(), "real": make_target_robot("real")}
     for task in TASKS:
         lengths = sorted({task.episode_length, 20}, reverse=True)
         for length in lengths:
-            ratios = [_ratio(robot, task, length, seeds) for robot in robots.values()]
+            cells = [_ratio(robot, task, length, seeds) for robot in robots.values()]
             label = f"{task.number} {task.name}" if length == task.episode_length else "  (in 20 s)"
-            print(f"  {label:24s} {length:7d}s {ratios[0]:8.2f} {ratios[1]:8.2f}")
+            text = " ".join(f"{r:7.2f} {k}/{seeds}" for r, k in cells)
+            print(f"  {label:24s} {length:7d}s {text}")
 
 
 def main() -> None:

@@ -122,6 +122,9 @@ def controller(task: Task, state_space: StateSpace):
 
         return sequence
 
+    upside_down = attitude_controller(rotation(roll, target.get("pitch", 0.0), yaw))  # no feedforward:
+    # near a roll of pi the righting moment is small, and the feedforward's lag costs more than it gives
+
     def half_roll(x: np.ndarray, t: int) -> np.ndarray:
         # the U-turn until the yaw is within 1.2 rad (its rate carries it on), then full roll torque while
         # the roll is more than 0.8 rad away, then the attitude PD law
@@ -131,6 +134,6 @@ def controller(task: Task, state_space: StateSpace):
         if abs(math.remainder(roll - x[3], 2 * math.pi)) > 0.8:
             direction = math.copysign(1.0, math.remainder(roll - x[3], 2 * math.pi))
             return body_command(np.array([direction, 0.0, 0.0]))
-        return final(x, t)
+        return upside_down(x, t)
 
     return half_roll
