@@ -6,6 +6,12 @@ to its target is the chord in the (sin, cos) plane (pilcoV0.9 ``lossSat`` with a
 the angle error to second order. ``W = diag(weights) / width^2``, with each angle's weight on both its
 sine and cosine. Entries with zero weight are ignored. This is the loss ``sim.tasks.Task.loss`` defines.
 
+A full weight matrix (pilcoV0.9 ``cost.W``, whose cart-pole loss on the pole tip couples the cart's
+position with the angle's sine) is given on the loss features with ``feature_weights``: a symmetric positive
+semi-definite `D~ x D~` matrix over the features in :attr:`feature_names` order (the weighted non-angle
+entries in state order, then ``sin``/``cos`` of each weighted angle). ``weights`` then only picks the
+entries that enter the loss (those > 0). The expectation stays exact in the same sense.
+
 Several widths make a scale mixture, the mean of one saturating loss per width (pilcoV0.9 ``loss_cp.m``
 and its siblings: ``cost.width`` an array, "scale mixture of immediate costs"): the wide terms keep a
 gradient far from the target, the narrow ones reward precision near it. Its expectation stays exact.
@@ -37,6 +43,9 @@ class SaturatingLoss:
         width: loss width, dimensionless, > 0: the quadratic form is divided by ``width²`` (with unit
             weight the loss reaches ``1 - exp(-1/2)`` at a distance of ``width`` units); or a sequence of
             widths, whose losses are averaged (a scale mixture).
+        feature_weights: optional `D~ x D~` symmetric positive semi-definite weight matrix on the loss
+            features (:attr:`feature_names`), replacing the diagonal one ``weights`` implies; ``weights``
+            still picks the entries whose features it covers.
 
     Attributes:
         width: the width as given (a float, or a tuple of floats for a mixture).
@@ -47,7 +56,7 @@ class SaturatingLoss:
     """
 
     def __init__(self, state_space: StateSpace, target: Any, weights: Any,
-                 width: float | Sequence[float]) -> None:
+                 width: float | Sequence[float], *, feature_weights: Any = None) -> None:
         S = state_space.dim
         target = np.asarray(target, dtype=np.float64).reshape(-1)
         weights = np.asarray(weights, dtype=np.float64).reshape(-1)
@@ -74,7 +83,32 @@ class SaturatingLoss:
         z = torch.as_tensor(target, dtype=torch.float64).unsqueeze(0)
         self._z = f.point(z)[0]  # D~
         w = [weights[d] for d in f.linear_dims] + [weights[d] for d in f.angle_dims for _ in (0, 1)]
-        self._w = torch.tensor(w, dtype=torch.float64)  # diag of W at width 1, D~
+        names = state_space.names
+        trig = [f"{p}({names[d]})" for d in f.angle_dims for p in ("sin", "cos")]
+        self.feature_names = tuple([names[d] for d in f.linear_dims] + trig)
+        if feature_weights is None:
+            self.feature_weights: np.ndarray | None = None
+            W = np.diag(w)
+        else:
+            W = np.asarray(feature_weights, dtype=np.float64)
+            n = len(self.feature_names)
+            if W.shape != (n, n):
+                raise ConfigError(
+                    f"feature_weights has shape {W.shape}; the loss features {list(self.feature_names)} need "
+                    f"({n}, {n})"
+                )
+            if not np.all(np.isfinite(W)) or not np.allclose(W, W.T, rtol=1e-12, atol=1e-12):
+                raise ConfigError("feature_weights must be a finite symmetric matrix")
+            lowest = float(np.linalg.eigvalsh(W).min())
+            if lowest < -1e-12 * max(1.0, float(np.abs(W).max())):
+                raise ConfigError(
+                    f"feature_weights must be positive semi-definite (an eigenvalue is {lowest:.3g})"
+                )
+            self.feature_weights = W
+        # W = R R^T with R = W^1/2 (symmetric square root; exact for a diagonal W)
+        vals, vecs = np.linalg.eigh(W)
+        self._W = torch.as_tensor(W, dtype=torch.float64)  # at width 1, D~ x D~
+        self._R = torch.as_tensor((vecs * np.sqrt(np.clip(vals, 0.0, None))) @ vecs.T, dtype=torch.float64)
         self._c = [1.0 / v**2 for v in self.widths]  # the quadratic form's scale per width
 
     @classmethod
@@ -93,7 +127,7 @@ class SaturatingLoss:
             `...` losses in ``[0, 1]``.
         """
         d = self.features.point(states) - self._z.to(states)
-        quad = (d * d * self._w.to(states)).sum(-1)
+        quad = ((d @ self._W.to(states)) * d).sum(-1)
         return sum(-torch.expm1(-0.5 * c * quad) for c in self._c) / len(self._c)
 
     def moments(self, mean: Tensor, cov: Tensor, *, variance: bool = False) -> tuple[Tensor, Tensor | None]:
@@ -111,11 +145,10 @@ class SaturatingLoss:
             ``(E[L] `...`, Var[L] `...` or None)``.
         """
         m, s, _ = self.features.moments(mean, cov)
-        w = self._w.to(mean)
-        r = w.sqrt()
-        d = (m - self._z.to(mean)) * r  # W^1/2 (m - z)
-        eye = torch.eye(len(w), dtype=mean.dtype, device=mean.device)
-        rs = r.unsqueeze(-1) * s * r.unsqueeze(-2)  # W^1/2 s W^1/2
+        R = self._R.to(mean)
+        d = (m - self._z.to(mean)) @ R  # W^1/2 (m - z)  (R symmetric)
+        eye = torch.eye(R.shape[0], dtype=mean.dtype, device=mean.device)
+        rs = R @ s @ R  # W^1/2 s W^1/2
 
         def q(scale: float) -> Tensor:  # E[exp(-1/2 scale (y - z)^T W (y - z))]
             B = eye + scale * rs
@@ -153,12 +186,16 @@ class SaturatingLoss:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready description (target, weights, width; the state space is stored by the caller)."""
         width = list(self.width) if isinstance(self.width, tuple) else self.width
-        return {"target": self.target.tolist(), "weights": self.weights.tolist(), "width": width}
+        out = {"target": self.target.tolist(), "weights": self.weights.tolist(), "width": width}
+        if self.feature_weights is not None:
+            out["feature_weights"] = self.feature_weights.tolist()
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], state_space: StateSpace) -> SaturatingLoss:
         """Inverse of :meth:`to_dict`."""
-        return cls(state_space, data["target"], data["weights"], data["width"])
+        return cls(state_space, data["target"], data["weights"], data["width"],
+                   feature_weights=data.get("feature_weights"))
 
     def __repr__(self) -> str:
         return (
