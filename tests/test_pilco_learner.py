@@ -292,6 +292,28 @@ def test_optimiser_restarts_keep_best_and_clock_stops() -> None:
     assert res.stopped_by_clock and np.all(np.isfinite(policy.get_params()))
 
 
+def test_the_search_budget_in_evaluations_and_the_clock_warning(caplog) -> None:
+    """pilco's opt.length < 0 counts function evaluations: max_evaluations caps them per start; a clock that
+    ends a search says that the result now depends on the machine."""
+    policy = _toy_policy()
+    target = torch.linspace(-1, 1, len(policy.get_params()), dtype=torch.float64)
+
+    def objective() -> torch.Tensor:
+        theta = torch.cat([p.reshape(-1) for p in policy.parameters()])
+        return ((theta - target) ** 4).sum() + 1.0  # not quadratic: L-BFGS needs many evaluations
+
+    for cap in (3, 7):
+        policy.set_params(np.full(len(target), 3.0))
+        res = optimise_policy(policy, objective, max_iterations=100, max_evaluations=cap)
+        assert res.n_evaluations <= cap and not res.stopped_by_clock
+    policy.set_params(np.full(len(target), 3.0))
+    free = optimise_policy(policy, objective, max_iterations=100)
+    assert free.n_evaluations > 7
+    with caplog.at_level("WARNING"):
+        optimise_policy(policy, objective, max_iterations=100, max_seconds=0.0)
+    assert "depends on this machine's speed and load" in caplog.text
+
+
 def test_optimiser_leaves_a_flat_plateau_by_fresh_starts() -> None:
     """A saturating objective whose start lies on its flat plateau: L-BFGS stops at once there, and only the
     plateau starts reach the basin; they stop at the first start below the plateau level."""

@@ -247,3 +247,17 @@ def test_each_task_may_keep_its_own_episode_length() -> None:
     for bad in ("tasks", 0, -3):
         with pytest.raises(ConfigError, match="episode_length"):
             study_from_yaml(f"robot: {{episode_length: {bad}}}\n")
+
+
+def test_the_committed_results_keep_their_study_hashes() -> None:
+    """A study option added later must leave existing studies' hashes alone, or their results directories
+    refuse to resume."""
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "results"
+    dirs = [d for d in root.iterdir() if (d / "manifest.json").exists()]
+    assert dirs
+    for d in dirs:
+        study = study_from_yaml((d / "study.yaml").read_text(), check_output=False)
+        assert study.hash() == json.loads((d / "manifest.json").read_text())["hash"], d

@@ -79,7 +79,14 @@ class LearnerConfig(BaseModel):
         "this² I) (state units; pilco's pendulum uses unit spread); None: the initial state's own spread")
     policy_target_scale: float = Field(
         1.0, gt=0, description="random RBF targets are uniform in ±this many pre-command units")
-    max_iterations: int = Field(100, gt=0, description="L-BFGS iterations per optimiser start")
+    max_iterations: int = Field(
+        100, gt=0, description="L-BFGS iterations per optimiser start (line searches: pilco's opt.length > 0)"
+    )
+    max_evaluations: int | None = Field(
+        None, gt=0,
+        description="objective evaluations per optimiser start (pilco's opt.length < 0); None: torch's "
+        "1.25 x max_iterations",
+    )
     restarts: int = Field(0, ge=0, description="extra optimiser starts from fresh random policies")
     plateau_restarts: int = Field(
         2, ge=0, description="further starts from fresh random policies, one at a time, while the search's "
@@ -478,6 +485,7 @@ class PILCOLearner:
 
         result = optimise_policy(
             policy, objective, max_iterations=self.config.max_iterations, restarts=self.config.restarts,
+            max_evaluations=self.config.max_evaluations,
             max_seconds=self.config.max_seconds, restart_params=restart,
             plateau=self.config.plateau_level * T, plateau_restarts=self.config.plateau_restarts,
         )

@@ -1,7 +1,10 @@
 """Policy optimisation: L-BFGS (strong Wolfe line search) with restarts and budgets.
 
 Each start runs ``torch.optim.LBFGS`` on the policy's parameters until it converges, uses up
-``max_iterations`` L-BFGS iterations, or the shared wall-clock budget ``max_seconds`` runs out. Every
+``max_iterations`` L-BFGS iterations (each one line search: pilcoV0.9's positive ``opt.length``) or
+``max_evaluations`` objective evaluations (pilcoV0.9's negative ``opt.length``; default torch's own cap of
+1.25 x ``max_iterations``), or the shared wall-clock budget ``max_seconds`` runs out (a clock that ends
+searches makes the results depend on the machine's speed and load; a warning says so when it happens). Every
 objective evaluation with a finite value and finite gradient is a candidate; the best one over all starts is
 loaded into the policy at the end, so the policy never ends with non-finite parameters. A *bad* trial point
 (non-finite objective or gradient, or an exception such as a failed Cholesky or an indefinite covariance,
@@ -78,10 +81,13 @@ class _Search:
             self.clock = True
         return self.clock
 
-    def run_start(self, k: int, max_iterations: int, history_size: int) -> float:
+    def run_start(
+        self, k: int, max_iterations: int, history_size: int, max_evaluations: int | None = None
+    ) -> float:
         """One L-BFGS run from the policy's current parameters; returns its best value."""
         opt = torch.optim.LBFGS(
-            self.params, lr=1.0, max_iter=max_iterations, history_size=history_size,
+            self.params, lr=1.0, max_iter=max_iterations, max_eval=max_evaluations,
+            history_size=history_size,
             line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12,
         )
         this = {"value": float("inf"), "evals": 0, "bad_run": 0}
@@ -146,6 +152,7 @@ def optimise_policy(
     max_bad_trials: int = 10,
     plateau: float = float("inf"),
     plateau_restarts: int = 0,
+    max_evaluations: int | None = None,
 ) -> OptimiseResult:
     """Minimise ``objective()`` over ``policy``'s parameters.
 
@@ -166,6 +173,7 @@ def optimise_policy(
             plateau (where the gradient vanishes and L-BFGS stops within an evaluation or two).
         plateau_restarts: at most this many further starts from ``restart_params`` while the best value
             found is at or above ``plateau`` (after the ``restarts``); they stop as soon as one gets below.
+        max_evaluations: objective evaluations per start (``None``: torch's 1.25 x ``max_iterations``).
 
     Returns:
         :class:`OptimiseResult`.
@@ -181,10 +189,16 @@ def optimise_policy(
             break
         if k > 0:
             policy.set_params(restart_params(k))  # type: ignore[misc]
-        start_best.append(search.run_start(k, max_iterations, history_size))
+        start_best.append(search.run_start(k, max_iterations, history_size, max_evaluations))
         if search.clock:
             break
     policy.set_params(search.best_params)
+    if search.clock:
+        log.warning(
+            "the policy search stopped on its %.0f s clock before its iteration budget: its result depends "
+            "on this machine's speed and load (raise max_seconds, or lower max_iterations, to make it "
+            "reproducible)", max_seconds,
+        )
     return OptimiseResult(
         objective=search.best_value,
         initial_objective=search.initial_value,

@@ -181,7 +181,13 @@ class OptimiserOptions(BaseModel):
 
     model_config = _FORBID
 
-    max_iterations: int = Field(100, gt=0, le=100_000, description="L-BFGS iterations per optimiser start")
+    max_iterations: int = Field(
+        100, gt=0, le=100_000, description="L-BFGS iterations (line searches) per optimiser start"
+    )
+    max_evaluations: int | None = Field(
+        None, gt=0, le=1_000_000,
+        description="objective evaluations per optimiser start (None: 1.25 x max_iterations, torch's cap)",
+    )
     restarts: int = Field(0, ge=0, le=100, description="extra optimiser starts from fresh random policies")
     max_seconds: float = Field(
         600.0,
@@ -264,6 +270,7 @@ class LearningOptions(BaseModel):
             "n_basis": self.policy.n_basis,
             "policy_target_scale": self.policy.target_scale,
             "max_iterations": self.optimiser.max_iterations,
+            "max_evaluations": self.optimiser.max_evaluations,
             "restarts": self.optimiser.restarts,
             "max_seconds": self.optimiser.max_seconds,
             "gp_options": dict(self.gp),
@@ -573,6 +580,8 @@ class Study(BaseModel):
         for key, default in _LATER_LEARNING_OPTIONS.items():
             if data["learning"].get(key) == default:
                 data["learning"].pop(key)
+        if data["learning"]["optimiser"].get("max_evaluations") is None:  # added later, likewise
+            data["learning"]["optimiser"].pop("max_evaluations", None)
         return data
 
     def hash(self) -> str:
