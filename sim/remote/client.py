@@ -114,7 +114,8 @@ class RemoteRobot(Robot):
         self._steps = 0
         self._sensors: dict[str, float] = {}
         self.waits: list[float] = []  # seconds each reset waited for the robot
-        spaces = self._call("Describe", pb.DescribeRequest(client=client), timeout=call_timeout)
+        # waits up to call_timeout for the server (one that is restarting comes back within it)
+        spaces = self._call("Describe", pb.DescribeRequest(client=client), timeout=call_timeout, ready=True)
         self._describe(spaces)
 
     # -------------------------------------------------------------- Robot
@@ -210,16 +211,18 @@ class RemoteRobot(Robot):
                 f"{exc.code().name})"
             ) from None
 
-    def _call(self, method: str, request: Any, timeout: float) -> Any:
+    def _call(self, method: str, request: Any, timeout: float, ready: bool = False) -> Any:
         try:
-            return getattr(self._stub, method)(request, timeout=timeout, metadata=self._metadata)
+            return getattr(self._stub, method)(
+                request, timeout=timeout, metadata=self._metadata, wait_for_ready=ready
+            )
         except grpc.RpcError as exc:
             code = exc.code()
             if code == grpc.StatusCode.UNAUTHENTICATED:
                 raise LinkError(f"robot server {self.address} refused the token: {exc.details()}") from None
             if code == grpc.StatusCode.FAILED_PRECONDITION and "schema" in (exc.details() or ""):
                 raise LinkError(f"robot server {self.address}: {exc.details()}") from None
-            if code == grpc.StatusCode.UNAVAILABLE:
+            if code == grpc.StatusCode.UNAVAILABLE or (ready and code == grpc.StatusCode.DEADLINE_EXCEEDED):
                 raise LinkError(f"robot server {self.address} is unreachable: {exc.details()}") from None
             raise LinkError(
                 f"robot server {self.address}: {method} failed: {code.name}: {exc.details()}"
