@@ -94,6 +94,11 @@ class RemoteRobot(Robot):
         options = [
             ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
             ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+            # a restarted server is found again within about half a second (gRPC's default backoff grows
+            # from 1 s by 1.6x and can outlast a short call_timeout)
+            ("grpc.initial_reconnect_backoff_ms", 100),
+            ("grpc.min_reconnect_backoff_ms", 100),
+            ("grpc.max_reconnect_backoff_ms", 500),
         ]
         if tls_server_name:
             options.append(("grpc.ssl_target_name_override", tls_server_name))
