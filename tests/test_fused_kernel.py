@@ -456,21 +456,18 @@ def test_the_default_is_the_faster_path_measured_once_and_recorded(kern, tmp_pat
     print(f"{entry['cpu']}: fused {entry['fused_ms']} ms, torch {entry['torch_ms']} ms per step")
     monkeypatch.setattr(_fused, "_time_paths", lambda *a, **kw: pytest.fail("measured again"))
     assert _fused.choose(k) == entry  # later processes read the decision
-    for fused_s, torch_s, chosen in ((2e-3, 1e-3, None), (1e-3, 2e-3, k)):
-        monkeypatch.setattr(_fused, "_time_paths", lambda *a, f=fused_s, t=torch_s, **kw: (f, t))
-        monkeypatch.setattr(_fused, "built_kernel", lambda: k)
+    monkeypatch.setattr(_fused, "built_kernel", lambda: k)
+
+    def chosen_after(fused_s: float, torch_s: float):
+        monkeypatch.setattr(_fused, "_time_paths", lambda *a, **kw: (fused_s, torch_s))
         _fused.choose(k, remeasure=True)
         _fused._chosen_kernel.cache_clear()
         try:
-            assert _fused._chosen_kernel() is chosen
+            return _fused._chosen_kernel()
         finally:
             _fused._chosen_kernel.cache_clear()
+
+    assert chosen_after(2e-3, 1e-3) is None and chosen_after(1e-3, 2e-3) is k
     assert "the torch path is faster than the fused kernel on this CPU" in caplog.text
     monkeypatch.setenv("SWIMGAIT_FUSED", "1")  # forcing the kernel skips the choice
-    monkeypatch.setattr(_fused, "_time_paths", lambda *a, **kw: (2e-3, 1e-3))
-    _fused.choose(k, remeasure=True)
-    _fused._chosen_kernel.cache_clear()
-    try:
-        assert _fused._chosen_kernel() is k
-    finally:
-        _fused._chosen_kernel.cache_clear()
+    assert chosen_after(2e-3, 1e-3) is k

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from sim.errors import CommandError, ConfigError
-from sim.interface import Robot, run_episode
+from sim.interface import CommandSpace, Robot, run_episode
 from sim.remote import (
     EpisodeInterrupted,
     LinkError,
@@ -126,9 +126,8 @@ def test_tls_link(tmp_path: Path) -> None:
             episode.states, run_episode(make_target_robot("identical"), _policy, 3, seed=1).states
         )
         remote.close()
-        plain = RemoteRobot.__new__(RemoteRobot)  # a client without TLS cannot talk to it
-        with pytest.raises(LinkError):
-            RemoteRobot.__init__(plain, server.address, token=TOKEN, call_timeout=3)
+        with pytest.raises(LinkError):  # a client without TLS cannot talk to it
+            RemoteRobot(server.address, token=TOKEN, call_timeout=3)
 
 
 def test_token_files(tmp_path: Path) -> None:
@@ -170,7 +169,7 @@ def test_a_command_out_of_bounds_is_refused_and_nothing_moves() -> None:
         remote.reset(0)
         bad = _policy(None, 0)
         bad[0] = 5.0
-        remote.command_space = make_target_robot("identical").command_space.__class__(
+        remote.command_space = CommandSpace(
             remote.command_space.names, remote.command_space.low, remote.command_space.high * 10
         )  # a client that does not check: the server still does
         with pytest.raises(CommandError, match="the robot did not move"):
