@@ -12,11 +12,13 @@ For each ``n``, in one process (ratios are comparable even on busy shared cores)
   marginal likelihood + hypCurb penalty), cold start; only for ``n <= --botorch-max`` (it is slow);
 * ``direct cold``: the default fit (scipy L-BFGS-B per output, analytic gradients), pilco's initialisation;
 * ``direct warm``: the default fit warm-started from a model fitted on the first ``n - horizon``
-  transitions, as :class:`transfer.pilco.PILCOLearner` refits each iteration after one new episode.
+  transitions, as :class:`transfer.pilco.PILCOLearner` refits each iteration after one new episode (past
+  ``300 + horizon`` points the previous model is sparse too, and its pseudo-inputs start the FITC fit).
 
 Reported per row: total fit seconds, of which the FITC pseudo-input optimisation (``n > 300``), the
 hyperparameter L-BFGS evaluations (summed over outputs; botorch's batched evaluations cover all outputs)
-and the penalised negative log marginal likelihood per point (summed over outputs; lower is better).
+and the penalised negative log marginal likelihood per point (summed over outputs; lower is better), and
+the FITC negative log marginal likelihood the pseudo-inputs reached (scaled units; lower is better).
 The first fit in the process also pays the one-off scipy / gpytorch imports; a warm-up fit excludes them.
 """
 
@@ -60,8 +62,10 @@ def timed_fit(robot, episodes, *, init=None, **options) -> dict:
     attempts = [s for s in model.fit_log if "hyperparameter attempt" in s]
     loss = float(re.search(r"loss/point (\S+)", attempts[-1]).group(1))
     evals = sum(int(m.group(1)) for s in attempts if (m := re.search(r"\((\d+) evaluations\)", s)))
+    fitc_log = [s for s in model.fit_log if "FITC NLML" in s]
+    fitc_nlml = float(re.search(r"-> (\S+) with", fitc_log[-1]).group(1)) if fitc_log else None
     return {"model": model, "fit_s": total, "fitc_s": fitc[0], "attempts": len(attempts),
-            "evaluations": evals or None, "loss_per_point": loss}
+            "evaluations": evals or None, "loss_per_point": loss, "fitc_nlml": fitc_nlml}
 
 
 def main() -> None:
@@ -86,7 +90,7 @@ def main() -> None:
     timed_fit(robot, episodes[:2], seed=args.seed)  # warm-up: imports
     timed_fit(robot, episodes[:2], seed=args.seed, fitter="botorch")
     rows = []
-    print(f"{'n':>5} {'fit':<12} {'total s':>9} {'FITC s':>8} {'evals':>6} {'loss/pt':>10}")
+    print(f"{'n':>5} {'fit':<12} {'total s':>9} {'FITC s':>8} {'evals':>6} {'loss/pt':>10} {'FITC NLML':>11}")
     for n in args.sizes:
         k = n // args.horizon
         eps = episodes[:k]
@@ -98,8 +102,9 @@ def main() -> None:
             prev = timed_fit(robot, eps[:-1], seed=args.seed + 1)["model"]
             runs.append(("direct warm", timed_fit(robot, eps, seed=args.seed, init=prev)))
         for name, r in runs:
+            fitc = "-" if r["fitc_nlml"] is None else f"{r['fitc_nlml']:.6g}"
             print(f"{n:>5} {name:<12} {r['fit_s']:9.2f} {r['fitc_s']:8.2f} {r['evaluations'] or '-':>6} "
-                  f"{r['loss_per_point']:10.4g}", flush=True)
+                  f"{r['loss_per_point']:10.4g} {fitc:>11}", flush=True)
             rows.append({"n": n, "fit": name, **{k2: v for k2, v in r.items() if k2 != "model"}})
     print(json.dumps(rows))
 

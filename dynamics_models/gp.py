@@ -26,9 +26,12 @@ Fitting (pilcoV0.9 ``train.m``, with botorch / gpytorch):
    (log-uniform around pilco's initialisation); after ``max_attempts`` failures
    :class:`~sim.errors.ModelFittingError` names the model and the data size.
 2. past ``max_exact_points`` training points: the FITC sparse GP (Snelson & Ghahramani 2006, pilco
-   ``gp1``) with ``n_inducing`` pseudo-inputs shared by all outputs, initialised as a seeded random subset
-   of the training inputs (pilco) and optimised with torch L-BFGS on the FITC negative log marginal
-   likelihood summed over outputs, the hyperparameters of step 1 held fixed (pilco ``fitc.m``).
+   ``gp1``) with ``n_inducing`` pseudo-inputs shared by all outputs, optimised with torch L-BFGS on the
+   FITC negative log marginal likelihood summed over outputs (analytic gradients), the hyperparameters of
+   step 1 held fixed (pilco ``fitc.m``). As pilco's ``train.m``: the first time from a seeded random
+   subset of the training inputs for ``inducing_iter`` iterations; when ``fit(init=...)`` carries the
+   previous fit's pseudo-inputs (same ``m``), from those for ``inducing_iter_warm`` (a third: pilco trains
+   "a lot for the first time").
    Hyperparameters are trained on at most ``max_hyp_points`` points (a seeded random subset).
 
 Units: :meth:`GPDynamicsModel.hyperparameters` returns plain (not log) values in raw data units, so
@@ -62,7 +65,7 @@ from dynamics_models.trig import trig_moments
 from sim.errors import ConfigError, DataError, ModelFittingError
 from sim.interface import Episode, StateSpace, as_episodes
 
-__all__ = ["GPDynamicsModel", "curbed_exact_nlml", "fitc_nlml"]
+__all__ = ["GPDynamicsModel", "curbed_exact_nlml", "fitc_nlml", "fitc_nlml_grad"]
 
 logger = logging.getLogger(__name__)
 DT = torch.float64
@@ -73,6 +76,9 @@ PriorMean = Callable[[Tensor, Tensor], Any]
 def fitc_nlml(X: Tensor, Y: Tensor, Z: Tensor, ell: Tensor, sf2: Tensor, sn2: Tensor) -> Tensor:
     """FITC negative log marginal likelihood per output (pilcoV0.9 ``fitc.m``, ``1e-6`` ridge on ``K_mm``).
 
+    Differentiable by autograd in every argument; :func:`fitc_nlml_grad` gives the pseudo-inputs' gradient
+    analytically at about half the cost.
+
     Args:
         X: `n x D` inputs; Y: `n x E` targets; Z: `m x D` shared pseudo-inputs;
         ell: `E x D` lengthscales; sf2: `E` signal variances; sn2: `E` noise variances.
@@ -80,6 +86,13 @@ def fitc_nlml(X: Tensor, Y: Tensor, Z: Tensor, ell: Tensor, sf2: Tensor, sn2: Te
     Returns:
         `E` negative log marginal likelihoods (nats).
     """
+    return _fitc_forward(X, Y, Z, ell, sf2, sn2)[0]
+
+
+def _fitc_forward(
+    X: Tensor, Y: Tensor, Z: Tensor, ell: Tensor, sf2: Tensor, sn2: Tensor
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """:func:`fitc_nlml` and the intermediates :func:`fitc_nlml_grad` reuses."""
     n, m = X.shape[0], Z.shape[0]
     iell = (1.0 / ell)[:, None, :]
     Xs, Zs = X[None] * iell, Z[None] * iell
@@ -87,21 +100,71 @@ def fitc_nlml(X: Tensor, Y: Tensor, Z: Tensor, ell: Tensor, sf2: Tensor, sn2: Te
     Kmm = sf2[:, None, None] * torch.exp(-0.5 * _sqdist(Zs, Zs)) + FITC_RIDGE * eye
     Kmn = sf2[:, None, None] * torch.exp(-0.5 * _sqdist(Zs, Xs))
     L = robust_cholesky(Kmm, what=f"FITC K_mm (m = {m}, n = {n})")
-    V = torch.linalg.solve_triangular(L, Kmn, upper=False)
-    gam = 1.0 + (sf2[:, None] - (V * V).sum(-2)).clamp_min(0.0) / sn2[:, None]  # E x n
-    V = V / gam.sqrt()[:, None, :]
+    V0 = torch.linalg.solve_triangular(L, Kmn, upper=False)  # L^-1 K_mn
+    excess = sf2[:, None] - (V0 * V0).sum(-2)  # E x n: K_nn - Q_nn on the diagonal
+    gam = 1.0 + excess.clamp_min(0.0) / sn2[:, None]  # E x n; Lambda = sn2 gam
+    V = V0 / gam.sqrt()[:, None, :]
     y = Y.T / gam.sqrt()
     Am = robust_cholesky(
         sn2[:, None, None] * eye + V @ V.transpose(-1, -2), what=f"FITC inner matrix (m = {m})"
     )
     b = torch.linalg.solve_triangular(Am, (V @ y[..., None]), upper=False).squeeze(-1)
-    return (
+    nlml = (
         torch.log(torch.diagonal(Am, dim1=-2, dim2=-1)).sum(-1)
         + 0.5 * (n - m) * torch.log(sn2)
         + 0.5 * torch.log(gam).sum(-1)
         + 0.5 * ((y * y).sum(-1) - (b * b).sum(-1)) / sn2
         + 0.5 * n * math.log(2 * math.pi)
     )
+    parts = {"Kmm": Kmm, "Kmn": Kmn, "L": L, "V0": V0, "V": V, "gam": gam, "Am": Am, "b": b,
+             "clamped": excess <= 0}
+    return nlml, parts
+
+
+def fitc_nlml_grad(
+    X: Tensor, Y: Tensor, Z: Tensor, ell: Tensor, sf2: Tensor, sn2: Tensor
+) -> tuple[Tensor, Tensor]:
+    """:func:`fitc_nlml` and the gradient of its sum over outputs with respect to the pseudo-inputs.
+
+    Analytic (no autograd graph): with ``C = Q + Lambda`` (``Q = K_nm K_mm^-1 K_mn``, ``Lambda`` the FITC
+    diagonal ``sn2 + diag(K_nn - Q)``) and ``W = C^-1 - alpha alpha^T`` (``alpha = C^-1 y``), the NLML's
+    differential is ``<B W~, dK_mn> - 1/2 <B W~ B^T, dK_mm>``, ``B = K_mm^-1 K_mn``, ``W~ = W - diag(W)``
+    (off the clamped entries); every ``n x n`` product is taken through the Woodbury identity in the
+    Cholesky factors the forward pass already holds. The cost is ``O(E m^2 n)``, like the forward pass.
+
+    Args: as :func:`fitc_nlml` (hyperparameters held fixed).
+
+    Returns:
+        `E` negative log marginal likelihoods (nats) and the `m x D` gradient of their sum.
+    """
+    nlml, p = _fitc_forward(X, Y, Z, ell, sf2, sn2)
+    L, V0, V, Am, b, gam = p["L"], p["V0"], p["V"], p["Am"], p["b"], p["gam"]
+
+    def lt(A: Tensor, B: Tensor) -> Tensor:  # A^-T B for lower-triangular A
+        return torch.linalg.solve_triangular(A.transpose(-1, -2), B, upper=True)
+
+    eye = torch.eye(L.shape[-1], dtype=L.dtype, device=L.device)
+    Vt = torch.linalg.solve_triangular(Am, V, upper=False)  # Am^-1 V, E x m x n
+    beta = lt(L, lt(Am, b[..., None])).squeeze(-1)  # A^-1 K_mn Lambda^-1 y (A = L Am Am^T L^T / sn2)
+    lam = sn2[:, None] * gam  # E x n: Lambda
+    alpha = (Y.T - (p["Kmn"] * beta[..., None]).sum(-2)) / lam  # C^-1 y, E x n
+    diag_w = (1.0 - (Vt * Vt).sum(-2)) / lam - alpha * alpha  # diag(C^-1) - alpha^2
+    diag_w = torch.where(p["clamped"], torch.zeros_like(diag_w), diag_w)
+    Va = (V0 * alpha[:, None, :]).sum(-1)  # L^-1 K_mn alpha, E x m
+    # L^T G_mn = L^T (B C^-1 - B alpha alpha^T - B diag(w)); B C^-1 = A^-1 K_mn Lambda^-1
+    G_mn = lt(L, lt(Am, Vt * gam.rsqrt()[:, None, :]) - Va[..., None] * alpha[:, None, :]
+              - V0 * diag_w[:, None, :])
+    # L^T G_mm L = -1/2 (I - sn2 (Am Am^T)^-1 - Va Va^T - V0 diag(w) V0^T)
+    inner = eye - sn2[:, None, None] * torch.cholesky_inverse(Am) - Va[..., None] * Va[:, None, :] - (
+        V0 * diag_w[:, None, :]) @ V0.transpose(-1, -2)
+    G_mm = -0.5 * lt(L, lt(L, inner).transpose(-1, -2))
+    # chain rule through the squared-exponential kernels (the ridge has no gradient)
+    P = G_mn * p["Kmn"]  # E x m x n
+    R = G_mm * (p["Kmm"] - FITC_RIDGE * eye)  # E x m x m
+    il2 = (1.0 / ell**2)[:, None, :]  # E x 1 x D
+    grad = -(Z[None] * P.sum(-1, keepdim=True) - P @ X) * il2
+    grad = grad - 2.0 * (Z[None] * R.sum(-1, keepdim=True) - R @ Z) * il2
+    return nlml, grad.sum(0)
 
 
 _JITTERS = (0.0, 1e-8, 1e-7, 1e-6)  # gpytorch psd_safe_cholesky in float64: 1e-8, x10, 3 tries
@@ -250,7 +313,8 @@ class GPDynamicsModel:
         restarts: resampled fits that always run after the first; the best penalised marginal likelihood
             wins (guards against small-data optima where a short lengthscale interpolates the noise).
         max_iter: L-BFGS-B iterations per hyperparameter fit.
-        inducing_iter: L-BFGS iterations for the pseudo-inputs.
+        inducing_iter: L-BFGS iterations for the pseudo-inputs when they start from a random subset.
+        inducing_iter_warm: L-BFGS iterations when they start from ``fit(init=...)``'s pseudo-inputs.
         max_hyp_points: at most this many (seeded random) points are used to train hyperparameters.
         warm_start: whether :meth:`fit` starts the first hyperparameter attempt from the ``init=`` it is
             given (a previous model's hyperparameters, as pilco's ``train.m`` does); False ignores ``init``.
@@ -292,6 +356,7 @@ class GPDynamicsModel:
         restarts: int = 0,
         max_iter: int = 500,
         inducing_iter: int = 300,
+        inducing_iter_warm: int = 100,
         max_hyp_points: int = 1000,
         warm_start: bool = True,
         fitter: str = "direct",
@@ -364,6 +429,7 @@ class GPDynamicsModel:
             "restarts": int(restarts),
             "max_iter": int(max_iter),
             "inducing_iter": int(inducing_iter),
+            "inducing_iter_warm": int(inducing_iter_warm),
             "max_hyp_points": int(max_hyp_points),
             "warm_start": bool(warm_start),
             "fitter": str(fitter),
@@ -482,6 +548,14 @@ class GPDynamicsModel:
             "noise_var": st["noise_var"],
         }
 
+    def warm_start_state(self) -> dict[str, Tensor]:
+        """What a refit continues from (``fit(init=...)``): :meth:`hyperparameters`, plus ``inducing``
+        (`m x D_gp`, raw units) when the model is sparse."""
+        out = dict(self.hyperparameters())
+        if self.sparse:
+            out["inducing"] = self.inducing
+        return out
+
     # -- fitting ---------------------------------------------------------------------------------------------
     def fit(
         self, episodes: Sequence[Episode], *, init: GPDynamicsModel | dict[str, Any] | None = None
@@ -491,11 +565,14 @@ class GPDynamicsModel:
         Args:
             episodes: experience; every transition ``(x_t, u_t) -> x_{t+1}`` is a training point.
             init: warm start (used unless the model was built with ``warm_start=False``): a fitted
-                :class:`GPDynamicsModel` of the same layout, or its :meth:`hyperparameters` dict (raw
-                units; tensors, arrays or lists). The first hyperparameter attempt starts there instead of
-                at pilco's initialisation (which becomes the second attempt). Refitting on a superset of
-                the previous data, this typically needs a fraction of the L-BFGS iterations. The result
-                is a deterministic function of the data, the seed and ``init``.
+                :class:`GPDynamicsModel` of the same layout, or its :meth:`warm_start_state` /
+                :meth:`hyperparameters` dict (raw units; tensors, arrays or lists). The first
+                hyperparameter attempt starts there instead of at pilco's initialisation (which becomes
+                the second attempt); pseudo-inputs in it (``inducing``, when their number is this fit's
+                ``m``) start the FITC optimisation, which then runs ``inducing_iter_warm`` iterations.
+                Refitting on a superset of the previous data, this typically needs a fraction of the
+                L-BFGS iterations. The result is a deterministic function of the data, the seed and
+                ``init``.
 
         Returns:
             ``self``, fitted.
@@ -530,8 +607,9 @@ class GPDynamicsModel:
 
     def _warm_hyperparameters(
         self, init: GPDynamicsModel | dict[str, Any] | None
-    ) -> tuple[Tensor, Tensor, Tensor] | None:
-        """Validated raw-unit ``(lengthscales S x D_gp, signal_var S, noise_var S)`` from ``init``."""
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor | None] | None:
+        """Validated raw-unit ``(lengthscales S x D_gp, signal_var S, noise_var S, inducing m x D_gp or
+        None)`` from ``init``."""
         if init is None:
             return None
         if isinstance(init, GPDynamicsModel):
@@ -539,7 +617,7 @@ class GPDynamicsModel:
                 raise ConfigError(
                     f"{self.name}: init model {init.name!r} has a different state/command layout"
                 )
-            init = init.hyperparameters()
+            init = init.warm_start_state()
         if not isinstance(init, dict) or not {"lengthscales", "signal_var", "noise_var"} <= set(init):
             raise ConfigError(
                 f"{self.name}: init must be a fitted GPDynamicsModel or a dict with lengthscales, signal_var "
@@ -554,7 +632,15 @@ class GPDynamicsModel:
             if not bool(torch.isfinite(t).all()) or not bool((t > 0).all()):
                 raise ConfigError(f"{self.name}: init {key} must be finite and positive")
             out.append(t)
-        return out[0], out[1], out[2]
+        inducing = init.get("inducing")
+        if inducing is not None:
+            inducing = torch.as_tensor(np.asarray(inducing, dtype=np.float64), dtype=DT).clone()
+            if inducing.ndim != 2 or inducing.shape[1] != D or not bool(torch.isfinite(inducing).all()):
+                raise ConfigError(
+                    f"{self.name}: init inducing has shape {tuple(inducing.shape)} (finite values, m x {D} "
+                    "expected)"
+                )
+        return out[0], out[1], out[2], inducing
 
     def _prior_at(self, x: Tensor, u: Tensor) -> Tensor:
         if self.prior_mean is None:
@@ -567,7 +653,7 @@ class GPDynamicsModel:
         return out
 
     def _fit_arrays(
-        self, z: Tensor, y: Tensor, warm: tuple[Tensor, Tensor, Tensor] | None = None
+        self, z: Tensor, y: Tensor, warm: tuple[Tensor, Tensor, Tensor, Tensor | None] | None = None
     ) -> None:
         """Fit to GP inputs `n x D_gp` and targets `n x S` (raw units); ``warm``: raw-unit start values."""
         opts = self.options
@@ -594,8 +680,11 @@ class GPDynamicsModel:
         inducing = None
         if n > opts["max_exact_points"]:
             m = min(opts["n_inducing"], n)
-            Zs0 = zs[torch.randperm(n, generator=gen)[:m]].clone()
-            Zs = self._fit_inducing(zs, ys, Zs0, ell_s, sf2_s, sn2_s)
+            if warm is not None and warm[3] is not None and warm[3].shape[0] == m:
+                Zs0, iters = (warm[3] - z_mu) / z_sd, opts["inducing_iter_warm"]
+            else:
+                Zs0, iters = zs[torch.randperm(n, generator=gen)[:m]].clone(), opts["inducing_iter"]
+            Zs = self._fit_inducing(zs, ys, Zs0, ell_s, sf2_s, sn2_s, iters)
             inducing = Zs * z_sd + z_mu
         self._state = {
             "train_inputs": z,
@@ -808,19 +897,19 @@ class GPDynamicsModel:
         return ell, sf2, sn2, loss.detach().reshape(E)
 
     def _fit_inducing(
-        self, zs: Tensor, ys: Tensor, Z0: Tensor, ell: Tensor, sf2: Tensor, sn2: Tensor
+        self, zs: Tensor, ys: Tensor, Z0: Tensor, ell: Tensor, sf2: Tensor, sn2: Tensor, max_iter: int
     ) -> Tensor:
-        """Optimise shared pseudo-inputs (standardised units) on the FITC NLML, hyperparameters fixed."""
+        """Optimise shared pseudo-inputs (standardised units) on the FITC NLML, hyperparameters fixed
+        (torch L-BFGS, ``max_iter`` iterations, analytic gradients: :func:`fitc_nlml_grad`)."""
         Z = Z0.clone().requires_grad_(True)
-        opt = torch.optim.LBFGS([Z], max_iter=self.options["inducing_iter"], line_search_fn="strong_wolfe")
+        opt = torch.optim.LBFGS([Z], max_iter=max_iter, line_search_fn="strong_wolfe")
 
         def closure():
-            opt.zero_grad()
-            with warnings.catch_warnings():
+            with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
-                loss = fitc_nlml(zs, ys, Z, ell, sf2, sn2).sum()
-            loss.backward()
-            return loss
+                loss, grad = fitc_nlml_grad(zs, ys, Z, ell, sf2, sn2)
+            Z.grad = grad
+            return loss.sum()
 
         with torch.no_grad():
             start = float(fitc_nlml(zs, ys, Z0, ell, sf2, sn2).sum())
@@ -830,15 +919,17 @@ class GPDynamicsModel:
                 end = float(fitc_nlml(zs, ys, Z, ell, sf2, sn2).sum())
         except (ModelFittingError, RuntimeError) as exc:
             self.fit_log.append(
-                f"{self.name}: pseudo-input optimisation failed ({exc}); keeping the initial subset"
+                f"{self.name}: pseudo-input optimisation failed ({exc}); keeping the initial ones"
             )
             return Z0
         if not (math.isfinite(end) and end <= start) or not bool(torch.isfinite(Z).all()):
             self.fit_log.append(
-                f"{self.name}: pseudo-input optimisation did not improve; keeping the initial subset"
+                f"{self.name}: pseudo-input optimisation did not improve; keeping the initial ones"
             )
             return Z0
-        self.fit_log.append(f"{self.name}: FITC NLML {start:.6g} -> {end:.6g} with m = {Z0.shape[0]}")
+        self.fit_log.append(
+            f"{self.name}: FITC NLML {start:.6g} -> {end:.6g} with m = {Z0.shape[0]} ({max_iter} iterations)"
+        )
         return Z.detach()
 
     def _mean_parts(self) -> list[tuple[Tensor, Tensor, Tensor, Tensor]]:

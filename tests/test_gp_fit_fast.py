@@ -136,3 +136,65 @@ def test_direct_fit_does_not_depend_on_the_thread_count_and_restores_it():
     for other in fits[1:]:
         for k, v in fits[0].items():
             assert torch.equal(v, other[k]), k
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the FITC pseudo-input fit: analytic gradient, warm start from the previous fit's pseudo-inputs
+# ---------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("n, m, D, E, near", [(25, 7, 3, 2, False), (60, 20, 5, 3, True)])
+def test_fitc_gradient_matches_autograd_and_finite_differences(n, m, D, E, near):
+    from dynamics_models.gp import fitc_nlml, fitc_nlml_grad
+
+    g = torch.Generator().manual_seed(n)
+    X = torch.randn(n, D, generator=g, dtype=DT)
+    Y = torch.randn(n, E, generator=g, dtype=DT) + X[:, :1]
+    # near: pseudo-inputs on top of training inputs (K_nn - Q_nn close to 0 there)
+    Z = X[:m] + (1e-4 if near else 0.3) * torch.randn(m, D, generator=g, dtype=DT)
+    ell = 0.5 + 2 * torch.rand(E, D, generator=g, dtype=DT)
+    sf2 = 0.5 + torch.rand(E, generator=g, dtype=DT)
+    sn2 = 0.01 + 0.05 * torch.rand(E, generator=g, dtype=DT)
+    value, grad = fitc_nlml_grad(X, Y, Z, ell, sf2, sn2)
+    torch.testing.assert_close(value, fitc_nlml(X, Y, Z, ell, sf2, sn2), rtol=1e-12, atol=1e-12)
+    Zg = Z.clone().requires_grad_(True)
+    fitc_nlml(X, Y, Zg, ell, sf2, sn2).sum().backward()
+    torch.testing.assert_close(grad, Zg.grad, rtol=1e-7, atol=1e-8 * float(Zg.grad.abs().max()))
+    h = 1e-6
+    for i, d in [(0, 0), (m - 1, D - 1), (m // 2, 1)]:
+        Zp, Zm = Z.clone(), Z.clone()
+        Zp[i, d] += h
+        Zm[i, d] -= h
+        fd = (fitc_nlml(X, Y, Zp, ell, sf2, sn2).sum() - fitc_nlml(X, Y, Zm, ell, sf2, sn2).sum()) / (2 * h)
+        assert abs(float(fd - grad[i, d])) <= 1e-5 * (1 + abs(float(fd))), (i, d, float(fd), grad[i, d])
+
+
+def test_sparse_refit_continues_from_the_previous_pseudo_inputs():
+    from dynamics_models.gp import fitc_nlml
+
+    eps = episodes(pend_step, 6, T=15)  # 90 transitions, sparse past 40
+    kw = {"max_exact_points": 40, "n_inducing": 12, "inducing_iter": 40, "inducing_iter_warm": 5,
+          "max_iter": 200}
+    prev = GPDynamicsModel(PEND, 1, seed=1, **kw).fit(eps[:-1])
+    assert prev.sparse and "(40 iterations)" in prev.fit_log[-1]
+    state = prev.warm_start_state()
+    torch.testing.assert_close(state["inducing"], prev.inducing, rtol=0, atol=0)
+    warm = GPDynamicsModel(PEND, 1, seed=0, **kw).fit(eps, init=prev)
+    assert "(5 iterations)" in warm.fit_log[-1], warm.fit_log
+    # the optimisation started at the previous pseudo-inputs: its logged start is their FITC NLML on this
+    # fit's (standardised) data and hyperparameters
+    z = warm.train_inputs
+    mu, sd = z.mean(0), z.std(0)
+    hyp, scale = warm.hyperparameters(), warm.target_scale
+    start = float(fitc_nlml((z - mu) / sd, warm.train_targets / scale, (prev.inducing - mu) / sd,
+                            hyp["lengthscales"] / sd, hyp["signal_var"] / scale**2,
+                            hyp["noise_var"] / scale**2).sum())
+    logged = float(warm.fit_log[-1].split("FITC NLML ")[1].split()[0])
+    assert abs(logged - start) <= 1e-5 * abs(start), (logged, start)
+    # the same from the saved state (JSON lists); a cold fit of the same data runs the full budget
+    again = GPDynamicsModel(PEND, 1, seed=0, **kw).fit(eps, init={k: v.tolist() for k, v in state.items()})
+    assert torch.equal(again.inducing, warm.inducing)
+    cold = GPDynamicsModel(PEND, 1, seed=0, **kw).fit(eps, init=prev.hyperparameters())
+    assert "(40 iterations)" in cold.fit_log[-1]
+    other_m = GPDynamicsModel(PEND, 1, seed=0, **{**kw, "n_inducing": 10}).fit(eps, init=prev)
+    assert "(40 iterations)" in other_m.fit_log[-1]  # 12 pseudo-inputs cannot start a fit of 10
+    with pytest.raises(ConfigError, match="init inducing has shape"):
+        GPDynamicsModel(PEND, 1, **kw).fit(eps, init={**state, "inducing": [[1.0, 2.0]]})

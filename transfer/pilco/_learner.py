@@ -411,8 +411,8 @@ class PILCOLearner:
     def fit_model(self) -> Any:
         """Fit a fresh GP dynamics model on all experience; returns it (also kept as ``self.model``).
 
-        The hyperparameter search starts from the previous fit's hyperparameters when there is one
-        (``GPDynamicsModel.fit(init=...)``; ``gp_options={"warm_start": False}`` turns it off).
+        The hyperparameter search (and the FITC pseudo-input fit) starts from the previous fit's when there
+        is one (``GPDynamicsModel.fit(init=...)``; ``gp_options={"warm_start": False}`` turns it off).
         """
         from dynamics_models import GPDynamicsModel
 
@@ -425,7 +425,7 @@ class PILCOLearner:
         )
         model.fit(self.experience, init=self._model_hyperparameters)
         self.model = model
-        self._model_hyperparameters = {k: v.detach().clone() for k, v in model.hyperparameters().items()}
+        self._model_hyperparameters = {k: v.detach().clone() for k, v in model.warm_start_state().items()}
         return model
 
     def _noises(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
