@@ -5,7 +5,8 @@ Runs ``studies/seven_tasks.yaml`` twice through the study engine (so it is resum
 kill and it continues), once with the source simulator as the robot (profile ``identical``) and once on the
 ``real`` target, then writes ``pass_rates.csv`` (task, iteration, robot, n, passed, rate, lo, hi, and the
 run criterion ``learned`` on each task's last iteration), ``success.csv`` (every run and iteration with the
-criterion margins) and ``pass_rates.png`` into ``--output``.
+criterion margins), ``outcomes.csv`` (why each run learned or not: ``transfer.report.run_outcomes``) and
+``pass_rates.png`` into ``--output``.
 
 A run "learned" its task when its last iteration's episode meets the task's criterion
 (``sim.tasks.Task.success``: every targeted angle within 20 degrees over the last 3 s, or the mean rate
@@ -31,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import cpu_model  # noqa: E402
 
 from transfer.plots import plot_pass_rates  # noqa: E402
-from transfer.report import pass_rates, task_success  # noqa: E402
+from transfer.report import RUN_OUTCOMES, pass_rates, run_outcomes, task_success  # noqa: E402
 from transfer.study import load_study, run_study  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,7 +87,11 @@ def main() -> None:
     rates = pd.concat(tables, ignore_index=True)
     args.output.mkdir(parents=True, exist_ok=True)
     rates.to_csv(args.output / "pass_rates.csv", index=False)
-    pd.concat(successes, ignore_index=True).to_csv(args.output / "success.csv", index=False)
+    success = pd.concat(successes, ignore_index=True)
+    success.to_csv(args.output / "success.csv", index=False)
+    outcomes = pd.concat([run_outcomes(s).assign(robot=s["robot"].iloc[0]) for s in successes if len(s)],
+                         ignore_index=True)
+    outcomes.to_csv(args.output / "outcomes.csv", index=False)
     plot_pass_rates(
         rates,
         args.output / "pass_rates.png",
@@ -100,7 +105,13 @@ def main() -> None:
             f"  {r.robot:6s} task {r.task}: criterion {r.passed}/{r.n}, learned {r.learned:.2f} "
             f"(95 % Wilson {r.learned_lo:.2f}-{r.learned_hi:.2f})"
         )
-    print(f"written: {args.output / 'pass_rates.csv'}, {args.output / 'pass_rates.png'}")
+    print("\nwhy runs did not learn (runs per outcome; transfer.report.RUN_OUTCOMES):")
+    counts = outcomes.groupby(["robot", "task", "outcome"]).size().unstack(fill_value=0)
+    print(counts.to_string())
+    for key, meaning in RUN_OUTCOMES.items():
+        print(f"  {key}: {meaning}")
+    print(f"written: {args.output / 'pass_rates.csv'}, {args.output / 'outcomes.csv'}, "
+          f"{args.output / 'pass_rates.png'}")
 
 
 if __name__ == "__main__":

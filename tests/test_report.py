@@ -194,3 +194,28 @@ def test_task_success_and_pass_rates_from_episode_logs(tmp_path_factory: pytest.
     assert not success["loss_half"].any()  # two iterations: no last-three mean
     rates = pass_rates(success)
     assert list(rates["n"]) == [1, 1] and rates["learned"].notna().sum() == 1
+
+
+def test_run_outcomes_name_why_each_run_did_or_did_not_learn() -> None:
+    from transfer.report import RUN_OUTCOMES, run_outcomes
+
+    def run(task, seed, losses, predicted, success, random_mean=16.0):
+        losses = np.asarray(losses, dtype=float)
+        half = len(losses) >= 3 and losses[-3:].mean() <= 0.5 * random_mean
+        return pd.DataFrame({"task": task, "seed": seed, "iteration": np.arange(1, len(losses) + 1),
+                             "episode_loss": losses, "predicted_loss": predicted, "success": success,
+                             "random_mean": random_mean, "loss_half": half})
+
+    table = pd.concat([
+        run(1, 0, [12, 7, 6, 5], [8, 6, 5, 5], [False, False, True, True]),  # learned
+        run(1, 1, [15, 15, 15, 15], [14, 15, 15, 15], False),  # the search found nothing
+        run(1, 2, [15, 14, 14, 15], [6, 5, 4, 5], False),  # predicted success, the robot disagreed
+        run(1, 3, [9, 6, 6, 6], [6, 6, 6, 6], [False, False, False, False]),  # loss halved, criterion not
+        run(2, 0, [12, 10, 10, 9], [9, 9, 9, 9], [False, True, True, True]),  # criterion, loss not halved
+    ], ignore_index=True)
+    out = run_outcomes(table).set_index(["task", "seed"])
+    assert list(out["outcome"]) == ["learned", "search", "model", "criterion", "loss"]
+    assert set(out["outcome"]) <= set(RUN_OUTCOMES)
+    assert out.loc[(1, 2), "last3_predicted"] == pytest.approx(14 / 3)
+    assert out.loc[(1, 2), "last3_loss"] == pytest.approx(43 / 3)
+    assert out.loc[(1, 0), "random_mean"] == 16.0

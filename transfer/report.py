@@ -466,7 +466,8 @@ def wilson_interval(passed: int, n: int, z: float = 1.96) -> tuple[float, float]
 
 def task_success(results: str | Path, setup: str = f"{TABULA_RASA[0]}/{TABULA_RASA[1]}") -> pd.DataFrame:
     """Did each learning iteration's episode do its task? One row per target iteration of ``setup``:
-    ``task, seed, iteration, episode_loss, success`` and one ``margin_<criterion>`` column per criterion
+    ``task, seed, iteration, episode_loss, predicted_loss`` (what the policy search expected of that
+    policy), ``success`` and one ``margin_<criterion>`` column per criterion
     (error / tolerance, ``sim.tasks.Task.success_margins``), plus per run ``random_mean`` (the mean loss of
     its random episodes) and ``loss_half`` (the mean of the last three iterations' losses at most half of
     ``random_mean``, the same value on every row of the run).
@@ -507,7 +508,8 @@ def task_success(results: str | Path, setup: str = f"{TABULA_RASA[0]}/{TABULA_RA
                 margins = task.success_margins(episode.states, space)
                 rows.append({
                     "task": task_number, "seed": seed, "iteration": int(rec.iteration),
-                    "episode_loss": float(rec.episode_loss), "success": all(m <= 1 for m in margins.values()),
+                    "episode_loss": float(rec.episode_loss), "predicted_loss": float(rec.predicted_loss),
+                    "success": all(m <= 1 for m in margins.values()),
                     **{f"margin_{k}": v for k, v in margins.items()},
                     "random_mean": random_mean, "loss_half": loss_half,
                 })
@@ -533,6 +535,46 @@ def pass_rates(success: pd.DataFrame, z: float = 1.96) -> pd.DataFrame:
         idx = out.index[(out["task"] == task) & (out["iteration"] == grp["iteration"].max())]
         out.loc[idx, ["learned", "learned_lo", "learned_hi"]] = [learned / len(last), lo, hi]
     return out
+
+
+RUN_OUTCOMES = {
+    "learned": "criterion met at the last iteration and the loss halved",
+    "search": "the search found no policy it predicted to halve the loss (model, loss or search budget)",
+    "model": "the search predicted a halved loss that the robot did not give (an over-confident model)",
+    "criterion": "the loss halved but the last episode misses the task's criterion",
+    "loss": "the last episode meets the criterion but the loss did not halve (slow or unsteady)",
+}
+"""What :func:`run_outcomes` calls each run, and why."""
+
+
+def run_outcomes(success: pd.DataFrame) -> pd.DataFrame:
+    """Why each run learned or did not: one row per ``(task, seed)`` of a :func:`task_success` table.
+
+    Columns ``task, seed, outcome`` (a key of :data:`RUN_OUTCOMES`, checked in that order after
+    ``learned``: ``criterion`` and ``loss`` when exactly one half of the run criterion fails, else
+    ``search`` when the last three iterations' *predicted* loss is above half the random episodes' mean,
+    ``model`` when it is below), ``random_mean``, ``last3_loss`` and ``last3_predicted`` (means over the last
+    three iterations), ``criterion`` (met at the last iteration) and ``loss_half``.
+    """
+    rows = []
+    for (task, seed), grp in success.groupby(["task", "seed"]):
+        grp = grp.sort_values("iteration")
+        last3 = grp.tail(3)
+        half = 0.5 * float(grp["random_mean"].iloc[0])
+        criterion, loss_half = bool(grp["success"].iloc[-1]), bool(grp["loss_half"].iloc[-1])
+        predicted = float(last3["predicted_loss"].mean())
+        if criterion and loss_half:
+            outcome = "learned"
+        elif loss_half:
+            outcome = "criterion"
+        elif criterion:
+            outcome = "loss"
+        else:
+            outcome = "search" if predicted > half else "model"
+        rows.append({"task": int(task), "seed": int(seed), "outcome": outcome,
+                     "random_mean": 2 * half, "last3_loss": float(last3["episode_loss"].mean()),
+                     "last3_predicted": predicted, "criterion": criterion, "loss_half": loss_half})
+    return pd.DataFrame(rows)
 
 
 def load_records(results: str | Path) -> pd.DataFrame:
