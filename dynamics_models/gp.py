@@ -30,8 +30,8 @@ Fitting (pilcoV0.9 ``train.m``, with botorch / gpytorch):
    FITC negative log marginal likelihood summed over outputs (analytic gradients), the hyperparameters of
    step 1 held fixed (pilco ``fitc.m``). As pilco's ``train.m``: the first time from a seeded random
    subset of the training inputs for ``inducing_iter`` iterations; when ``fit(init=...)`` carries the
-   previous fit's pseudo-inputs (same ``m``), from those for ``inducing_iter_warm`` (a third: pilco trains
-   "a lot for the first time").
+   previous fit's pseudo-inputs (same ``m``), from those for ``inducing_iter_warm`` (by default a third:
+   pilco trains "a lot for the first time").
    Hyperparameters are trained on at most ``max_hyp_points`` points (a seeded random subset).
 
 Units: :meth:`GPDynamicsModel.hyperparameters` returns plain (not log) values in raw data units, so
@@ -314,7 +314,8 @@ class GPDynamicsModel:
             wins (guards against small-data optima where a short lengthscale interpolates the noise).
         max_iter: L-BFGS-B iterations per hyperparameter fit.
         inducing_iter: L-BFGS iterations for the pseudo-inputs when they start from a random subset.
-        inducing_iter_warm: L-BFGS iterations when they start from ``fit(init=...)``'s pseudo-inputs.
+        inducing_iter_warm: L-BFGS iterations when they start from ``fit(init=...)``'s pseudo-inputs; None:
+            a third of ``inducing_iter`` (100 by default).
         max_hyp_points: at most this many (seeded random) points are used to train hyperparameters.
         warm_start: whether :meth:`fit` starts the first hyperparameter attempt from the ``init=`` it is
             given (a previous model's hyperparameters, as pilco's ``train.m`` does); False ignores ``init``.
@@ -356,7 +357,7 @@ class GPDynamicsModel:
         restarts: int = 0,
         max_iter: int = 500,
         inducing_iter: int = 300,
-        inducing_iter_warm: int = 100,
+        inducing_iter_warm: int | None = None,
         max_hyp_points: int = 1000,
         warm_start: bool = True,
         fitter: str = "direct",
@@ -379,6 +380,10 @@ class GPDynamicsModel:
             raise ConfigError(f"noise_floor is a variance fraction in (0, 1), got {noise_floor}")
         if snr_max <= 1 or lengthscale_max <= 1 or max_attempts < 1:
             raise ConfigError("snr_max and lengthscale_max must exceed 1 and max_attempts must be >= 1")
+        if inducing_iter < 1 or (inducing_iter_warm is not None and inducing_iter_warm < 1):
+            raise ConfigError(
+                f"inducing_iter ({inducing_iter}) and inducing_iter_warm ({inducing_iter_warm}) must be >= 1"
+            )
         if fitter not in ("direct", "botorch"):
             raise ConfigError(f"fitter must be 'direct' or 'botorch', got {fitter!r}")
         if not 0 <= restarts < max_attempts:
@@ -429,7 +434,8 @@ class GPDynamicsModel:
             "restarts": int(restarts),
             "max_iter": int(max_iter),
             "inducing_iter": int(inducing_iter),
-            "inducing_iter_warm": int(inducing_iter_warm),
+            "inducing_iter_warm": int(inducing_iter_warm) if inducing_iter_warm is not None
+            else max(1, int(inducing_iter) // 3),
             "max_hyp_points": int(max_hyp_points),
             "warm_start": bool(warm_start),
             "fitter": str(fitter),

@@ -198,3 +198,6 @@ def test_sparse_refit_continues_from_the_previous_pseudo_inputs():
     assert "(40 iterations)" in other_m.fit_log[-1]  # 12 pseudo-inputs cannot start a fit of 10
     with pytest.raises(ConfigError, match="init inducing has shape"):
         GPDynamicsModel(PEND, 1, **kw).fit(eps, init={**state, "inducing": [[1.0, 2.0]]})
+    assert GPDynamicsModel(PEND, 1, inducing_iter=30).options["inducing_iter_warm"] == 10  # a third
+    with pytest.raises(ConfigError, match="inducing_iter_warm"):
+        GPDynamicsModel(PEND, 1, inducing_iter_warm=0)
