@@ -223,6 +223,51 @@ def test_plateau_restarts_only_while_the_prediction_is_saturated() -> None:
         LearnerConfig(plateau_level=1.5)
 
 
+def test_screen_starts_start_the_search_from_the_best_predicted_policy() -> None:
+    """screen_starts: the search starts from the lowest predicted J among the current policy and that many
+    fresh random ones (drawn from the policy stream); the current one stays when nothing beats it."""
+    import copy
+
+    config = TINY.model_copy(update={"screen_starts": 6, "plateau_restarts": 0})
+    learner = _learner(seed=1, config=config)
+    learner.bootstrap()
+    learner.fit_model()
+    policy = learner.policy
+    current = float(learner.predict(policy).objective)
+    stream = copy.deepcopy(learner._rng["policy"].bit_generator.state)
+    candidates = [learner._random_policy(like=policy) for _ in range(6)]
+    values = [float(learner.predict(c).objective) for c in candidates]
+    learner._rng["policy"].bit_generator.state = stream  # the same draws again, inside the screen
+    start = policy.get_params()
+
+    def objective():
+        return learner.predict(policy).objective
+
+    learner._screen_starts(policy, objective)
+    best = int(np.argmin(values))
+    if values[best] < current:
+        assert np.array_equal(policy.get_params(), candidates[best].get_params())
+    else:
+        assert np.array_equal(policy.get_params(), start)
+    assert float(learner.predict(policy).objective) == pytest.approx(min(current, *values), rel=1e-12)
+    # the current policy is kept when it is the best: a screen of candidates all worse than it
+    learner._rng["policy"].bit_generator.state = stream
+    policy.set_params(candidates[best].get_params())
+    learner._screen_starts(policy, objective)
+    assert np.array_equal(policy.get_params(), candidates[best].get_params())
+    # iterate() screens before each search when screen_starts > 0, and not otherwise
+    calls = []
+    for lr in (learner, _learner(seed=1)):
+        screen, n = lr._screen_starts, lr.config.screen_starts
+        lr._screen_starts = lambda p, o, screen=screen, n=n: (calls.append(n), screen(p, o))
+        if not lr.experience:
+            lr.bootstrap()
+        lr.iterate()
+    assert calls == [6]
+    with pytest.raises(ValueError, match="screen_starts"):
+        LearnerConfig(screen_starts=-1)
+
+
 def test_search_start_std_widens_only_the_predictions_start() -> None:
     """search_start_std adds std**2 to the start covariance the search propagates; the robot is untouched."""
     plain = _learner(seed=2)

@@ -20,6 +20,7 @@ import json
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -88,6 +89,10 @@ class LearnerConfig(BaseModel):
         "1.25 x max_iterations",
     )
     restarts: int = Field(0, ge=0, description="extra optimiser starts from fresh random policies")
+    screen_starts: int = Field(
+        0, ge=0, description="before each search, the predicted J (one rollout, no gradient) of this many "
+        "fresh random policies of the current family is compared with the current policy's, and the search "
+        "starts from the best of them (a cheap multi-start against local optima); 0: none (pilcoV0.9)")
     plateau_restarts: int = Field(
         2, ge=0, description="further starts from fresh random policies, one at a time, while the search's "
         "best predicted J is at or above plateau_level * horizon (the loss's saturated plateau, where the "
@@ -447,6 +452,22 @@ class PILCOLearner:
             process = extra if process is None else process + extra
         return (0.5 * sn2 if self.config.noisy_policy_input else None, process)
 
+    def _screen_starts(self, policy: BasePolicy, objective: Callable[[], torch.Tensor]) -> None:
+        """Set ``policy`` to the lowest predicted ``objective()`` among its current parameters and
+        ``config.screen_starts`` fresh random ones (drawn from the policy RNG stream)."""
+        with torch.no_grad():
+            best_params, best = policy.get_params(), float(objective())
+            current, chosen = best, 0
+            for k in range(1, self.config.screen_starts + 1):
+                policy.set_params(self._random_policy(like=policy).get_params())
+                value = float(objective())
+                if math.isfinite(value) and value < best:
+                    best_params, best, chosen = policy.get_params(), value, k
+            policy.set_params(best_params)
+        if chosen:
+            log.info("search starts from screened random policy %d of %d: predicted J %.4g (current %.4g)",
+                        chosen, self.config.screen_starts, best, current)
+
     def predict(self, policy: BasePolicy | None = None, horizon: int | None = None) -> Rollout:
         """The analytic rollout of ``policy`` (default the current one) under the last fitted model."""
         if self.model is None:
@@ -483,6 +504,8 @@ class PILCOLearner:
         def restart(k: int) -> np.ndarray:
             return self._random_policy(like=policy).get_params()
 
+        if self.config.screen_starts:
+            self._screen_starts(policy, objective)
         result = optimise_policy(
             policy, objective, max_iterations=self.config.max_iterations, restarts=self.config.restarts,
             max_evaluations=self.config.max_evaluations,

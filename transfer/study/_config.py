@@ -189,6 +189,9 @@ class OptimiserOptions(BaseModel):
         description="objective evaluations per optimiser start (None: 1.25 x max_iterations, torch's cap)",
     )
     restarts: int = Field(0, ge=0, le=100, description="extra optimiser starts from fresh random policies")
+    screen_starts: int = Field(
+        0, ge=0, le=10_000, description="fresh random policies whose predicted loss is compared with the "
+        "current policy's before each search; the search starts from the best (0: none, pilcoV0.9)")
     max_seconds: float = Field(
         600.0,
         gt=0,
@@ -272,6 +275,7 @@ class LearningOptions(BaseModel):
             "max_iterations": self.optimiser.max_iterations,
             "max_evaluations": self.optimiser.max_evaluations,
             "restarts": self.optimiser.restarts,
+            "screen_starts": self.optimiser.screen_starts,
             "max_seconds": self.optimiser.max_seconds,
             "gp_options": dict(self.gp),
             "init_var_floor": self.init_var_floor,
@@ -582,6 +586,8 @@ class Study(BaseModel):
                 data["learning"].pop(key)
         if data["learning"]["optimiser"].get("max_evaluations") is None:  # added later, likewise
             data["learning"]["optimiser"].pop("max_evaluations", None)
+        if data["learning"]["optimiser"].get("screen_starts") == 0:
+            data["learning"]["optimiser"].pop("screen_starts", None)
         return data
 
     def hash(self) -> str:
