@@ -38,7 +38,9 @@ TIMING = ["fit_seconds", "optimise_seconds", "episode_seconds"]
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("results", type=Path)
     parser.add_argument("--tasks", type=int, nargs="+", default=None, help="default: the study's first task")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="default: the study's first seed")
@@ -59,10 +61,18 @@ def main() -> None:
         data["seeds"] = args.seeds or study.seeds[:1]
         if args.setups:
             data["setups"] = args.setups
-        data["executor"] = {**data["executor"], "kind": "ray", "workers": args.workers, "address": args.address}
+        data["executor"] = {
+            **data["executor"],
+            "kind": "ray",
+            "workers": args.workers,
+            "address": args.address,
+        }
         sliced = type(study).model_validate(data)
-        print(f"slice of {args.results}: tasks {sliced.tasks}, seeds {sliced.seeds}, "
-              f"{len(sliced.setups)} setups, {sliced.learning.target_iterations} target iterations", flush=True)
+        print(
+            f"slice of {args.results}: tasks {sliced.tasks}, seeds {sliced.seeds}, "
+            f"{len(sliced.setups)} setups, {sliced.learning.target_iterations} target iterations",
+            flush=True,
+        )
         started = time.time()
         run_study(sliced, progress=False)
         wall = time.time() - started
@@ -82,8 +92,12 @@ def main() -> None:
             print(f"  {unit}: identical ({len(a)} records)")
         except AssertionError:
             num = [c for c in a.columns if pd.api.types.is_float_dtype(a[c])]
-            worst = max(float(np.nanmax(np.abs(a[c].to_numpy() - b[c].to_numpy()))) if len(a) == len(b) else
-                        float("inf") for c in num)
+            worst = max(
+                float(np.nanmax(np.abs(a[c].to_numpy() - b[c].to_numpy())))
+                if len(a) == len(b)
+                else float("inf")
+                for c in num
+            )
             print(f"  {unit}: DIFFERS (largest difference {worst:.3g})")
             differ += 1
     print(f"{len(units) - differ}/{len(units)} units identical to the committed records")
