@@ -268,6 +268,22 @@ def test_screen_starts_start_the_search_from_the_best_predicted_policy() -> None
         LearnerConfig(screen_starts=-1)
 
 
+def test_policy_ignored_states_reach_the_random_policy_and_its_restarts(tmp_path) -> None:
+    config = TINY.model_copy(update={"policy_ignored_states": ("angle",), "restarts": 1,
+                                     "plateau_restarts": 0})
+    learner = _learner(config=config)
+    assert learner.policy.inputs == ("angular_velocity",)
+    assert learner._random_policy(like=learner.policy).inputs == ("angular_velocity",)
+    learner.bootstrap()
+    learner.iterate()
+    again = PILCOLearner.load(learner.save(tmp_path / "run.json"), PendulumRobot())
+    assert again.policy.inputs == ("angular_velocity",)
+    with pytest.raises(ConfigError, match="not state entries"):
+        _learner(config=TINY.model_copy(update={"policy_ignored_states": ("roll",)}))
+    with pytest.raises(ConfigError, match="at least one"):
+        _learner(config=TINY.model_copy(update={"policy_ignored_states": ("angle", "angular_velocity")}))
+
+
 def test_search_start_std_widens_only_the_predictions_start() -> None:
     """search_start_std adds std**2 to the start covariance the search propagates; the robot is untouched."""
     plain = _learner(seed=2)

@@ -356,3 +356,43 @@ def test_squash_moments_in_c_equal_the_formulas_and_gradcheck(batch, scale, monk
     sym = lambda t: 0.5 * (t + t.mT)  # noqa: E731 - the C path spreads d/dcov over both triangles
     torch.testing.assert_close(sym(g_fused[1]), sym(g_ref[1]), rtol=1e-12, atol=1e-13)
     assert torch.autograd.gradcheck(lambda m, c: squash_moments_gain(m, c, low, high), (mean, cov))
+
+
+@pytest.mark.parametrize("kind", ["rbf", "rbf_linear", "linear"])
+def test_policy_inputs_leave_the_ignored_entries_out(kind: str) -> None:
+    """``inputs`` (pilco's poli): the command does not depend on the left-out entry, the moments stay exact
+    (Monte Carlo), its cross-covariance with the command is only what it shares with the inputs, and the
+    policy round-trips through to_dict (an older save without the key sees every entry)."""
+    from transfer.pilco import BasePolicy
+
+    inputs = ("roll_rate", "depth")  # the angle left out
+    if kind == "linear":
+        pol = LinearPolicy.random(STATE, CMD, seed=4, scale=1.0, inputs=inputs)
+    else:
+        family = RBFPolicy if kind == "rbf" else RBFLinearPolicy
+        pol = family.random(STATE, CMD, 6, seed=4, init_state_std=[0.5, 0.5, 0.5], inputs=inputs)
+    assert pol.inputs == inputs and pol.feature_dim == 2
+    x = torch.tensor([[0.2, 0.0, 0.1], [0.2, 2.5, 0.1]], dtype=D64)
+    with torch.no_grad():
+        u = pol.command(x)
+    torch.testing.assert_close(u[0], u[1], rtol=0, atol=0)
+    m = torch.tensor([0.1, 0.3, -0.2], dtype=D64)
+    s = torch.tensor([[0.04, 0.0, 0.01], [0.0, 0.3, 0.0], [0.01, 0.0, 0.02]], dtype=D64)  # roll independent
+    with torch.no_grad():
+        M, S, C = pol.moments(m, s)
+        xs = _samples(m, s, 21)
+        Mm, Sm, Cm = _mc(xs, pol.command(xs))
+    _close(M, Mm, 1e-2)
+    _close(S, Sm, 1e-2)
+    _close(C, Cm, 5e-3)
+    assert float(C[1].abs().max()) == 0.0  # Cov[roll, u]: roll is independent of what the policy sees
+    data = pol.to_dict()
+    assert data["inputs"] == list(inputs)
+    again = BasePolicy.from_dict(data)
+    assert again.inputs == inputs and np.array_equal(again.get_params(), pol.get_params())
+    full = RBFPolicy.random(STATE, CMD, 3, seed=0)
+    assert "inputs" not in full.to_dict() and BasePolicy.from_dict(full.to_dict()).inputs == STATE.names
+    with pytest.raises(ConfigError, match="unknown"):
+        RBFPolicy.random(STATE, CMD, 3, seed=0, inputs=("pitch",))
+    with pytest.raises(ConfigError, match="at least one"):
+        LinearPolicy(STATE, CMD, inputs=())

@@ -136,6 +136,22 @@ def test_gp_options_are_checked() -> None:
     assert study.learning.learner_options()["gp_options"] == {"ignored_states": ["yaw"]}
 
 
+def test_policy_inputs_and_screened_starts_are_checked_and_leave_old_hashes() -> None:
+    msg = _error("learning:\n  policy:\n    ignored_states: [heading]\n")
+    assert "bad.yaml:3" in msg and "heading" in msg and "roll" in msg
+    msg = _error("learning:\n  optimiser: {screen_starts: -2}\n")
+    assert "bad.yaml:2" in msg and "screen_starts" in msg
+    study = study_from_yaml("learning:\n  policy: {ignored_states: [roll]}\n"
+                            "  optimiser: {screen_starts: 8}\n")
+    options = study.learning.learner_options()
+    assert options["policy_ignored_states"] == ("roll",) and options["screen_starts"] == 8
+    plain = study_from_yaml("name: x\n")
+    same = study_from_yaml("name: x\nlearning:\n  policy: {ignored_states: []}\n"
+                           "  optimiser: {screen_starts: 0}\n")
+    assert plain.hash() == same.hash() != study_from_yaml("name: x\n" + "learning:\n  optimiser: "
+                                                          "{screen_starts: 1}\n").hash()
+
+
 def test_negative_counts() -> None:
     msg = _error("name: x\nseeds: -1\n")
     assert "bad.yaml:2" in msg and "seeds" in msg

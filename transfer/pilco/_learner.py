@@ -40,6 +40,7 @@ from transfer.pilco._policy import (
     RBFPolicy,
     _space_from_dict,
     _space_to_dict,
+    policy_inputs,
 )
 from transfer.pilco._propagate import Rollout, rollout
 
@@ -80,6 +81,9 @@ class LearnerConfig(BaseModel):
         "this² I) (state units; pilco's pendulum uses unit spread); None: the initial state's own spread")
     policy_target_scale: float = Field(
         1.0, gt=0, description="random RBF targets are uniform in ±this many pre-command units")
+    policy_ignored_states: tuple[str, ...] = Field(
+        (), description="state entries the random policies do not see (pilcoV0.9's poli lists those they "
+        "do), e.g. an angle a task does not ask about and sweeps through; () : the policy sees every entry")
     max_iterations: int = Field(
         100, gt=0, description="L-BFGS iterations per optimiser start (line searches: pilco's opt.length > 0)"
     )
@@ -264,6 +268,15 @@ class PILCOLearner:
                 f"disturbance_std names {unknown} are not state entries; valid: "
                 f"{', '.join(robot.state_space.names)}"
             )
+        ignored = self.config.policy_ignored_states
+        if ignored:
+            policy_inputs(robot.state_space, [n for n in robot.state_space.names if n not in ignored] or ())
+            unknown = [n for n in ignored if n not in robot.state_space.names]
+            if unknown:
+                raise ConfigError(
+                    f"policy_ignored_states names {unknown} are not state entries; valid: "
+                    f"{', '.join(robot.state_space.names)}"
+                )
         streams = np.random.SeedSequence(self.seed).spawn(3)
         self._rng = {name: np.random.default_rng(s) for name, s in zip(("robot", "policy", "model"), streams,
                                                                         strict=True)}
@@ -313,8 +326,13 @@ class PILCOLearner:
         rng = self._rng["policy"]
         ss, cs = self.robot.state_space, self.robot.command_space
         kind = self.config.policy if like is None else like.kind
+        if like is not None:
+            inputs = like.inputs
+        else:
+            ignored = set(self.config.policy_ignored_states)
+            inputs = tuple(n for n in ss.names if n not in ignored)
         if kind == "linear":
-            return LinearPolicy.random(ss, cs, seed=rng)
+            return LinearPolicy.random(ss, cs, seed=rng, inputs=inputs)
         n_basis = like.n_basis if isinstance(like, RBFPolicy) else self.config.n_basis
         mean, cov = self.initial_state_distribution()
         spread = self.config.policy_centre_std
@@ -322,7 +340,7 @@ class PILCOLearner:
         family = RBFLinearPolicy if kind == "rbf_linear" else RBFPolicy
         return family.random(
             ss, cs, n_basis, seed=rng, init_state_mean=mean, init_state_std=std,
-            target_scale=self.config.policy_target_scale,
+            target_scale=self.config.policy_target_scale, inputs=inputs,
         )
 
     def initial_state_distribution(self) -> tuple[np.ndarray, np.ndarray]:

@@ -12,6 +12,7 @@ input by Stein's lemma; chaining them is the usual joint-Gaussian approximation 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -49,6 +50,31 @@ def _space_from_dict(data: dict[str, Any]) -> tuple[StateSpace, CommandSpace]:
     return state_space, command_space
 
 
+def policy_inputs(state_space: StateSpace, inputs: Sequence[str] | None) -> tuple[str, ...]:
+    """The state entries a policy sees, validated, in the state's order (None: all of them).
+
+    Raises:
+        ConfigError: unknown or repeated names, or none at all.
+    """
+    names = tuple(state_space.names)
+    if inputs is None:
+        return names
+    if isinstance(inputs, str):
+        inputs = (inputs,)
+    given = [str(n) for n in inputs]
+    unknown = [n for n in given if n not in names]
+    if unknown or not given or len(set(given)) != len(given):
+        raise ConfigError(
+            f"policy inputs {given}: must be distinct names of state entries ({', '.join(names)}), at least "
+            f"one; unknown: {unknown}"
+        )
+    return tuple(n for n in names if n in given)
+
+
+def _input_dims(state_space: StateSpace, inputs: tuple[str, ...]) -> list[int]:
+    return [state_space.names.index(n) for n in inputs]
+
+
 class BasePolicy(nn.Module):
     """A squashed state-feedback policy ``u = squash(p(features(x)))``; also a ``sim.interface.Policy``.
 
@@ -57,15 +83,21 @@ class BasePolicy(nn.Module):
     Args:
         state_space: the robot's state layout (angles become sin/cos features).
         command_space: the robot's command layout and bounds.
+        inputs: names of the state entries the policy sees (pilcoV0.9's ``poli``), in the state's order;
+            None: all. The others do not enter its features, so the command cannot depend on them.
     """
 
     kind = "base"
 
-    def __init__(self, state_space: StateSpace, command_space: CommandSpace) -> None:
+    def __init__(
+        self, state_space: StateSpace, command_space: CommandSpace, *, inputs: Sequence[str] | None = None
+    ) -> None:
         super().__init__()
         self.state_space = state_space
         self.command_space = command_space
-        self.features = TrigFeatures(state_space.dim, state_space.angle_indices)
+        self.inputs = policy_inputs(state_space, inputs)
+        self.features = TrigFeatures(state_space.dim, state_space.angle_indices, _input_dims(state_space,
+                                                                                         self.inputs))
         self.register_buffer("low", torch.as_tensor(command_space.low, dtype=DTYPE))
         self.register_buffer("high", torch.as_tensor(command_space.high, dtype=DTYPE))
 
@@ -157,8 +189,11 @@ class BasePolicy(nn.Module):
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready description: kind, spaces, sizes and parameters (round-trips exactly)."""
-        return {"kind": self.kind, **_space_to_dict(self.state_space, self.command_space), **self._sizes(),
-                "params": self.get_params().tolist()}
+        out = {"kind": self.kind, **_space_to_dict(self.state_space, self.command_space), **self._sizes(),
+               "params": self.get_params().tolist()}
+        if self.inputs != tuple(self.state_space.names):  # older saves have no key: every state entry
+            out["inputs"] = list(self.inputs)
+        return out
 
     def _sizes(self) -> dict[str, Any]:
         return {}
@@ -207,6 +242,7 @@ class RBFPolicy(BasePolicy):
         targets: `n x F` initial targets (pre-commands).
         lengthscales: `D~` initial widths in feature units (default 1 for non-angle features, 0.7 for
             sin/cos, as pilcoV0.9).
+        inputs: the state entries it sees (:class:`BasePolicy`); ``D~`` counts only their features.
     """
 
     kind = "rbf"
@@ -218,14 +254,16 @@ class RBFPolicy(BasePolicy):
         centres: Any,
         targets: Any,
         lengthscales: Any | None = None,
+        *,
+        inputs: Sequence[str] | None = None,
     ) -> None:
-        super().__init__(state_space, command_space)
+        super().__init__(state_space, command_space, inputs=inputs)
         c = torch.as_tensor(np.asarray(centres, dtype=np.float64))
         t = torch.as_tensor(np.asarray(targets, dtype=np.float64))
         D, F = self.feature_dim, self.command_dim
         if c.ndim != 2 or c.shape[1] != D or t.shape != (c.shape[0], F):
             raise ConfigError(
-                f"RBFPolicy needs centres (n, {D}) and targets (n, {F}) for state {state_space.names} "
+                f"RBFPolicy needs centres (n, {D}) and targets (n, {F}) for state inputs {list(self.inputs)} "
                 f"(angles as sin/cos) and {F} commands; got {tuple(c.shape)} and {tuple(t.shape)}"
             )
         if lengthscales is None:
@@ -255,6 +293,7 @@ class RBFPolicy(BasePolicy):
         init_state_mean: Any = None,
         init_state_std: Any = None,
         target_scale: float = 1.0,
+        inputs: Sequence[str] | None = None,
     ) -> RBFPolicy:
         """The paper's POLI-RAND: centres drawn around the initial state, random targets.
 
@@ -268,6 +307,7 @@ class RBFPolicy(BasePolicy):
                 states drawn from ``N(mean, diag(std^2))`` (default 0.1).
             target_scale: targets are uniform in ``±target_scale`` pre-command units (1 covers about 96 %
                 of each command's range).
+            inputs: the state entries the policy sees (None: all).
         """
         if n_basis < 1:
             raise ConfigError(f"n_basis must be >= 1, got {n_basis}")
@@ -279,9 +319,10 @@ class RBFPolicy(BasePolicy):
         if mean.shape != (S,):
             raise ConfigError(f"init_state_mean has shape {mean.shape}; expected ({S},)")
         states = mean + std * rng.standard_normal((n_basis, S))
-        feats = TrigFeatures(S, state_space.angle_indices).point(torch.as_tensor(states))
+        dims = _input_dims(state_space, policy_inputs(state_space, inputs))
+        feats = TrigFeatures(S, state_space.angle_indices, dims).point(torch.as_tensor(states))
         targets = rng.uniform(-target_scale, target_scale, size=(n_basis, command_space.dim))
-        return cls(state_space, command_space, feats.numpy(), targets)
+        return cls(state_space, command_space, feats.numpy(), targets, inputs=inputs)
 
     def pre_command(self, feats: Tensor) -> Tensor:
         """RBF network output at exact features: `... x D~` → `... x F`."""
@@ -298,9 +339,11 @@ class RBFPolicy(BasePolicy):
 
     @classmethod
     def _empty(cls, state_space: StateSpace, command_space: CommandSpace, data: dict[str, Any]) -> RBFPolicy:
-        n = int(data["n_basis"])
-        D = TrigFeatures(state_space.dim, state_space.angle_indices).dim
-        return cls(state_space, command_space, np.zeros((n, D)), np.zeros((n, command_space.dim)))
+        n, inputs = int(data["n_basis"]), data.get("inputs")
+        dims = _input_dims(state_space, policy_inputs(state_space, inputs))
+        D = TrigFeatures(state_space.dim, state_space.angle_indices, dims).dim
+        return cls(state_space, command_space, np.zeros((n, D)), np.zeros((n, command_space.dim)),
+                   inputs=inputs)
 
 
 def _linear_parameters(policy: BasePolicy, weight: Any, bias: Any) -> tuple[nn.Parameter, nn.Parameter]:
@@ -342,8 +385,10 @@ class RBFLinearPolicy(RBFPolicy):
         lengthscales: Any | None = None,
         weight: Any = None,
         bias: Any = None,
+        *,
+        inputs: Sequence[str] | None = None,
     ) -> None:
-        super().__init__(state_space, command_space, centres, targets, lengthscales)
+        super().__init__(state_space, command_space, centres, targets, lengthscales, inputs=inputs)
         self.weight, self.bias = _linear_parameters(self, weight, bias)
 
     def pre_command(self, feats: Tensor) -> Tensor:
@@ -367,14 +412,21 @@ class LinearPolicy(BasePolicy):
         command_space: the robot's command layout and bounds.
         weight: `F x D~` initial gain (default zeros).
         bias: `F` initial offset in pre-command units (default zeros: the centre of the bounds).
+        inputs: the state entries it sees (:class:`BasePolicy`).
     """
 
     kind = "linear"
 
     def __init__(
-        self, state_space: StateSpace, command_space: CommandSpace, weight: Any = None, bias: Any = None
+        self,
+        state_space: StateSpace,
+        command_space: CommandSpace,
+        weight: Any = None,
+        bias: Any = None,
+        *,
+        inputs: Sequence[str] | None = None,
     ) -> None:
-        super().__init__(state_space, command_space)
+        super().__init__(state_space, command_space, inputs=inputs)
         self.weight, self.bias = _linear_parameters(self, weight, bias)
 
     @classmethod
@@ -385,6 +437,7 @@ class LinearPolicy(BasePolicy):
         *,
         seed: int | np.random.Generator | None = None,
         scale: float = 0.1,
+        inputs: Sequence[str] | None = None,
     ) -> LinearPolicy:
         """A linear policy with ``N(0, scale^2)`` gains and offsets.
 
@@ -393,12 +446,14 @@ class LinearPolicy(BasePolicy):
             command_space: the robot's command layout and bounds.
             seed: int seed or ``numpy.random.Generator``.
             scale: standard deviation of every entry, pre-command units per feature unit.
+            inputs: the state entries the policy sees (None: all).
         """
         rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-        D = TrigFeatures(state_space.dim, state_space.angle_indices).dim
+        dims = _input_dims(state_space, policy_inputs(state_space, inputs))
+        D = TrigFeatures(state_space.dim, state_space.angle_indices, dims).dim
         F = command_space.dim
         weight = scale * rng.standard_normal((F, D))
-        return cls(state_space, command_space, weight, scale * rng.standard_normal(F))
+        return cls(state_space, command_space, weight, scale * rng.standard_normal(F), inputs=inputs)
 
     def pre_command(self, feats: Tensor) -> Tensor:
         """``A x~ + b``: `... x D~` → `... x F`."""
@@ -415,4 +470,4 @@ class LinearPolicy(BasePolicy):
     def _empty(
         cls, state_space: StateSpace, command_space: CommandSpace, data: dict[str, Any]
     ) -> LinearPolicy:
-        return cls(state_space, command_space)
+        return cls(state_space, command_space, inputs=data.get("inputs"))

@@ -174,6 +174,15 @@ class PolicyOptions(BaseModel):
     target_scale: float = Field(
         1.0, gt=0, description="random RBF targets are uniform in +-this many pre-command units"
     )
+    ignored_states: list[str] = Field(
+        default_factory=list, description="learner-state entries the policy does not see (pilcoV0.9's poli "
+        "lists those it does), e.g. [roll] for a corkscrew, whose loss ignores the roll angle it sweeps")
+
+    @field_validator("ignored_states")
+    @classmethod
+    def _ignored_names(cls, value: list[str]) -> list[str]:
+        _check_state_names(value, "policy.ignored_states must be")
+        return value
 
 
 class OptimiserOptions(BaseModel):
@@ -272,6 +281,7 @@ class LearningOptions(BaseModel):
             "policy": self.policy.kind,
             "n_basis": self.policy.n_basis,
             "policy_target_scale": self.policy.target_scale,
+            "policy_ignored_states": tuple(self.policy.ignored_states),
             "max_iterations": self.optimiser.max_iterations,
             "max_evaluations": self.optimiser.max_evaluations,
             "restarts": self.optimiser.restarts,
@@ -588,6 +598,8 @@ class Study(BaseModel):
             data["learning"]["optimiser"].pop("max_evaluations", None)
         if data["learning"]["optimiser"].get("screen_starts") == 0:
             data["learning"]["optimiser"].pop("screen_starts", None)
+        if data["learning"]["policy"].get("ignored_states") == []:
+            data["learning"]["policy"].pop("ignored_states", None)
         return data
 
     def hash(self) -> str:
