@@ -700,6 +700,71 @@ class SwimmerRobot(Robot):
         self._time = snapshot["time"]
         self._steps_taken = snapshot["steps"]
 
+    def set_observed_state(
+        self, state: np.ndarray, *, hidden: Literal["rest", "keep"] = "keep"
+    ) -> np.ndarray:
+        """Put the robot in the state a log recorded: what the sensors measure is set from ``state``, the
+        rest (position in the plane, linear velocity, hinge speeds, the servos' reference, the thrust lag,
+        the gust) is at rest or kept.
+
+        This is how logged episodes are replayed open loop (:mod:`sim.replay`): an episode starts from its
+        first logged state with the hidden part at rest (as :meth:`reset` leaves it), and a multiple-shooting
+        segment restarts from a later logged state with the hidden part the simulation has reached.
+
+        Args:
+            state: `S` learner state laid out by :attr:`state_space` (body rates rad/s, unwrapped angles
+                rad, depth m, then the encoders rad and oscillator phases rad when the state has them).
+            hidden: ``"rest"``: the hidden part as :meth:`reset` leaves it (body at rest, servos' reference
+                at 0, episode clock at 0); ``"keep"``: as the simulation has it now (the clock goes on).
+
+        Returns:
+            The robot's `S` observation of the state it is now in (its own sensor noise included).
+
+        Raises:
+            ConfigError: ``state`` has the wrong shape or non-finite entries, or ``hidden`` is unknown.
+        """
+        x = np.asarray(state, dtype=np.float64)
+        names = self.state_space.names
+        if x.shape != (len(names),):
+            raise ConfigError(f"state has shape {x.shape}; expected ({len(names)},) with entries {names}")
+        bad = [names[i] for i in np.flatnonzero(~np.isfinite(x))]
+        if bad:
+            raise ConfigError(f"state entries {bad} are not finite")
+        if hidden == "rest":
+            mujoco.mj_resetData(self.model, self.data)
+            params = self.model.numeric_data[self._idx.numeric]
+            params[_GUST] = 0.0
+            params[_GUST_RATE] = 0.0
+            self._gust = np.zeros(3)
+            self._servo_target = np.zeros(len(self.flippers))
+            self._servo_speed = np.zeros(len(self.flippers))
+            self._phase = np.zeros(len(self.flippers))
+            self._time = 0.0
+            self._steps_taken = 0
+        elif hidden == "keep":
+            if self._angles is None:
+                raise ConfigError("hidden='keep' needs a robot that has been reset; use hidden='rest'")
+            mujoco.mj_setState(self.model, self.data, self._state, _STATE_SPEC)
+        else:
+            raise ConfigError(f"hidden={hidden!r}; valid: 'rest', 'keep'")
+        q, d = self._idx.root_qpos, self._idx.root_dof
+        self.data.qpos[q + 3 : q + 7] = euler_to_quat(*x[3:6])
+        self.data.qvel[d + 3 : d + 6] = x[0:3]
+        if self._n_enc:
+            self.data.qpos[self._idx.flipper_qpos] = x[BODY_STATE.dim : BODY_STATE.dim + self._n_enc]
+        if self._n_phase:
+            first = BODY_STATE.dim + self._n_enc
+            self._phase = x[first : first + self._n_phase].copy()
+        mujoco.mj_forward(self.model, self.data)
+        # depth is read at the IMU site: move the body so that the site is at the logged depth
+        self.data.qpos[q + 2] += -x[6] - self.data.sensordata[self._idx.sensor_pos][2]
+        mujoco.mj_forward(self.model, self.data)
+        mujoco.mj_getState(self.model, self.data, self._state, _STATE_SPEC)
+        self._angles = x[3:6].copy()
+        self.last_period_states = self._state[None, :].copy()
+        self._finish(self.data.sensordata.copy()[None, :])
+        return self._obs.copy()
+
     # ------------------------------------------------------------------------------------ internals
     def _qpos(self) -> np.ndarray:
         return self._state[1 : 1 + self.model.nq]

@@ -1,0 +1,183 @@
+"""The optuna search: seeded TPE or CMA-ES, SQLite storage, exact resume, a patience stop, progress.
+
+Reproducibility. Trials are proposed in batches of ``search.batch_size``: every proposal of a batch comes
+from the same history (the trials finished before the batch) and from a sampler seeded with
+``(search.seed, number of finished trials, position in the batch)``; the batch is evaluated (in parallel,
+in any order) and told to the study in proposal order only when all of it is done. So the sequence of
+trials is a function of the config and the logs only, not of the number of workers or of interruptions: a
+killed calibration leaves its unfinished batch in the storage as RUNNING trials with their parameters,
+and the resumed run evaluates those same parameters first, then goes on as the uninterrupted run would.
+
+The budget (``search.trials``) and the patience stop (the best value has not improved for
+``search.patience`` trials) are checked between batches, on the finished trials.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import optuna
+from optuna.distributions import FloatDistribution
+from optuna.trial import TrialState
+
+from sim.errors import ConfigError
+from transfer.calibration._config import SearchSection
+from transfer.calibration._problem import CalibrationProblem
+
+__all__ = ["STUDY_NAME", "SearchOutcome", "distributions", "finished_trials", "run_search"]
+
+STUDY_NAME = "calibration"
+"""The optuna study's name inside ``DIR/calibration.db``."""
+
+Evaluate = Callable[[Sequence[Mapping[str, float]]], list[float]]
+"""Scores a batch of parameter settings (non-finite: the replay diverged)."""
+
+
+def distributions(problem: CalibrationProblem) -> dict[str, FloatDistribution]:
+    """optuna's search space of the fitted parameters."""
+    return {
+        n: FloatDistribution(lo, hi, log=lg)
+        for n, lo, hi, lg in zip(problem.names, problem.low, problem.high, problem.log, strict=True)
+    }
+
+
+def _sampler(search: SearchSection, seed: int, x0: Mapping[str, float] | None) -> optuna.samplers.BaseSampler:
+    if search.sampler == "tpe":
+        return optuna.samplers.TPESampler(
+            seed=seed, n_startup_trials=search.startup_trials, multivariate=True
+        )
+    try:
+        import cmaes  # noqa: F401
+    except ImportError:
+        raise ConfigError(
+            "search.sampler: cmaes needs the `cmaes` package; pip install -e '.[calibration]'"
+        ) from None
+    return optuna.samplers.CmaEsSampler(
+        x0=dict(x0) if x0 else None,
+        seed=seed,
+        popsize=search.popsize,
+        n_startup_trials=0,
+        warn_independent_sampling=False,
+    )
+
+
+def _batch_seed(seed: int, finished: int, position: int) -> int:
+    return int(np.random.SeedSequence([seed, finished, position]).generate_state(1)[0])
+
+
+def finished_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
+    """Trials that were told (complete or failed), in trial-number order."""
+    return study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.FAIL))
+
+
+def _stalled(trials: Sequence[optuna.trial.FrozenTrial], patience: int | None) -> bool:
+    if patience is None:
+        return False
+    best, since = math.inf, 0
+    for t in trials:
+        value = t.value if t.state == TrialState.COMPLETE and t.value is not None else math.inf
+        if value < best:
+            best, since = value, 0
+        else:
+            since += 1
+    return since >= patience
+
+
+@dataclass
+class SearchOutcome:
+    """What one (possibly resumed) search run did.
+
+    Args:
+        study: the optuna study (all trials, earlier runs' included).
+        evaluated: trials this run evaluated.
+        seconds: wall time this run spent evaluating, seconds.
+        stopped: why it ended: ``"budget"``, ``"patience"``.
+    """
+
+    study: optuna.Study
+    evaluated: int
+    seconds: float
+    stopped: str
+
+
+def run_search(
+    problem: CalibrationProblem,
+    search: SearchSection,
+    storage: str,
+    evaluate: Evaluate,
+    *,
+    progress: Callable[[int, int, float], None] | None = None,
+) -> SearchOutcome:
+    """Run (or continue) the search in ``storage`` until the budget or the patience stop.
+
+    Args:
+        problem: what is fitted.
+        search: sampler, seed, budget, batch size, patience.
+        storage: an optuna storage URL (``sqlite:///DIR/calibration.db``).
+        evaluate: scores a batch of settings (serial, worker processes or Ray tasks).
+        progress: called after each batch with (finished trials, budget, best value).
+
+    Returns:
+        The :class:`SearchOutcome`.
+    """
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(
+        study_name=STUDY_NAME, storage=storage, direction="minimize", load_if_exists=True
+    )
+    space = distributions(problem)
+    start = problem.start()
+    inside = all(
+        lo <= start[n] <= hi for n, lo, hi in zip(problem.names, problem.low, problem.high, strict=True)
+    )
+    if not study.trials and inside:
+        study.enqueue_trial(start, user_attrs={"role": "source"})  # the uncalibrated source, trial 0
+    x0 = start if inside else None
+    evaluated, seconds, stopped = 0, 0.0, "budget"
+    while True:
+        done = finished_trials(study)
+        running = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+        if progress is not None:
+            progress(len(done), search.trials, _best(done))
+        if running:  # an interrupted batch: its own start, size and positions
+            first = running[0].user_attrs["batch_start"]
+            members = [
+                t for t in study.get_trials(deepcopy=False) if t.user_attrs.get("batch_start") == first
+            ]
+            size = members[0].user_attrs["batch_size"]
+            taken = {t.user_attrs["position"] for t in members}
+        else:
+            if len(done) >= search.trials:
+                break
+            if _stalled(done, search.patience):
+                stopped = "patience"
+                break
+            first, size, taken = len(done), min(search.batch_size, search.trials - len(done)), set()
+        batch = [(t.number, dict(t.params)) for t in running]
+        for position in range(size):
+            if position in taken:
+                continue
+            study.sampler = _sampler(search, _batch_seed(search.seed, first, position), x0)
+            trial = study.ask(space)
+            for key, value in (("batch_start", first), ("batch_size", size), ("position", position)):
+                trial.set_user_attr(key, value)
+            batch.append((trial.number, dict(trial.params)))
+        batch.sort()
+        t0 = time.perf_counter()
+        values = evaluate([{n: params[n] for n in problem.names} for _, params in batch])
+        seconds += time.perf_counter() - t0
+        for (number, _), value in zip(batch, values, strict=True):
+            if math.isfinite(value):
+                study.tell(number, float(value))
+            else:
+                study.tell(number, state=TrialState.FAIL)
+        evaluated += len(batch)
+    return SearchOutcome(study, evaluated, seconds, stopped)
+
+
+def _best(trials: Sequence[optuna.trial.FrozenTrial]) -> float:
+    values = [t.value for t in trials if t.state == TrialState.COMPLETE and t.value is not None]
+    return min(values) if values else math.inf
