@@ -142,7 +142,7 @@ def _meta_value(df: pd.DataFrame, key: str, source: str) -> object:
     return values[0]
 
 
-def _episode_from_rows(rows: pd.DataFrame, source: str, episode: int) -> LoggedEpisode:
+def _episode_from_rows(rows: pd.DataFrame, source: str, episode: int, path: str) -> LoggedEpisode:
     where = f"{source}, episode {episode}"
     rows = rows.sort_values("step", kind="stable")
     steps = rows["step"].to_numpy()
@@ -214,7 +214,7 @@ def _episode_from_rows(rows: pd.DataFrame, source: str, episode: int) -> LoggedE
         if c.startswith(META_PREFIX + "hydro.") and pd.api.types.is_float_dtype(rows[c])
     }
     return LoggedEpisode(
-        source=source,
+        source=path,
         episode=episode,
         states=np.concatenate([obs, phases], axis=1),
         commands=cmd,
@@ -247,27 +247,28 @@ def load_logged_episodes(
             the message names the file, the episode, the step and the column.
     """
     out: list[LoggedEpisode] = []
-    want_f = tuple(flippers) if flippers is not None else None
+    want_f = tuple(f for f in FLIPPERS if f in flippers) if flippers is not None else None
     want_p = float(control_period) if control_period is not None else None
-    first = "the arguments"
+    from_f = from_p = "the calibration's robot section"
     for path in paths:
         source = f"log {str(path)!r}"
         df = read_log(path)
         for k, rows in df.groupby("episode", sort=True):
-            ep = _episode_from_rows(rows, source, int(k))
+            ep = _episode_from_rows(rows, source, int(k), str(path))
+            here = f"{source}, episode {ep.episode}"
             if want_f is None:
-                want_f, first = ep.flippers, f"{source}, episode {ep.episode}"
+                want_f, from_f = ep.flippers, here
             if want_p is None:
-                want_p = ep.control_period
-            if ep.flippers != tuple(f for f in FLIPPERS if f in want_f):
+                want_p, from_p = ep.control_period, here
+            if ep.flippers != want_f:
                 raise LogSchemaError(
-                    f"{source}, episode {ep.episode}: recorded with active flippers {list(ep.flippers)}, but "
-                    f"{first} has {list(want_f)}; calibrate logs of one flipper set together"
+                    f"{here}: recorded with active flippers {list(ep.flippers)}, but {from_f} has "
+                    f"{list(want_f)}; calibrate logs of one flipper set together"
                 )
             if abs(ep.control_period - want_p) > 1e-9 * max(1.0, want_p):
                 raise LogSchemaError(
-                    f"{source}, episode {ep.episode}: recorded with control period {ep.control_period:g} s, "
-                    f"but {first} has {want_p:g} s; calibrate logs of one control period together"
+                    f"{here}: recorded with control period {ep.control_period:g} s, but {from_p} has "
+                    f"{want_p:g} s; calibrate logs of one control period together"
                 )
             out.append(ep)
     if not out:

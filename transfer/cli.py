@@ -10,6 +10,8 @@
     swimgait plot results/quickstart                # learning curves and state trajectories
     swimgait render results/quickstart --task 1 --setup REAL-RAND/RAND --iteration 5
     swimgait robot-server --robot real --listen 127.0.0.1:50051 --new-token   # a robot for remote studies
+    swimgait collect --robot parametric --episodes 12 -o logs/   # episode logs, as recorded on a robot
+    swimgait calibrate logs/ --config calibrations/six.yaml -o runs/cal   # fit the source to the logs
 
 Precedence: built-in defaults < the study YAML < flags (``--output``, ``--executor``, ``--workers``,
 ``--address``, and ``--set key.path=value`` for any field, e.g. ``--set learning.target_iterations=3``).
@@ -345,6 +347,80 @@ def robot_server(
     except KeyboardInterrupt:
         server.stop()
         typer.echo("stopped")
+
+
+@app.command()
+def collect(
+    output: Annotated[Path, typer.Option("--output", "-o", help="Log folder (gets episodes.parquet).")],
+    robot: Annotated[
+        str,
+        typer.Option(
+            "--robot", help="source, a target profile (real, parametric, ...) or import:module:factory."
+        ),
+    ] = "real",
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes to record.")] = 10,
+    commands: Annotated[
+        str, typer.Option("--commands", help="random (seeded uniform commands) or a policy JSON file.")
+    ] = "random",
+    length: Annotated[int, typer.Option("--length", help="Control periods per episode.")] = 20,
+    seed: Annotated[
+        int, typer.Option(help="Episode k resets with seed + k; random commands use it too.")
+    ] = 0,
+    allow_import: Annotated[
+        bool,
+        typer.Option("--allow-import", help="Let --robot import:module:factory import and run that code."),
+    ] = False,
+) -> None:
+    """Record episode logs (the documented Parquet schema) from a robot, as on the real one."""
+    from sim.errors import ConfigError, SwimgaitError
+    from transfer.calibration import collect_logs
+
+    try:
+        path = collect_logs(
+            robot, episodes, output, commands=commands, length=length, seed=seed, allow_import=allow_import
+        )
+    except ConfigError as exc:
+        raise _fail(exc, 2) from None
+    except SwimgaitError as exc:
+        raise _fail(exc, 1) from None
+    typer.echo(f"{episodes} episode(s) of {length} period(s) from {robot} -> {path}")
+
+
+@app.command()
+def calibrate(
+    logs: Annotated[
+        Path, typer.Argument(help="A log file or a folder of *.parquet logs.", show_default=False)
+    ],
+    config: Annotated[Path, typer.Option("--config", "-c", help="Calibration YAML (calibrations/six.yaml).")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Calibration directory.")],
+    workers: Annotated[
+        int | None, typer.Option("--workers", "-w", help="Trials evaluated at once (results do not change).")
+    ] = None,
+    progress: Annotated[bool, typer.Option(help="Live progress display.")] = True,
+) -> None:
+    """Fit HydroParams entries to logs (optuna; a killed run resumes with the same command)."""
+    from sim.errors import ConfigError, SwimgaitError
+    from transfer.calibration import calibrate as run_calibration
+    from transfer.calibration import load_calibration_config
+
+    try:
+        cfg = load_calibration_config(config)
+        result = run_calibration(logs, cfg, output, workers=workers, progress=progress)
+    except ConfigError as exc:
+        raise _fail(exc, 2) from None
+    except SwimgaitError as exc:
+        raise _fail(exc, 1) from None
+    except KeyboardInterrupt:
+        typer.echo("interrupted; run the same command again to resume", err=True)
+        raise typer.Exit(130) from None
+    s = result.summary
+    typer.echo(
+        f"{s['trials']} trials ({s['stopped']}{', resumed' if result.resumed else ''}); held-out objective "
+        f"{s['heldout_before']:.4g} -> {s['heldout_after']:.4g} ({100 * s['heldout_reduction']:.1f} % lower)"
+    )
+    for w in s["warnings"]:
+        typer.echo(f"warning: {w}")
+    typer.echo(f"calibrated: {result.paths['calibrated']}; report: {result.paths['report']}")
 
 
 if __name__ == "__main__":  # pragma: no cover

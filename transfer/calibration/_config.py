@@ -216,7 +216,10 @@ class CalibrationConfig(BaseModel):
         if not value:
             raise ValueError("name at least one HydroParams entry to fit")
         for name, rng in value.items():
-            _check_hydro_name(name)
+            try:
+                _check_hydro_name(name)
+            except ValueError as exc:
+                raise ValueError(f"{name}: {exc}") from None
             low, high = HydroParams.bounds(name)
             if rng.low < low or rng.high > high:
                 raise ValueError(
@@ -268,6 +271,10 @@ def _message(exc: ValidationError, source: str, marks: dict) -> str:
             msg = f"unknown field {loc[-1]!r}"
         elif "input" in err and err["type"] != "missing" and not isinstance(err["input"], dict | list):
             msg = f"{msg} (got {err['input']!r})"
+        head = msg.split(":", 1)[0]
+        if (*loc, head) in marks:  # a mapping's validator naming the key it refuses
+            loc, msg = (*loc, head), msg.split(":", 1)[1].strip()
+            dotted = ".".join(str(p) for p in loc)
         cut = loc
         while cut and cut not in marks:
             cut = cut[:-1]

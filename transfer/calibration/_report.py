@@ -18,7 +18,7 @@ from transfer.calibration._analysis import Analysis
 from transfer.calibration._directory import atomic_write
 from transfer.calibration._problem import CalibrationProblem
 
-__all__ = ["CALIBRATED_FILE", "parameter_table", "write_outputs"]
+__all__ = ["CALIBRATED_FILE", "overlay_frame", "parameter_table", "write_outputs"]
 
 CALIBRATED_FILE = "calibrated.yaml"
 """The calibrated source simulator: ``hydro: {name: value}``, what a study's ``source.hydro`` may name."""
@@ -67,13 +67,9 @@ def _calibrated_yaml(problem: CalibrationProblem, a: Analysis, identity: Mapping
     return header + yaml.safe_dump({"hydro": {k: float(v) for k, v in hydro.items()}}, sort_keys=False)
 
 
-def _overlay(problem: CalibrationProblem, a: Analysis, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import seaborn as sns
-
+def overlay_frame(problem: CalibrationProblem, a: Analysis) -> pd.DataFrame:
+    """Long-form trajectories of the first held-out episode: ``time_s, entry, value, trajectory`` (logged,
+    source, calibrated replay) for the body state and the encoders."""
     ep = problem.held_out[0]
     pred = problem.predict([a.start, a.estimate], [ep])[:, 0]
     names = replay_state_names(ep.flippers)[: 7 + len(ep.flippers)]
@@ -84,7 +80,18 @@ def _overlay(problem: CalibrationProblem, a: Analysis, path: Path) -> None:
             frames.append(
                 pd.DataFrame({"time_s": t, "entry": name, "value": states[:, j], "trajectory": label})
             )
-    df = pd.concat(frames, ignore_index=True)
+    out = pd.concat(frames, ignore_index=True)
+    out.insert(0, "episode", ep.key)
+    return out
+
+
+def _overlay(df: pd.DataFrame, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import seaborn as sns
+
     sns.set_theme(style="whitegrid", context="paper")
     grid = sns.relplot(
         data=df,
@@ -101,7 +108,8 @@ def _overlay(problem: CalibrationProblem, a: Analysis, path: Path) -> None:
         palette=["black", "tab:red", "tab:blue"],
     )
     grid.set_titles("{col_name}")
-    grid.figure.suptitle(f"held-out episode {ep.key}: logged, source and calibrated replay", y=1.02)
+    title = f"held-out episode {df['episode'].iloc[0]}: logged, source and calibrated replay"
+    grid.figure.suptitle(title, y=1.02)
     atomic_write(path, lambda tmp: grid.figure.savefig(tmp, dpi=90, bbox_inches="tight", format="png"))
     plt.close(grid.figure)
 
@@ -210,5 +218,8 @@ def write_outputs(
     atomic_write(paths["heldout"], lambda tmp: held.to_csv(tmp, index=False))
     md = _markdown(problem, a, table, summary)
     atomic_write(paths["report"], lambda tmp: tmp.write_text(md))
-    _overlay(problem, a, paths["overlay"])
+    traj = overlay_frame(problem, a)
+    paths["overlay_data"] = directory / "overlay.csv"
+    atomic_write(paths["overlay_data"], lambda tmp: traj.to_csv(tmp, index=False))
+    _overlay(traj, paths["overlay"])
     return paths

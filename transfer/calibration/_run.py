@@ -33,6 +33,7 @@ class CalibrationResult:
 
     Args:
         directory: the calibration directory.
+        problem: what was fitted, on which episodes.
         analysis: estimates, uncertainty, warnings.
         summary: the figures written to ``summary.json``.
         paths: the output files by kind.
@@ -40,6 +41,7 @@ class CalibrationResult:
     """
 
     directory: Path
+    problem: CalibrationProblem
     analysis: Analysis
     summary: dict[str, Any]
     paths: dict[str, Path]
@@ -191,7 +193,7 @@ def calibrate(
         paths["summary"] = directory.path / "summary.json"
     finally:
         directory.release()
-    return CalibrationResult(directory.path, analysis, summary, paths, directory.resumed)
+    return CalibrationResult(directory.path, problem, analysis, summary, paths, directory.resumed)
 
 
 def _progress(enabled: bool) -> Any:

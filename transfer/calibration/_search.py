@@ -45,7 +45,7 @@ def distributions(problem: CalibrationProblem) -> dict[str, FloatDistribution]:
     }
 
 
-def _sampler(search: SearchSection, seed: int, x0: Mapping[str, float] | None) -> optuna.samplers.BaseSampler:
+def _sampler(search: SearchSection, seed: int) -> optuna.samplers.BaseSampler:
     if search.sampler == "tpe":
         return optuna.samplers.TPESampler(
             seed=seed, n_startup_trials=search.startup_trials, multivariate=True
@@ -57,7 +57,6 @@ def _sampler(search: SearchSection, seed: int, x0: Mapping[str, float] | None) -
             "search.sampler: cmaes needs the `cmaes` package; pip install -e '.[calibration]'"
         ) from None
     return optuna.samplers.CmaEsSampler(
-        x0=dict(x0) if x0 else None,
         seed=seed,
         popsize=search.popsize,
         n_startup_trials=0,
@@ -135,7 +134,6 @@ def run_search(
     )
     if not study.trials and inside:
         study.enqueue_trial(start, user_attrs={"role": "source"})  # the uncalibrated source, trial 0
-    x0 = start if inside else None
     evaluated, seconds, stopped = 0, 0.0, "budget"
     while True:
         done = finished_trials(study)
@@ -160,7 +158,7 @@ def run_search(
         for position in range(size):
             if position in taken:
                 continue
-            study.sampler = _sampler(search, _batch_seed(search.seed, first, position), x0)
+            study.sampler = _sampler(search, _batch_seed(search.seed, first, position))
             trial = study.ask(space)
             for key, value in (("batch_start", first), ("batch_size", size), ("position", position)):
                 trial.set_user_attr(key, value)

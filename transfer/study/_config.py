@@ -298,9 +298,24 @@ class SourceOptions(BaseModel):
     model_config = _FORBID
 
     hydro: dict[str, float] = Field(
-        default_factory=dict, description="HydroParams overrides of the source simulator (name: value)"
+        default_factory=dict,
+        description="HydroParams overrides of the source simulator (name: value), or the path of a "
+        "calibrated.yaml (swimgait calibrate's output; relative to the working directory) whose values are "
+        "read in (the study's hash covers the values, not the path)",
     )
     kwargs: dict[str, Any] = Field(default_factory=dict, description="extra make_source_robot arguments")
+
+    @field_validator("hydro", mode="before")
+    @classmethod
+    def _calibrated_file(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            from transfer.calibration import read_calibrated
+
+            try:
+                return read_calibrated(value)
+            except ConfigError as exc:
+                raise ValueError(str(exc)) from None
+        return value
 
     @field_validator("hydro")
     @classmethod

@@ -1,0 +1,160 @@
+"""The calibration search: it recovers known parameters, reproduces itself, resumes exactly after a kill,
+stops on patience, and flags logs that no setting fits."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from sim.robots import make_target_robot
+from transfer.calibration import build_problem, calibrate, calibration_from_yaml, collect_logs
+from transfer.calibration._executors import Executor
+from transfer.calibration._search import run_search
+
+ROOT = Path(__file__).resolve().parents[1]
+TRUE = {"thrust_gain": 0.27, "added_inertia_roll": 0.5}
+"""Known changes of two parameters the logs inform (the `parametric` profile's values)."""
+
+RECOVER = """
+parameters:
+  thrust_gain: [0.1, 1.0]
+  added_inertia_roll: [0.05, 0.8]
+search: {sampler: cmaes, seed: 3, trials: 48, batch_size: 6}
+held_out: 1
+"""
+
+SMALL = """
+parameters:
+  thrust_gain: [0.1, 1.0]
+  servo_gain: [10.0, 80.0]
+search: {trials: 16, batch_size: 4, startup_trials: 4, seed: 7}
+held_out: 1
+"""
+
+
+@pytest.fixture(scope="module")
+def known_logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Four 10-period episodes of the source with TRUE changed (and the source's sensors)."""
+    folder = tmp_path_factory.mktemp("known")
+    collect_logs(make_target_robot("identical", hydro_overrides=TRUE), 4, folder, length=10, seed=11)
+    return folder / "episodes.parquet"
+
+
+def test_known_parameters_are_recovered_and_the_held_out_error_falls(known_logs: Path, tmp_path: Path) -> None:
+    result = calibrate(known_logs, calibration_from_yaml(RECOVER), tmp_path / "cal")
+    a = result.analysis
+    for name, value in TRUE.items():
+        assert a.identifiable[name], a.rise
+        assert abs(a.estimate[name] - value) <= 0.1 * value, (name, a.estimate)
+    assert a.heldout_reduction >= 0.8, (a.heldout_before, a.heldout_after)
+    assert not any(w.startswith("misspecification") for w in a.warnings), a.warnings
+    report = (tmp_path / "cal" / "report.md").read_text()
+    assert "| thrust_gain | N/(rad*Hz) |" in report and "Held-out error reduction" in report
+    for name in ("calibrated.yaml", "params.csv", "heldout.csv", "overlay.png", "overlay.csv", "trials.csv"):
+        assert (tmp_path / "cal" / name).stat().st_size > 0
+
+
+def test_a_structurally_different_target_triggers_the_misspecification_warning(tmp_path: Path) -> None:
+    collect_logs("real", 3, tmp_path / "logs", length=6, seed=0)
+    result = calibrate(tmp_path / "logs", calibration_from_yaml(SMALL), tmp_path / "cal")
+    warning = [w for w in result.analysis.warnings if w.startswith("misspecification")]
+    assert warning, result.analysis.warnings
+    assert "x sensor noise" not in warning[0] and "in units of each signal's sensor noise" in warning[0]
+    worst = max(result.analysis.signals_after.values())
+    assert worst > 3.0 and f"{worst:.1f}x" in warning[0]
+
+
+def _problem(known_logs: Path, text: str = SMALL):  # noqa: ANN202
+    config = calibration_from_yaml(text)
+    return config, build_problem(config, [known_logs])
+
+
+def _params(storage: str) -> list[tuple[int, str, dict]]:
+    study = optuna.load_study(study_name="calibration", storage=storage)
+    return [(t.number, t.state.name, t.params) for t in study.trials]
+
+
+def test_an_interrupted_batch_resumes_with_the_same_trials(known_logs: Path, tmp_path: Path) -> None:
+    config, problem = _problem(known_logs)
+    whole = f"sqlite:///{tmp_path / 'whole.db'}"
+    run_search(problem, config.search, whole, Executor(problem))
+
+    calls = {"n": 0}
+
+    def dies_in_batch_three(settings):  # noqa: ANN001, ANN202
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt  # killed while the third batch is being evaluated
+        return Executor(problem)(settings)
+
+    cut = f"sqlite:///{tmp_path / 'cut.db'}"
+    with pytest.raises(KeyboardInterrupt):
+        run_search(problem, config.search, cut, dies_in_batch_three)
+    states = [s for _, s, _ in _params(cut)]
+    assert states.count("RUNNING") == 4 and states.count("COMPLETE") == 8
+    run_search(problem, config.search, cut, Executor(problem))
+    assert _params(cut) == _params(whole)
+
+
+def test_a_killed_calibration_resumes_to_the_uninterrupted_best(known_logs: Path, tmp_path: Path) -> None:
+    text = SMALL.replace("trials: 16", "trials: 24")
+    (tmp_path / "cal.yaml").write_text(text)
+    whole = calibrate(known_logs, calibration_from_yaml(text), tmp_path / "whole")
+    out = tmp_path / "killed"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    code = (
+        "from transfer.calibration import calibrate, load_calibration_config; "
+        f"calibrate({str(known_logs)!r}, load_calibration_config({str(tmp_path / 'cal.yaml')!r}), {str(out)!r})"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env, cwd=ROOT)
+    storage = f"sqlite:///{out / 'calibration.db'}"
+    deadline = time.monotonic() + 120
+    complete = 0
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            study = optuna.load_study(study_name="calibration", storage=storage)
+            complete = sum(t.state == TrialState.COMPLETE for t in study.trials)
+        except Exception:  # not created yet
+            complete = 0
+        if complete >= 5:
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, "the calibration ended before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 5 <= complete < 24
+    resumed = calibrate(known_logs, calibration_from_yaml(text), out)
+    assert resumed.resumed and 0 < resumed.summary["trials_this_run"] < 24
+    assert resumed.analysis.estimate == whole.analysis.estimate
+    assert resumed.summary["best_trial"] == whole.summary["best_trial"]
+
+
+def test_results_do_not_depend_on_the_workers_and_patience_stops(known_logs: Path, tmp_path: Path) -> None:
+    config, problem = _problem(known_logs, SMALL.replace("trials: 16", "trials: 8"))
+    serial = f"sqlite:///{tmp_path / 'serial.db'}"
+    run_search(problem, config.search, serial, Executor(problem))
+    from transfer.calibration._config import ExecutionSection
+    from transfer.calibration._executors import make_executor
+
+    pool = make_executor(problem, ExecutionSection(executor="process", workers=2))
+    try:
+        parallel = f"sqlite:///{tmp_path / 'parallel.db'}"
+        run_search(problem, config.search, parallel, pool)
+    finally:
+        pool.close()
+    assert _params(parallel) == _params(serial)
+
+    patient = config.search.model_copy(update={"trials": 200, "patience": 4})
+    outcome = run_search(problem, patient, f"sqlite:///{tmp_path / 'patience.db'}", Executor(problem))
+    assert outcome.stopped == "patience"
+    values = [t.value for t in outcome.study.trials]
+    best_at = values.index(min(values))
+    assert len(values) - 1 - best_at >= 4 and len(values) < 200
