@@ -65,16 +65,34 @@ def main() -> None:
     result = calibrate(logs, config, out, progress=False)
     wall = time.perf_counter() - t1
     s = result.summary
-    print(f"collect: {collect_s:.1f} s; calibrate: {wall:.1f} s wall (search {s['search_seconds']:.1f} s, "
-          f"analysis {s['analysis_seconds']:.1f} s){' (resumed)' if result.resumed else ''}")
-    print(f"replays: {s['rollouts']} in the search ({s['rollouts_per_second']:.1f}/s, "
-          f"{s['realtime_factor']:.0f}x real time), {s['analysis_rollouts']} in the analysis")
-    print(f"objective: training {s['train_before']:.4g} -> {s['best_value']:.4g}; held out "
-          f"{s['heldout_before']:.4g} -> {s['heldout_after']:.4g} "
-          f"({100 * s['heldout_reduction']:.1f} % lower)")
+    print(
+        f"collect: {collect_s:.1f} s; calibrate: {wall:.1f} s wall (search {s['search_seconds']:.1f} s, "
+        f"analysis {s['analysis_seconds']:.1f} s){' (resumed)' if result.resumed else ''}"
+    )
+    print(
+        f"replays: {s['rollouts']} in the search ({s['rollouts_per_second']:.1f}/s, "
+        f"{s['realtime_factor']:.0f}x real time), {s['analysis_rollouts']} in the analysis"
+    )
+    print(
+        f"objective: training {s['train_before']:.4g} -> {s['best_value']:.4g}; held out "
+        f"{s['heldout_before']:.4g} -> {s['heldout_after']:.4g} "
+        f"({100 * s['heldout_reduction']:.1f} % lower)"
+    )
     table = parameter_table(result.problem, result.analysis)
-    cols = [c for c in ("parameter", "source", "true", "estimate", "error_pct", "sd_curvature", "rise",
-                        "identifiable") if c in table.columns]
+    cols = [
+        c
+        for c in (
+            "parameter",
+            "source",
+            "true",
+            "estimate",
+            "error_pct",
+            "sd_curvature",
+            "rise",
+            "identifiable",
+        )
+        if c in table.columns
+    ]
     print(table[cols].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     for w in s["warnings"]:
         print(f"warning: {w}")

@@ -44,7 +44,9 @@ def test_collect_then_calibrate_then_a_study_sources_the_result(tmp_path: Path, 
     # the study's hash covers the values, not the path: the same values given inline hash the same
     inline = study_from_yaml(smoke + f"\nsource:\n  hydro: {values}\n", source="s.yaml")
     assert inline.hash() == study.hash()
-    with pytest.raises(ValueError, match=r"s.yaml:\d+: source.hydro: calibrated parameters 'nope.yaml' cannot be"):
+    with pytest.raises(
+        ValueError, match=r"s.yaml:\d+: source.hydro: calibrated parameters 'nope.yaml' cannot be"
+    ):
         study_from_yaml(smoke + "\nsource:\n  hydro: nope.yaml\n", source="s.yaml")
 
 
@@ -54,8 +56,9 @@ def test_cli_bad_input_exits_2_with_the_reason(tmp_path: Path) -> None:
     res = runner.invoke(app, ["collect", "--robot", "mild", "--episodes", "0", "-o", str(tmp_path / "l")])
     assert res.exit_code == 2 and "record at least one episode" in res.output
     (tmp_path / "bad.yaml").write_text("parameters:\n  thrust_gain: [1.0, 0.5]\n")
-    res = runner.invoke(app, ["calibrate", str(tmp_path), "--config", str(tmp_path / "bad.yaml"), "-o",
-                              str(tmp_path / "c")])
+    res = runner.invoke(
+        app, ["calibrate", str(tmp_path), "--config", str(tmp_path / "bad.yaml"), "-o", str(tmp_path / "c")]
+    )
     assert res.exit_code == 2 and "bad.yaml:2: parameters.thrust_gain: inverted range [1, 0.5]" in res.output
     assert not (tmp_path / "c").exists()
     res = runner.invoke(app, ["--help"])

@@ -62,7 +62,9 @@ def _edited(logs: Path, tmp_path: Path, edit) -> Path:  # noqa: ANN001
         ("buoyancy_height: {low: 0.0, high: 0.01, log: true}", r"log: true needs low > 0"),
     ],
 )
-def test_bad_parameter_entries_name_file_line_and_field(tmp_path: Path, parameters: str, message: str) -> None:
+def test_bad_parameter_entries_name_file_line_and_field(
+    tmp_path: Path, parameters: str, message: str
+) -> None:
     path = tmp_path / "cal.yaml"
     path.write_text(f"description: x\nparameters:\n  {parameters}\n")
     with pytest.raises(ConfigError, match=message) as info:
@@ -73,7 +75,9 @@ def test_bad_parameter_entries_name_file_line_and_field(tmp_path: Path, paramete
 def test_other_bad_config_fields() -> None:
     with pytest.raises(ConfigError, match=r"parameters: name at least one HydroParams entry"):
         calibration_from_yaml("parameters: {}\n")
-    with pytest.raises(ConfigError, match=r"<string>:3: objective.weights: Value|unknown signal\(s\) \['yaw'\]"):
+    with pytest.raises(
+        ConfigError, match=r"<string>:3: objective.weights: Value|unknown signal\(s\) \['yaw'\]"
+    ):
         calibration_from_yaml("parameters: {thrust_gain: [0.1, 1]}\nobjective:\n  weights: {yaw: 1}\n")
     with pytest.raises(ConfigError, match=r"search.sampler: Input should be 'tpe' or 'cmaes'"):
         calibration_from_yaml("parameters: {thrust_gain: [0.1, 1]}\nsearch: {sampler: grid}\n")
@@ -90,7 +94,9 @@ def test_other_bad_config_fields() -> None:
 
 def test_a_log_missing_columns_names_them(logs: Path, tmp_path: Path) -> None:
     bad = _edited(logs, tmp_path, lambda df: df.drop(columns=["obs.depth", "cmd.back_left.phase"]))
-    with pytest.raises(LogSchemaError, match=r"episode 0: missing columns \['obs.depth', 'cmd.back_left.phase'\]"):
+    with pytest.raises(
+        LogSchemaError, match=r"episode 0: missing columns \['obs.depth', 'cmd.back_left.phase'\]"
+    ):
         load_logged_episodes([bad])
     bad = _edited(logs, tmp_path, lambda df: df.drop(columns=["meta.control_period"]))
     with pytest.raises(LogSchemaError, match=r"episode 0: missing column 'meta.control_period'"):
@@ -103,7 +109,9 @@ def test_a_nan_row_names_file_episode_step_and_column(logs: Path, tmp_path: Path
         return df
 
     bad = _edited(logs, tmp_path, edit)
-    with pytest.raises(LogSchemaError, match=r"edited.parquet', episode 1, step 2: column 'obs.pitch' is nan"):
+    with pytest.raises(
+        LogSchemaError, match=r"edited.parquet', episode 1, step 2: column 'obs.pitch' is nan"
+    ):
         load_logged_episodes([bad])
 
 
@@ -112,13 +120,17 @@ def test_logs_of_other_flippers_or_another_period_are_refused(logs: Path, tmp_pa
     from sim.robots import make_target_robot
 
     collect_logs(make_target_robot("mild", active_flippers=("middle_left", "back_left")), 1, other, length=2)
-    with pytest.raises(LogSchemaError, match=r"recorded with active flippers \['middle_left', 'back_left'\], but"):
+    with pytest.raises(
+        LogSchemaError, match=r"recorded with active flippers \['middle_left', 'back_left'\], but"
+    ):
         load_logged_episodes([logs, other / "episodes.parquet"])
     slow = tmp_path / "slow"
     collect_logs(make_target_robot("mild", control_period=0.5), 1, slow, length=2)
     with pytest.raises(LogSchemaError, match=r"recorded with control period 0.5 s, but .* has 1 s"):
         load_logged_episodes([logs, slow / "episodes.parquet"])
-    with pytest.raises(LogSchemaError, match=r"control period 1 s, but the calibration's robot section has 0.5 s"):
+    with pytest.raises(
+        LogSchemaError, match=r"control period 1 s, but the calibration's robot section has 0.5 s"
+    ):
         load_logged_episodes([logs], control_period=0.5)
 
     def relabel(df: pd.DataFrame) -> pd.DataFrame:
@@ -132,12 +144,16 @@ def test_logs_of_other_flippers_or_another_period_are_refused(logs: Path, tmp_pa
 # ---------------------------------------------------------------------- output directories
 
 
-def test_an_output_directory_holding_another_calibration_is_refused_untouched(logs: Path, tmp_path: Path) -> None:
+def test_an_output_directory_holding_another_calibration_is_refused_untouched(
+    logs: Path, tmp_path: Path
+) -> None:
     out = tmp_path / "cal"
     calibrate(logs, calibration_from_yaml(TINY), out)
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     other = calibration_from_yaml(TINY.replace("[0.1, 1.0]", "[0.1, 1.5]"))
-    with pytest.raises(CalibrationDirError, match=r"holds another calibration .*the config differ\); nothing was"):
+    with pytest.raises(
+        CalibrationDirError, match=r"holds another calibration .*the config differ\); nothing was"
+    ):
         calibrate(logs, other, out)
     after = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     assert after == before
@@ -148,7 +164,9 @@ def test_an_output_directory_holding_another_calibration_is_refused_untouched(lo
     stranger = tmp_path / "stranger"
     stranger.mkdir()
     (stranger / "notes.txt").write_text("mine")
-    with pytest.raises(CalibrationDirError, match=r"is not empty and holds no calibration \(it has \['notes.txt'\]"):
+    with pytest.raises(
+        CalibrationDirError, match=r"is not empty and holds no calibration \(it has \['notes.txt'\]"
+    ):
         calibrate(logs, calibration_from_yaml(TINY), stranger)
     assert sorted(p.name for p in stranger.iterdir()) == ["notes.txt"]
 

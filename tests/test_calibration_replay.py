@@ -44,8 +44,13 @@ def test_set_observed_state_puts_the_measured_state_back_exactly() -> None:
 def test_the_true_parameters_replay_a_log_to_its_noise_level(parametric_logs: list) -> None:
     truth = HydroParams().replace(**parametric_logs[0].truth)
     pred = replay([HydroParams(), truth], parametric_logs)
-    d = discrepancy(pred, logged_array([e.states for e in parametric_logs]), n_flippers=2, weights=WEIGHTS,
-                    noise=default_noise())
+    d = discrepancy(
+        pred,
+        logged_array([e.states for e in parametric_logs]),
+        n_flippers=2,
+        weights=WEIGHTS,
+        noise=default_noise(),
+    )
     # at the truth every signal is within 2.5x its sensor noise (the attitude estimator's slow errors and the
     # yaw drift add to the white noise); the source's replay is several times further off
     assert np.all(d.per_signal[1] < 2.5), d.per_signal

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -12,7 +13,6 @@ from pathlib import Path
 
 import optuna
 import pytest
-from optuna.trial import TrialState
 
 from sim.robots import make_target_robot
 from transfer.calibration import build_problem, calibrate, calibration_from_yaml, collect_logs
@@ -48,13 +48,19 @@ def known_logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return folder / "episodes.parquet"
 
 
-def test_known_parameters_are_recovered_and_the_held_out_error_falls(known_logs: Path, tmp_path: Path) -> None:
+def test_known_parameters_are_recovered_and_the_held_out_error_falls(
+    known_logs: Path, tmp_path: Path
+) -> None:
     result = calibrate(known_logs, calibration_from_yaml(RECOVER), tmp_path / "cal")
     a = result.analysis
     for name, value in TRUE.items():
         assert a.identifiable[name], a.rise
         assert abs(a.estimate[name] - value) <= 0.1 * value, (name, a.estimate)
-    assert a.heldout_reduction >= 0.8, (a.heldout_before, a.heldout_after)
+    # on the held-out episode the calibration removes at least 90 % of the error the true values remove
+    # (what is left at the truth is sensor noise and the attitude estimator's slow errors)
+    truth = result.problem.evaluate([TRUE], result.problem.held_out).objective[0]
+    before, after = a.heldout_before.mean(), a.heldout_after.mean()
+    assert before - after >= 0.9 * (before - truth), (before, after, truth)
     assert not any(w.startswith("misspecification") for w in a.warnings), a.warnings
     report = (tmp_path / "cal" / "report.md").read_text()
     assert "| thrust_gain | N/(rad*Hz) |" in report and "Held-out error reduction" in report
@@ -72,6 +78,14 @@ def test_a_structurally_different_target_triggers_the_misspecification_warning(t
     assert worst > 3.0 and f"{worst:.1f}x" in warning[0]
 
 
+@pytest.fixture(scope="module")
+def short_logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Three 8-period episodes of the same robot (the search's mechanics, not its accuracy)."""
+    folder = tmp_path_factory.mktemp("short")
+    collect_logs(make_target_robot("identical", hydro_overrides=TRUE), 3, folder, length=8, seed=5)
+    return folder / "episodes.parquet"
+
+
 def _problem(known_logs: Path, text: str = SMALL):  # noqa: ANN202
     config = calibration_from_yaml(text)
     return config, build_problem(config, [known_logs])
@@ -82,8 +96,8 @@ def _params(storage: str) -> list[tuple[int, str, dict]]:
     return [(t.number, t.state.name, t.params) for t in study.trials]
 
 
-def test_an_interrupted_batch_resumes_with_the_same_trials(known_logs: Path, tmp_path: Path) -> None:
-    config, problem = _problem(known_logs)
+def test_an_interrupted_batch_resumes_with_the_same_trials(short_logs: Path, tmp_path: Path) -> None:
+    config, problem = _problem(short_logs)
     whole = f"sqlite:///{tmp_path / 'whole.db'}"
     run_search(problem, config.search, whole, Executor(problem))
 
@@ -104,25 +118,27 @@ def test_an_interrupted_batch_resumes_with_the_same_trials(known_logs: Path, tmp
     assert _params(cut) == _params(whole)
 
 
-def test_a_killed_calibration_resumes_to_the_uninterrupted_best(known_logs: Path, tmp_path: Path) -> None:
-    text = SMALL.replace("trials: 16", "trials: 24")
+def test_a_killed_calibration_resumes_to_the_uninterrupted_best(short_logs: Path, tmp_path: Path) -> None:
+    text = SMALL.replace("trials: 16", "trials: 32")
     (tmp_path / "cal.yaml").write_text(text)
-    whole = calibrate(known_logs, calibration_from_yaml(text), tmp_path / "whole")
+    whole = calibrate(short_logs, calibration_from_yaml(text), tmp_path / "whole")
     out = tmp_path / "killed"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     code = (
         "from transfer.calibration import calibrate, load_calibration_config; "
-        f"calibrate({str(known_logs)!r}, load_calibration_config({str(tmp_path / 'cal.yaml')!r}), {str(out)!r})"
+        f"calibrate({str(short_logs)!r}, load_calibration_config({str(tmp_path / 'cal.yaml')!r}), "
+        f"{str(out)!r})"
     )
     proc = subprocess.Popen([sys.executable, "-c", code], env=env, cwd=ROOT)
-    storage = f"sqlite:///{out / 'calibration.db'}"
+    db = out / "calibration.db"
     deadline = time.monotonic() + 120
     complete = 0
     while time.monotonic() < deadline and proc.poll() is None:
+        # read-only, so that polling never creates the tables the calibration is creating
         try:
-            study = optuna.load_study(study_name="calibration", storage=storage)
-            complete = sum(t.state == TrialState.COMPLETE for t in study.trials)
-        except Exception:  # not created yet
+            with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as con:
+                complete = con.execute("select count(*) from trials where state = 'COMPLETE'").fetchone()[0]
+        except sqlite3.Error:  # not there yet
             complete = 0
         if complete >= 5:
             break
@@ -130,15 +146,15 @@ def test_a_killed_calibration_resumes_to_the_uninterrupted_best(known_logs: Path
     assert proc.poll() is None, "the calibration ended before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert 5 <= complete < 24
-    resumed = calibrate(known_logs, calibration_from_yaml(text), out)
-    assert resumed.resumed and 0 < resumed.summary["trials_this_run"] < 24
+    assert 5 <= complete < 32
+    resumed = calibrate(short_logs, calibration_from_yaml(text), out)
+    assert resumed.resumed and 0 < resumed.summary["trials_this_run"] < 32
     assert resumed.analysis.estimate == whole.analysis.estimate
     assert resumed.summary["best_trial"] == whole.summary["best_trial"]
 
 
-def test_results_do_not_depend_on_the_workers_and_patience_stops(known_logs: Path, tmp_path: Path) -> None:
-    config, problem = _problem(known_logs, SMALL.replace("trials: 16", "trials: 8"))
+def test_results_do_not_depend_on_the_workers_and_patience_stops(short_logs: Path, tmp_path: Path) -> None:
+    config, problem = _problem(short_logs, SMALL.replace("trials: 16", "trials: 8"))
     serial = f"sqlite:///{tmp_path / 'serial.db'}"
     run_search(problem, config.search, serial, Executor(problem))
     from transfer.calibration._config import ExecutionSection

@@ -69,8 +69,10 @@ def _batch_seed(seed: int, finished: int, position: int) -> int:
 
 
 def finished_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
-    """Trials that were told (complete or failed), in trial-number order."""
-    return study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.FAIL))
+    """Trials that were told (complete or failed), in trial-number order, less those a kill broke inside
+    ``ask`` (their position was asked again)."""
+    told = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.FAIL))
+    return [t for t in told if not t.user_attrs.get("broken")]
 
 
 def _stalled(trials: Sequence[optuna.trial.FrozenTrial], patience: int | None) -> bool:
@@ -140,13 +142,31 @@ def run_search(
         running = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
         if progress is not None:
             progress(len(done), search.trials, _best(done))
+        broken = [t for t in running if set(t.params) != set(problem.names)]
+        for t in broken:  # killed inside ask(): its parameters were never all drawn; ask that position again
+            study._storage.set_trial_user_attr(t._trial_id, "broken", True)
+            study.tell(t.number, state=TrialState.FAIL)
+        running = [t for t in running if t not in broken]
         if running:  # an interrupted batch: its own start, size and positions
-            first = running[0].user_attrs["batch_start"]
+            marked = [t for t in running if "batch_start" in t.user_attrs]
+            # no trial of a batch is told before all of it has been asked: one asked but not yet marked
+            # when the run was killed belongs to the batch that starts at the finished trials
+            first = marked[0].user_attrs["batch_start"] if marked else len(done)
+            size = (
+                marked[0].user_attrs["batch_size"]
+                if marked
+                else min(search.batch_size, search.trials - first)
+            )
             members = [
                 t for t in study.get_trials(deepcopy=False) if t.user_attrs.get("batch_start") == first
             ]
-            size = members[0].user_attrs["batch_size"]
             taken = {t.user_attrs["position"] for t in members}
+            for t in running:
+                if "batch_start" not in t.user_attrs:
+                    position = max(taken, default=-1) + 1
+                    for key, value in (("batch_start", first), ("batch_size", size), ("position", position)):
+                        study._storage.set_trial_user_attr(t._trial_id, key, value)
+                    taken.add(position)
         else:
             if len(done) >= search.trials:
                 break
