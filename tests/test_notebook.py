@@ -58,5 +58,7 @@ def test_the_notebook_runs_on_a_fresh_study(smoke: Path, tmp_path: Path, monkeyp
 def test_the_notebook_runs_on_the_committed_results(name: str, tmp_path: Path, monkeypatch) -> None:
     text = _execute(ROOT / "results" / name, tmp_path, monkeypatch)
     assert "Table I" in text and (tmp_path / "learning_curves.png").exists()
+    # the calibration section, on the committed results/calibration/parametric
+    assert "thrust_gain" in text and "% lower" in text and (tmp_path / "calibration_overlay.png").exists()
     if name == "table1-reduced":  # records only: it says what it cannot draw
         assert "keeps no episode logs" in text

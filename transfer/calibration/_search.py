@@ -54,7 +54,7 @@ def _sampler(search: SearchSection, seed: int) -> optuna.samplers.BaseSampler:
         import cmaes  # noqa: F401
     except ImportError:
         raise ConfigError(
-            "search.sampler: cmaes needs the `cmaes` package; pip install -e '.[calibration]'"
+            "search.sampler: cmaes needs the `cmaes` package (a swimgait dependency); pip install cmaes"
         ) from None
     return optuna.samplers.CmaEsSampler(
         seed=seed,
