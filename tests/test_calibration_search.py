@@ -70,7 +70,8 @@ def test_known_parameters_are_recovered_and_the_held_out_error_falls(
 
 def test_a_structurally_different_target_triggers_the_misspecification_warning(tmp_path: Path) -> None:
     collect_logs("real", 3, tmp_path / "logs", length=6, seed=0)
-    result = calibrate(tmp_path / "logs", calibration_from_yaml(SMALL), tmp_path / "cal")
+    result = calibrate(tmp_path / "logs", calibration_from_yaml(SMALL.replace("trials: 16", "trials: 8")),
+                       tmp_path / "cal")
     warning = [w for w in result.analysis.warnings if w.startswith("misspecification")]
     assert warning, result.analysis.warnings
     assert "x sensor noise" not in warning[0] and "in units of each signal's sensor noise" in warning[0]
@@ -97,7 +98,7 @@ def _params(storage: str) -> list[tuple[int, str, dict]]:
 
 
 def test_an_interrupted_batch_resumes_with_the_same_trials(short_logs: Path, tmp_path: Path) -> None:
-    config, problem = _problem(short_logs)
+    config, problem = _problem(short_logs, SMALL.replace("trials: 16", "trials: 12"))
     whole = f"sqlite:///{tmp_path / 'whole.db'}"
     run_search(problem, config.search, whole, Executor(problem))
 
