@@ -22,7 +22,9 @@ held_out: 1
 """
 
 
-def test_collect_then_calibrate_then_a_study_sources_the_result(tmp_path: Path, monkeypatch) -> None:  # noqa: ANN001
+def test_collect_then_calibrate_then_a_study_sources_the_result(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.chdir(tmp_path)
     res = runner.invoke(app, ["collect", "--robot", "mild", "--episodes", "2", "--length", "3", "-o", "logs"])
     assert res.exit_code == 0, res.output

@@ -6,6 +6,7 @@ calibration or other files; a robot factory without the opt-in."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +41,7 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return folder / "episodes.parquet"
 
 
-def _edited(logs: Path, tmp_path: Path, edit) -> Path:  # noqa: ANN001
+def _edited(logs: Path, tmp_path: Path, edit: Callable[[pd.DataFrame], pd.DataFrame]) -> Path:
     df = read_log(logs)
     df = edit(df.copy())
     out = tmp_path / "edited.parquet"

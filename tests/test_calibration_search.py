@@ -15,8 +15,15 @@ import optuna
 import pytest
 
 from sim.robots import make_target_robot
-from transfer.calibration import build_problem, calibrate, calibration_from_yaml, collect_logs
+from transfer.calibration import (
+    CalibrationConfig,
+    build_problem,
+    calibrate,
+    calibration_from_yaml,
+    collect_logs,
+)
 from transfer.calibration._executors import Executor
+from transfer.calibration._problem import CalibrationProblem
 from transfer.calibration._search import run_search
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -87,7 +94,7 @@ def short_logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return folder / "episodes.parquet"
 
 
-def _problem(known_logs: Path, text: str = SMALL):  # noqa: ANN202
+def _problem(known_logs: Path, text: str = SMALL) -> tuple[CalibrationConfig, CalibrationProblem]:
     config = calibration_from_yaml(text)
     return config, build_problem(config, [known_logs])
 
@@ -104,7 +111,7 @@ def test_an_interrupted_batch_resumes_with_the_same_trials(short_logs: Path, tmp
 
     calls = {"n": 0}
 
-    def dies_in_batch_three(settings):  # noqa: ANN001, ANN202
+    def dies_in_batch_three(settings: list[dict[str, float]]) -> list[float]:
         calls["n"] += 1
         if calls["n"] == 3:
             raise KeyboardInterrupt  # killed while the third batch is being evaluated

@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -63,7 +64,9 @@ def make_robot(spec: str, *, allow_import: bool = False) -> Robot:
     return make_target_robot(spec)
 
 
-def _policy(commands: str | os.PathLike[str], robot: Robot, rng: np.random.Generator):  # noqa: ANN202
+def _policy(
+    commands: str | os.PathLike[str], robot: Robot, rng: np.random.Generator
+) -> tuple[Callable[[np.ndarray, int], np.ndarray], str]:
     if str(commands) == "random":
         return random_policy(robot.command_space, rng), "random"
     path = Path(commands)

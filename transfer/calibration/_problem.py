@@ -76,12 +76,24 @@ class CalibrationProblem:
         predicted = replay(
             [self.hydro(s) for s in settings], episodes, shooting_horizon=self.shooting_horizon
         )
-        return discrepancy(
-            predicted,
-            logged_array([ep.states for ep in episodes]),
-            n_flippers=self.n_flippers,
-            weights=self.weights,
-            noise=self.noise,
+        logged = logged_array([ep.states for ep in episodes])
+        # each setting scored on its own, so that its value does not depend on the batch it came in (a
+        # reduction over a larger array may add in another order): serial, process and Ray agree exactly
+        parts = [
+            discrepancy(
+                predicted[p : p + 1],
+                logged,
+                n_flippers=self.n_flippers,
+                weights=self.weights,
+                noise=self.noise,
+            )
+            for p in range(len(settings))
+        ]
+        return Discrepancy(
+            objective=np.concatenate([d.objective for d in parts]),
+            per_episode=np.concatenate([d.per_episode for d in parts]),
+            per_signal=np.concatenate([d.per_signal for d in parts]),
+            residuals=np.concatenate([d.residuals for d in parts]),
         )
 
     def predict(
