@@ -182,3 +182,17 @@ def test_results_do_not_depend_on_the_workers_and_patience_stops(short_logs: Pat
     values = [t.value for t in outcome.study.trials]
     best_at = values.index(min(values))
     assert len(values) - 1 - best_at >= 4 and len(values) < 200
+
+
+def test_ray_tasks_give_the_serial_values(short_logs: Path) -> None:
+    pytest.importorskip("ray")
+    from transfer.calibration._config import ExecutionSection
+    from transfer.calibration._executors import make_executor
+
+    _, problem = _problem(short_logs)
+    settings = [{"thrust_gain": 0.2 + 0.15 * i, "servo_gain": 20.0 + 10 * i} for i in range(3)]
+    ray_tasks = make_executor(problem, ExecutionSection(executor="ray", workers=1))
+    try:
+        assert ray_tasks(settings) == Executor(problem)(settings)
+    finally:
+        ray_tasks.close()

@@ -81,7 +81,8 @@ class _RayExecutor(Executor):
         except ImportError:
             raise ConfigError("execution.executor: ray needs Ray; pip install -e '.[ray]'") from None
         self._ray = ray
-        if not ray.is_initialized():
+        self._owns = not ray.is_initialized()
+        if self._owns:
             ray.init(
                 address=address,
                 num_cpus=None if address else workers,
@@ -99,6 +100,10 @@ class _RayExecutor(Executor):
     def _map(self, settings: Sequence[Mapping[str, float]]) -> list[float]:
         refs = [self._remote.remote(self._problem_ref, dict(s)) for s in settings]
         return [float(v) for v in self._ray.get(refs)]
+
+    def close(self) -> None:
+        if self._owns and self._ray.is_initialized():
+            self._ray.shutdown()
 
 
 def make_executor(problem: CalibrationProblem, execution: ExecutionSection) -> Executor:
