@@ -65,3 +65,19 @@ def test_cli_bad_input_exits_2_with_the_reason(tmp_path: Path) -> None:
     assert not (tmp_path / "c").exists()
     res = runner.invoke(app, ["--help"])
     assert "collect" in res.output and "calibrate" in res.output
+
+
+def test_collect_runs_a_saved_policy(tmp_path: Path) -> None:
+    unit = ROOT / "results" / "quickstart" / "units" / "sim-from-sim_task1_seed0"
+    policy = unit / "policies" / "iter_001.json"
+    res = runner.invoke(app, ["collect", "--robot", "mild", "--episodes", "1", "--length", "2", "--commands",
+                              str(policy), "-o", str(tmp_path / "p")])
+    assert res.exit_code == 0, res.output
+    from sim.logs import read_log
+
+    log = read_log(tmp_path / "p" / "episodes.parquet")
+    assert set(log["meta.commands"]) == {"policy:iter_001.json"}
+    (tmp_path / "bad.json").write_text("[1, 2]")
+    res = runner.invoke(app, ["collect", "--robot", "mild", "--commands", str(tmp_path / "bad.json"), "-o",
+                              str(tmp_path / "q")])
+    assert res.exit_code == 2 and "a policy JSON is a mapping" in res.output
