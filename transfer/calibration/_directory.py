@@ -21,12 +21,11 @@ from __future__ import annotations
 import fcntl
 import json
 import os
-import tempfile
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from sim.errors import ConfigError
+from transfer.study._store import atomic_write  # one atomic, umask-respecting write for every output
 
 __all__ = ["CalibrationDirError", "CalibrationDirectory", "atomic_write", "write_json"]
 
@@ -36,23 +35,6 @@ IDENTITY = "identity.json"
 
 class CalibrationDirError(ConfigError):
     """An output directory that cannot take this calibration."""
-
-
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Write ``path`` atomically: ``write(tmp)`` fills a temporary file that then replaces ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        mask = os.umask(0o022)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_json(path: Path, data: Any) -> None:
