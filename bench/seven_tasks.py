@@ -5,8 +5,9 @@ Runs ``studies/seven_tasks.yaml`` twice through the study engine (so it is resum
 kill and it continues), once with the source simulator as the robot (profile ``identical``) and once on the
 ``real`` target, then writes ``pass_rates.csv`` (task, iteration, robot, n, passed, rate, lo, hi, and the
 run criterion ``learned`` on each task's last iteration), ``success.csv`` (every run and iteration with the
-criterion margins), ``outcomes.csv`` (why each run learned or not: ``transfer.report.run_outcomes``) and
-``pass_rates.png`` into ``--output``.
+criterion margins), ``outcomes.csv`` (why each run learned or not: ``transfer.report.run_outcomes``),
+``calibration.csv`` (each learning episode's largest |z| per angle:
+``transfer.report.prediction_calibration``) and ``pass_rates.png`` into ``--output``.
 
 A run "learned" its task when its last iteration's episode meets the task's criterion
 (``sim.tasks.Task.success``: every targeted angle within 20 degrees over the last 3 s, or the mean rate
@@ -32,7 +33,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import cpu_model  # noqa: E402
 
 from transfer.plots import plot_pass_rates  # noqa: E402
-from transfer.report import RUN_OUTCOMES, pass_rates, run_outcomes, task_success  # noqa: E402
+from transfer.report import (  # noqa: E402
+    RUN_OUTCOMES,
+    pass_rates,
+    prediction_calibration,
+    run_outcomes,
+    task_success,
+)
 from transfer.study import load_study, run_study  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,6 +68,7 @@ def main() -> None:
         seeds = int(args.seeds)
     tables = []
     successes = []
+    calibrations = []
     for robot in args.robots:
         out = args.output / robot
         study = load_study(
@@ -83,6 +91,7 @@ def main() -> None:
         )
         success = task_success(out).assign(robot=robot)
         successes.append(success)
+        calibrations.append(prediction_calibration(out).assign(robot=robot))
         tables.append(pass_rates(success).assign(robot=robot))
     rates = pd.concat(tables, ignore_index=True)
     args.output.mkdir(parents=True, exist_ok=True)
@@ -92,6 +101,8 @@ def main() -> None:
     outcomes = pd.concat([run_outcomes(s).assign(robot=s["robot"].iloc[0]) for s in successes if len(s)],
                          ignore_index=True)
     outcomes.to_csv(args.output / "outcomes.csv", index=False)
+    z = pd.concat(calibrations, ignore_index=True)
+    z.to_csv(args.output / "calibration.csv", index=False)
     plot_pass_rates(
         rates,
         args.output / "pass_rates.png",
@@ -110,6 +121,11 @@ def main() -> None:
     print(counts.to_string())
     for key, meaning in RUN_OUTCOMES.items():
         print(f"  {key}: {meaning}")
+    if len(z):
+        print("\nthe model's calibration: share of learning episodes whose largest |z| of each angle against "
+              "the search's predicted marginals is at most 3 (goal: 0.9)")
+        print(z.groupby(["robot", "angle"])["max_abs_z"].agg(
+            median="median", within_3=lambda v: float((v <= 3).mean()), episodes="size").round(2).to_string())
     print(f"written: {args.output / 'pass_rates.csv'}, {args.output / 'outcomes.csv'}, "
           f"{args.output / 'pass_rates.png'}")
 

@@ -196,6 +196,30 @@ def test_task_success_and_pass_rates_from_episode_logs(tmp_path_factory: pytest.
     assert list(rates["n"]) == [1, 1] and rates["learned"].notna().sum() == 1
 
 
+def test_prediction_calibration_reads_the_episodes_against_the_predictions(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> None:
+    from transfer.plots import search_prediction, target_episodes
+    from transfer.report import prediction_calibration
+    from transfer.study import load_study, run_study
+
+    out = tmp_path_factory.getbasetemp() / "smoke-full"  # shared with the engine and CLI tests
+    run_study(load_study(Path(__file__).resolve().parents[1] / "studies" / "smoke.yaml",
+                         overrides={"output": str(out)}), progress=False)
+    z = prediction_calibration(out)
+    assert list(z.columns) == ["task", "seed", "iteration", "angle", "max_abs_z"]
+    assert set(z["iteration"]) == {1, 2} and set(z["angle"]) == {"roll", "pitch", "yaw"}
+    assert (z["max_abs_z"] >= 0).all() and np.isfinite(z["max_abs_z"]).all()
+    row = z[(z["iteration"] == 2) & (z["angle"] == "yaw")].iloc[0]
+    p = search_prediction(out, 1, "REAL-RAND/RAND", int(row["seed"]), 2)
+    p = p[p["entry"] == "yaw"].sort_values("step")
+    episode = target_episodes(out, 1, "REAL-RAND/RAND", int(row["seed"]))[2]
+    yaw = episode.states[: len(p), list(episode.metadata["state_names"]).index("yaw")]
+    manual = np.abs((yaw - p["mean"].to_numpy()) / p["sd"].to_numpy())[1:].max()
+    assert row["max_abs_z"] == pytest.approx(manual, rel=1e-12)
+    assert prediction_calibration(out, setup="SIM-RAND/RAND")["task"].eq(1).all()
+
+
 def test_run_outcomes_name_why_each_run_did_or_did_not_learn() -> None:
     from transfer.report import RUN_OUTCOMES, run_outcomes
 

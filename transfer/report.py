@@ -577,6 +577,50 @@ def run_outcomes(success: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def prediction_calibration(
+    results: str | Path, setup: str = f"{TABULA_RASA[0]}/{TABULA_RASA[1]}",
+    angles: tuple[str, ...] = ("roll", "pitch", "yaw"),
+) -> pd.DataFrame:
+    """How well each learning episode stayed inside what its search predicted: one row per ``(task, seed,
+    iteration, angle)`` with ``max_abs_z``, the largest ``|x_t - mean_t| / sd_t`` over the episode's steps
+    ``t >= 1`` (the search's predicted marginals, ``units/<unit>/predictions/``; radians on both sides).
+
+    Issue 18's goal for the model reads off it: ``max_abs_z <= 3`` for at least 90 % of learning episodes,
+    per angle. Runs without episode logs or predictions are left out.
+    """
+    from transfer.plots import search_prediction, target_episodes
+    from transfer.study._config import Setup, study_from_yaml
+    from transfer.study._units import Unit
+
+    store = ResultsStore(results)
+    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
+    records = store.records()
+    chosen = Setup.model_validate(setup)
+    rows = []
+    for task in study.tasks:
+        for seed in study.seeds:
+            try:
+                episodes = target_episodes(results, task, setup, seed)
+            except (FileNotFoundError, KeyError, ValueError):
+                continue
+            unit = Unit("target", task, seed, chosen).id
+            iterations = records[(records["unit"] == unit) & (records["iteration"] >= 1)]["iteration"]
+            for k in sorted(set(int(i) for i in iterations)):
+                prediction = search_prediction(results, task, setup, seed, k)
+                if prediction is None or k not in episodes:
+                    continue
+                names = list(episodes[k].metadata.get("state_names") or [])
+                for name in angles:
+                    p = prediction[prediction["entry"] == name].sort_values("step")
+                    if p.empty or name not in names:
+                        continue
+                    actual = episodes[k].states[: len(p), names.index(name)]
+                    z = (actual - p["mean"].to_numpy()) / np.maximum(p["sd"].to_numpy(), 1e-12)
+                    rows.append({"task": int(task), "seed": int(seed), "iteration": k, "angle": name,
+                                 "max_abs_z": float(np.abs(z[1:]).max())})
+    return pd.DataFrame(rows, columns=["task", "seed", "iteration", "angle", "max_abs_z"])
+
+
 def load_records(results: str | Path) -> pd.DataFrame:
     """The iteration records of a results directory (see :class:`transfer.study.ResultsStore`)."""
     return ResultsStore(results).records()
