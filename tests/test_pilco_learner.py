@@ -284,6 +284,23 @@ def test_policy_ignored_states_reach_the_random_policy_and_its_restarts(tmp_path
         _learner(config=TINY.model_copy(update={"policy_ignored_states": ("angle", "angular_velocity")}))
 
 
+def test_policy_bias_scale_draws_random_offsets_for_the_linear_part() -> None:
+    plain = _learner(config=TINY.model_copy(update={"policy": "rbf_linear"}))
+    assert not plain.policy.bias.detach().any()
+    config = TINY.model_copy(update={"policy": "rbf_linear", "policy_bias_scale": 1.5})
+    learner = _learner(config=config)
+    bias = learner.policy.bias.detach()
+    assert bias.abs().max() <= 1.5 and bias.abs().min() > 0
+    again = learner._random_policy(like=learner.policy)
+    assert isinstance(again, RBFLinearPolicy) and not torch.equal(again.bias.detach(), bias)
+    linear = _learner(config=TINY.model_copy(update={"policy": "linear", "policy_bias_scale": 0.2}))
+    assert linear.policy.bias.detach().abs().max() <= 0.2
+    rbf = _learner(config=TINY.model_copy(update={"policy_bias_scale": 1.5}))  # no linear part: unchanged
+    assert isinstance(rbf.policy, RBFPolicy) and not hasattr(rbf.policy, "bias")
+    with pytest.raises(ValueError, match="policy_bias_scale"):
+        LearnerConfig(policy_bias_scale=-1.0)
+
+
 def test_search_start_std_widens_only_the_predictions_start() -> None:
     """search_start_std adds std**2 to the start covariance the search propagates; the robot is untouched."""
     plain = _learner(seed=2)

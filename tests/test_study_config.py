@@ -145,8 +145,10 @@ def test_policy_inputs_and_screened_starts_are_checked_and_leave_old_hashes() ->
                             "  optimiser: {screen_starts: 8}\n")
     options = study.learning.learner_options()
     assert options["policy_ignored_states"] == ("roll",) and options["screen_starts"] == 8
+    assert study_from_yaml("learning:\n  policy: {bias_scale: 1.5}\n").learning.learner_options()[
+        "policy_bias_scale"] == 1.5
     plain = study_from_yaml("name: x\n")
-    same = study_from_yaml("name: x\nlearning:\n  policy: {ignored_states: []}\n"
+    same = study_from_yaml("name: x\nlearning:\n  policy: {ignored_states: [], bias_scale: 0.0}\n"
                            "  optimiser: {screen_starts: 0}\n")
     assert plain.hash() == same.hash() != study_from_yaml("name: x\n" + "learning:\n  optimiser: "
                                                           "{screen_starts: 1}\n").hash()

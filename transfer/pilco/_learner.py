@@ -81,6 +81,10 @@ class LearnerConfig(BaseModel):
         "this² I) (state units; pilco's pendulum uses unit spread); None: the initial state's own spread")
     policy_target_scale: float = Field(
         1.0, gt=0, description="random RBF targets are uniform in ±this many pre-command units")
+    policy_bias_scale: float = Field(
+        0.0, ge=0, description="random rbf_linear / linear policies get offsets uniform in ±this many "
+        "pre-command units (pi/2 spans each command's whole range: a random constant command); 0: zero "
+        "offsets (rbf_linear) or N(0, 0.1²) (linear)")
     policy_ignored_states: tuple[str, ...] = Field(
         (), description="state entries the random policies do not see (pilcoV0.9's poli lists those they "
         "do), e.g. an angle a task does not ask about and sweeps through; () : the policy sees every entry")
@@ -332,16 +336,26 @@ class PILCOLearner:
             ignored = set(self.config.policy_ignored_states)
             inputs = tuple(n for n in ss.names if n not in ignored)
         if kind == "linear":
-            return LinearPolicy.random(ss, cs, seed=rng, inputs=inputs)
+            policy = LinearPolicy.random(ss, cs, seed=rng, inputs=inputs)
+            return self._random_bias(policy, rng)
         n_basis = like.n_basis if isinstance(like, RBFPolicy) else self.config.n_basis
         mean, cov = self.initial_state_distribution()
         spread = self.config.policy_centre_std
         std = np.sqrt(np.clip(np.diag(cov), 0.0, None)) if spread is None else np.full(len(mean), spread)
         family = RBFLinearPolicy if kind == "rbf_linear" else RBFPolicy
-        return family.random(
+        policy = family.random(
             ss, cs, n_basis, seed=rng, init_state_mean=mean, init_state_std=std,
             target_scale=self.config.policy_target_scale, inputs=inputs,
         )
+        return self._random_bias(policy, rng) if kind == "rbf_linear" else policy
+
+    def _random_bias(self, policy: BasePolicy, rng: np.random.Generator) -> BasePolicy:
+        """``policy`` with its linear offset drawn uniform in ``±policy_bias_scale`` (unchanged at 0)."""
+        scale = self.config.policy_bias_scale
+        if scale > 0:
+            with torch.no_grad():
+                policy.bias.copy_(torch.as_tensor(rng.uniform(-scale, scale, policy.command_dim)))
+        return policy
 
     def initial_state_distribution(self) -> tuple[np.ndarray, np.ndarray]:
         """Mean `S` and covariance `S x S` of the episode start state.

@@ -174,6 +174,9 @@ class PolicyOptions(BaseModel):
     target_scale: float = Field(
         1.0, gt=0, description="random RBF targets are uniform in +-this many pre-command units"
     )
+    bias_scale: float = Field(
+        0.0, ge=0, le=10, description="random rbf_linear / linear policies get offsets uniform in +-this "
+        "many pre-command units (pi/2: a random constant command anywhere in the bounds); 0: none")
     ignored_states: list[str] = Field(
         default_factory=list, description="learner-state entries the policy does not see (pilcoV0.9's poli "
         "lists those it does), e.g. [roll] for a corkscrew, whose loss ignores the roll angle it sweeps")
@@ -282,6 +285,7 @@ class LearningOptions(BaseModel):
             "n_basis": self.policy.n_basis,
             "policy_target_scale": self.policy.target_scale,
             "policy_ignored_states": tuple(self.policy.ignored_states),
+            "policy_bias_scale": self.policy.bias_scale,
             "max_iterations": self.optimiser.max_iterations,
             "max_evaluations": self.optimiser.max_evaluations,
             "restarts": self.optimiser.restarts,
@@ -615,6 +619,8 @@ class Study(BaseModel):
             data["learning"]["optimiser"].pop("screen_starts", None)
         if data["learning"]["policy"].get("ignored_states") == []:
             data["learning"]["policy"].pop("ignored_states", None)
+        if data["learning"]["policy"].get("bias_scale") == 0.0:
+            data["learning"]["policy"].pop("bias_scale", None)
         return data
 
     def hash(self) -> str:
