@@ -22,6 +22,8 @@ exits with status 1.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -62,6 +64,25 @@ def _fail(exc: Exception, code: int = 2) -> typer.Exit:
     return typer.Exit(code)
 
 
+@contextmanager
+def _reported_errors(resumable: bool = False) -> Iterator[None]:
+    """Turn the project's errors into an ``error: ...`` line and an exit code (2: bad input, 1: a failure
+    while running); with ``resumable``, Ctrl-C says that the same command resumes (exit 130)."""
+    from sim.errors import ConfigError, SwimgaitError
+
+    try:
+        yield
+    except ConfigError as exc:
+        raise _fail(exc, 2) from None
+    except SwimgaitError as exc:
+        raise _fail(exc, 1) from None
+    except KeyboardInterrupt:
+        if not resumable:
+            raise
+        typer.echo("interrupted; run the same command again to resume", err=True)
+        raise typer.Exit(130) from None
+
+
 def _overrides(sets: list[str] | None) -> dict:
     from transfer.study import parse_override
 
@@ -97,11 +118,11 @@ def run(
     ] = False,
 ) -> None:
     """Run a study (re-running, or --resume, skips finished work)."""
-    from sim.errors import ConfigError, SwimgaitError
+    from sim.errors import ConfigError
     from transfer.study import load_study, run_study, study_from_yaml
     from transfer.study._store import ResultsStore
 
-    try:
+    with _reported_errors(resumable=True):
         overrides = _overrides(set_)
         if resume:
             if not study_file.is_dir():
@@ -126,13 +147,6 @@ def run(
             report=report,
             allow_import=allow_import,
         )
-    except ConfigError as exc:
-        raise _fail(exc, 2) from None
-    except SwimgaitError as exc:
-        raise _fail(exc, 1) from None
-    except KeyboardInterrupt:
-        typer.echo("interrupted; run the same command again to resume", err=True)
-        raise typer.Exit(130) from None
     typer.echo(
         f"study {result.study.name!r}: {len(result.completed)} unit(s) run, {len(result.skipped)} already "
         f"finished, {result.seconds:.1f} s -> {result.results}"
@@ -372,17 +386,12 @@ def collect(
     ] = False,
 ) -> None:
     """Record episode logs (the documented Parquet schema) from a robot, as on the real one."""
-    from sim.errors import ConfigError, SwimgaitError
     from transfer.calibration import collect_logs
 
-    try:
+    with _reported_errors():
         path = collect_logs(
             robot, episodes, output, commands=commands, length=length, seed=seed, allow_import=allow_import
         )
-    except ConfigError as exc:
-        raise _fail(exc, 2) from None
-    except SwimgaitError as exc:
-        raise _fail(exc, 1) from None
     typer.echo(f"{episodes} episode(s) of {length} period(s) from {robot} -> {path}")
 
 
@@ -399,20 +408,12 @@ def calibrate(
     progress: Annotated[bool, typer.Option(help="Live progress display.")] = True,
 ) -> None:
     """Fit HydroParams entries to logs (optuna; a killed run resumes with the same command)."""
-    from sim.errors import ConfigError, SwimgaitError
     from transfer.calibration import calibrate as run_calibration
     from transfer.calibration import load_calibration_config
 
-    try:
+    with _reported_errors(resumable=True):
         cfg = load_calibration_config(config)
         result = run_calibration(logs, cfg, output, workers=workers, progress=progress)
-    except ConfigError as exc:
-        raise _fail(exc, 2) from None
-    except SwimgaitError as exc:
-        raise _fail(exc, 1) from None
-    except KeyboardInterrupt:
-        typer.echo("interrupted; run the same command again to resume", err=True)
-        raise typer.Exit(130) from None
     s = result.summary
     typer.echo(
         f"{s['trials']} trials ({s['stopped']}{', resumed' if result.resumed else ''}); held-out objective "
