@@ -178,6 +178,48 @@ def test_disturbance_std_adds_its_variance_to_the_named_entries() -> None:
         LearnerConfig(disturbance_std={"angle": -1.0})
 
 
+def test_held_out_process_noise_measures_each_new_episode_against_the_model_that_chose_it(tmp_path) -> None:
+    """held_out_process_noise: each policy episode's one-step residuals under the model fitted before it
+    (which did not see it) give the variance that model missed: process noise from then on, saved, resumed."""
+    config = TINY.model_copy(update={"held_out_process_noise": True})
+    learner = _learner(seed=2, config=config)
+    learner.bootstrap()
+    assert learner.held_out_excess() is None  # nothing compared yet: no extra noise
+    learner.iterate()
+    model_1, episode_1 = learner.model, learner.records[-1].episode
+    learner.iterate()
+    model_2, episode_2 = learner.model, learner.records[-1].episode
+    # by hand: mean over both episodes' steps of (residual^2 - predicted variance incl. noise), clipped at 0
+    parts = []
+    for model, ep in ((model_1, episode_1), (model_2, episode_2)):
+        x, u = torch.as_tensor(ep.states[:-1]), torch.as_tensor(ep.commands)
+        mean, var = model.predict(x, u, include_noise=True)
+        parts.append((torch.as_tensor(ep.states[1:]) - x - mean) ** 2 - var)
+    want = torch.cat(parts).mean(0).clamp_min(0.0)
+    torch.testing.assert_close(learner.held_out_excess(), want)
+    assert learner.held_out_excess().shape == (2,)
+    # it is process noise on top of the configured one, in the predictions the search uses
+    plain = _learner(config=TINY)
+    plain.experience, plain.model = learner.experience, learner.model
+    base = plain._noises()[1]
+    torch.testing.assert_close(learner._noises()[1], want if base is None else base + want)
+    assert float(want.max()) > 0  # this seed's GP under-predicts the velocity's one-step spread
+    i = int(want.argmax())
+    assert bool((learner.predict().covs[2:, i, i] > plain.predict().covs[2:, i, i]).all())
+    # saved and resumed: the same excess, and the next iteration as without the interruption
+    path = learner.save(tmp_path / "run.json")
+    again = PILCOLearner.load(path, PendulumRobot())
+    torch.testing.assert_close(again.held_out_excess(), learner.held_out_excess())
+    learner.iterate()
+    again.iterate()
+    assert _numbers(again) == _numbers(learner)
+    # off (the default): nothing is recorded and the noises are pilcoV0.9's
+    off = _learner(seed=2, config=TINY)
+    off.bootstrap()
+    off.iterate()
+    assert off.held_out_excess() is None and off._held_out == []
+
+
 def test_restarts_follow_the_given_policy_family() -> None:
     """Restarts draw random policies shaped like the current one (here 2 basis functions, config says 3)."""
     robot = PendulumRobot()

@@ -239,6 +239,18 @@ def test_disturbance_option() -> None:
     assert ">= 0" in _error("learning:\n  disturbance_std: {yaw_rate: -0.1}\n")
 
 
+def test_held_out_process_noise_option() -> None:
+    from transfer.study._worker import learner_config
+
+    plain = study_from_yaml("{}")
+    assert learner_config(plain).held_out_process_noise is False
+    assert study_from_yaml("learning: {held_out_process_noise: false}\n").hash() == plain.hash()
+    on = study_from_yaml("learning: {held_out_process_noise: true}\n")
+    assert learner_config(on).held_out_process_noise is True and on.hash() != plain.hash()
+    assert study_from_yaml(on.to_yaml()) == on
+    assert "held_out_process_noise" in _error("learning:\n  held_out_process_noise: sometimes\n")
+
+
 def test_policy_kind_option() -> None:
     from transfer.study._worker import learner_config
 

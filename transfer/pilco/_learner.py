@@ -134,6 +134,13 @@ class LearnerConfig(BaseModel):
         "difference (unexplained variation treated as process noise; pilcoV0.9 adds none): True for every "
         "state entry, or the names of the entries (e.g. a swimmer's flipper encoders, whose reading at the "
         "sampling instants a GP without command phases cannot follow)")
+    held_out_process_noise: bool = Field(
+        False, description="predicted rollouts also add, to every state entry's difference at every step, "
+        "the variance the model failed to predict on held-out data: each policy episode is compared, step by "
+        "step, with the one-step prediction of the model that chose its policy (which had not seen it), and "
+        "the mean of (residual^2 - predicted variance incl. noise) over all such steps, where positive, is "
+        "process noise from then on (the model's over-confidence measured on new data); False: none "
+        "(pilcoV0.9)")
     disturbance_std: dict[str, float] = Field(
         default_factory=dict, description="standard deviation per control period (state units) of a random "
         "disturbance the predicted rollouts add to these state entries, e.g. {'yaw_rate': 0.02}: forces the "
@@ -300,6 +307,9 @@ class PILCOLearner:
         # the last fit's hyperparameters (raw units): the next fit's warm start; saved, so resuming reproduces
         self._model_hyperparameters: dict[str, torch.Tensor] | None = None
         self.last_optimisation: OptimiseResult | None = None
+        # per policy episode: `S` sums of (one-step residual^2 - predicted variance) under the model that
+        # chose its policy, and the number of steps (config.held_out_process_noise); saved
+        self._held_out: list[tuple[list[float], int]] = []
         # iteration -> the analytic rollout of the policy the search chose, under the model it searched on:
         # what the search predicted the episode would do (the iterations run in this process)
         self.search_predictions: dict[int, Rollout] = {}
@@ -476,6 +486,9 @@ class PILCOLearner:
             keep = torch.zeros_like(sn2)
             keep[[self.robot.state_space.names.index(n) for n in pn]] = 1.0
             process = sn2 * keep if pn else None
+        excess = self.held_out_excess()
+        if excess is not None:
+            process = excess if process is None else process + excess
         if self.config.disturbance_std:
             names = self.robot.state_space.names
             extra = torch.zeros_like(sn2)
@@ -483,6 +496,26 @@ class PILCOLearner:
                 extra[names.index(name)] = std**2
             process = extra if process is None else process + extra
         return (0.5 * sn2 if self.config.noisy_policy_input else None, process)
+
+    def held_out_excess(self) -> torch.Tensor | None:
+        """`S` variances (state units squared) by which the one-step predictions of earlier models fell
+        short on the policy episodes they had not seen (clipped at 0), or None when
+        ``config.held_out_process_noise`` is off or no policy episode has been compared yet."""
+        if not self.config.held_out_process_noise or not self._held_out:
+            return None
+        total = np.sum([np.asarray(s, dtype=np.float64) for s, _ in self._held_out], axis=0)
+        steps = sum(n for _, n in self._held_out)
+        return torch.as_tensor(np.maximum(total / steps, 0.0))
+
+    def _compare_held_out(self, model: Any, ep: Episode) -> None:
+        """Add episode ``ep``'s one-step residuals under ``model`` (which did not see it) to the record."""
+        x = torch.as_tensor(np.array(ep.states[:-1], dtype=np.float64))
+        u = torch.as_tensor(np.array(ep.commands, dtype=np.float64))
+        with torch.no_grad():
+            mean, var = model.predict(x, u, include_noise=True)
+        residual = torch.as_tensor(np.array(ep.states[1:], dtype=np.float64)) - x - mean
+        excess = (residual**2 - var).sum(0)
+        self._held_out.append(([float(v) for v in excess], int(x.shape[0])))
 
     def _screen_starts(self, policy: BasePolicy, objective: Callable[[], torch.Tensor]) -> None:
         """Set ``policy`` to the lowest predicted ``objective()`` among its current parameters and
@@ -549,6 +582,8 @@ class PILCOLearner:
             self.search_predictions[iteration] = rollout(policy, model, self.loss, m0, s0, T, *noises)
         params = policy.get_params().tolist()
         ep, cost = self._run(iteration)
+        if self.config.held_out_process_noise:
+            self._compare_held_out(model, ep)
         rec = IterationRecord(
             iteration, cost, _finite_or_none(result.objective), n_data, fit_s, result.seconds, params, ep,
             optimiser={"n_evaluations": result.n_evaluations, "best_start": result.best_start,
@@ -589,6 +624,7 @@ class PILCOLearner:
             "rng": {k: g.bit_generator.state for k, g in self._rng.items()},
             "model_hyperparameters": None if self._model_hyperparameters is None else {
                 k: v.tolist() for k, v in self._model_hyperparameters.items()},
+            "held_out": [[s, n] for s, n in self._held_out],
         }
 
     def save(self, path: str | Path) -> Path:
@@ -641,6 +677,7 @@ class PILCOLearner:
             ))
         for k, state in data["rng"].items():
             self._rng[k].bit_generator.state = state
+        self._held_out = [(list(s), int(n)) for s, n in data.get("held_out", [])]  # absent in older saves
         hyp = data.get("model_hyperparameters")  # absent in older saves: the next fit starts cold
         if hyp is not None:
             self._model_hyperparameters = {k: torch.tensor(v, dtype=torch.float64) for k, v in hyp.items()}

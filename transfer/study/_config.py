@@ -58,7 +58,7 @@ MAX_SEEDS = 10_000
 
 _FORBID = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
-_LATER_LEARNING_OPTIONS: dict[str, Any] = {"disturbance_std": {}}
+_LATER_LEARNING_OPTIONS: dict[str, Any] = {"disturbance_std": {}, "held_out_process_noise": False}
 """``learning`` options added after results were first committed, with their defaults: a study's identity
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
 
@@ -250,6 +250,12 @@ class LearningOptions(BaseModel):
         "state does not carry), a list of state names, true (all) or false (none, as pilcoV0.9)",
     )
 
+    held_out_process_noise: bool = Field(
+        False,
+        description="predicted rollouts add as process noise the variance by which earlier models' one-step "
+        "predictions fell short on the policy episodes they had not seen (LearnerConfig."
+        "held_out_process_noise: the model's measured over-confidence); false: none, as pilcoV0.9",
+    )
     disturbance_std: dict[str, float] = Field(
         default_factory=dict,
         description="standard deviation per command period (state units: rad/s, rad, m) of a random "
@@ -294,6 +300,7 @@ class LearningOptions(BaseModel):
             "gp_options": dict(self.gp),
             "init_var_floor": self.init_var_floor,
             "disturbance_std": dict(self.disturbance_std),
+            "held_out_process_noise": self.held_out_process_noise,
         }
 
     @field_validator("process_noise", mode="before")

@@ -1,0 +1,201 @@
+"""How well the dynamics model's predicted spread covers what the robot did, for the policies a run ran.
+
+Run: ``python bench/model_calibration.py RESULTS [RESULTS ...] [--setup REAL-RAND/RAND] [--tasks 3 4]``.
+
+For every learning episode ``k >= 1`` of a results directory's runs of one setup, this takes the GP that
+iteration's search used (``units/<unit>/gp/iter_KKK.json``: its data and hyperparameters, so nothing is
+refitted), the policy that ran (the record's parameters), and predicts the episode again from the search's
+start distribution under several ways of propagating the model's noise:
+
+- ``as searched``: the study's own settings (its ``process_noise``; should reproduce the committed
+  ``predictions/``);
+- ``process noise: all``: the GP's noise variance added to every state entry's difference at every step
+  (``LearnerConfig.process_noise=True``), i.e. the unexplained variation treated as process noise;
+- ``... + measured``: as the previous, and the angles compared as *measured*: the GP noise variance added to
+  the predicted marginal variance (the robot's readings are noisy; the prediction is of the latent state).
+
+For each it prints the fraction of episodes whose largest ``|z|`` per angle (roll, pitch, yaw; steps
+``t >= 1``) is at most 3 (issue 18's goal: 90 %), and the factor by which the predicted sd would have to
+grow for 90 %. A second table gives the GP's one-step calibration on the same episodes: ``|z|`` of every
+observed state difference against the GP's point prediction at the observed state and command (noise
+included): for a calibrated GP about 99.7 % lie within 3.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import cpu_model  # noqa: E402
+
+from dynamics_models import GPDynamicsModel  # noqa: E402
+from transfer.pilco._propagate import rollout  # noqa: E402
+from transfer.plots import target_episodes  # noqa: E402
+from transfer.study import ResultsStore  # noqa: E402
+from transfer.study._config import Setup, study_from_yaml  # noqa: E402
+from transfer.study._units import Unit  # noqa: E402
+from transfer.study._worker import build_source_robot, load_learner  # noqa: E402
+
+ANGLES = ("roll", "pitch", "yaw")
+
+
+def variants(
+    sn2: torch.Tensor, searched: torch.Tensor | None, deficit: torch.Tensor | None
+) -> dict[str, tuple]:
+    """name -> (process noise `S` or None, extra variance of the measured state `S` or None)."""
+    out = {
+        "as searched": (searched, None),
+        "process noise: all": (sn2, None),
+        "process noise: all + measured": (sn2, sn2),
+    }
+    if deficit is not None:
+        out["process noise: all + held-out deficit"] = (sn2 + deficit, None)
+    return out
+
+
+def run_episodes(results: Path, setup: str, tasks: list[int] | None) -> tuple[pd.DataFrame, pd.DataFrame]:
+    store = ResultsStore(results)
+    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
+    robot = build_source_robot(study)
+    chosen = Setup.model_validate(setup)
+    rows, steps = [], []
+    for task in study.tasks:
+        if tasks and task not in tasks:
+            continue
+        for seed in study.seeds:
+            unit = Unit("target", task, seed, chosen).id
+            folder = store.unit_dir(unit)
+            if not (folder / "learner.ckpt").exists():
+                continue
+            try:
+                episodes = target_episodes(results, task, setup, seed)
+            except FileNotFoundError:
+                continue
+            learner = load_learner(folder / "learner.ckpt", robot)
+            names = list(robot.state_space.names)
+            cfg = learner.config
+            resid: list[np.ndarray] = []  # one-step (r^2 - predicted var) of earlier policy episodes
+            for rec in learner.records:
+                k = int(rec.iteration)
+                gp_path = folder / "gp" / f"iter_{k:03d}.json"
+                if k < 1 or k not in episodes or not gp_path.exists():
+                    continue
+
+                model = GPDynamicsModel.from_dict(json.loads(gp_path.read_text()))
+                learner.model = model
+                policy = learner.policy
+                policy.set_params(np.asarray(rec.policy_params))
+                sn2 = model.hyperparameters()["noise_var"].detach()
+                pn = cfg.process_noise
+                if isinstance(pn, bool):
+                    searched = sn2 if pn else None
+                else:
+                    keep = torch.zeros_like(sn2)
+                    keep[[names.index(n) for n in pn]] = 1.0
+                    searched = sn2 * keep
+                m0, s0 = learner._search_start()
+                actual = episodes[k].states
+                deficit = None
+                if resid:
+                    deficit = torch.as_tensor(np.maximum(np.concatenate(resid).mean(0), 0.0))
+                for name, (process, measured) in variants(sn2, searched, deficit).items():
+                    with torch.no_grad():
+                        r = rollout(
+                            policy,
+                            model,
+                            learner.loss,
+                            m0,
+                            s0,
+                            cfg.horizon,
+                            0.5 * sn2 if cfg.noisy_policy_input else None,
+                            process,
+                        )
+                    mean = torch.stack(list(r.means)).numpy()
+                    var = torch.diagonal(torch.stack(list(r.covs)), dim1=-2, dim2=-1).numpy().copy()
+                    if measured is not None:
+                        var = var + measured.numpy()
+                    for angle in ANGLES:
+                        i = names.index(angle)
+                        n = min(len(mean), len(actual))
+                        z = (actual[1:n, i] - mean[1:n, i]) / np.sqrt(np.maximum(var[1:n, i], 1e-24))
+                        rows.append(
+                            {
+                                "task": task,
+                                "seed": seed,
+                                "iteration": k,
+                                "variant": name,
+                                "angle": angle,
+                                "max_abs_z": float(np.abs(z).max()),
+                            }
+                        )
+                # one-step: the GP at the observed states and commands
+                x, u = actual[:-1], episodes[k].commands
+                mu, var1 = model.predict(
+                    torch.as_tensor(x.copy()), torch.as_tensor(u.copy()), include_noise=True
+                )
+                r1 = actual[1:] - x - mu.numpy()
+                dz = r1 / np.sqrt(var1.numpy())
+                resid.append(r1**2 - var1.numpy())
+                for angle in ANGLES:
+                    i = names.index(angle)
+                    steps.append(
+                        {
+                            "task": task,
+                            "angle": angle,
+                            "within3": float(np.mean(np.abs(dz[:, i]) <= 3)),
+                            "n": len(dz),
+                        }
+                    )
+            print(f"  {unit}: {len(learner.records)} iterations", flush=True)
+    robot.close()
+    return pd.DataFrame(rows), pd.DataFrame(steps)
+
+
+def needed_factor(z: pd.Series, goal: float = 0.9) -> float:
+    """The factor on the predicted sd that puts ``goal`` of the largest |z| within 3."""
+    return float(max(1.0, np.quantile(z.to_numpy(), goal) / 3.0))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("results", type=Path, nargs="+")
+    parser.add_argument("--setup", default="REAL-RAND/RAND")
+    parser.add_argument("--tasks", type=int, nargs="*", default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(f"machine: {cpu_model()}, 1 thread")
+    frames = [run_episodes(r, args.setup, args.tasks) for r in args.results]
+    rows = pd.concat([f[0] for f in frames], ignore_index=True)
+    steps = pd.concat([f[1] for f in frames], ignore_index=True)
+    n_ep = rows.groupby(["task", "seed", "iteration"]).ngroups
+    print(
+        f"\n{n_ep} learning episodes: fraction with the largest |z| <= 3 (goal 0.90), and the sd factor that "
+        "would give 0.90"
+    )
+    table = (
+        rows.groupby(["variant", "angle"])["max_abs_z"]
+        .agg(within3=lambda s: float((s <= 3).mean()), median="median", factor=needed_factor)
+        .unstack("angle")
+    )
+    with pd.option_context("display.width", 160, "display.precision", 2):
+        print(table)
+        print("\nper task (process noise: all + held-out deficit):")
+        sub = rows[rows["variant"] == "process noise: all + held-out deficit"]
+        print(sub.groupby(["task", "angle"])["max_abs_z"].apply(lambda s: float((s <= 3).mean())).unstack())
+        print("\none-step calibration of the GP (fraction of steps with |z| <= 3; 0.997 if calibrated):")
+        w = steps.assign(k=steps["within3"] * steps["n"])
+        g = w.groupby(["task", "angle"])[["k", "n"]].sum()
+        print((g["k"] / g["n"]).unstack())
+
+
+if __name__ == "__main__":
+    main()
