@@ -37,7 +37,9 @@ from typing import Any
 
 from sim.errors import ConfigError
 from sim.hydro import FLIPPERS, HydroParams
-from sim.sensors import SensorConfig
+from sim.interface import CommandSpace, StateSpace
+from sim.plc import plc_command_space
+from sim.sensors import SensorConfig, swimmer_state_space
 from sim.swimmer import SwimmerConfig, SwimmerRobot
 
 
@@ -246,6 +248,28 @@ def make_target_robot(
     return SwimmerRobot(
         hydro, sensors, _swimmer_config(config, config_fields), name=f"target:{p.name}", profile=p.name
     )
+
+
+def robot_spaces(options: dict[str, Any]) -> tuple[StateSpace, CommandSpace]:
+    """The state and command spaces that :func:`make_source_robot` / :func:`make_target_robot` with these
+    keyword arguments give, found without building a model (what a study checks before it runs).
+
+    Args:
+        options: the factory's keyword arguments (``config`` or :class:`SwimmerConfig` fields decide the
+            layout; the others are ignored).
+
+    Returns:
+        ``(state_space, command_space)``: as :attr:`SwimmerRobot.state_space` and ``command_space``.
+    """
+    fields = {k: v for k, v in options.items() if k in SwimmerConfig.__dataclass_fields__}
+    cfg = _swimmer_config(options.get("config"), fields)
+    state = swimmer_state_space(
+        cfg.active_flippers,
+        encoders=cfg.encoders_in_state,
+        phases=cfg.phases_in_state,
+        velocity=cfg.velocity_in_state,
+    )
+    return state, plc_command_space(cfg.active_flippers)
 
 
 def check_robot_options(options: dict[str, Any], *, target: bool, fixed: tuple[str, ...] = ()) -> None:

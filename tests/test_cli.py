@@ -55,7 +55,8 @@ def test_validate_prints_the_resolved_study() -> None:
     ("text", "expected"),
     [
         ("tasks: [1, 3\n", "broken YAML"),
-        ("setups: [REAL-RAND/RANDOM]\n", "'RAND', 'SIM-FROM-SIM' or 'SIM-FROM-REAL'"),
+        ("setups: [REAL-RAND/RANDOM]\n",
+         "'RAND', 'SIM-FROM-SIM', 'SIM-FROM-REAL', 'SIM-CAL-FROM-SIM' or 'SIM-CAL-FROM-REAL'"),
         ("tasks: [42]\n", "valid tasks"),
         ("target: {profile: lake}\n", "valid profiles"),
         ("learing: {target_iterations: 2}\n", "valid fields here"),

@@ -101,7 +101,9 @@ def test_broken_yaml_names_the_line() -> None:
 def test_unknown_setup_lists_valid_values() -> None:
     msg = _error("name: x\nsetups:\n  - REAL-RAND/RAND\n  - REAL-RANDOM/RAND\n")
     assert "bad.yaml:4" in msg and "setups[1].experience" in msg
-    assert "'REAL-RAND', 'SIM-RAND', 'SIM-ALL' or 'MIXED-ALL'" in msg
+    valid = "'REAL-RAND', 'SIM-RAND', 'SIM-ALL', 'MIXED-ALL', 'SIM-CAL-RAND', 'SIM-CAL-ALL' or "
+    valid += "'MIXED-CAL-ALL'"
+    assert valid in msg
     msg = _error("setups: [7]")
     assert "1..6" in msg
 

@@ -12,6 +12,11 @@ How the numbers are made (the paper ran one seed; this reports every seed):
 5. Probability of improvement over tabula rasa (REAL-RAND/RAND): over every (task, seed) pair, the chance
    that the setup's mean loss over iterations is lower than tabula rasa's on the same task and seed (ties
    count one half), with a bootstrap interval over pairs (Agarwal et al. 2021).
+6. Paired difference to tabula rasa: the mean over the same (task, seed) pairs of the setup's mean loss
+   minus tabula rasa's (negative: the setup does better), with a bootstrap interval over pairs.
+
+Rows: the paper's setups first (in the study's order), then the setups beyond the paper
+(``transfer.study._config``: calibrated simulators, prior means).
 
 Absolute losses depend on the loss function, the episode length and the robots; the paper's values are
 printed beside ours for the ordering of the setups (``rank``), not for equality. Where the study's protocol
@@ -68,7 +73,9 @@ class Table1:
         summary: one row per setup: ``setup, experience, policy, paper_row, n_seeds, n_tasks``, then for
             each statistic ``first, min, mean, max`` its value (mean over seeds) and ``*_lo``/``*_hi``
             bootstrap bounds, ``paper_*`` values, ``rank``/``paper_rank`` (by mean loss), ``iteration0``,
-            and ``p_improve`` with ``p_improve_lo``/``p_improve_hi`` (probability of beating tabula rasa).
+            ``p_improve`` with ``p_improve_lo``/``p_improve_hi`` (probability of beating tabula rasa), and
+            ``diff`` with ``diff_lo``/``diff_hi`` (paired mean loss difference to tabula rasa; ``prior``: the
+            setup's prior mean, empty for none).
         per_seed: one row per (setup, seed): ``first, min, mean, max`` of the task-averaged curve.
         curves: one row per (setup, seed, iteration): ``loss`` averaged over tasks.
         confidence: level of the intervals.
@@ -135,12 +142,12 @@ class Table1:
             ]
         head = ["paper row", "setup", "seeds"]
         head += [f"{s} (ours)" for s in STATS] + [f"{s} (paper{mark})" for s in STATS]
-        head += [f"rank (ours / paper{mark})", "iteration 0", "P(beats tabula rasa)"]
+        head += [f"rank (ours / paper{mark})", "iteration 0", "P(beats tabula rasa)", "minus tabula rasa"]
         rows = []
         for r in self.summary.itertuples(index=False):
             row = [
                 str(int(r.paper_row)) if not pd.isna(r.paper_row) else "-",
-                f"{r.experience}/{r.policy}",
+                str(r.setup),
                 str(r.n_seeds),
             ]
             for s in STATS:
@@ -151,6 +158,7 @@ class Table1:
             row.append(f"{_int(r.rank)} / {_int(r.paper_rank)}")
             row.append(_num(r.iteration0))
             row.append(_with_ci(r.p_improve, r.p_improve_lo, r.p_improve_hi))
+            row.append(_with_ci(r.diff, r.diff_lo, r.diff_hi))
             rows.append(row)
         lines += _md_table(head, rows)
         lines += ["", "## Per seed (task-averaged curve of each seed)", ""]
@@ -302,6 +310,48 @@ def probability_of_improvement(
     return pd.DataFrame(rows)
 
 
+def paired_difference(
+    scores: pd.DataFrame,
+    baseline: str,
+    *,
+    confidence: float = 0.95,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """Mean paired difference of each setup's score to ``baseline``'s on the same (task, seed).
+
+    Args:
+        scores: columns ``setup, task, seed, score`` (lower is better).
+        baseline: the setup compared against.
+        confidence: interval level.
+        n_boot: bootstrap resamples of the (task, seed) pairs.
+        seed: resampling seed.
+
+    Returns:
+        One row per setup: ``setup, diff, diff_lo, diff_hi, n_pairs`` (``diff`` < 0: lower loss than the
+        baseline); NaN where there is no pair.
+    """
+    rows = []
+    base = scores[scores["setup"] == baseline].set_index(["task", "seed"])["score"]
+    for setup, grp in scores.groupby("setup", sort=False):
+        mine = grp.set_index(["task", "seed"])["score"]
+        joined = pd.concat([mine.rename("x"), base.rename("y")], axis=1, join="inner").dropna()
+        d = (joined["x"] - joined["y"]).to_numpy(float)
+        lo, hi = bootstrap_ci(d, confidence=confidence, n_boot=n_boot, seed=seed)
+        rows.append({"setup": setup, "diff": float(d.mean()) if d.size else np.nan, "diff_lo": lo,
+                     "diff_hi": hi, "n_pairs": int(d.size)})
+    return pd.DataFrame(rows, columns=["setup", "diff", "diff_lo", "diff_hi", "n_pairs"])
+
+
+def report_order(setups: list[str]) -> list[str]:
+    """``setups`` with the paper's six (those present) first, each group in its given order."""
+    def in_paper(name: str) -> bool:
+        parts = name.split("/")
+        return len(parts) == 2 and (parts[0], parts[1]) in PAPER_SETUPS
+
+    return [s for s in setups if in_paper(s)] + [s for s in setups if not in_paper(s)]
+
+
 def table1(
     records: pd.DataFrame,
     *,
@@ -330,7 +380,7 @@ def table1(
     learn = learning_records(records)
     if learn.empty:
         raise ValueError("no target learning iterations in these records (has the study run?)")
-    order = setups or list(dict.fromkeys(records.loc[records["kind"] == "target", "setup"]))
+    order = report_order(list(setups or dict.fromkeys(records.loc[records["kind"] == "target", "setup"])))
     tasks = tuple(sorted(int(t) for t in learn["task"].unique()))
     curves = (
         learn.groupby(["setup", "seed", "iteration"], sort=False)["episode_loss"]
@@ -363,19 +413,23 @@ def table1(
     p_imp = probability_of_improvement(
         scores.reset_index(), baseline, confidence=confidence, n_boot=n_boot, seed=seed
     ).set_index("setup")
+    diffs = paired_difference(
+        scores.reset_index(), baseline, confidence=confidence, n_boot=n_boot, seed=seed
+    ).set_index("setup")
 
     init = records[(records["kind"] == "target") & (records["iteration"] == 0)]
     init_mean = init.groupby("setup")["episode_loss"].mean() if not init.empty else pd.Series(dtype=float)
 
     rows = []
     for setup in order:
-        exp, pol = setup.split("/")
+        exp, pol, *prior = setup.split("/")
         ps = per_seed[per_seed["setup"] == setup]
+        paper_key = (exp, pol) if not prior else None
         row: dict[str, Any] = {
             "setup": setup,
             "experience": exp,
             "policy": pol,
-            "paper_row": PAPER_SETUPS.index((exp, pol)) + 1 if (exp, pol) in PAPER_SETUPS else np.nan,
+            "paper_row": PAPER_SETUPS.index(paper_key) + 1 if paper_key in PAPER_SETUPS else np.nan,
             "n_seeds": int(len(ps)),
             "n_tasks": int(learn.loc[learn["setup"] == setup, "task"].nunique()),
         }
@@ -387,7 +441,7 @@ def table1(
                 if vals.size >= MIN_SEEDS_FOR_INTERVAL
                 else (np.nan, np.nan)
             )
-        paper = PAPER_TABLE1.get((exp, pol), {})
+        paper = PAPER_TABLE1.get(paper_key, {}) if paper_key is not None else {}
         for stat in STATS:
             row[f"paper_{stat}"] = paper.get(stat, np.nan)
         row["iteration0"] = float(init_mean.get(setup, np.nan))
@@ -396,6 +450,9 @@ def table1(
         enough = known and row["n_pairs"] >= MIN_PAIRS_FOR_PROBABILITY
         for col in ("p_improve", "p_improve_lo", "p_improve_hi"):
             row[col] = float(p_imp[col].get(setup, np.nan)) if enough else np.nan
+        for col in ("diff", "diff_lo", "diff_hi"):
+            row[col] = float(diffs[col].get(setup, np.nan)) if enough else np.nan
+        row["prior"] = prior[0] if prior else ""
         rows.append(row)
     summary = pd.DataFrame(rows)
     summary["rank"] = summary["mean"].rank(method="min").astype("Int64")

@@ -6,8 +6,41 @@ Python equivalent of the flags is the ``overrides`` argument of :func:`load_stud
 
 Every error names the file, the line and the field, and lists the valid values::
 
-    studies/bad.yaml:7: setups[1].experience: Input should be 'REAL-RAND', 'SIM-RAND', 'SIM-ALL' or
-    'MIXED-ALL' (got 'REAL')
+    studies/bad.yaml:7: setups[1].experience: Input should be 'REAL-RAND', 'SIM-RAND', 'SIM-ALL',
+    'MIXED-ALL', 'SIM-CAL-RAND', 'SIM-CAL-ALL' or 'MIXED-CAL-ALL' (got 'REAL')
+
+Setups are written ``EXPERIENCE/POLICY[/PRIOR]``. The names (the paper's, Meger et al. 2015 Sec. IV-D,
+then those beyond it; ``docs/beyond-table1.md``):
+
+====================  ============================================================================
+name                  what the target learning run gets
+====================  ============================================================================
+*seed experience*
+``REAL-RAND``         J random-command episodes on the target (the paper's tabula rasa data)
+``SIM-RAND``          J random-command episodes in the source simulator
+``SIM-ALL``           all experience of the simulated run from SIM-RAND
+``MIXED-ALL``         REAL-RAND plus the trace of the simulated run bootstrapped from REAL-RAND
+``SIM-CAL-RAND``      J random-command episodes in the *calibrated* simulator
+``SIM-CAL-ALL``       all experience of the calibrated simulator's run from SIM-CAL-RAND
+``MIXED-CAL-ALL``     REAL-RAND plus the trace of the calibrated simulator's run from REAL-RAND
+*initial policy*
+``RAND``              a random policy
+``SIM-FROM-SIM``      the policy of the simulated run from SIM-RAND
+``SIM-FROM-REAL``     the policy of the simulated run from REAL-RAND
+``SIM-CAL-FROM-SIM``  the policy of the calibrated simulator's run from SIM-CAL-RAND
+``SIM-CAL-FROM-REAL`` the policy of the calibrated simulator's run from REAL-RAND
+*prior mean* (optional third part; omitted: a zero prior mean, as the paper)
+``GP-SIM-PRIOR``      the dynamics GP's prior mean is a GP fitted to the source simulator's experience
+                      (the SIM-ALL data), so it learns the target-minus-simulator residual (Cutler &
+                      How 2015); its moments propagate exactly (a sum of RBF networks)
+``GP-SIM-CAL-PRIOR``  the same with the calibrated simulator's experience (the SIM-CAL-ALL data)
+====================  ============================================================================
+
+The calibrated simulator is the source simulator with the ``calibration`` section's HydroParams entries
+fitted to each (task, seed)'s REAL-RAND episodes (``transfer.calibration``), in the loop. A prior mean is
+combined with REAL-RAND seed experience only: with simulator data in the GP's training set the residual
+would be simulator-minus-simulator there. Setups that move anything from a simulator to the target need
+the simulator's state and command layout to be the target's; a study where they differ is refused here.
 """
 
 from __future__ import annotations
@@ -15,31 +48,67 @@ from __future__ import annotations
 import hashlib
 import inspect
 import json
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import fields as dataclass_fields
 from pathlib import Path
 from typing import Any, Literal, get_args
 
+import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from dynamics_models import GPDynamicsModel
 from sim.errors import ConfigError
 from sim.hydro import HydroParams
+from sim.interface import CommandSpace, StateSpace
 from sim.robots import DEFAULT_TARGET_PROFILE, TARGET_PROFILES
 from sim.sensors import BODY_STATE, encoder_name
 from sim.tasks import TASKS, get_task
+from transfer.calibration._config import CalibrationConfig
 
-Experience = Literal["REAL-RAND", "SIM-RAND", "SIM-ALL", "MIXED-ALL"]
-"""Seed experience of a target learning run (paper Sec. IV-D, EXP-*)."""
+Experience = Literal[
+    "REAL-RAND", "SIM-RAND", "SIM-ALL", "MIXED-ALL", "SIM-CAL-RAND", "SIM-CAL-ALL", "MIXED-CAL-ALL"
+]
+"""Seed experience of a target learning run (paper Sec. IV-D, EXP-*; ``*-CAL-*``: the calibrated
+simulator's)."""
 
-InitialPolicy = Literal["RAND", "SIM-FROM-SIM", "SIM-FROM-REAL"]
-"""Starting iterate of policy search on the target (paper Sec. IV-D, POLI-*)."""
+InitialPolicy = Literal["RAND", "SIM-FROM-SIM", "SIM-FROM-REAL", "SIM-CAL-FROM-SIM", "SIM-CAL-FROM-REAL"]
+"""Starting iterate of policy search on the target (paper Sec. IV-D, POLI-*; ``SIM-CAL-*``: learned in the
+calibrated simulator)."""
+
+PriorMean = Literal["GP-SIM-PRIOR", "GP-SIM-CAL-PRIOR"]
+"""Prior mean of the target's dynamics GP: a GP fitted to a simulator's experience (None: zero)."""
 
 Flipper = Literal["front_left", "front_right", "middle_left", "middle_right", "back_left", "back_right"]
 
 EXPERIENCES: tuple[str, ...] = get_args(Experience)
 INITIAL_POLICIES: tuple[str, ...] = get_args(InitialPolicy)
+PRIOR_MEANS: tuple[str, ...] = get_args(PriorMean)
+
+CALIBRATED_NAMES = frozenset(
+    {"SIM-CAL-RAND", "SIM-CAL-ALL", "MIXED-CAL-ALL", "SIM-CAL-FROM-SIM", "SIM-CAL-FROM-REAL",
+     "GP-SIM-CAL-PRIOR"}
+)
+"""Setup parts that use the calibrated simulator (a study with any of them needs ``calibration``)."""
+
+_NEEDS: dict[str, frozenset[str]] = {
+    "REAL-RAND": frozenset({"target-rand"}),
+    "SIM-RAND": frozenset({"source-rand"}),
+    "SIM-ALL": frozenset({"sim-from-sim"}),
+    "MIXED-ALL": frozenset({"sim-from-real"}),
+    "SIM-CAL-RAND": frozenset({"cal-rand"}),
+    "SIM-CAL-ALL": frozenset({"cal-from-sim"}),
+    "MIXED-CAL-ALL": frozenset({"cal-from-real"}),
+    "RAND": frozenset(),
+    "SIM-FROM-SIM": frozenset({"sim-from-sim"}),
+    "SIM-FROM-REAL": frozenset({"sim-from-real"}),
+    "SIM-CAL-FROM-SIM": frozenset({"cal-from-sim"}),
+    "SIM-CAL-FROM-REAL": frozenset({"cal-from-real"}),
+    "GP-SIM-PRIOR": frozenset({"prior-sim"}),
+    "GP-SIM-CAL-PRIOR": frozenset({"prior-cal"}),
+}
+"""The shared unit (``transfer.study._units``) each setup part reads."""
 
 PAPER_SETUPS: tuple[tuple[str, str], ...] = (
     ("REAL-RAND", "RAND"),
@@ -64,16 +133,21 @@ _LATER_LEARNING_OPTIONS: dict[str, Any] = {"disturbance_std": {}}
 
 
 class Setup(BaseModel):
-    """One transfer setup: a (seed experience, initial policy) pair.
+    """One transfer setup: a (seed experience, initial policy[, prior mean]) combination.
 
-    In YAML a setup is written ``"REAL-RAND/RAND"``, ``{experience: REAL-RAND, policy: RAND}``, or the
-    paper's row number ``1``-``6``.
+    In YAML a setup is written ``"REAL-RAND/RAND"``, ``"REAL-RAND/SIM-CAL-FROM-REAL/GP-SIM-CAL-PRIOR"``,
+    ``{experience: REAL-RAND, policy: RAND, prior: GP-SIM-PRIOR}``, or the paper's row number ``1``-``6``.
+    The names are tabled in this module's docstring.
     """
 
     model_config = _FORBID
 
-    experience: Experience = Field(description="seed experience: REAL-RAND, SIM-RAND, SIM-ALL or MIXED-ALL")
-    policy: InitialPolicy = Field(description="initial policy: RAND, SIM-FROM-SIM or SIM-FROM-REAL")
+    experience: Experience = Field(description="seed experience: " + ", ".join(EXPERIENCES))
+    policy: InitialPolicy = Field(description="initial policy: " + ", ".join(INITIAL_POLICIES))
+    prior: PriorMean | None = Field(
+        None, description="prior mean of the target's dynamics GP: " + ", ".join(PRIOR_MEANS)
+        + "; None (omitted): zero, as the paper"
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -84,50 +158,73 @@ class Setup(BaseModel):
             if not 1 <= value <= len(PAPER_SETUPS):
                 raise ValueError(
                     f"paper setup number must be 1..{len(PAPER_SETUPS)} (got {value}); or write "
-                    "'EXPERIENCE/POLICY', e.g. 'REAL-RAND/RAND'"
+                    "'EXPERIENCE/POLICY[/PRIOR]', e.g. 'REAL-RAND/RAND'"
                 )
             exp, pol = PAPER_SETUPS[value - 1]
             return {"experience": exp, "policy": pol}
         if isinstance(value, str):
             parts = [p.strip() for p in value.split("/")]
-            if len(parts) != 2:
+            if len(parts) not in (2, 3):
                 raise ValueError(
-                    f"a setup is written 'EXPERIENCE/POLICY' (got {value!r}); experiences: "
-                    f"{', '.join(EXPERIENCES)}; policies: {', '.join(INITIAL_POLICIES)}"
+                    f"a setup is written 'EXPERIENCE/POLICY[/PRIOR]' (got {value!r}); experiences: "
+                    f"{', '.join(EXPERIENCES)}; policies: {', '.join(INITIAL_POLICIES)}; priors: "
+                    f"{', '.join(PRIOR_MEANS)}"
                 )
-            return {"experience": parts[0].upper(), "policy": parts[1].upper()}
+            out = {"experience": parts[0].upper(), "policy": parts[1].upper()}
+            if len(parts) == 3:
+                out["prior"] = parts[2].upper()
+            return out
         return value
+
+    @model_validator(mode="after")
+    def _prior_with_target_data(self) -> Setup:
+        if self.prior is not None and self.experience != "REAL-RAND":
+            raise ValueError(
+                f"{self.name}: a prior mean goes with REAL-RAND seed experience only "
+                f"(got {self.experience}): "
+                f"the GP then learns the target-minus-simulator residual, and {self.experience}'s simulator "
+                f"data would make it learn simulator-minus-simulator; write REAL-RAND/{self.policy}/"
+                f"{self.prior}"
+            )
+        return self
 
     @property
     def name(self) -> str:
-        """``"EXPERIENCE/POLICY"``, the setup's name in records and tables."""
-        return f"{self.experience}/{self.policy}"
+        """``"EXPERIENCE/POLICY"`` (``"EXPERIENCE/POLICY/PRIOR"`` with a prior mean), the setup's name in
+        records and tables."""
+        base = f"{self.experience}/{self.policy}"
+        return base if self.prior is None else f"{base}/{self.prior}"
 
     @property
     def slug(self) -> str:
         """A file-name-safe form of :attr:`name`."""
-        return f"{self.experience}__{self.policy}"
+        base = f"{self.experience}__{self.policy}"
+        return base if self.prior is None else f"{base}__{self.prior}"
 
     @property
     def paper_row(self) -> int | None:
         """Row of the paper's Table I for this setup, or ``None``."""
         key = (self.experience, self.policy)
-        return PAPER_SETUPS.index(key) + 1 if key in PAPER_SETUPS else None
+        return PAPER_SETUPS.index(key) + 1 if key in PAPER_SETUPS and self.prior is None else None
 
     @property
     def needs(self) -> frozenset[str]:
-        """Shared inputs this setup consumes: ``target-rand``, ``source-rand``, ``sim-from-sim``,
-        ``sim-from-real``."""
-        need = {
-            "REAL-RAND": {"target-rand"},
-            "SIM-RAND": {"source-rand"},
-            "SIM-ALL": {"sim-from-sim"},
-            "MIXED-ALL": {"sim-from-real"},
-        }[self.experience]
-        need |= {"RAND": set(), "SIM-FROM-SIM": {"sim-from-sim"}, "SIM-FROM-REAL": {"sim-from-real"}}[
-            self.policy
-        ]
-        return frozenset(need)
+        """Shared units this setup reads directly: ``target-rand``, ``source-rand``, ``sim-from-sim``,
+        ``sim-from-real``, ``cal-rand``, ``cal-from-sim``, ``cal-from-real``, ``prior-sim``, ``prior-cal``
+        (``transfer.study._units``)."""
+        need = _NEEDS[self.experience] | _NEEDS[self.policy]
+        return need | (_NEEDS[self.prior] if self.prior is not None else frozenset())
+
+    @property
+    def calibrated(self) -> bool:
+        """Whether the setup uses the calibrated simulator (needs the study's ``calibration``)."""
+        return bool({self.experience, self.policy, self.prior} & CALIBRATED_NAMES)
+
+    @property
+    def uses_simulator(self) -> bool:
+        """Whether the setup moves anything (experience, a policy, a prior mean) from a simulator to the
+        target (then their state and command layouts must agree)."""
+        return bool(self.needs - {"target-rand"})
 
 
 class RobotOptions(BaseModel):
@@ -520,6 +617,14 @@ class Study(BaseModel):
     target: TargetOptions = Field(default_factory=TargetOptions)
     executor: ExecutorOptions = Field(default_factory=ExecutorOptions)
     output: Path = Field(Path("results/study"), description="results directory")
+    calibration: CalibrationConfig | None = Field(
+        None,
+        description="how the calibrated simulator of the SIM-CAL-* / GP-SIM-CAL-PRIOR setups is fitted to "
+        "each (task, seed)'s REAL-RAND episodes: a calibration config (transfer.calibration), inline or "
+        "`config: FILE` (a calibration YAML, relative to the working directory, read in: the hash covers "
+        "its values, not the path) with inline entries overriding the file's. Its source is the study's "
+        "source and its robot the study's robot; search.seed is combined with the study seed and task",
+    )
 
     @field_validator("tasks", mode="before")
     @classmethod
@@ -583,6 +688,25 @@ class Study(BaseModel):
             raise ValueError("output must name a results directory (got an empty path)")
         return value
 
+    @field_validator("calibration", mode="before")
+    @classmethod
+    def _calibration_file(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            value = {"config": value}
+        if not isinstance(value, dict) or "config" not in value:
+            return value
+        from transfer.calibration import load_calibration_config
+
+        rest = {k: v for k, v in value.items() if k != "config"}
+        path = value["config"]
+        if not isinstance(path, str) or not path.strip():
+            raise ValueError(f"config: the path of a calibration YAML (got {path!r})")
+        try:
+            base = load_calibration_config(path).model_dump(mode="json")
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        return _deep_merge(base, rest)
+
     @field_validator("seeds")
     @classmethod
     def _valid_seeds(cls, value: tuple[int, ...]) -> tuple[int, ...]:
@@ -593,6 +717,12 @@ class Study(BaseModel):
         if len(set(value)) != len(value):
             raise ValueError(f"seeds repeat: {list(value)}")
         return value
+
+    @model_validator(mode="after")
+    def _cross_checks(self) -> Study:
+        for problem in transfer_problems(self):
+            raise ValueError(problem)
+        return self
 
     # ------------------------------------------------------------------ identity
 
@@ -621,6 +751,14 @@ class Study(BaseModel):
             data["learning"]["policy"].pop("ignored_states", None)
         if data["learning"]["policy"].get("bias_scale") == 0.0:
             data["learning"]["policy"].pop("bias_scale", None)
+        for setup in data["setups"]:  # the prior mean came later: a setup without one keeps its hash
+            if setup.get("prior") is None:
+                setup.pop("prior", None)
+        # the calibration counts only when some setup uses the calibrated simulator, and then only what
+        # decides its result (CalibrationConfig.identity: not its description, not where trials run)
+        calibration = data.pop("calibration", None)
+        if calibration is not None and self.calibration is not None and self.uses_calibration:
+            data["calibration"] = self.calibration.identity()
         return data
 
     def hash(self) -> str:
@@ -631,7 +769,9 @@ class Study(BaseModel):
     def to_yaml(self) -> str:
         """The resolved study as YAML (every default written out); loads back to an equal study."""
         data = self.model_dump(mode="json", by_alias=True)
-        data["setups"] = [f"{s['experience']}/{s['policy']}" for s in data["setups"]]
+        data["setups"] = [s.name for s in self.setups]
+        if data.get("calibration") is None:
+            data.pop("calibration", None)
         return yaml.safe_dump(data, sort_keys=False)
 
     def with_overrides(self, overrides: Mapping[str, Any]) -> Study:
@@ -655,6 +795,144 @@ class Study(BaseModel):
         for s in self.setups:
             out |= s.needs
         return frozenset(out)
+
+    @property
+    def uses_calibration(self) -> bool:
+        """Whether some setup uses the calibrated simulator (see :data:`CALIBRATED_NAMES`)."""
+        return any(s.calibrated for s in self.setups)
+
+    def calibration_config(self, task: int, seed: int) -> CalibrationConfig:
+        """The calibration config of the (task, seed)'s calibration unit: the study's ``calibration`` with
+        the study's source and robot, and a search seed drawn from (its ``search.seed``, study seed, task).
+
+        Raises:
+            ConfigError: the study has no ``calibration``.
+        """
+        if self.calibration is None:
+            raise ConfigError("the study has no calibration section")
+        cal = self.calibration
+        search_seed = int(
+            np.random.SeedSequence([cal.search.seed, int(seed), int(task), 0xCA1]).generate_state(1)[0]
+        )
+        return cal.model_copy(
+            update={
+                "source": cal.source.model_copy(update={"hydro": dict(self.source.hydro)}),
+                "robot": cal.robot.model_copy(
+                    update={
+                        "active_flippers": tuple(self.robot.active_flippers),
+                        "control_period": float(self.robot.command_period),
+                    }
+                ),
+                "search": cal.search.model_copy(update={"seed": search_seed}),
+            }
+        )
+
+
+def _deep_merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` with ``top``'s entries written over it, mappings merged key by key."""
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def source_spaces(study: Study) -> tuple[StateSpace, CommandSpace]:
+    """The state and command spaces of the study's source simulator (calibrated or not), from its options
+    alone (no model is built)."""
+    from sim.robots import robot_spaces
+
+    return robot_spaces(_layout_options(study, dict(study.source.kwargs)))
+
+
+def target_spaces(study: Study) -> tuple[StateSpace, CommandSpace] | None:
+    """The state and command spaces of the study's target when it is a named profile (``None`` for an
+    imported or remote robot: known only once it runs)."""
+    from sim.robots import robot_spaces
+
+    if study.target.import_ is not None or study.target.remote is not None:
+        return None
+    return robot_spaces(_layout_options(study, dict(study.target.overrides)))
+
+
+def _layout_options(study: Study, extra: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "active_flippers": tuple(study.robot.active_flippers),
+        "control_period": study.robot.command_period,
+        **extra,
+    }
+
+
+def layout_difference(
+    source: tuple[StateSpace, CommandSpace], target: tuple[StateSpace, CommandSpace]
+) -> str | None:
+    """How two robots' state and command layouts differ (``None``: they agree): names, angle entries and
+    command names."""
+    (ss, sc), (ts, tc) = source, target
+    out = []
+    if ss.names != ts.names or tuple(ss.angle_indices) != tuple(ts.angle_indices):
+        out.append(f"states {list(ss.names)} (angles {list(ss.angle_indices)}) against the target's "
+                   f"{list(ts.names)} (angles {list(ts.angle_indices)})")
+    if sc.names != tc.names:
+        out.append(f"commands {list(sc.names)} against the target's {list(tc.names)}")
+    return "; ".join(out) or None
+
+
+def transfer_problems(study: Study) -> list[str]:
+    """What makes a study's transfer setups impossible, each message starting with the field it is about:
+    calibrated setups without ``calibration``, a calibration whose source or robot is not the study's or
+    that holds out every REAL-RAND episode, and a simulator whose state or command layout differs from the
+    target's where a setup moves experience, a policy or a prior mean across."""
+    out = []
+    calibrated = [s.name for s in study.setups if s.calibrated]
+    cal = study.calibration
+    if calibrated and cal is None:
+        out.append(
+            f"calibration: setups {calibrated} use the calibrated simulator, which is fitted in the loop to "
+            "each (task, seed)'s REAL-RAND episodes; say how: `calibration: {config: calibrations/six.yaml}` "
+            "(or the calibration config inline)"
+        )
+    if cal is not None and calibrated:
+        if cal.source.hydro and dict(cal.source.hydro) != dict(study.source.hydro):
+            out.append(
+                f"calibration.source.hydro: {dict(cal.source.hydro)} is not the study's source.hydro "
+                f"{dict(study.source.hydro)}; the calibration in the loop starts from the study's source "
+                "simulator: leave calibration.source out"
+            )
+        flippers = cal.robot.active_flippers
+        if flippers is not None and tuple(flippers) != tuple(study.robot.active_flippers):
+            out.append(
+                f"calibration.robot.active_flippers: {list(flippers)} are not the study's robot."
+                f"active_flippers {list(study.robot.active_flippers)}; leave calibration.robot out"
+            )
+        period = cal.robot.control_period
+        if period is not None and float(period) != float(study.robot.command_period):
+            out.append(
+                f"calibration.robot.control_period: {period} s is not the study's robot.command_period "
+                f"{study.robot.command_period} s; leave calibration.robot out"
+            )
+        if cal.held_out >= study.learning.bootstrap_episodes:
+            out.append(
+                f"calibration.held_out: {cal.held_out} of the {study.learning.bootstrap_episodes} REAL-RAND "
+                "episodes (learning.bootstrap_episodes) leaves none to fit; give held_out < "
+                f"{study.learning.bootstrap_episodes}"
+            )
+    crossing = [(i, s) for i, s in enumerate(study.setups) if s.uses_simulator]
+    target = target_spaces(study) if crossing else None
+    if target is not None:
+        diff = layout_difference(source_spaces(study), target)
+        if diff is not None:
+            i, first = crossing[0]
+            names = [s.name for _, s in crossing]
+            out.append(
+                f"setups[{i}]: {first.name} (and every setup in {names}) moves simulator experience, a "
+                f"policy or a prior mean to the target, but the source simulator has {diff}. Give "
+                "source.kwargs and target.overrides the same encoders_in_state / phases_in_state / "
+                "velocity_in_state, or use REAL-RAND/RAND only"
+            )
+    return out
 
 
 # ---------------------------------------------------------------------- helpers for validators
@@ -739,6 +1017,17 @@ def _line_marks(node: yaml.Node, path: tuple[Any, ...] = (), out: dict | None = 
     return out
 
 
+_NAMED_FIELD = re.compile(r"^([a-z_]+(?:\[\d+\]|\.[a-z_]+)*): ")
+
+
+def _parse_loc(dotted: str) -> tuple[Any, ...]:
+    """``"setups[2].policy"`` -> ``("setups", 2, "policy")`` (the inverse of :func:`_format_loc`)."""
+    out: list[Any] = []
+    for name, index in re.findall(r"([a-z_]+)|\[(\d+)\]", dotted):
+        out.append(int(index) if index else name)
+    return tuple(out)
+
+
 def _format_loc(loc: Sequence[Any]) -> str:
     text = ""
     for part in loc:
@@ -788,10 +1077,14 @@ def _validation_message(
     lines = []
     for err in exc.errors():
         loc = _strip_loc(tuple(err["loc"]))
-        dotted = _format_loc(loc)
         msg = err["msg"]
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, ") :]
+        named = _NAMED_FIELD.match(msg) if not loc else None
+        if named:  # a study-wide check names the field it is about: point there
+            loc = _parse_loc(named.group(1))
+            msg = msg[named.end() :]
+        dotted = _format_loc(loc)
         if err["type"] == "extra_forbidden":
             model = _model_at(loc)
             valid = ", ".join(_field_names(model)) if model else "?"

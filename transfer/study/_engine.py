@@ -202,10 +202,21 @@ def run_study(
 
 
 def _check_remote(study: Study) -> None:
+    from transfer.study._config import layout_difference, source_spaces
     from transfer.study._worker import build_target_robot
 
     robot = build_target_robot(study, client=f"{study.hash()}/check")
-    robot.close()
+    try:
+        spaces = (robot.state_space, robot.command_space)
+    finally:
+        robot.close()
+    crossing = [s.name for s in study.setups if s.uses_simulator]
+    diff = layout_difference(source_spaces(study), spaces) if crossing else None
+    if diff is not None:
+        raise ConfigError(
+            f"setups {crossing} move simulator experience, a policy or a prior mean to the remote target, "
+            f"but the source simulator has {diff}; nothing was written"
+        )
 
 
 def _remote_log(study: Study) -> list[dict[str, Any]]:

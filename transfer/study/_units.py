@@ -2,21 +2,32 @@
 
 A study is cut into units, each run once, in dependency order, on any executor:
 
-=================  ======================================================  ===========================
-unit kind          what it does                                            needs
-=================  ======================================================  ===========================
-``target-rand``    J random-command episodes on the target (REAL-RAND)     -
-``source-rand``    J random-command episodes on the simulator (SIM-RAND)   -
-``sim-from-sim``   PILCO in the simulator from SIM-RAND, ``sim_iterations``  ``source-rand``
+=================  ==========================================================  =========================
+unit kind          what it does                                                needs
+=================  ==========================================================  =========================
+``target-rand``    J random-command episodes on the target (REAL-RAND)         -
+``source-rand``    J random-command episodes on the simulator (SIM-RAND)       -
+``sim-from-sim``   PILCO in the simulator from SIM-RAND, ``sim_iterations``    ``source-rand``
                    iterations: gives SIM-FROM-SIM and SIM-ALL
-``sim-from-real``  PILCO in the simulator from REAL-RAND, ``sim_iterations``  ``target-rand``
-                   iterations: gives SIM-FROM-REAL and MIXED-ALL
-``target``         PILCO on the target for one setup, ``target_iterations``  what the setup uses
-=================  ======================================================  ===========================
+``sim-from-real``  PILCO in the simulator from REAL-RAND: gives SIM-FROM-REAL  ``target-rand``
+                   and MIXED-ALL
+``calibration``    the source simulator's HydroParams fitted to the REAL-RAND  ``target-rand``
+                   episodes (``transfer.calibration``; ``calibrated.yaml``)
+``cal-rand``       J random-command episodes on the calibrated simulator       ``calibration``
+                   (SIM-CAL-RAND)
+``cal-from-sim``   PILCO in the calibrated simulator from SIM-CAL-RAND: gives  ``cal-rand``,
+                   SIM-CAL-FROM-SIM and SIM-CAL-ALL                            ``calibration``
+``cal-from-real``  PILCO in the calibrated simulator from REAL-RAND: gives     ``target-rand``,
+                   SIM-CAL-FROM-REAL and MIXED-CAL-ALL                         ``calibration``
+``prior-sim``      a GP fitted to ``sim-from-sim``'s experience (GP-SIM-PRIOR)  ``sim-from-sim``
+``prior-cal``      a GP fitted to ``cal-from-sim``'s experience                ``cal-from-sim``
+                   (GP-SIM-CAL-PRIOR)
+``target``         PILCO on the target for one setup, ``target_iterations``    what the setup uses
+=================  ==========================================================  =========================
 
-There is one unit of each shared kind per (task, seed), made only if some setup needs it, and shared by
-every setup that does: a simulated run is never repeated per setup. A ``target`` unit exists per
-(setup, task, seed).
+There is one unit of each shared kind per (task, seed), made only if some setup needs it (directly or
+through another shared unit), and shared by every setup that does: a simulated run, a calibration or a
+prior is never repeated per setup. A ``target`` unit exists per (setup, task, seed).
 
 Iteration numbering in a ``target`` unit: iteration ``k >= 1`` is the ``k``-th target episode whose
 policy was optimised on the target's GP model. A setup whose initial policy is not random first runs that
@@ -25,6 +36,9 @@ random bootstrap episodes are the seed experience, not iterations.)
 
 Seeds: every unit's learner seed is derived from (study seed, task, unit kind) only, so all setups of one
 (task, seed) share their random episodes and their learner seed: comparisons between setups are paired.
+A run on the calibrated simulator has the seed of its uncalibrated twin (``cal-rand`` that of
+``source-rand``, ``cal-from-sim`` that of ``sim-from-sim``, ``cal-from-real`` that of ``sim-from-real``):
+they draw the same random commands and episode seeds and differ only in the simulator's parameters.
 """
 
 from __future__ import annotations
@@ -35,9 +49,40 @@ import numpy as np
 
 from transfer.study._config import Setup, Study
 
-SHARED_KINDS: tuple[str, ...] = ("target-rand", "source-rand", "sim-from-sim", "sim-from-real")
-_KIND_CODE = {"target-rand": 1, "source-rand": 2, "sim-from-sim": 3, "sim-from-real": 4, "target": 5}
-_DEPS = {"sim-from-sim": ("source-rand",), "sim-from-real": ("target-rand",)}
+SHARED_KINDS: tuple[str, ...] = (
+    "target-rand", "source-rand", "sim-from-sim", "sim-from-real",
+    "calibration", "cal-rand", "cal-from-sim", "cal-from-real", "prior-sim", "prior-cal",
+)
+"""The shared unit kinds, in dependency order."""
+
+RANDOM_KINDS = frozenset({"target-rand", "source-rand", "cal-rand"})
+"""Units of J random-command episodes."""
+
+SIM_RUN_KINDS = frozenset({"sim-from-sim", "sim-from-real", "cal-from-sim", "cal-from-real"})
+"""Learning runs in a simulator (source or calibrated): each hands a policy and its experience on."""
+
+CALIBRATED_KINDS = frozenset({"cal-rand", "cal-from-sim", "cal-from-real"})
+"""Units that run on the calibrated simulator."""
+
+PRIOR_KINDS = frozenset({"prior-sim", "prior-cal"})
+"""Units that fit a GP prior mean to a simulated run's experience."""
+
+_KIND_CODE = {
+    "target-rand": 1, "source-rand": 2, "sim-from-sim": 3, "sim-from-real": 4, "target": 5,
+    # a calibrated run shares its uncalibrated twin's seed (module docstring)
+    "cal-rand": 2, "cal-from-sim": 3, "cal-from-real": 4,
+    "calibration": 6, "prior-sim": 7, "prior-cal": 7,
+}
+_DEPS = {
+    "sim-from-sim": ("source-rand",),
+    "sim-from-real": ("target-rand",),
+    "calibration": ("target-rand",),
+    "cal-rand": ("calibration",),
+    "cal-from-sim": ("calibration", "cal-rand"),
+    "cal-from-real": ("target-rand", "calibration"),
+    "prior-sim": ("sim-from-sim",),
+    "prior-cal": ("cal-from-sim",),
+}
 
 
 @dataclass(frozen=True)
@@ -45,7 +90,7 @@ class Unit:
     """One work unit.
 
     Args:
-        kind: ``target-rand``, ``source-rand``, ``sim-from-sim``, ``sim-from-real`` or ``target``.
+        kind: one of :data:`SHARED_KINDS` or ``target``.
         task: task number.
         seed: the study seed.
         setup: the transfer setup (``target`` units only).
@@ -68,7 +113,8 @@ class Unit:
         if self.kind == "target":
             assert self.setup is not None
             return tuple(Unit(k, self.task, self.seed).id for k in SHARED_KINDS if k in self.setup.needs)
-        return tuple(Unit(k, self.task, self.seed).id for k in _DEPS.get(self.kind, ()))
+        deps = _DEPS.get(self.kind, ())
+        return tuple(Unit(k, self.task, self.seed).id for k in SHARED_KINDS if k in deps)
 
     @property
     def uses_target(self) -> bool:
@@ -76,11 +122,14 @@ class Unit:
         return self.kind in ("target-rand", "target")
 
     def planned_iterations(self, study: Study) -> int:
-        """Iterations (episodes for ``*-rand``) the unit will record when finished."""
-        if self.kind.endswith("-rand"):
+        """Iterations (episodes for ``*-rand``; one step for a calibration or a prior) the unit will record
+        when finished."""
+        if self.kind in RANDOM_KINDS:
             return study.learning.bootstrap_episodes
-        if self.kind.startswith("sim-"):
+        if self.kind in SIM_RUN_KINDS:
             return study.learning.sim_iterations
+        if self.kind == "calibration" or self.kind in PRIOR_KINDS:
+            return 1
         assert self.setup is not None
         return study.learning.target_iterations + (0 if self.setup.policy == "RAND" else 1)
 
@@ -114,12 +163,11 @@ def plan_units(study: Study) -> list[Unit]:
     Returns:
         Units such that every unit's dependencies come before it.
     """
-    needed = study.sim_runs_needed
-    # sim-from-real needs target-rand even when no setup seeds from REAL-RAND directly.
-    if "sim-from-real" in needed:
-        needed = needed | {"target-rand"}
-    if "sim-from-sim" in needed:
-        needed = needed | {"source-rand"}
+    needed = set(study.sim_runs_needed)
+    # and what those read in turn (sim-from-real needs target-rand even when no setup seeds from it)
+    for kind in reversed(SHARED_KINDS):
+        if kind in needed:
+            needed |= set(_DEPS.get(kind, ()))
     units: list[Unit] = []
     for kind in SHARED_KINDS:
         if kind in needed:

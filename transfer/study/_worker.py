@@ -31,7 +31,13 @@ from transfer.study._store import (
     write_parquet,
     write_text,
 )
-from transfer.study._units import Unit
+from transfer.study._units import (
+    CALIBRATED_KINDS,
+    PRIOR_KINDS,
+    RANDOM_KINDS,
+    SIM_RUN_KINDS,
+    Unit,
+)
 
 RECORD_COLUMNS = (
     "unit",
@@ -57,15 +63,41 @@ RECORD_COLUMNS = (
 # ---------------------------------------------------------------------- robots, losses, learners
 
 
-def build_source_robot(study: Study) -> Robot:
-    """The source simulator with the study's ``source`` options."""
+def build_source_robot(study: Study, hydro: dict[str, float] | None = None) -> Robot:
+    """The source simulator with the study's ``source`` options.
+
+    Args:
+        study: the study.
+        hydro: HydroParams entries in place of ``source.hydro`` (a calibrated simulator's:
+            :func:`calibrated_hydro`); None: the study's source.
+    """
     from sim.robots import make_source_robot
 
     return make_source_robot(
-        hydro_overrides=dict(study.source.hydro),
+        hydro_overrides=dict(study.source.hydro if hydro is None else hydro),
         **_robot_fields(study),
         **dict(study.source.kwargs),
     )
+
+
+CALIBRATION_FOLDER = "calibration"
+"""The calibration directory inside a ``calibration`` unit's folder (``transfer.calibration`` layout)."""
+
+
+def calibrated_hydro(store: ResultsStore, task: int, seed: int) -> dict[str, float]:
+    """The calibrated simulator's HydroParams entries of (task, seed): its calibration unit's
+    ``calibrated.yaml``.
+
+    Raises:
+        ConfigError: the calibration unit has not finished.
+    """
+    from transfer.calibration import CALIBRATED_FILE, read_calibrated
+
+    unit = Unit("calibration", task, seed)
+    path = store.unit_dir(unit.id) / CALIBRATION_FOLDER / CALIBRATED_FILE
+    if not store.is_done(unit.id) or not path.exists():
+        raise ConfigError(f"input {path} is missing (unit {unit.id} did not finish)")
+    return read_calibrated(path)
 
 
 def build_target_robot(study: Study, client: str = "study", task: int | None = None) -> Robot:
@@ -164,8 +196,9 @@ def make_learner(robot: Robot, task: Any, study: Study, seed: int, **kwargs: Any
     return PILCOLearner(robot, loss, config=learner_config(study, task.number), seed=seed, **kwargs)
 
 
-def load_learner(path: Path, robot: Robot) -> Any:
-    """A learner checkpoint (``learner.ckpt``) on ``robot``.
+def load_learner(path: Path, robot: Robot, prior_mean: Any = None) -> Any:
+    """A learner checkpoint (``learner.ckpt``) on ``robot`` (``prior_mean``: the run's GP prior mean, which
+    a checkpoint does not hold).
 
     Raises:
         ResultsError: the checkpoint cannot be read (naming it and how to recover).
@@ -173,7 +206,7 @@ def load_learner(path: Path, robot: Robot) -> Any:
     from transfer.pilco import PILCOLearner
 
     try:
-        return PILCOLearner.load(path, robot)
+        return PILCOLearner.load(path, robot, prior_mean=prior_mean)
     except (ConfigError, MemoryError):
         raise
     except Exception as exc:  # a damaged file fails inside torch or pickle in many ways
@@ -255,8 +288,12 @@ def run_unit(unit_data: dict[str, Any], study_data: dict[str, Any], root: str, c
     started = time.time()
     handler = _unit_log(folder / "unit.log")
     try:
-        if unit.kind.endswith("-rand"):
+        if unit.kind in RANDOM_KINDS:
             summary = _random_unit(unit, study, store, channel)
+        elif unit.kind == "calibration":
+            summary = _calibration_unit(unit, study, store)
+        elif unit.kind in PRIOR_KINDS:
+            summary = _prior_unit(unit, study, store)
         else:
             summary = _learning_unit(unit, study, store, channel)
     except BaseException:
@@ -287,9 +324,11 @@ def _unit_log(path: Path) -> logging.Handler:
     return handler
 
 
-def _robot_for(unit: Unit, study: Study, channel: Any) -> Robot:
+def _robot_for(unit: Unit, study: Study, channel: Any, store: ResultsStore) -> Robot:
     if unit.kind in ("source-rand", "sim-from-sim", "sim-from-real"):
         return build_source_robot(study)
+    if unit.kind in CALIBRATED_KINDS:
+        return build_source_robot(study, hydro=calibrated_hydro(store, unit.task, unit.seed))
     if channel is not None:
         from transfer.study._robot import QueuedRobot
 
@@ -340,7 +379,7 @@ def _random_unit(unit: Unit, study: Study, store: ResultsStore, channel: Any) ->
     from sim.tasks import get_task
 
     task = get_task(unit.task)
-    robot = _robot_for(unit, study, channel)
+    robot = _robot_for(unit, study, channel, store)
     folder = store.unit_dir(unit.id)
     try:
         learner = make_learner(robot, task, study, unit.learner_seed())
@@ -381,17 +420,39 @@ def _seed_experience(unit: Unit, store: ResultsStore) -> list[Any]:
             raise ConfigError(f"{unit.id}: input {path} is missing (unit {dep.id} did not finish)")
         return read_episodes(path)
 
-    if unit.kind == "sim-from-sim":
-        return from_unit("source-rand", "episodes.parquet")
-    if unit.kind == "sim-from-real":
-        return from_unit("target-rand", "episodes.parquet")
+    sim_seed = {"sim-from-sim": "source-rand", "sim-from-real": "target-rand", "cal-from-sim": "cal-rand",
+                "cal-from-real": "target-rand"}
+    if unit.kind in sim_seed:
+        return from_unit(sim_seed[unit.kind], "episodes.parquet")
     assert unit.setup is not None
-    return {
-        "REAL-RAND": lambda: from_unit("target-rand", "episodes.parquet"),
-        "SIM-RAND": lambda: from_unit("source-rand", "episodes.parquet"),
-        "SIM-ALL": lambda: from_unit("sim-from-sim", "experience.parquet"),
-        "MIXED-ALL": lambda: from_unit("sim-from-real", "experience.parquet"),
-    }[unit.setup.experience]()
+    kind, name = _EXPERIENCE_SOURCE[unit.setup.experience]
+    return from_unit(kind, name)
+
+
+_EXPERIENCE_SOURCE = {
+    "REAL-RAND": ("target-rand", "episodes.parquet"),
+    "SIM-RAND": ("source-rand", "episodes.parquet"),
+    "SIM-ALL": ("sim-from-sim", "experience.parquet"),
+    "MIXED-ALL": ("sim-from-real", "experience.parquet"),
+    "SIM-CAL-RAND": ("cal-rand", "episodes.parquet"),
+    "SIM-CAL-ALL": ("cal-from-sim", "experience.parquet"),
+    "MIXED-CAL-ALL": ("cal-from-real", "experience.parquet"),
+}
+"""Seed experience -> (the shared unit that holds it, its file)."""
+
+_POLICY_SOURCE = {
+    "SIM-FROM-SIM": "sim-from-sim",
+    "SIM-FROM-REAL": "sim-from-real",
+    "SIM-CAL-FROM-SIM": "cal-from-sim",
+    "SIM-CAL-FROM-REAL": "cal-from-real",
+}
+"""Initial policy -> the simulated run whose ``policy.json`` it is."""
+
+_PRIOR_SOURCE = {"GP-SIM-PRIOR": "prior-sim", "GP-SIM-CAL-PRIOR": "prior-cal"}
+"""Prior mean -> the unit whose ``prior.json`` it is."""
+
+_PRIOR_DATA = {"prior-sim": "sim-from-sim", "prior-cal": "cal-from-sim"}
+"""Prior unit -> the simulated run whose experience it is fitted to."""
 
 
 def _initial_policy(unit: Unit, store: ResultsStore) -> Any:
@@ -400,7 +461,7 @@ def _initial_policy(unit: Unit, store: ResultsStore) -> Any:
         return None
     from transfer.pilco import BasePolicy
 
-    kind = {"SIM-FROM-SIM": "sim-from-sim", "SIM-FROM-REAL": "sim-from-real"}[unit.setup.policy]
+    kind = _POLICY_SOURCE[unit.setup.policy]
     path = store.unit_dir(Unit(kind, unit.task, unit.seed).id) / "policy.json"
     if not path.exists():
         raise ConfigError(f"{unit.id}: initial policy {path} is missing")
@@ -421,6 +482,82 @@ def _record_row(unit: Unit, rec: Any, phase: str, episode_seconds: float) -> dic
     }
 
 
+def _calibration_unit(unit: Unit, study: Study, store: ResultsStore) -> dict:
+    """Fit the source simulator to the (task, seed)'s REAL-RAND episodes (``transfer.calibration``): the
+    calibration directory ``calibration/`` in the unit's folder, whose SQLite storage a killed unit resumes
+    from (its trials are seeded and batched, so the result is the uninterrupted run's)."""
+    from transfer.calibration import calibrate
+
+    logs = store.unit_dir(Unit("target-rand", unit.task, unit.seed).id) / "episodes.parquet"
+    if not logs.exists():
+        raise ConfigError(f"{unit.id}: input {logs} is missing (its REAL-RAND unit did not finish)")
+    config = study.calibration_config(unit.task, unit.seed)
+    result = calibrate([logs], config, store.unit_dir(unit.id) / CALIBRATION_FOLDER)
+    store.write_progress(unit.id, 1, 1)
+    summary = result.summary
+    return {
+        "trials": int(summary["trials"]),
+        "estimate": dict(summary["estimate"]),
+        "heldout_before": float(summary["heldout_before"]),
+        "heldout_after": float(summary["heldout_after"]),
+        "warnings": list(summary["warnings"]),
+    }
+
+
+PRIOR_FILE = "prior.json"
+"""A prior unit's fitted GP (``GPDynamicsModel.to_dict``), what its target units load as their prior."""
+
+
+def _prior_unit(unit: Unit, study: Study, store: ResultsStore) -> dict:
+    """Fit a GP to a simulated run's experience, with the study's GP options (the target model's), seeded;
+    written as ``prior.json`` (float64 round trips exactly through JSON), so every target unit that uses it,
+    fresh or resumed, has the very same prior mean."""
+    from dynamics_models import GPDynamicsModel
+
+    run = Unit(_PRIOR_DATA[unit.kind], unit.task, unit.seed)
+    path = store.unit_dir(run.id) / "experience.parquet"
+    if not store.is_done(run.id) or not path.exists():
+        raise ConfigError(f"{unit.id}: input {path} is missing (unit {run.id} did not finish)")
+    episodes = read_episodes(path)
+    robot = _robot_for(run, study, None, store)
+    try:
+        space, command_dim = robot.state_space, robot.command_space.dim
+    finally:
+        robot.close()
+    options = dict(learner_config(study, unit.task).gp_options)
+    t0 = time.time()
+    model = GPDynamicsModel(space, command_dim, **options, seed=unit.learner_seed(), name=f"{unit.id} prior")
+    model.fit(episodes)
+    fit_seconds = time.time() - t0
+    write_json(store.unit_dir(unit.id) / PRIOR_FILE, model.to_dict())
+    store.write_progress(unit.id, 1, 1)
+    return {"n_data": int(sum(ep.length for ep in episodes)), "fit_seconds": fit_seconds, "data": run.id}
+
+
+def _prior_mean(unit: Unit, store: ResultsStore, robot: Robot) -> Any:
+    """A target unit's GP prior mean (its prior unit's ``prior.json``), checked against the target's
+    layout; ``None`` for a setup without one."""
+    if unit.kind != "target" or unit.setup is None or unit.setup.prior is None:
+        return None
+    from dynamics_models import GPDynamicsModel
+
+    source = Unit(_PRIOR_SOURCE[unit.setup.prior], unit.task, unit.seed)
+    path = store.unit_dir(source.id) / PRIOR_FILE
+    if not store.is_done(source.id) or not path.exists():
+        raise ConfigError(f"{unit.id}: input {path} is missing (unit {source.id} did not finish)")
+    prior = GPDynamicsModel.from_dict(read_json(path))
+    space = robot.state_space
+    if prior.state_space != space or prior.command_dim != robot.command_space.dim:
+        raise ConfigError(
+            f"{unit.id}: the prior mean {unit.setup.prior} ({path}) models states "
+            f"{list(prior.state_space.names)} (angles {list(prior.state_space.angle_indices)}) and "
+            f"{prior.command_dim} commands; the target has states {list(space.names)} (angles "
+            f"{list(space.angle_indices)}) and {robot.command_space.dim} commands "
+            f"{list(robot.command_space.names)}: a prior mean needs the target's state and command layout"
+        )
+    return prior
+
+
 def _learning_unit(unit: Unit, study: Study, store: ResultsStore, channel: Any) -> dict:
     """A learning run (simulated, or on the target for one setup), checkpointed after every iteration."""
     from sim.tasks import get_task
@@ -430,12 +567,13 @@ def _learning_unit(unit: Unit, study: Study, store: ResultsStore, channel: Any) 
     ckpt = folder / "learner.ckpt"
     planned = unit.planned_iterations(study)
     n_learn = study.learning.target_iterations if unit.kind == "target" else study.learning.sim_iterations
-    robot = _robot_for(unit, study, channel)
+    robot = _robot_for(unit, study, channel, store)
     try:
         meta_path = folder / "timing.json"
         timing: dict[str, float] = read_json(meta_path) if meta_path.exists() and ckpt.exists() else {}
+        prior = _prior_mean(unit, store, robot)  # rebuilt from its file: the same on every (re)start
         if ckpt.exists():
-            learner = load_learner(ckpt, robot)
+            learner = load_learner(ckpt, robot, prior_mean=prior)
         else:
             learner = make_learner(
                 robot,
@@ -444,6 +582,7 @@ def _learning_unit(unit: Unit, study: Study, store: ResultsStore, channel: Any) 
                 unit.learner_seed(),
                 initial_experience=_seed_experience(unit, store),
                 initial_policy=_initial_policy(unit, store),
+                prior_mean=prior,
             )
             if unit.kind == "target" and unit.setup is not None and unit.setup.policy != "RAND":
                 t0 = time.time()
@@ -456,7 +595,7 @@ def _learning_unit(unit: Unit, study: Study, store: ResultsStore, channel: Any) 
             rec = learner.iterate()
             timing[str(int(rec.iteration))] = time.time() - t0 - rec.fit_seconds - rec.optimise_seconds
             _checkpoint(unit, learner, robot, store, timing, planned)
-        if unit.kind.startswith("sim-"):
+        if unit.kind in SIM_RUN_KINDS:
             _hand_over_policy(unit, learner, store, study.learning.sim_policy)
         write_episodes(
             folder / "experience.parquet",
