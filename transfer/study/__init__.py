@@ -23,12 +23,20 @@ simulated run from SIM-RAND), ``MIXED-ALL`` (REAL-RAND plus the trace of the sim
 from it); initial policy ``RAND``, ``SIM-FROM-SIM`` (the simulated run from SIM-RAND), ``SIM-FROM-REAL``
 (the simulated run from REAL-RAND). The two simulated runs per (task, seed) are computed once and shared
 by every setup.
+
+Beyond the paper (``docs/beyond-table1.md``): the same sources drawn from the *calibrated* simulator
+(``SIM-CAL-RAND``, ``SIM-CAL-ALL``, ``MIXED-CAL-ALL``, ``SIM-CAL-FROM-SIM``, ``SIM-CAL-FROM-REAL``; the
+source fitted in the loop to each (task, seed)'s REAL-RAND episodes, per the study's ``calibration``), and
+a prior mean of the target's dynamics GP fitted to a simulator's experience, named as a third part
+(``REAL-RAND/RAND/GP-SIM-PRIOR``, ``.../GP-SIM-CAL-PRIOR``). The names are tabled in
+``transfer.study._config``; calibrations and priors are shared units too.
 """
 
 from transfer.study._config import (
     EXPERIENCES,
     INITIAL_POLICIES,
     PAPER_SETUPS,
+    PRIOR_MEANS,
     Setup,
     Study,
     load_study,
@@ -45,6 +53,7 @@ __all__ = [
     "EXPERIENCES",
     "INITIAL_POLICIES",
     "PAPER_SETUPS",
+    "PRIOR_MEANS",
     "Executor",
     "ProcessExecutor",
     "RayExecutor",

@@ -17,7 +17,10 @@ Layout (``RESULTS`` is the study's ``output``)::
         predictions/iter_KKK.parquet  what the search predicted for it: step, entry, mean, sd
         policies/iter_KKK.json   the policy that produced iteration K's episode
         gp/iter_KKK.json    the GP iteration K's policy was optimised on (data and hyperparameters)
-        policy.json         the policy a simulated run hands to the target (SIM-FROM-*)
+        policy.json         the policy a simulated run hands to the target (SIM-FROM-*, SIM-CAL-FROM-*)
+        calibration/        calibration units: the calibration directory (transfer.calibration layout:
+                            calibration.db, calibrated.yaml, report.md, ...)
+        prior.json          prior units: the GP fitted to a simulated run's experience (GP-SIM-*-PRIOR)
         handover.json       which iteration's policy policy.json is (``learning.sim_policy``)
         learner.ckpt        the learner after its last finished iteration (resume point)
         timing.json         wall seconds of each iteration's robot episode
