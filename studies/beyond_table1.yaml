@@ -18,8 +18,9 @@
 # (results/table1-reduced: 24 target and 8 simulated runs, at 30 L-BFGS iterations) took 91 min on 2
 # cores; at that budget this study's 360 learning runs would take about 17 hours on 2 cores, and at this
 # file's budget (100 L-BFGS iterations per search) several times that: days of CPU. A prior-mean run's
-# search propagates through two GPs and costs about twice a plain run's. One calibration (300 CMA-ES trials
-# on four 20 s episodes) is a few minutes on one core. Run it on a cluster: --executor ray --workers N.
+# search propagates through two GPs (not timed; by its RBF centres about twice a plain run's). One
+# calibration (300 CMA-ES trials on four 20 s episodes) took 118 s on one core of a 2-core Intel Xeon
+# (measured once), about 40 core-minutes for all 20. Run it on a cluster: --executor ray --workers N.
 # Killed, it resumes with `swimgait run --resume DIR`.
 name: beyond_table1
 description: Calibrated-simulator and prior-mean transfer beside the paper's six setups.
