@@ -13,8 +13,9 @@ Public entry points: :func:`calibrate`, :func:`load_calibration_config` / :func:
 ``calibrated.yaml``, what a study's ``source.hydro`` may name).
 """
 
+from typing import Any
+
 from transfer.calibration._calibrated import read_calibrated
-from transfer.calibration._collect import collect_logs
 from transfer.calibration._config import (
     CalibrationConfig,
     ParameterRange,
@@ -22,8 +23,26 @@ from transfer.calibration._config import (
     load_calibration_config,
 )
 from transfer.calibration._directory import CalibrationDirError
-from transfer.calibration._report import CALIBRATED_FILE, parameter_table
-from transfer.calibration._run import CalibrationResult, build_problem, calibrate
+
+# the search, collection and report pull in optuna, the simulator and plotting: imported on first use, so
+# that reading a study's calibration section (transfer.study) costs none of it
+_LAZY = {
+    "collect_logs": "transfer.calibration._collect",
+    "CALIBRATED_FILE": "transfer.calibration._report",
+    "parameter_table": "transfer.calibration._report",
+    "CalibrationResult": "transfer.calibration._run",
+    "build_problem": "transfer.calibration._run",
+    "calibrate": "transfer.calibration._run",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "CALIBRATED_FILE",
