@@ -186,8 +186,8 @@ def main() -> None:
         .agg(within3=lambda s: float((s <= 3).mean()), median="median", factor=needed_factor)
         .unstack("angle")
     )
-    with pd.option_context("display.width", 160, "display.precision", 2):
-        print(table)
+    with pd.option_context("display.width", 200, "display.precision", 2, "display.max_columns", 20):
+        print(table.to_string())
         print("\nper task (process noise: all + held-out deficit):")
         sub = rows[rows["variant"] == "process noise: all + held-out deficit"]
         print(sub.groupby(["task", "angle"])["max_abs_z"].apply(lambda s: float((s <= 3).mean())).unstack())

@@ -14,7 +14,7 @@ A run "learned" its task when its last iteration's episode meets the task's crit
 within 30 % over the second half) and the mean loss of its last three iterations is at most half of its
 random episodes' mean.
 
-    python bench/seven_tasks.py [--seeds 12 | --seeds 8-11] [--tasks 1 2 3 4 5 6 7] [--robots source real]
+    python bench/seven_tasks.py [--seeds 12 | --seeds 4-15] [--tasks 1 2 3 4 5 6 7] [--robots source real]
     nohup python bench/seven_tasks.py > seven_tasks.log 2>&1 &      # in the background; resumable
 """
 
@@ -50,7 +50,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--seeds", default="12", help="seeds per task: N (0..N-1) or A-B (A..B)")
+    parser.add_argument(
+        "--seeds", default=None, help="seeds per task: N (0..N-1) or A-B (A..B); default: the study's (4-15)"
+    )
     parser.add_argument("--tasks", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6, 7])
     parser.add_argument("--robots", nargs="+", default=["source", "real"], choices=sorted(PROFILE))
     parser.add_argument("--workers", type=int, default=2, help="learning runs at once")
@@ -61,10 +63,11 @@ def main() -> None:
     from transfer.study import parse_override
 
     extra = dict(parse_override(s) for s in args.sets)
-    if "-" in args.seeds:
+    seeds: int | list[int] | None = None
+    if args.seeds is not None and "-" in args.seeds:
         first, last = (int(v) for v in args.seeds.split("-"))
-        seeds: int | list[int] = list(range(first, last + 1))
-    else:
+        seeds = list(range(first, last + 1))
+    elif args.seeds is not None:
         seeds = int(args.seeds)
     tables = []
     successes = []
@@ -75,7 +78,7 @@ def main() -> None:
             ROOT / "studies" / "seven_tasks.yaml",
             overrides={
                 "output": str(out),
-                "seeds": seeds,
+                **({} if seeds is None else {"seeds": seeds}),
                 "tasks": args.tasks,
                 "executor.workers": args.workers,
                 "target.profile": PROFILE[robot],

@@ -1,21 +1,27 @@
 # All seven tasks learned tabula rasa with the two back flippers, as the paper claims (issue 18):
 # 5 random episodes, then 10 learning iterations, each task with its own episode length (20 s; 30 s for
-# task 7), 12 seeds per task. The target here is the source simulator itself (profile "identical");
-# `bench/seven_tasks.py` also runs it on the default "real" target and writes the pass rates.
+# task 7), 12 seeds per task: seeds 4-15, because the learner settings below were chosen on seeds 0-3
+# (docs/seven-tasks.md), so the pass rates are judged on seeds they were not chosen on. The target here is
+# the source simulator itself (profile "identical"); `bench/seven_tasks.py` also runs it on the default
+# "real" target and writes the pass rates. The swimmer's settings beyond pilcoV0.9's defaults: the GP's
+# noise as process noise on every entry plus the over-confidence measured on held-out episodes (the
+# model's calibration), and two extra optimiser starts per iteration (seeds stuck on a plateau).
 #
 #   python bench/seven_tasks.py            # both robots, resumable, CSV + figure under results/seven-tasks/
 name: seven-tasks
 description: Tabula rasa learning of the paper's seven tasks; pass rates of each task's criterion.
 tasks: [1, 2, 3, 4, 5, 6, 7]
 setups: [REAL-RAND/RAND]
-seeds: 12
+seeds: [4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15]
 robot:
   episode_length: task
 learning:
   bootstrap_episodes: 5
   target_iterations: 10
   policy: {n_basis: 10}
-  optimiser: {max_iterations: 20, max_seconds: 1800}
+  optimiser: {max_iterations: 20, restarts: 2, max_seconds: 1800}
+  process_noise: true
+  held_out_process_noise: true
 target:
   profile: identical
 executor:
