@@ -257,6 +257,17 @@ def bootstrap_ci(
     return float(np.quantile(means, alpha)), float(np.quantile(means, 1.0 - alpha))
 
 
+def _paired(scores: pd.DataFrame, baseline: str) -> list[tuple[str, pd.DataFrame]]:
+    """Per setup (in order of appearance): its scores ``x`` beside ``baseline``'s ``y`` on the same
+    (task, seed), pairs with a missing side dropped (empty when there is none)."""
+    base = scores[scores["setup"] == baseline].set_index(["task", "seed"])["score"]
+    out = []
+    for setup, grp in scores.groupby("setup", sort=False):
+        mine = grp.set_index(["task", "seed"])["score"]
+        out.append((setup, pd.concat([mine.rename("x"), base.rename("y")], axis=1, join="inner").dropna()))
+    return out
+
+
 def probability_of_improvement(
     scores: pd.DataFrame,
     baseline: str,
@@ -279,11 +290,8 @@ def probability_of_improvement(
         baseline or the setup has no paired run.
     """
     rows = []
-    base = scores[scores["setup"] == baseline].set_index(["task", "seed"])["score"]
-    for setup, grp in scores.groupby("setup", sort=False):
-        mine = grp.set_index(["task", "seed"])["score"]
-        joined = pd.concat([mine.rename("x"), base.rename("y")], axis=1, join="inner").dropna()
-        if joined.empty or base.empty:
+    for setup, joined in _paired(scores, baseline):
+        if joined.empty:
             rows.append(
                 {
                     "setup": setup,
@@ -332,10 +340,7 @@ def paired_difference(
         baseline); NaN where there is no pair.
     """
     rows = []
-    base = scores[scores["setup"] == baseline].set_index(["task", "seed"])["score"]
-    for setup, grp in scores.groupby("setup", sort=False):
-        mine = grp.set_index(["task", "seed"])["score"]
-        joined = pd.concat([mine.rename("x"), base.rename("y")], axis=1, join="inner").dropna()
+    for setup, joined in _paired(scores, baseline):
         d = (joined["x"] - joined["y"]).to_numpy(float)
         lo, hi = bootstrap_ci(d, confidence=confidence, n_boot=n_boot, seed=seed)
         rows.append({"setup": setup, "diff": float(d.mean()) if d.size else np.nan, "diff_lo": lo,
