@@ -176,6 +176,12 @@ def main() -> None:
     frames = [run_episodes(r, args.setup, args.tasks) for r in args.results]
     rows = pd.concat([f[0] for f in frames], ignore_index=True)
     steps = pd.concat([f[1] for f in frames], ignore_index=True)
+    if rows.empty:
+        raise SystemExit(
+            f"no learning episode of setup {args.setup} with its GP and episode log under "
+            f"{', '.join(map(str, args.results))}: this needs the units' episodes/ and gp/ folders "
+            "(committed results keep only records)"
+        )
     n_ep = rows.groupby(["task", "seed", "iteration"]).ngroups
     print(
         f"\n{n_ep} learning episodes: fraction with the largest |z| <= 3 (goal 0.90), and the sd factor that "
