@@ -241,9 +241,31 @@ def run_episode(
     return Episode(np.stack(states), np.stack(commands), meta, sensors)
 
 
-def random_policy(command_space: CommandSpace, rng: np.random.Generator) -> Policy:
-    """The paper's bootstrap controller: a fresh uniform random command every period."""
-    return lambda state, t: command_space.sample(rng)
+def random_policy(command_space: CommandSpace, rng: np.random.Generator, hold: int = 1) -> Policy:
+    """The paper's bootstrap controller: a fresh uniform random command every ``hold`` periods.
+
+    Args:
+        command_space: where the commands are drawn (uniformly within its bounds).
+        rng: the generator drawn from (one command per ``hold`` periods, at ``t = 0, hold, 2 hold, ...``).
+        hold: control periods each random command is held for (>= 1). 1 is the paper's (and pilcoV0.9's)
+            white-noise exploration; longer holds explore the sustained manoeuvres that a command must be
+            kept up for (a full roll, a turn), which commands changing every period average out.
+
+    Raises:
+        ValueError: if ``hold`` is not a positive int.
+    """
+    if isinstance(hold, bool) or not isinstance(hold, int | np.integer) or hold < 1:
+        raise ValueError(f"hold must be a positive int (control periods), got {hold!r}")
+    if hold == 1:
+        return lambda state, t: command_space.sample(rng)
+    held: list[np.ndarray] = []
+
+    def policy(state: np.ndarray, t: int) -> np.ndarray:
+        if t % hold == 0 or not held:
+            held[:] = [command_space.sample(rng)]
+        return held[0]
+
+    return policy
 
 
 def as_episodes(episodes: Sequence[Episode]) -> list[Episode]:

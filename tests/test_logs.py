@@ -221,3 +221,17 @@ class _Drifter(Robot):
 
     def sensors(self):
         return {"encoder": float(self.x[0])}
+
+
+def test_random_policy_holds_each_command_for_hold_periods():
+    robot = _Drifter()
+    space = robot.command_space
+    ep = run_episode(robot, random_policy(space, np.random.default_rng(3), hold=3), 7, seed=1)
+    c = ep.commands[:, 0]
+    assert c[0] == c[1] == c[2] != c[3] == c[4] == c[5] != c[6]
+    rng = np.random.default_rng(3)
+    np.testing.assert_array_equal(c[[0, 3, 6]], [space.sample(rng)[0] for _ in range(3)])
+    white = run_episode(robot, random_policy(space, np.random.default_rng(3)), 3, seed=1).commands[:, 0]
+    np.testing.assert_array_equal(white, c[[0, 3, 6]])  # hold 1: a fresh draw every period, same stream
+    with pytest.raises(ValueError, match="hold must be a positive int"):
+        random_policy(space, np.random.default_rng(0), hold=0)

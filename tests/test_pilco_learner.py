@@ -482,3 +482,12 @@ def test_policy_roundtrip_and_protocol() -> None:
         pol.set_params(np.full(len(pol.get_params()), np.nan))
     lin = LinearPolicy.random(robot.state_space, robot.command_space, seed=2)
     assert np.array_equal(LinearPolicy.from_dict(lin.to_dict()).get_params(), lin.get_params())
+
+
+def test_bootstrap_hold_keeps_each_random_command_for_that_many_periods() -> None:
+    white = _learner(seed=5)
+    held = _learner(seed=5, config=TINY.model_copy(update={"bootstrap_hold": 2}))
+    (w,), (h,) = white.bootstrap(), held.bootstrap()
+    assert np.all(h.commands[0::2] == h.commands[1::2])  # 6 periods: pairs of equal commands
+    assert not np.all(w.commands[0::2] == w.commands[1::2])
+    np.testing.assert_array_equal(h.commands[0::2], w.commands[:3])  # same stream, one draw per hold

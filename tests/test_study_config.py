@@ -253,6 +253,19 @@ def test_held_out_process_noise_option() -> None:
     assert "held_out_process_noise" in _error("learning:\n  held_out_process_noise: sometimes\n")
 
 
+def test_bootstrap_hold_option() -> None:
+    from transfer.study._worker import learner_config
+
+    plain = study_from_yaml("{}")
+    assert learner_config(plain).bootstrap_hold == 1
+    assert study_from_yaml("learning: {bootstrap_hold: 1}\n").hash() == plain.hash()
+    held = study_from_yaml("learning: {bootstrap_hold: 4}\n")
+    assert learner_config(held).bootstrap_hold == 4 and held.hash() != plain.hash()
+    assert study_from_yaml(held.to_yaml()) == held
+    msg = _error("learning:\n  bootstrap_hold: 0\n")
+    assert "bad.yaml:2" in msg and "bootstrap_hold" in msg and "greater than 0" in msg
+
+
 def test_policy_kind_option() -> None:
     from transfer.study._worker import learner_config
 

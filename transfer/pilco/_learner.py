@@ -72,6 +72,10 @@ class LearnerConfig(BaseModel):
 
     horizon: int = Field(20, gt=0, description="T: control periods per episode and prediction horizon")
     n_bootstrap: int = Field(5, ge=0, description="J: random-command episodes run by bootstrap()")
+    bootstrap_hold: int = Field(
+        1, ge=1, description="control periods each random bootstrap command is held for "
+        "(sim.interface.random_policy): 1 is pilcoV0.9's fresh command every period; longer holds reach the "
+        "states that need a command kept up (temporally correlated exploration)")
     policy: Literal["rbf", "rbf_linear", "linear"] = Field(
         "rbf", description="policy family for the random initial policy (rbf_linear: an RBF network plus a "
         "linear feedback, which starts at zero)")
@@ -411,7 +415,8 @@ class PILCOLearner:
         return int(self._rng["robot"].integers(2**31 - 1))
 
     def bootstrap(self, n_episodes: int | None = None) -> list[Episode]:
-        """Run random-command episodes (``sim.interface.random_policy``) and add them to the experience.
+        """Run random-command episodes (``sim.interface.random_policy``, each command held for
+        ``config.bootstrap_hold`` periods) and add them to the experience.
 
         Args:
             n_episodes: how many; None means ``config.n_bootstrap``.
@@ -423,7 +428,7 @@ class PILCOLearner:
         out = []
         for i in range(n):
             seed = self._episode_seed()
-            pol = random_policy(self.robot.command_space, self._rng["robot"])
+            pol = random_policy(self.robot.command_space, self._rng["robot"], hold=self.config.bootstrap_hold)
             ep = run_episode(self.robot, pol, self.config.horizon, seed=seed,
                              metadata={"kind": "bootstrap", "index": i})
             ep.check_finite(len(self.experience))

@@ -127,7 +127,9 @@ MAX_SEEDS = 10_000
 
 _FORBID = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
-_LATER_LEARNING_OPTIONS: dict[str, Any] = {"disturbance_std": {}, "held_out_process_noise": False}
+_LATER_LEARNING_OPTIONS: dict[str, Any] = {
+    "disturbance_std": {}, "held_out_process_noise": False, "bootstrap_hold": 1
+}
 """``learning`` options added after results were first committed, with their defaults: a study's identity
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
 
@@ -316,6 +318,11 @@ class LearningOptions(BaseModel):
 
     bootstrap_episodes: int = Field(
         5, gt=0, le=1000, description="random-command episodes J (REAL-RAND, SIM-RAND)"
+    )
+    bootstrap_hold: int = Field(
+        1, gt=0, le=1000, description="command periods each random bootstrap command is held for: 1 is the "
+        "paper's fresh random command every period; longer holds explore manoeuvres a command must be kept "
+        "up for (a full roll), which commands changing every period average out"
     )
     target_iterations: int = Field(10, gt=0, le=1000, description="learning iterations N on the target robot")
     sim_iterations: int = Field(
