@@ -3,9 +3,11 @@
 A bound from above on what any policy (learned or hand-written) can reach on one episode: the
 cross-entropy method over the sequence of commands of one seeded episode (the robot starts where
 ``reset(seed)`` puts it, with that seed's sensor noise), printing the best episode loss against the
-zero-command loss. Each command flaps both back flippers at the top frequency (3.5 Hz, phase 0); the search
-chooses each period's two amplitudes and two offsets. Feedback cannot beat the best open-loop sequence on a
-known seed, so a ratio above 0.5 here means the task cannot halve its loss in that episode length.
+zero-command loss, and whether that episode meets the task's success criterion
+(``sim.tasks.Task.success_margins``). Each command flaps both back flippers at the top frequency (3.5 Hz,
+phase 0); the search chooses each period's two amplitudes and two offsets. Feedback cannot beat the best
+open-loop sequence on a known seed, so a ratio above 0.5 here means the task cannot halve its loss in that
+episode length.
 
     python bench/task_optimum.py --task 7 --seconds 20 --seed 0
 
@@ -102,6 +104,15 @@ def main() -> None:
                 print(f"  iteration {it + 1:4d}: best {best / still:.3f} of the zero-command loss "
                       f"({time.perf_counter() - start:.0f} s)", flush=True)
     print(f"zero-command loss {still:.2f}; best found {best:.2f} = {best / still:.3f} of it")
+    _init(task.number, args.seed, seconds)
+    plan = best_plan.reshape(seconds, 4)
+    episode = run_episode(
+        _robot, lambda x, t: _command(plan[t]), seconds, seed=args.seed, record_sensors=False
+    )
+    margins = task.success_margins(episode.states, _robot.state_space)
+    print("its success criterion (error / tolerance, <= 1 passes; sim.tasks.Task.success_margins): "
+          + ", ".join(f"{k} {v:.2f}" for k, v in margins.items())
+          + f" -> {'met' if all(v <= 1 for v in margins.values()) else 'not met'}")
     print("best commands (left amplitude, left offset, right amplitude, right offset) per period:")
     for t, row in enumerate(best_plan.reshape(seconds, 4)):
         print(f"  {t:3d}: " + " ".join(f"{v:6.2f}" for v in row))
