@@ -25,7 +25,6 @@ from _machine import cpu_model  # noqa: E402
 
 from transfer.pilco import LinearPolicy  # noqa: E402
 from transfer.study import ResultsStore  # noqa: E402
-from transfer.study._config import study_from_yaml  # noqa: E402
 from transfer.study._worker import build_source_robot, load_learner  # noqa: E402
 
 
@@ -51,7 +50,7 @@ def main() -> None:
     args = parser.parse_args()
     print(f"machine: {cpu_model()}")
     store = ResultsStore(args.results)
-    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
+    study = store.study()
     if study.target.profile != "identical":
         print(
             f"note: the study's target is profile {study.target.profile!r}; the model is the target's, "

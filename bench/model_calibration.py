@@ -39,7 +39,7 @@ from dynamics_models import GPDynamicsModel  # noqa: E402
 from transfer.pilco._propagate import rollout  # noqa: E402
 from transfer.plots import target_episodes  # noqa: E402
 from transfer.study import ResultsStore  # noqa: E402
-from transfer.study._config import Setup, study_from_yaml  # noqa: E402
+from transfer.study._config import Setup  # noqa: E402
 from transfer.study._units import Unit  # noqa: E402
 from transfer.study._worker import build_source_robot, load_learner  # noqa: E402
 
@@ -62,7 +62,7 @@ def variants(
 
 def run_episodes(results: Path, setup: str, tasks: list[int] | None) -> tuple[pd.DataFrame, pd.DataFrame]:
     store = ResultsStore(results)
-    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
+    study = store.study()
     robot = build_source_robot(study)
     chosen = Setup.model_validate(setup)
     rows, steps = [], []

@@ -32,7 +32,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import cpu_model  # noqa: E402
 
 from transfer.study import ResultsStore, run_study  # noqa: E402
-from transfer.study._config import study_from_yaml  # noqa: E402
 
 TIMING = ["fit_seconds", "optimise_seconds", "episode_seconds"]
 
@@ -51,7 +50,7 @@ def main() -> None:
     print(f"machine: {cpu_model()}, {os.cpu_count()} cores, python {platform.python_version()}", flush=True)
 
     store = ResultsStore(args.results)
-    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
+    study = store.study()
     committed = store.records().drop(columns=TIMING)
     with tempfile.TemporaryDirectory(prefix="ray-equality-") as tmp:
         out = Path(tmp) / "ray"

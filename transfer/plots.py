@@ -443,9 +443,7 @@ def plot_study(
     store = ResultsStore(results)
     records = store.records()
     folder = Path(folder) if folder is not None else store.root / "report"
-    from transfer.study._config import study_from_yaml
-
-    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
+    study = store.study()
     target = records[records["kind"] == "target"]
     setups = [s.name for s in study.setups if s.name in set(target["setup"])]
     out = [plot_learning_curves(records, folder / "learning_curves.png", setups=setups)]

@@ -539,13 +539,13 @@ def task_success(results: str | Path, setup: str = f"{TABULA_RASA[0]}/{TABULA_RA
     """
     from sim.interface import StateSpace
     from sim.tasks import get_task
-    from transfer.study._config import Setup, study_from_yaml
+    from transfer.study._config import Setup
     from transfer.study._store import ResultsError
     from transfer.study._units import Unit
     from transfer.study._worker import read_episodes
 
     store = ResultsStore(results)
-    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
+    study = store.study()
     records = store.records()
     chosen = Setup.model_validate(setup)
     rows = []
@@ -651,11 +651,11 @@ def prediction_calibration(
     per angle. Runs without episode logs or predictions are left out.
     """
     from transfer.plots import search_prediction, target_episodes
-    from transfer.study._config import Setup, study_from_yaml
+    from transfer.study._config import Setup
     from transfer.study._units import Unit
 
     store = ResultsStore(results)
-    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
+    study = store.study()
     records = store.records()
     chosen = Setup.model_validate(setup)
     rows = []
@@ -703,10 +703,8 @@ def write_report(
     Returns:
         The table and the paths written (plus ``robot.json`` data under ``"robot"`` when available).
     """
-    from transfer.study._config import study_from_yaml
-
     store = ResultsStore(results)
-    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
+    study = store.study()
     records = store.records()
     table = table1(
         records,

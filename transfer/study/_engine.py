@@ -19,7 +19,7 @@ from typing import Any
 import pandas as pd
 
 from sim.errors import ConfigError, SwimgaitError
-from transfer.study._config import Study, study_from_yaml
+from transfer.study._config import Study
 from transfer.study._executors import Executor, check_executor, make_executor
 from transfer.study._store import ResultsStore, read_json, write_json, write_parquet
 from transfer.study._units import Unit, plan_units
@@ -266,7 +266,7 @@ def check_import_allowed(study: Study, allow_import: bool) -> None:
 def resume_study(results: str | Path, **kwargs: Any) -> StudyRun:
     """Continue the study of a results directory (its ``study.yaml``); arguments as :func:`run_study`."""
     store = ResultsStore(results)
-    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
+    study = store.study()
     kwargs.setdefault("output", store.root)
     return run_study(study, **kwargs)
 
@@ -468,7 +468,7 @@ def _append_robot_log(store: ResultsStore, rows: list[dict[str, Any]]) -> None:
 def study_status(results: str | Path) -> pd.DataFrame:
     """Per unit of a results directory: ``unit, done, iterations, planned``."""
     store = ResultsStore(results)
-    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
+    study = store.study()
     rows = []
     for unit in plan_units(study):
         prog = store.progress(unit.id) or {}

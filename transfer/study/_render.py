@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 
 from sim.errors import ConfigError
-from transfer.study._config import Setup, study_from_yaml
+from transfer.study._config import Setup
 from transfer.study._store import ResultsStore
 from transfer.study._units import Unit
 
@@ -46,7 +46,7 @@ def render_iteration(
     """
     os.environ.setdefault("MUJOCO_GL", "egl")
     store = ResultsStore(results)
-    study = study_from_yaml(store.study_yaml(), source=str(store.root / "study.yaml"), check_output=False)
+    study = store.study()
     try:
         setup_obj = Setup.model_validate(setup)
     except Exception as exc:  # pydantic's message lists the valid values

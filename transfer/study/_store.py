@@ -309,6 +309,18 @@ class ResultsStore:
             raise ResultsError(f"{self.root} is not a swimgait results directory (no {STUDY_FILE})")
         return path.read_text()
 
+    def study(self) -> Any:
+        """The resolved study these results were written by (a ``transfer.study.Study``), read from their
+        ``study.yaml``; errors name that file and line.
+
+        Raises:
+            ResultsError: this is not a results directory.
+            ConfigError: the study file does not validate.
+        """
+        from transfer.study._config import study_from_yaml
+
+        return study_from_yaml(self.study_yaml(), source=str(self.root / STUDY_FILE), check_output=False)
+
     # ------------------------------------------------------------------ units
 
     def unit_dir(self, unit_id: str) -> Path:
