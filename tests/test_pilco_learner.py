@@ -491,3 +491,15 @@ def test_bootstrap_hold_keeps_each_random_command_for_that_many_periods() -> Non
     assert np.all(h.commands[0::2] == h.commands[1::2])  # 6 periods: pairs of equal commands
     assert not np.all(w.commands[0::2] == w.commands[1::2])
     np.testing.assert_array_equal(h.commands[0::2], w.commands[:3])  # same stream, one draw per hold
+
+
+def test_exploration_changes_the_search_but_records_the_expected_loss() -> None:
+    explored = _learner(seed=4, config=TINY.model_copy(update={"exploration": -1.0}))
+    explored.bootstrap()
+    rec = explored.iterate()
+    prediction = explored.search_predictions[rec.iteration]
+    assert rec.predicted_loss == pytest.approx(float(prediction.losses.sum()), rel=0, abs=1e-12)
+    assert rec.predicted_loss > explored.last_optimisation.objective  # the objective held the bonus
+    plain = _learner(seed=4)
+    plain.bootstrap()
+    assert plain.iterate().policy_params != rec.policy_params

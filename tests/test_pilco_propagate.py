@@ -188,3 +188,24 @@ def test_process_noise_adds_to_every_step_and_leaves_the_mean() -> None:
     torch.testing.assert_close(m1, m_, rtol=0, atol=0)
     torch.testing.assert_close(s1 - s_, torch.diag(noise), rtol=0, atol=1e-15)
     assert bool((torch.linalg.eigvalsh(r.covs[-1] - r_.covs[-1]) > 0).all())  # the spread accumulates
+
+
+def test_exploration_adds_b_times_the_loss_sd_and_keeps_exact_gradients() -> None:
+    policy = RBFPolicy.random(STATE, CMD, 3, seed=1, init_state_std=[0.5, 0.5])
+    model, loss = RawGP(n=15, seed=2), _loss()
+    m0 = torch.tensor([0.1, np.pi - 0.4], dtype=D64)  # near the target: the loss is not saturated
+    s0 = torch.diag(torch.tensor([0.05, 0.1], dtype=D64))
+    with torch.no_grad():
+        plain = rollout(policy, model, loss, m0, s0, horizon=4)
+        explored = rollout(policy, model, loss, m0, s0, horizon=4, exploration=-0.5)
+        e, var = loss.moments(plain.means[1:], plain.covs[1:], variance=True)
+    torch.testing.assert_close(explored.losses, plain.losses, rtol=0, atol=0)  # losses stay E[L]
+    assert float(var.min()) > 1e-12 and float(var.max()) > 1e-4  # no clamping; the term is really there
+    torch.testing.assert_close(explored.objective, e.sum() - 0.5 * var.sqrt().sum(), rtol=1e-12, atol=1e-12)
+    assert float(explored.objective) < float(plain.objective)
+    flat0 = torch.as_tensor(policy.get_params()).requires_grad_(True)
+
+    def J(flat: torch.Tensor) -> torch.Tensor:
+        return rollout(_functional(policy, flat), model, loss, m0, s0, horizon=3, exploration=-0.5).objective
+
+    assert torch.autograd.gradcheck(J, (flat0,), eps=1e-6, atol=1e-6, rtol=1e-4)

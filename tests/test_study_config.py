@@ -266,6 +266,17 @@ def test_bootstrap_hold_option() -> None:
     assert "bad.yaml:2" in msg and "bootstrap_hold" in msg and "greater than 0" in msg
 
 
+def test_exploration_option() -> None:
+    from transfer.study._worker import learner_config
+
+    plain = study_from_yaml("{}")
+    assert learner_config(plain).exploration == 0.0
+    assert study_from_yaml("learning: {exploration: 0.0}\n").hash() == plain.hash()
+    on = study_from_yaml("learning: {exploration: -0.5}\n")
+    assert learner_config(on).exploration == -0.5 and on.hash() != plain.hash()
+    assert "exploration" in _error("learning:\n  exploration: -20\n")
+
+
 def test_policy_kind_option() -> None:
     from transfer.study._worker import learner_config
 

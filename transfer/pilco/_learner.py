@@ -113,6 +113,10 @@ class LearnerConfig(BaseModel):
         0.9, gt=0, le=1, description="mean predicted loss per step (the saturating loss is at most 1) that "
         "counts as the plateau")
     max_seconds: float = Field(600.0, gt=0, description="wall-clock budget of one policy optimisation, s")
+    exploration: float = Field(
+        0.0, description="b, pilcoV0.9's cost.expl: the search minimises J + b * (sum over steps of the "
+        "predicted sd of the loss); negative b is optimism (it tries what the model is unsure of), positive "
+        "avoids uncertainty; 0: the expected loss only (pilcoV0.9's default). Records keep the expected J")
     gp_options: dict[str, Any] = Field(
         default_factory=dict,
         description="keyword arguments for dynamics_models.GPDynamicsModel (e.g. max_exact_points, "
@@ -567,9 +571,10 @@ class PILCOLearner:
         T = self.config.horizon
 
         noises = self._noises()
+        b = self.config.exploration
 
         def objective() -> torch.Tensor:
-            return rollout(policy, model, self.loss, m0, s0, T, *noises).objective
+            return rollout(policy, model, self.loss, m0, s0, T, *noises, exploration=b).objective
 
         def restart(k: int) -> np.ndarray:
             return self._random_policy(like=policy).get_params()
@@ -589,8 +594,11 @@ class PILCOLearner:
         ep, cost = self._run(iteration)
         if self.config.held_out_process_noise:
             self._compare_held_out(model, ep)
+        predicted = result.objective
+        if b != 0.0:  # the objective holds the exploration term; the record holds the expected J
+            predicted = float(self.search_predictions[iteration].losses.sum())
         rec = IterationRecord(
-            iteration, cost, _finite_or_none(result.objective), n_data, fit_s, result.seconds, params, ep,
+            iteration, cost, _finite_or_none(predicted), n_data, fit_s, result.seconds, params, ep,
             optimiser={"n_evaluations": result.n_evaluations, "best_start": result.best_start,
                        "initial_objective": _finite_or_none(result.initial_objective),
                        "start_objectives": [_finite_or_none(v) for v in result.start_objectives],

@@ -56,13 +56,18 @@ class ExpectedLoss(Protocol):
         """``E[L(x)]`` `...` for ``x ~ N(mean, cov)``."""
         ...
 
+    def moments(self, mean: Tensor, cov: Tensor, *, variance: bool = False) -> tuple[Tensor, Tensor | None]:
+        """``(E[L(x)], Var[L(x)] or None)`` `...` (the variance is needed only for an exploration term)."""
+        ...
+
 
 @dataclass
 class Rollout:
     """A predicted trajectory.
 
     Args:
-        objective: `...` ``J = sum_{t=1..T} E[L(x_t)]``.
+        objective: `...` what the search minimises: ``J = sum_{t=1..T} E[L(x_t)]``, plus
+            ``b * sum_t sd[L(x_t)]`` with an exploration weight ``b`` (see :func:`rollout`).
         means: `(T + 1) x ... x S` state means (index 0 = the initial distribution).
         covs: `(T + 1) x ... x S x S` state covariances.
         losses: `T x ...` expected losses ``E[L(x_t)]``, ``t = 1..T``.
@@ -151,6 +156,7 @@ def rollout(
     horizon: int,
     policy_noise: Tensor | None = None,
     process_noise: Tensor | None = None,
+    exploration: float = 0.0,
 ) -> Rollout:
     """Predict ``horizon`` steps from ``N(init_mean, init_cov)`` and sum the expected losses.
 
@@ -164,9 +170,15 @@ def rollout(
         policy_noise: `S` measurement-noise variances of the state the policy sees (see
             :func:`step_moments`); None: none.
         process_noise: `S` variances added to every predicted state difference (see :func:`step_moments`).
+        exploration: ``b``, pilcoV0.9's ``cost.expl``: the objective adds ``b`` times each step's predicted
+            standard deviation of the loss, so a negative ``b`` rewards predicted uncertainty (optimism:
+            the search tries what the model is unsure of) and a positive one avoids it; 0 (pilco's
+            default): the expected loss only. pilco adds it per width of a scale mixture; here it is the
+            sd of the mixture's loss (the same for one width).
 
     Returns:
-        :class:`Rollout` (its ``objective`` carries the graph for autograd).
+        :class:`Rollout` (its ``objective`` carries the graph for autograd; its ``losses`` are the expected
+        losses whatever ``exploration``).
     """
     if horizon <= 0:
         raise ValueError(f"horizon must be a positive number of control periods, got {horizon}")
@@ -177,5 +189,9 @@ def rollout(
         means.append(m)
         covs.append(s)
     means_t, covs_t = torch.stack(means), torch.stack(covs)
-    lt = loss.expected(means_t[1:], covs_t[1:])  # all T steps in one batched call
-    return Rollout(lt.sum(0), means_t, covs_t, lt)
+    if exploration == 0.0:
+        lt = loss.expected(means_t[1:], covs_t[1:])  # all T steps in one batched call
+        return Rollout(lt.sum(0), means_t, covs_t, lt)
+    lt, var = loss.moments(means_t[1:], covs_t[1:], variance=True)
+    sd = torch.sqrt(var.clamp_min(1e-12))  # pilco skips the term where the variance is below 1e-12
+    return Rollout(lt.sum(0) + exploration * sd.sum(0), means_t, covs_t, lt)

@@ -128,7 +128,7 @@ MAX_SEEDS = 10_000
 _FORBID = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
 _LATER_LEARNING_OPTIONS: dict[str, Any] = {
-    "disturbance_std": {}, "held_out_process_noise": False, "bootstrap_hold": 1
+    "disturbance_std": {}, "held_out_process_noise": False, "bootstrap_hold": 1, "exploration": 0.0
 }
 """``learning`` options added after results were first committed, with their defaults: a study's identity
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
@@ -360,6 +360,14 @@ class LearningOptions(BaseModel):
         "predictions fell short on the policy episodes they had not seen (LearnerConfig."
         "held_out_process_noise: the model's measured over-confidence); false: none, as pilcoV0.9",
     )
+    exploration: float = Field(
+        0.0,
+        ge=-10.0,
+        le=10.0,
+        description="b, pilcoV0.9's cost.expl: the policy search minimises the predicted J plus b times the "
+        "sum of the loss's predicted standard deviations; negative b explores (optimism where the model is "
+        "unsure), positive avoids uncertainty; 0: none, as pilcoV0.9 (LearnerConfig.exploration)",
+    )
     disturbance_std: dict[str, float] = Field(
         default_factory=dict,
         description="standard deviation per command period (state units: rad/s, rad, m) of a random "
@@ -405,6 +413,7 @@ class LearningOptions(BaseModel):
             "init_var_floor": self.init_var_floor,
             "disturbance_std": dict(self.disturbance_std),
             "held_out_process_noise": self.held_out_process_noise,
+            "exploration": self.exploration,
         }
 
     @field_validator("process_noise", mode="before")
