@@ -3,14 +3,15 @@
 #   swimgait run studies/table1.yaml
 #
 # Tasks 1, 3, 4, 6; the six transfer setups; commands at 1 Hz on the two back flippers; 5 random bootstrap
-# episodes; learning iterations on the target and in the simulator; three seeds (the paper ran one).
+# episodes; learning iterations on the target and in the simulator; five seeds (the paper ran one; a
+# paired difference to tabula rasa needs several: transfer.report).
 # Precedence: built-in defaults < this file < command-line flags (--set key.path=value, --workers, ...).
 name: table1
 description: Table I of Meger et al. 2015 - six ways of transferring simulator knowledge to the target.
 tasks: [1, 3, 4, 6]
 setups: paper            # REAL-RAND/RAND, SIM-RAND/RAND, REAL-RAND/SIM-FROM-SIM, REAL-RAND/SIM-FROM-REAL,
                          # SIM-ALL/SIM-FROM-SIM, MIXED-ALL/SIM-FROM-REAL
-seeds: 3
+seeds: 5
 robot:
   active_flippers: [back_left, back_right]
   episode_length: 20     # control periods (20 s at 1 Hz)

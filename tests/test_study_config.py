@@ -31,7 +31,7 @@ def test_table1_is_the_papers_protocol() -> None:
     study = load_study(STUDIES[0].parent / "table1.yaml")
     assert study.tasks == (1, 3, 4, 6)
     assert [(s.experience, s.policy) for s in study.setups] == list(PAPER_SETUPS)
-    assert len(study.seeds) >= 3
+    assert len(study.seeds) >= 5  # issue 18: enough seeds for a paired difference
     assert study.robot.active_flippers == ("back_left", "back_right")
     assert study.robot.command_period == 1.0
     assert study.learning.bootstrap_episodes == 5
