@@ -503,3 +503,18 @@ def test_exploration_changes_the_search_but_records_the_expected_loss() -> None:
     plain = _learner(seed=4)
     plain.bootstrap()
     assert plain.iterate().policy_params != rec.policy_params
+
+
+def test_policy_centres_from_experience_put_restart_centres_on_visited_states() -> None:
+    learner = _learner(seed=6, config=TINY.model_copy(update={"policy_centres": "experience", "n_basis": 4}))
+    learner.bootstrap()
+    visited = torch.as_tensor(np.concatenate([ep.states for ep in learner.experience]))
+    feats = learner.policy.features.point(visited)  # the policy's features of every visited state
+    restart = learner._random_policy(like=learner.policy)
+    centres = restart.centres.detach()
+    gaps = torch.cdist(centres, feats).min(dim=1).values
+    assert float(gaps.max()) < 1e-12  # each centre is the features of a state the robot visited
+    first = _learner(seed=6, config=TINY.model_copy(update={"n_basis": 4}))
+    first.bootstrap()
+    far = torch.cdist(first._random_policy(like=first.policy).centres.detach(), feats).min(dim=1).values
+    assert float(far.min()) > 1e-6  # the default draws around the start

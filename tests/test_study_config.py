@@ -149,9 +149,12 @@ def test_policy_inputs_and_screened_starts_are_checked_and_leave_old_hashes() ->
     assert options["policy_ignored_states"] == ("roll",) and options["screen_starts"] == 8
     assert study_from_yaml("learning:\n  policy: {bias_scale: 1.5}\n").learning.learner_options()[
         "policy_bias_scale"] == 1.5
+    assert study_from_yaml("learning:\n  policy: {centres: experience}\n").learning.learner_options()[
+        "policy_centres"] == "experience"
+    assert "centres" in _error("learning:\n  policy: {centres: anywhere}\n")
     plain = study_from_yaml("name: x\n")
-    same = study_from_yaml("name: x\nlearning:\n  policy: {ignored_states: [], bias_scale: 0.0}\n"
-                           "  optimiser: {screen_starts: 0}\n")
+    same = study_from_yaml("name: x\nlearning:\n  policy: {ignored_states: [], bias_scale: 0.0, "
+                           "centres: start}\n  optimiser: {screen_starts: 0}\n")
     assert plain.hash() == same.hash() != study_from_yaml("name: x\n" + "learning:\n  optimiser: "
                                                           "{screen_starts: 1}\n").hash()
 

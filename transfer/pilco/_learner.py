@@ -89,6 +89,11 @@ class LearnerConfig(BaseModel):
         0.0, ge=0, description="random rbf_linear / linear policies get offsets uniform in ±this many "
         "pre-command units (pi/2 spans each command's whole range: a random constant command); 0: zero "
         "offsets (rbf_linear) or N(0, 0.1²) (linear)")
+    policy_centres: Literal["start", "experience"] = Field(
+        "start", description="where the RBF centres of random policies after the first (optimiser restarts, "
+        "screened starts) lie: 'start': features of states drawn around the initial state (pilcoV0.9's "
+        "initial policy); 'experience': features of states drawn at random from all experience so far, so "
+        "a restart can act differently in the far states the robot has reached")
     policy_ignored_states: tuple[str, ...] = Field(
         (), description="state entries the random policies do not see (pilcoV0.9's poli lists those they "
         "do), e.g. an angle a task does not ask about and sweeps through; () : the policy sees every entry")
@@ -361,9 +366,13 @@ class PILCOLearner:
         spread = self.config.policy_centre_std
         std = np.sqrt(np.clip(np.diag(cov), 0.0, None)) if spread is None else np.full(len(mean), spread)
         family = RBFLinearPolicy if kind == "rbf_linear" else RBFPolicy
+        centres = None
+        if self.config.policy_centres == "experience" and like is not None and self.experience:
+            visited = np.concatenate([ep.states for ep in self.experience])
+            centres = visited[rng.choice(len(visited), size=n_basis, replace=len(visited) < n_basis)]
         policy = family.random(
             ss, cs, n_basis, seed=rng, init_state_mean=mean, init_state_std=std,
-            target_scale=self.config.policy_target_scale, inputs=inputs,
+            target_scale=self.config.policy_target_scale, inputs=inputs, centre_states=centres,
         )
         return self._random_bias(policy, rng) if kind == "rbf_linear" else policy
 

@@ -294,6 +294,7 @@ class RBFPolicy(BasePolicy):
         init_state_std: Any = None,
         target_scale: float = 1.0,
         inputs: Sequence[str] | None = None,
+        centre_states: Any = None,
     ) -> RBFPolicy:
         """The paper's POLI-RAND: centres drawn around the initial state, random targets.
 
@@ -308,17 +309,24 @@ class RBFPolicy(BasePolicy):
             target_scale: targets are uniform in ``±target_scale`` pre-command units (1 covers about 96 %
                 of each command's range).
             inputs: the state entries the policy sees (None: all).
+            centre_states: `n_basis x S` states whose features are the centres, instead of draws around
+                the initial state (e.g. states the robot visited); None: the draws.
         """
         if n_basis < 1:
             raise ConfigError(f"n_basis must be >= 1, got {n_basis}")
         rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         S = state_space.dim
-        mean = np.zeros(S) if init_state_mean is None else np.asarray(init_state_mean, dtype=np.float64)
-        std = np.full(S, 0.1) if init_state_std is None else np.broadcast_to(
-            np.asarray(init_state_std, dtype=np.float64), (S,))
-        if mean.shape != (S,):
-            raise ConfigError(f"init_state_mean has shape {mean.shape}; expected ({S},)")
-        states = mean + std * rng.standard_normal((n_basis, S))
+        if centre_states is not None:
+            states = np.asarray(centre_states, dtype=np.float64)
+            if states.shape != (n_basis, S):
+                raise ConfigError(f"centre_states has shape {states.shape}; expected ({n_basis}, {S})")
+        else:
+            mean = np.zeros(S) if init_state_mean is None else np.asarray(init_state_mean, dtype=np.float64)
+            std = np.full(S, 0.1) if init_state_std is None else np.broadcast_to(
+                np.asarray(init_state_std, dtype=np.float64), (S,))
+            if mean.shape != (S,):
+                raise ConfigError(f"init_state_mean has shape {mean.shape}; expected ({S},)")
+            states = mean + std * rng.standard_normal((n_basis, S))
         dims = _input_dims(state_space, policy_inputs(state_space, inputs))
         feats = TrigFeatures(S, state_space.angle_indices, dims).point(torch.as_tensor(states))
         targets = rng.uniform(-target_scale, target_scale, size=(n_basis, command_space.dim))

@@ -276,6 +276,10 @@ class PolicyOptions(BaseModel):
     bias_scale: float = Field(
         0.0, ge=0, le=10, description="random rbf_linear / linear policies get offsets uniform in +-this "
         "many pre-command units (pi/2: a random constant command anywhere in the bounds); 0: none")
+    centres: Literal["start", "experience"] = Field(
+        "start", description="RBF centres of the optimiser's restarts: 'start', around the initial state "
+        "(as the first policy); 'experience', at states drawn from all experience so far, so a restart can "
+        "act differently where the robot has been (LearnerConfig.policy_centres)")
     ignored_states: list[str] = Field(
         default_factory=list, description="learner-state entries the policy does not see (pilcoV0.9's poli "
         "lists those it does), e.g. [roll] for a corkscrew, whose loss ignores the roll angle it sweeps")
@@ -404,6 +408,7 @@ class LearningOptions(BaseModel):
             "policy_target_scale": self.policy.target_scale,
             "policy_ignored_states": tuple(self.policy.ignored_states),
             "policy_bias_scale": self.policy.bias_scale,
+            "policy_centres": self.policy.centres,
             "max_iterations": self.optimiser.max_iterations,
             "max_evaluations": self.optimiser.max_evaluations,
             "restarts": self.optimiser.restarts,
@@ -774,6 +779,8 @@ class Study(BaseModel):
             data["learning"]["policy"].pop("ignored_states", None)
         if data["learning"]["policy"].get("bias_scale") == 0.0:
             data["learning"]["policy"].pop("bias_scale", None)
+        if data["learning"]["policy"].get("centres") == "start":
+            data["learning"]["policy"].pop("centres", None)
         for setup in data["setups"]:  # the prior mean came later: a setup without one keeps its hash
             if setup.get("prior") is None:
                 setup.pop("prior", None)
