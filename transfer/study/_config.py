@@ -133,6 +133,12 @@ _LATER_LEARNING_OPTIONS: dict[str, Any] = {
 """``learning`` options added after results were first committed, with their defaults: a study's identity
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
 
+_LATER_OPTIMISER_OPTIONS: dict[str, Any] = {"max_evaluations": None, "screen_starts": 0}
+"""The same for ``learning.optimiser``."""
+
+_LATER_POLICY_OPTIONS: dict[str, Any] = {"ignored_states": [], "bias_scale": 0.0, "centres": "start"}
+"""The same for ``learning.policy``."""
+
 
 class Setup(BaseModel):
     """One transfer setup: a (seed experience, initial policy[, prior mean]) combination.
@@ -768,19 +774,14 @@ class Study(BaseModel):
         if remote is not None:
             data["target"]["remote"] = True
         # options added later count only when set, so studies that leave them alone keep their hashes
-        for key, default in _LATER_LEARNING_OPTIONS.items():
-            if data["learning"].get(key) == default:
-                data["learning"].pop(key)
-        if data["learning"]["optimiser"].get("max_evaluations") is None:  # added later, likewise
-            data["learning"]["optimiser"].pop("max_evaluations", None)
-        if data["learning"]["optimiser"].get("screen_starts") == 0:
-            data["learning"]["optimiser"].pop("screen_starts", None)
-        if data["learning"]["policy"].get("ignored_states") == []:
-            data["learning"]["policy"].pop("ignored_states", None)
-        if data["learning"]["policy"].get("bias_scale") == 0.0:
-            data["learning"]["policy"].pop("bias_scale", None)
-        if data["learning"]["policy"].get("centres") == "start":
-            data["learning"]["policy"].pop("centres", None)
+        for section, later in (
+            (data["learning"], _LATER_LEARNING_OPTIONS),
+            (data["learning"]["optimiser"], _LATER_OPTIMISER_OPTIONS),
+            (data["learning"]["policy"], _LATER_POLICY_OPTIONS),
+        ):
+            for key, default in later.items():
+                if key in section and section[key] == default:
+                    section.pop(key)
         for setup in data["setups"]:  # the prior mean came later: a setup without one keeps its hash
             if setup.get("prior") is None:
                 setup.pop("prior", None)
