@@ -295,6 +295,31 @@ def _curbed_mll_class():
     return CurbedExactMLL
 
 
+def _linear_outputs(
+    spec: Sequence[Sequence[Any]], state_space: StateSpace, command_dim: int
+) -> list[list[Any]]:
+    """Validated ``linear_outputs``: ``[[state index, [S + F coefficients]], ...]`` sorted by index."""
+    S, width = state_space.dim, state_space.dim + command_dim
+    out: dict[int, list[float]] = {}
+    for item in spec:
+        try:
+            j, coefficients = item
+            j, a = int(j), [float(c) for c in coefficients]
+        except (TypeError, ValueError):
+            raise ConfigError(
+                f"linear_outputs entry {item!r}: each is (state index, {width} coefficients over (x, u))"
+            ) from None
+        if not 0 <= j < S or j in out or len(a) != width or not all(math.isfinite(c) for c in a):
+            raise ConfigError(
+                f"linear_outputs entry {item!r}: the state index must be a distinct one of 0..{S - 1} "
+                f"({', '.join(state_space.names)}) and the {width} coefficients finite"
+            )
+        out[j] = a
+    if len(out) == S:
+        raise ConfigError("linear_outputs covers every state entry: the GP would model nothing")
+    return [[j, out[j]] for j in sorted(out)]
+
+
 class GPDynamicsModel:
     """GP model of ``Delta = x_{t+1} - x_t`` given ``(x_t, u_t)``, with analytic moment propagation.
 
@@ -332,6 +357,13 @@ class GPDynamicsModel:
             control instant reaches one period later). A swimmer's flipper angle at the next control instant
             is ``A sin(psi) + b``: smooth in ``sin psi``, far too fast in ``f`` for the kernel. ``psi`` is
             linear in the command, so its sin/cos moments under a Gaussian input stay exact.
+        linear_outputs: state entries whose difference is a known linear function of the state and
+            command, ``Delta_j = a_j . (x, u)``: each ``(state_index, a_j)`` with ``S + F`` coefficients.
+            They are not fitted: :meth:`predict` and :meth:`predict_moments` give them exactly (zero
+            noise; under a Gaussian ``(x, u)`` a linear map's moments and its covariance with the GP's
+            outputs are exact), and the GP models the other entries (:attr:`outputs`). A PLC oscillator
+            phase advances by ``2 pi T f`` over a control period ``T`` (``sim.plc.plc_phase_advances``).
+            :meth:`fit` checks that the training data obey the map. ``()``: every entry is modelled.
         prior_mean: None (zero prior mean), a fitted :class:`GPDynamicsModel` (e.g. fitted to simulator
             data; its posterior mean is used as this model's prior mean, and :meth:`predict_moments` stays
             exact), or a callable ``prior(x (N, S), u (N, F)) -> (N, S)`` on float64 tensors (then only
@@ -363,6 +395,7 @@ class GPDynamicsModel:
         fitter: str = "direct",
         ignored_states: Sequence[str] = (),
         command_phases: Sequence[Sequence[float]] = (),
+        linear_outputs: Sequence[Sequence[Any]] = (),
         prior_mean: GPDynamicsModel | PriorMean | None = None,
         name: str = "dynamics GP",
     ) -> None:
@@ -404,7 +437,13 @@ class GPDynamicsModel:
                 f"command_phases {list(command_phases)}: each is (frequency index, phase index, period > 0) "
                 f"with distinct indices in 0..{int(command_dim) - 1}"
             )
+        linear = _linear_outputs(linear_outputs, state_space, F)
         if isinstance(prior_mean, GPDynamicsModel):
+            if prior_mean.options.get("linear_outputs", []) != linear:
+                raise ConfigError(
+                    f"prior_mean {prior_mean.name!r} has other linear_outputs than this model: the analytic "
+                    "sum of the two needs the same modelled outputs"
+                )
             if [tuple(c) for c in prior_mean.options.get("command_phases", ())] != phases:
                 raise ConfigError(f"prior_mean {prior_mean.name!r} has other command_phases than this model")
             if prior_mean.state_space != state_space or prior_mean.command_dim != command_dim:
@@ -442,6 +481,8 @@ class GPDynamicsModel:
             "ignored_states": list(ignored),
             "command_phases": [list(c) for c in phases],
         }
+        if linear:  # only when set: saved models and their options stay as they were without it
+            self.options["linear_outputs"] = linear
         self.prior_mean = prior_mean
         self.name = name
         S = state_space.dim
@@ -453,6 +494,10 @@ class GPDynamicsModel:
         for k, (f, p, T) in enumerate(phases):
             W[k, S + f], W[k, S + p] = 2.0 * math.pi * T, 1.0
         self._phase_map = W
+        known = [j for j, _ in linear]
+        self._known = known
+        self._outputs = [j for j in range(S) if j not in set(known)]
+        self._linear_map = torch.tensor([a for _, a in linear], dtype=DT).reshape(len(linear), self.input_dim)
         self._state: dict[str, Tensor | None] | None = None
         self._matcher: GPMomentMatcher | None = None
         self.fit_log: list[str] = []
@@ -463,6 +508,12 @@ class GPDynamicsModel:
     def state_dim(self) -> int:
         """``S``."""
         return self.state_space.dim
+
+    @property
+    def outputs(self) -> list[int]:
+        """State entries the GP models (all ``S`` unless ``linear_outputs`` gives some exactly), in order:
+        the rows of :meth:`hyperparameters` and the columns of :attr:`train_targets`."""
+        return list(self._outputs)
 
     @property
     def input_dim(self) -> int:
@@ -527,7 +578,8 @@ class GPDynamicsModel:
 
     @property
     def train_targets(self) -> Tensor:
-        """`n x S` GP training targets: ``Delta`` minus the prior mean (raw units)."""
+        """`n x E` GP training targets of the modelled :attr:`outputs`: ``Delta`` minus the prior mean (raw
+        units)."""
         return self._require_fitted()["train_targets"]
 
     @property
@@ -537,15 +589,17 @@ class GPDynamicsModel:
 
     @property
     def target_scale(self) -> Tensor:
-        """`S` target standard deviations the targets are divided by inside the model."""
+        """`E` target standard deviations (the modelled :attr:`outputs`) the targets are divided by inside
+        the model."""
         return self._require_fitted()["target_scale"]
 
     def hyperparameters(self) -> dict[str, Tensor]:
         """Plain-valued hyperparameters in raw data units.
 
         Returns:
-            ``lengthscales`` `S x D_gp` (units of the GP inputs), ``signal_var`` `S` and ``noise_var`` `S`
-            (units of ``Delta`` squared): the keyword arguments of :func:`moment_match`.
+            ``lengthscales`` `E x D_gp` (units of the GP inputs), ``signal_var`` `E` and ``noise_var`` `E`
+            (units of ``Delta`` squared): the keyword arguments of :func:`moment_match`. One row per
+            modelled output (:attr:`outputs`: all ``S`` state entries unless ``linear_outputs`` is set).
         """
         st = self._require_fitted()
         return {
@@ -553,6 +607,14 @@ class GPDynamicsModel:
             "signal_var": st["signal_var"],
             "noise_var": st["noise_var"],
         }
+
+    def noise_variances(self) -> Tensor:
+        """`S` noise variances of every state entry's difference (units squared): the fitted ones, and 0
+        for the ``linear_outputs``, which are exact."""
+        noise = self._require_fitted()["noise_var"]
+        out = torch.zeros(self.state_dim, dtype=noise.dtype)
+        out[self._outputs] = noise
+        return out
 
     def warm_start_state(self) -> dict[str, Tensor]:
         """What a refit continues from (``fit(init=...)``): :meth:`hyperparameters`, plus ``inducing``
@@ -604,12 +666,32 @@ class GPDynamicsModel:
         delta = torch.as_tensor(np.concatenate([np.diff(e.states, axis=0) for e in eps]), dtype=DT)
         if len(x) == 0:
             raise DataError(f"{self.name}: the episodes hold no transitions (every episode has T = 0)")
-        y = delta - self._prior_at(x, u)
+        if self._known:
+            self._check_linear(eps, x, u, delta)
+        y = delta[:, self._outputs] - self._prior_at(x, u)[:, self._outputs]
         if not bool(torch.isfinite(y).all()):
             raise DataError(f"{self.name}: the prior mean returned non-finite values on the training data")
         z = self.gp_inputs(x, u)
         self._fit_arrays(z, y, warm)
         return self
+
+    def _check_linear(self, eps: Sequence[Episode], x: Tensor, u: Tensor, delta: Tensor) -> None:
+        """DataError naming the first episode and step where a ``linear_outputs`` entry's difference is not
+        its map's value (relative tolerance 1e-6)."""
+        pred = torch.cat([x, u], dim=-1) @ self._linear_map.T
+        actual = delta[:, self._known]
+        bad = (actual - pred).abs() > 1e-9 + 1e-6 * actual.abs()
+        if bool(bad.any()):
+            row, col = (int(v) for v in bad.nonzero()[0])
+            lengths = np.cumsum([e.length for e in eps])
+            ep = int(np.searchsorted(lengths, row, side="right"))
+            step = row - (int(lengths[ep - 1]) if ep else 0)
+            name = self.state_space.names[self._known[col]]
+            raise DataError(
+                f"{self.name}: episode {ep}, step {step}: {name} changed by {float(actual[row, col]):.6g} "
+                f"but its linear_outputs map gives {float(pred[row, col]):.6g}; the map must hold exactly on "
+                f"the data (or leave {name} to the GP)"
+            )
 
     def _warm_hyperparameters(
         self, init: GPDynamicsModel | dict[str, Any] | None
@@ -629,9 +711,9 @@ class GPDynamicsModel:
                 f"{self.name}: init must be a fitted GPDynamicsModel or a dict with lengthscales, signal_var "
                 "and noise_var"
             )
-        S, D = self.state_dim, self.gp_input_dim
+        E, D = len(self._outputs), self.gp_input_dim
         out = []
-        for key, shape in (("lengthscales", (S, D)), ("signal_var", (S,)), ("noise_var", (S,))):
+        for key, shape in (("lengthscales", (E, D)), ("signal_var", (E,)), ("noise_var", (E,))):
             t = torch.as_tensor(np.asarray(init[key], dtype=np.float64), dtype=DT).clone()
             if tuple(t.shape) != shape:
                 raise ConfigError(f"{self.name}: init {key} has shape {tuple(t.shape)}; expected {shape}")
@@ -998,11 +1080,17 @@ class GPDynamicsModel:
                 f"predict needs x (N, {self.state_dim}) and u (N, {self.command_dim}); got "
                 f"{tuple(x.shape)} and {tuple(u.shape)}"
             )
-        mu, var = self._own.predict(self.gp_inputs(x, u))
+        mu_e, var_e = self._own.predict(self.gp_inputs(x, u))
         ys = st["target_scale"]
-        mu, var = mu * ys + self._prior_at(x, u), var * ys**2
+        out = self._outputs
+        mu = torch.zeros(x.shape[0], self.state_dim, dtype=DT, device=x.device)
+        var = torch.zeros_like(mu)
+        mu[:, out] = mu_e * ys + self._prior_at(x, u)[:, out]
+        var[:, out] = var_e * ys**2
+        if self._known:
+            mu[:, self._known] = torch.cat([x, u], dim=-1) @ self._linear_map.to(x.device).T
         if include_noise:
-            var = var + st["noise_var"]
+            var = var + self.noise_variances().to(x.device)
         return mu, var
 
     def predict_moments(
@@ -1013,6 +1101,8 @@ class GPDynamicsModel:
         Angles are mapped to sin/cos with exact moments; the GP prediction is exact moment matching on
         that augmented Gaussian. ``Cov[(x, u), Delta]`` is chained through the augmentation as pilco's
         ``propagate.m`` does, ``Cov[(x, u), z] inv(Cov[z]) Cov[z, Delta]`` (exact when there are no angles).
+        The ``linear_outputs`` ``Delta_k = A (x, u)`` join exactly: mean ``A mean``, covariance
+        ``A cov A^T``, ``Cov[(x, u), Delta_k] = cov A^T`` and ``Cov[Delta_gp, Delta_k] = C_gp^T A^T``.
 
         Args:
             mean: `... x (S + F)` mean of the state (radians for angles) and command.
@@ -1070,11 +1160,31 @@ class GPDynamicsModel:
         Sd = Sd * (ys[:, None] * ys[None, :])
         Vz = Vz * ys
         C = Cxz @ Vz
+        V = Vxz @ Vz if return_v else None
+        if self._known:
+            M, Sd, C, V = self._with_linear(mean, cov, M, Sd, C, V)
         if include_noise:
-            Sd = Sd + torch.diag(st["noise_var"])
+            Sd = Sd + torch.diag(self.noise_variances().to(Sd.device))
         if return_v:
-            return M, Sd, C, Vxz @ Vz
+            return M, Sd, C, V
         return M, Sd, C
+
+    def _with_linear(
+        self, mean: Tensor, cov: Tensor, M: Tensor, Sd: Tensor, C: Tensor, V: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+        """The GP outputs' moments (`E` entries) joined with the exact ``linear_outputs`` into all ``S``."""
+        A = self._linear_map.to(mean.device)  # k x D_in
+        ca = cov @ A.T  # Cov[(x, u), Delta_k], ... x D_in x k
+        cross = C.transpose(-1, -2) @ A.T  # Cov[Delta_gp, Delta_k], ... x E x k
+        order = torch.tensor(self._outputs + self._known, device=mean.device).argsort()
+        M = torch.cat([M, mean @ A.T], dim=-1)[..., order]
+        top = torch.cat([Sd, cross], dim=-1)
+        bottom = torch.cat([cross.transpose(-1, -2), A @ ca], dim=-1)
+        Sd = torch.cat([top, bottom], dim=-2)[..., order, :][..., :, order]
+        C = torch.cat([C, ca], dim=-1)[..., order]
+        if V is not None:  # inv(cov) cov A^T = A^T
+            V = torch.cat([V, A.T.expand(*V.shape[:-1], A.shape[0])], dim=-1)[..., order]
+        return M, Sd, C, V
 
     # -- persistence -----------------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:

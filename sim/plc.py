@@ -24,7 +24,7 @@ import numpy as np
 
 from sim.errors import CommandError
 from sim.hydro import FLIPPERS
-from sim.interface import CommandSpace
+from sim.interface import CommandSpace, StateSpace
 
 PLC_FIELDS: tuple[str, ...] = ("amplitude", "frequency", "phase", "offset")
 """The four fields of a periodic leg command, in vector order."""
@@ -106,6 +106,34 @@ def plc_command_phases(command_space: CommandSpace, period: float) -> list[tuple
         flipper, _, field = name.rpartition(".")
         if field == "frequency" and f"{flipper}.phase" in names:
             out.append((i, names.index(f"{flipper}.phase"), float(period)))
+    return out
+
+
+def plc_phase_advances(
+    state_space: StateSpace, command_space: CommandSpace, period: float
+) -> list[tuple[int, list[float]]]:
+    """The PLC oscillator phases' exact dynamics, as the option
+    ``dynamics_models.GPDynamicsModel(linear_outputs=...)``: over a control period ``T`` a flipper's phase
+    ``<flipper>_phase`` advances by ``2 pi T f`` (its commanded frequency), whatever else happens.
+
+    Args:
+        state_space: the learner's state (``sim.sensors.swimmer_state_space``); flippers without a phase
+            entry are skipped.
+        command_space: names ``"<flipper>.<field>"`` (:func:`plc_command_space`).
+        period: the control period ``T``, seconds.
+
+    Returns:
+        ``(phase state index, coefficients over (x, u))`` per flipper with a phase entry and a frequency
+        command: ``2 pi T`` on the frequency, 0 elsewhere.
+    """
+    S, names = state_space.dim, list(command_space.names)
+    out = []
+    for i, name in enumerate(names):
+        flipper, _, field = name.rpartition(".")
+        if field == "frequency" and f"{flipper}_phase" in state_space.names:
+            a = [0.0] * (S + len(names))
+            a[S + i] = 2.0 * np.pi * float(period)
+            out.append((state_space.names.index(f"{flipper}_phase"), a))
     return out
 
 

@@ -320,3 +320,22 @@ def test_the_committed_results_keep_their_study_hashes() -> None:
     for d in dirs:
         study = study_from_yaml((d / "study.yaml").read_text(), check_output=False)
         assert study.hash() == json.loads((d / "manifest.json").read_text())["hash"], d
+
+
+def test_exact_phases_option() -> None:
+    import math
+
+    from transfer.study._worker import learner_config
+
+    plain = study_from_yaml("{}")
+    assert "linear_outputs" not in learner_config(plain).gp_options
+    assert study_from_yaml("learning: {exact_phases: false}\n").hash() == plain.hash()
+    on = study_from_yaml("robot: {command_period: 0.5}\nlearning: {exact_phases: true}\n")
+    linear = learner_config(on).gp_options["linear_outputs"]
+    # the state is 7 body entries, two encoders, then the two phases; each advances by 2 pi T f
+    assert [j for j, _ in linear] == [9, 10]
+    for (_, a), f in zip(linear, (1, 5), strict=True):
+        assert a[11 + f] == 2 * math.pi * 0.5 and sum(abs(c) for c in a) == a[11 + f]
+    assert on.hash() != study_from_yaml("robot: {command_period: 0.5}\n").hash()
+    assert study_from_yaml(on.to_yaml()) == on
+    assert "exact_phases" in _error("learning:\n  exact_phases: sometimes\n")

@@ -496,7 +496,7 @@ class PILCOLearner:
     def _noises(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """`S` variances of the policy's measurement noise and of the process noise in a rollout (None:
         none, as the config says)."""
-        sn2 = self.model.hyperparameters()["noise_var"].detach()
+        sn2 = self.model.noise_variances().detach()
         pn = self.config.process_noise
         if isinstance(pn, bool):
             process = sn2 if pn else None

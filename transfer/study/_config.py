@@ -128,7 +128,8 @@ MAX_SEEDS = 10_000
 _FORBID = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
 _LATER_LEARNING_OPTIONS: dict[str, Any] = {
-    "disturbance_std": {}, "held_out_process_noise": False, "bootstrap_hold": 1, "exploration": 0.0
+    "disturbance_std": {}, "held_out_process_noise": False, "bootstrap_hold": 1, "exploration": 0.0,
+    "exact_phases": False,
 }
 """``learning`` options added after results were first committed, with their defaults: a study's identity
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
@@ -356,6 +357,12 @@ class LearningOptions(BaseModel):
         description="the dynamics GP also sees sin/cos of each active flipper's phase one command period "
         "after its command started (2 pi T f + phi: the phase its encoder is read at; "
         "sim.plc.plc_command_phases)",
+    )
+    exact_phases: bool = Field(
+        False,
+        description="the flippers' PLC oscillator phases are predicted exactly (each advances by 2 pi T f "
+        "over a control period: sim.plc.plc_phase_advances, the GP's linear_outputs) instead of by the "
+        "dynamics GP, which then models two fewer outputs; false: the GP models every state entry",
     )
     process_noise: bool | Literal["encoders"] | tuple[str, ...] = Field(
         "encoders",

@@ -165,14 +165,19 @@ def _robot_fields(study: Study) -> dict[str, Any]:
 def learner_config(study: Study, task: int | None = None) -> Any:
     """The ``LearnerConfig`` of the study's learning runs of ``task`` (its episode length may be the task's
     own: ``robot.episode_length: task``)."""
-    from sim.plc import plc_command_phases, plc_command_space
+    from sim.plc import plc_command_phases, plc_command_space, plc_phase_advances
+    from sim.sensors import swimmer_state_space
     from transfer.pilco import LearnerConfig
 
     options = study.learning.learner_options()
+    space = plc_command_space(study.robot.active_flippers)
     if study.learning.command_phases and "command_phases" not in options["gp_options"]:
-        space = plc_command_space(study.robot.active_flippers)
         options["gp_options"] = {**options["gp_options"],
                                  "command_phases": plc_command_phases(space, study.robot.command_period)}
+    if study.learning.exact_phases and "linear_outputs" not in options["gp_options"]:
+        states = swimmer_state_space(study.robot.active_flippers)
+        options["gp_options"] = {**options["gp_options"], "linear_outputs": plc_phase_advances(
+            states, space, study.robot.command_period)}
     return LearnerConfig(
         horizon=_horizon(study, task),
         n_bootstrap=study.learning.bootstrap_episodes,
