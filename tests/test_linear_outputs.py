@@ -133,8 +133,8 @@ def test_rollout_gradient_matches_finite_differences(model):
     loss = SaturatingLoss(PHASED, target=[0.0, 0.5, 0.0], weights=[0.0, 1.0, 0.0], width=1.0)
     policy = RBFPolicy.random(PHASED, _commands(), 4, seed=0, init_state_std=[0.5, 0.5, 0.5])
     m0 = torch.tensor([0.0, 0.0, 0.0], dtype=DT)
-    s0 = 0.01 * torch.eye(3, dtype=DT)
-    sn2 = model.noise_variances()
+    s0 = torch.diag(torch.tensor([0.01, 0.01, 0.0], dtype=DT))  # the phase starts exactly at 0
+    sn2 = model.noise_variances()  # and the policy sees it without noise
     params = policy.get_params()
 
     def objective(flat):

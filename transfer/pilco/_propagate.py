@@ -90,8 +90,8 @@ def step_moments(
         model: gives state-difference moments.
         mean: `... x S` state mean.
         cov: `... x S x S` state covariance.
-        policy_noise: `S` variances of the noise on the state the policy sees (state units squared), > 0;
-            None: the policy sees the state itself.
+        policy_noise: `S` variances of the noise on the state the policy sees (state units squared), >= 0
+            (0: an entry the policy sees exactly); None: the policy sees the state itself.
         process_noise: `S` variances added to each step's state difference (state units squared); None:
             the GP's own uncertainty only (pilcoV0.9).
 
@@ -104,7 +104,10 @@ def step_moments(
     else:
         seen = cov + torch.diag_embed(policy_noise.to(cov.dtype).expand(mean.shape))
         mu, su, cyu = policy.moments(mean, seen)
-        cxu = cov @ torch.linalg.solve(seen, cyu)  # Cov[x, u] = Cov[x, y] Var[y]^-1 Cov[y, u]
+        # entries measured without noise (an exactly known phase) can leave Var[y] singular, e.g. at the
+        # start: then the solve uses Var[y] lifted to eigenvalues >= PSD_FLOOR (a no-op otherwise)
+        var_y = ensure_psd(seen) if bool((policy_noise == 0).any()) else seen
+        cxu = cov @ torch.linalg.solve(var_y, cyu)  # Cov[x, u] = Cov[x, y] Var[y]^-1 Cov[y, u]
     mz = torch.cat([mean, mu], dim=-1)
     sz = torch.cat([torch.cat([cov, cxu], dim=-1), torch.cat([cxu.transpose(-1, -2), su], dim=-1)], dim=-2)
     sz = ensure_psd(0.5 * (sz + sz.transpose(-1, -2)))
