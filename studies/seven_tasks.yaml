@@ -5,7 +5,9 @@
 # the source simulator itself (profile "identical"); `bench/seven_tasks.py` also runs it on the default
 # "real" target and writes the pass rates. The swimmer's settings beyond pilcoV0.9's defaults: the GP's
 # noise as process noise on every entry plus the over-confidence measured on held-out episodes (the
-# model's calibration), and two extra optimiser starts per iteration (seeds stuck on a plateau).
+# model's calibration), two extra optimiser starts per iteration (seeds stuck on a plateau) whose RBF
+# centres lie on visited states, random bootstrap commands held for 4 periods (so the robot shows the
+# model what a sustained command does), and the flippers' oscillator phases predicted exactly.
 #
 #   python bench/seven_tasks.py            # both robots, resumable, CSV + figure under results/seven-tasks/
 name: seven-tasks
@@ -17,11 +19,13 @@ robot:
   episode_length: task
 learning:
   bootstrap_episodes: 5
+  bootstrap_hold: 4
   target_iterations: 10
-  policy: {n_basis: 10}
+  policy: {n_basis: 10, centres: experience}
   optimiser: {max_iterations: 20, restarts: 2, max_seconds: 1800}
   process_noise: true
   held_out_process_noise: true
+  exact_phases: true
 target:
   profile: identical
 executor:
