@@ -147,6 +147,9 @@ def test_policy_inputs_and_screened_starts_are_checked_and_leave_old_hashes() ->
                             "  optimiser: {screen_starts: 8}\n")
     options = study.learning.learner_options()
     assert options["policy_ignored_states"] == ("roll",) and options["screen_starts"] == 8
+    phases = study_from_yaml("learning:\n  policy: {ignored_states: [back_left_phase, back_right_phase]}\n")
+    blind = ("back_left_phase", "back_right_phase")
+    assert phases.learning.learner_options()["policy_ignored_states"] == blind
     assert study_from_yaml("learning:\n  policy: {bias_scale: 1.5}\n").learning.learner_options()[
         "policy_bias_scale"] == 1.5
     assert study_from_yaml("learning:\n  policy: {centres: experience}\n").learning.learner_options()[

@@ -63,7 +63,7 @@ from sim.errors import ConfigError
 from sim.hydro import HydroParams
 from sim.interface import CommandSpace, StateSpace
 from sim.robots import DEFAULT_TARGET_PROFILE, TARGET_PROFILES
-from sim.sensors import BODY_STATE, encoder_name
+from sim.sensors import BODY_STATE, encoder_name, phase_name
 from sim.tasks import TASKS, get_task
 from transfer.calibration._config import CalibrationConfig
 
@@ -978,8 +978,10 @@ def transfer_problems(study: Study) -> list[str]:
 
 def _check_state_names(value: Any, what: str) -> None:
     """Raise unless ``value`` is a list of names a swimmer's learner state can have (the body state, then
-    any flipper's encoder); ``what`` starts the message."""
-    states = BODY_STATE.names + tuple(encoder_name(f) for f in get_args(Flipper))
+    any flipper's encoder and PLC oscillator phase); ``what`` starts the message."""
+    flippers = get_args(Flipper)
+    states = (BODY_STATE.names + tuple(encoder_name(f) for f in flippers)
+              + tuple(phase_name(f) for f in flippers))
     if not isinstance(value, list) or not all(isinstance(n, str) and n in states for n in value):
         raise ValueError(f"{what} a list of swimmer state names (got {value!r}); valid: {', '.join(states)}")
 
