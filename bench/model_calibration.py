@@ -12,7 +12,11 @@ start distribution under several ways of propagating the model's noise:
 - ``process noise: all``: the GP's noise variance added to every state entry's difference at every step
   (``LearnerConfig.process_noise=True``), i.e. the unexplained variation treated as process noise;
 - ``... + measured``: as the previous, and the angles compared as *measured*: the GP noise variance added to
-  the predicted marginal variance (the robot's readings are noisy; the prediction is of the latent state).
+  the predicted marginal variance (the robot's readings are noisy; the prediction is of the latent state);
+- ``... + held-out deficit``: the GP noise plus the variance earlier models failed to predict on the policy
+  episodes they had not seen (``LearnerConfig.held_out_process_noise``), from the second iteration on;
+- ``... incl. bootstrap``: that deficit also counting the random bootstrap episodes, each left out of the
+  first model in closed form (``GPDynamicsModel.held_out_residuals``), so it exists from the first iteration.
 
 For each it prints the fraction of episodes whose largest ``|z|`` per angle (roll, pitch, yaw; steps
 ``t >= 1``) is at most 3 (issue 18's goal: 90 %), and the factor by which the predicted sd would have to
@@ -47,7 +51,8 @@ ANGLES = ("roll", "pitch", "yaw")
 
 
 def variants(
-    sn2: torch.Tensor, searched: torch.Tensor | None, deficit: torch.Tensor | None
+    sn2: torch.Tensor, searched: torch.Tensor | None, deficit: torch.Tensor | None,
+    with_bootstrap: torch.Tensor | None,
 ) -> dict[str, tuple]:
     """name -> (process noise `S` or None, extra variance of the measured state `S` or None)."""
     out = {
@@ -57,6 +62,32 @@ def variants(
     }
     if deficit is not None:
         out["process noise: all + held-out deficit"] = (sn2 + deficit, None)
+    if with_bootstrap is not None:
+        out["process noise: all + held-out deficit incl. bootstrap"] = (sn2 + with_bootstrap, None)
+    return out
+
+
+def bootstrap_residuals(folder: Path, experience: list) -> list[np.ndarray]:
+    """Per bootstrap episode, the one-step ``r^2 - predicted var`` of the first model with that episode
+    left out in closed form (``GPDynamicsModel.held_out_residuals``): held-out data before any policy ran."""
+    path = folder / "gp" / "iter_001.json"
+    if not path.exists():
+        return []
+    first = GPDynamicsModel.from_dict(json.loads(path.read_text()))
+    if first.sparse:
+        return []
+    sizes, total = [], 0
+    for ep in experience:
+        if total >= first.num_data:
+            break
+        sizes.append(ep.length)
+        total += ep.length
+    residual, var = first.held_out_residuals(sizes)
+    out, start = [], 0
+    for ep, k in zip(experience, sizes, strict=False):
+        if ep.metadata.get("kind") == "bootstrap":
+            out.append((residual[start:start + k] ** 2 - var[start:start + k]).numpy())
+        start += k
     return out
 
 
@@ -82,6 +113,7 @@ def run_episodes(results: Path, setup: str, tasks: list[int] | None) -> tuple[pd
             names = list(robot.state_space.names)
             cfg = learner.config
             resid: list[np.ndarray] = []  # one-step (r^2 - predicted var) of earlier policy episodes
+            boot = bootstrap_residuals(folder, learner.experience)
             for rec in learner.records:
                 k = int(rec.iteration)
                 gp_path = folder / "gp" / f"iter_{k:03d}.json"
@@ -92,7 +124,7 @@ def run_episodes(results: Path, setup: str, tasks: list[int] | None) -> tuple[pd
                 learner.model = model
                 policy = learner.policy
                 policy.set_params(np.asarray(rec.policy_params))
-                sn2 = model.hyperparameters()["noise_var"].detach()
+                sn2 = model.noise_variances().detach()
                 pn = cfg.process_noise
                 if isinstance(pn, bool):
                     searched = sn2 if pn else None
@@ -102,10 +134,12 @@ def run_episodes(results: Path, setup: str, tasks: list[int] | None) -> tuple[pd
                     searched = sn2 * keep
                 m0, s0 = learner._search_start()
                 actual = episodes[k].states
-                deficit = None
+                deficit = with_boot = None
                 if resid:
                     deficit = torch.as_tensor(np.maximum(np.concatenate(resid).mean(0), 0.0))
-                for name, (process, measured) in variants(sn2, searched, deficit).items():
+                if boot:
+                    with_boot = torch.as_tensor(np.maximum(np.concatenate(boot + resid).mean(0), 0.0))
+                for name, (process, measured) in variants(sn2, searched, deficit, with_boot).items():
                     with torch.no_grad():
                         r = rollout(
                             policy,

@@ -1093,6 +1093,54 @@ class GPDynamicsModel:
             var = var + self.noise_variances().to(x.device)
         return mu, var
 
+    def held_out_residuals(self, sizes: Sequence[int]) -> tuple[Tensor, Tensor]:
+        """Leave-one-group-out one-step residuals of the training data, in closed form (no refit).
+
+        The training points are split into consecutive groups of the given sizes (e.g. the transitions of
+        each episode, in the order :meth:`fit` saw them). For each group ``B`` and modelled output, the GP
+        conditioned on all other points (same hyperparameters) predicts ``y_B`` with mean
+        ``y_B - inv([K^-1]_BB) [K^-1 y]_B`` and covariance ``inv([K^-1]_BB)`` (``K`` the noisy training
+        covariance; Rasmussen & Williams eq. 5.12 for blocks): what the model would have predicted for an
+        episode it had not seen.
+
+        Args:
+            sizes: group sizes, summing to :attr:`num_data`.
+
+        Returns:
+            ``(residual, var)``, each `n x S` (raw units): observed minus held-out predicted ``Delta``, and
+            the held-out predictive variance with noise; 0 for the ``linear_outputs``, which are exact.
+
+        Raises:
+            ConfigError: for the FITC sparse model (only the exact GP has this closed form), or sizes that
+                do not add up to the training data.
+        """
+        st = self._require_fitted()
+        if st["inducing"] is not None:
+            raise ConfigError(f"{self.name}: held_out_residuals needs the exact GP (this one is FITC sparse)")
+        sizes = [int(k) for k in sizes]
+        n = self.num_data
+        if any(k < 1 for k in sizes) or sum(sizes) != n:
+            raise ConfigError(
+                f"{self.name}: group sizes {sizes} must be >= 1 and sum to the {n} training points"
+            )
+        ys = st["target_scale"]
+        z = st["train_inputs"] / st["lengthscales"][:, None, :]  # E x n x D
+        K = st["signal_var"][:, None, None] / ys[:, None, None] ** 2 * torch.exp(-0.5 * _sqdist(z, z))
+        K = K + torch.diag_embed((st["noise_var"] / ys**2)[:, None].expand(-1, n))
+        Kinv = torch.cholesky_inverse(robust_cholesky(K, what=f"{self.name} training covariance"))
+        alpha = Kinv @ (st["train_targets"] / ys).T[..., None]  # E x n x 1
+        res = torch.zeros(n, self.state_dim, dtype=DT)
+        var = torch.zeros_like(res)
+        out = self._outputs
+        start = 0
+        for k in sizes:
+            b = slice(start, start + k)
+            cov_b = torch.linalg.inv(Kinv[:, b, b])  # E x k x k
+            res[b, out] = ((cov_b @ alpha[:, b]).squeeze(-1) * ys[:, None]).T
+            var[b, out] = (torch.diagonal(cov_b, dim1=-2, dim2=-1) * ys[:, None] ** 2).T
+            start += k
+        return res, var
+
     def predict_moments(
         self, mean: Any, cov: Any, *, include_noise: bool = False, return_v: bool = False
     ) -> tuple[Tensor, ...]:

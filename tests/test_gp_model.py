@@ -467,3 +467,26 @@ def test_duplicate_noise_free_data_is_handled():
             m.train_inputs, m.train_targets, **hyp, mean=m.train_inputs[0], cov=torch.zeros(3, 3, dtype=DT)
         )
     assert bool(torch.isfinite(M).all()) and bool(torch.isfinite(S).all())
+
+
+def test_held_out_residuals_equal_an_explicit_leave_one_episode_out(pend_model):
+    """The closed-form block leave-one-out equals conditioning the same GP on the other episodes' points."""
+    eps = episodes(pend_step, 6)
+    sizes = [e.length for e in eps]
+    residual, var = pend_model.held_out_residuals(sizes)
+    data, start = pend_model.to_dict(), 0
+    for ep, k in zip(eps, sizes, strict=True):
+        keep = [i for i in range(pend_model.num_data) if not start <= i < start + k]
+        state = {**data["state"], "train_inputs": data["state"]["train_inputs"][keep],
+                 "train_targets": data["state"]["train_targets"][keep]}
+        without = GPDynamicsModel.from_dict({**data, "state": state})
+        mu, v = without.predict(ep.states[:-1], ep.commands, include_noise=True)
+        observed = torch.as_tensor(np.diff(ep.states, axis=0))
+        torch.testing.assert_close(residual[start:start + k], observed - mu, rtol=1e-8, atol=1e-10)
+        torch.testing.assert_close(var[start:start + k], v, rtol=1e-8, atol=1e-12)
+        start += k
+    with pytest.raises(ConfigError, match="sum to the 90"):
+        pend_model.held_out_residuals([15] * 5)
+    sparse = GPDynamicsModel(PEND, 1, seed=0, max_exact_points=50, n_inducing=20, inducing_iter=5).fit(eps)
+    with pytest.raises(ConfigError, match="exact GP"):
+        sparse.held_out_residuals(sizes)
