@@ -175,7 +175,7 @@ def run_episodes(results: Path, setup: str, tasks: list[int] | None) -> tuple[pd
                     torch.as_tensor(x.copy()), torch.as_tensor(u.copy()), include_noise=True
                 )
                 r1 = actual[1:] - x - mu.numpy()
-                dz = r1 / np.sqrt(var1.numpy())
+                dz = r1 / np.sqrt(np.maximum(var1.numpy(), 1e-24))  # exact entries: r1 = var1 = 0
                 resid.append(r1**2 - var1.numpy())
                 for angle in ANGLES:
                     i = names.index(angle)
