@@ -342,3 +342,4 @@ def test_exact_phases_option() -> None:
     assert on.hash() != study_from_yaml("robot: {command_period: 0.5}\n").hash()
     assert study_from_yaml(on.to_yaml()) == on
     assert "exact_phases" in _error("learning:\n  exact_phases: sometimes\n")
+    assert "learning.exact_phases" in _error("learning:\n  gp: {linear_outputs: [[9, [0.0]]]}\n")

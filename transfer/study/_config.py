@@ -410,6 +410,9 @@ class LearningOptions(BaseModel):
             raise ValueError(f"unknown GP option(s) {unknown}; valid: {', '.join(sorted(valid))}")
         if "ignored_states" in value:
             _check_state_names(value["ignored_states"], "ignored_states must be")
+        if "linear_outputs" in value:  # indices into one state layout: the study names what it means
+            raise ValueError("linear_outputs is set by learning.exact_phases: true (the flippers' PLC phases "
+                             "predicted exactly), not by hand")
         _check_gp_values(value)
         return value
 
