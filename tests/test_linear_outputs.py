@@ -219,3 +219,65 @@ def test_the_swimmer_phases_advance_exactly_as_the_map_says():
                             command_phases=plc_command_phases(robot.command_space, robot.control_period))
     model.fit(eps)
     assert len(model.outputs) == robot.state_space.dim - 2
+
+
+class _PhasedRobot:
+    """The module's phased pendulum (``step``) behind the robot interface, with a little noise on the
+    rate and angle (not on the phase, which is the controller's own clock)."""
+
+    name = "phased pendulum"
+    state_space = PHASED
+    control_period = PERIOD
+
+    def __init__(self) -> None:
+        self.command_space = _commands()
+        self._rng = np.random.default_rng(0)
+        self._x = np.zeros(3)
+
+    def initial_state_distribution(self):
+        return np.zeros(3), np.diag([0.01, 0.01, 0.0])
+
+    def reset(self, seed=None):
+        self._rng = np.random.default_rng(seed)
+        self._x = np.r_[self._rng.normal(0.0, 0.1, 2), 0.0]
+        return self._x.copy()
+
+    def step(self, command):
+        u = np.clip(command, self.command_space.low, self.command_space.high)
+        self._x = self._x + step(self._x, u) + np.r_[self._rng.normal(0.0, 0.01, 2), 0.0]
+        return self._x.copy()
+
+    def sensors(self):
+        return {}
+
+    def metadata(self):
+        return {"robot": self.name}
+
+    def safe_command(self):
+        return np.zeros(2)
+
+    def close(self):
+        pass
+
+
+def test_a_learner_with_exact_phases_iterates_and_resumes(tmp_path):
+    """The whole learner path: the phase starts exactly at 0 and its noise is 0 (policy input, process
+    noise, held-out record), and a saved learner continues exactly as one that was not."""
+    from transfer.pilco import LearnerConfig, PILCOLearner
+
+    robot = _PhasedRobot()
+    loss = SaturatingLoss(PHASED, target=[0.0, 1.0, 0.0], weights=[0.0, 1.0, 0.0], width=1.0)
+    config = LearnerConfig(horizon=6, n_bootstrap=2, n_basis=3, max_iterations=4, process_noise=True,
+                           held_out_process_noise=True,
+                           gp_options={"max_iter": 50, "linear_outputs": [ADVANCE]})
+    learner = PILCOLearner(robot, loss, config=config, seed=0)
+    learner.bootstrap()
+    learner.iterate()
+    policy_noise, process = learner._noises()
+    assert float(policy_noise[2]) == 0.0 and float(process[2]) < 1e-20  # held-out residual: round-off
+    path = learner.save(tmp_path / "learner.json")
+    twin = PILCOLearner.load(path, robot)
+    a, b = learner.iterate(), twin.iterate()
+    assert a.episode_loss == b.episode_loss and a.predicted_loss == b.predicted_loss
+    assert learner.model.outputs == [0, 1]
+    assert float(learner.held_out_excess()[2]) < 1e-20
