@@ -7,7 +7,8 @@
 # noise as process noise on every entry plus the over-confidence measured on held-out episodes (the
 # model's calibration), two extra optimiser starts per iteration (seeds stuck on a plateau) whose RBF
 # centres lie on visited states, random bootstrap commands held for 4 periods (so the robot shows the
-# model what a sustained command does), and the flippers' oscillator phases predicted exactly.
+# model what a sustained command does), the flippers' oscillator phases predicted exactly, and a policy
+# that does not see those phases (two clocks that carry nothing it can act on; the GP still sees them).
 #
 #   python bench/seven_tasks.py            # both robots, resumable, CSV + figure under results/seven-tasks/
 name: seven-tasks
@@ -21,7 +22,7 @@ learning:
   bootstrap_episodes: 5
   bootstrap_hold: 4
   target_iterations: 10
-  policy: {n_basis: 10, centres: experience}
+  policy: {n_basis: 10, centres: experience, ignored_states: [back_left_phase, back_right_phase]}
   optimiser: {max_iterations: 20, restarts: 2, max_seconds: 1800}
   process_noise: true
   held_out_process_noise: true
