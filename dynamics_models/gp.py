@@ -497,6 +497,8 @@ class GPDynamicsModel:
         known = [j for j, _ in linear]
         self._known = known
         self._outputs = [j for j in range(S) if j not in set(known)]
+        # where each state entry sits in [GP outputs, linear outputs]: the join's permutation, once
+        self._join_order = torch.tensor(self._outputs + known, dtype=torch.long).argsort()
         self._linear_map = torch.tensor([a for _, a in linear], dtype=DT).reshape(len(linear), self.input_dim)
         self._state: dict[str, Tensor | None] | None = None
         self._matcher: GPMomentMatcher | None = None
@@ -1224,7 +1226,7 @@ class GPDynamicsModel:
         A = self._linear_map.to(mean.device)  # k x D_in
         ca = cov @ A.T  # Cov[(x, u), Delta_k], ... x D_in x k
         cross = C.transpose(-1, -2) @ A.T  # Cov[Delta_gp, Delta_k], ... x E x k
-        order = torch.tensor(self._outputs + self._known, device=mean.device).argsort()
+        order = self._join_order.to(mean.device)
         M = torch.cat([M, mean @ A.T], dim=-1)[..., order]
         top = torch.cat([Sd, cross], dim=-1)
         bottom = torch.cat([cross.transpose(-1, -2), A @ ca], dim=-1)
