@@ -18,8 +18,12 @@ the source, the compiler and the CPU; later processes load the cached library. W
 ``SWIMGAIT_FUSED=0`` in the environment, :func:`kernel` returns ``None`` and moment matching uses the torch
 implementation (same results; the reason is logged once).
 
-**The default is never the slower path.** The kernel was tuned on a Xeon with AVX-512, where it is 2-3x
-faster than torch; on an AMD EPYC with only AVX2 it measured 0.4-0.5x. So the first use on a machine
+The vector width and the register tiles follow the host (8 doubles and 8-row tiles with AVX-512's 32
+registers, 4 doubles and 4-row tiles with AVX2's 16, 2 with SSE2 / NEON): written for AVX-512 alone, the
+kernel spilled its tiles on an AVX2 AMD EPYC and ran at 0.4-0.7x torch there; sized for AVX2 it is 3-5x
+faster than torch on that CPU (``docs/speed.md``).
+
+**The default is never the slower path.** So the first use on a machine
 times one exact moment-matching step with its gradient (the swimmer's sizes, ``n`` = 200, at the process's
 torch thread count) both ways and keeps the faster, recording the figures next to the library
 (``<library>.choice.json``, one entry per thread count); later processes read the decision.
@@ -71,16 +75,32 @@ def _cpu_id() -> str:
         return platform.processor()
 
 
-def build(force: bool = False) -> Path:
+VECTOR_WIDTHS = (2, 4, 8)
+"""Vector widths (doubles) the kernel compiles for: by default the host's (8 with AVX-512, 4 with AVX2, 2
+otherwise); any of them builds and runs on any host (a wider one in several registers)."""
+
+
+def build(force: bool = False, vector_width: int | None = None) -> Path:
     """Compile the kernel for this machine (or find it in the cache); returns the shared library's path.
+
+    Args:
+        force: compile even when the cached library exists.
+        vector_width: doubles per vector (one of :data:`VECTOR_WIDTHS`); None: the host's (the default
+            and fastest; another width is for tests of the code every host runs).
 
     Raises:
         RuntimeError: no C compiler, or the compilation failed (with the compiler's message).
+        ValueError: a vector width not in :data:`VECTOR_WIDTHS`.
     """
     cc = _compiler()
     if cc is None:
         raise RuntimeError("no C compiler found ($CC, cc, gcc or clang): the fused kernel cannot be built")
-    key = (_SOURCE.read_bytes() + " ".join([*_FLAGS, _OPENMP, *_LIBS]).encode()
+    flags = list(_FLAGS)
+    if vector_width is not None:
+        if vector_width not in VECTOR_WIDTHS:
+            raise ValueError(f"vector_width must be one of {VECTOR_WIDTHS} (doubles), got {vector_width!r}")
+        flags.append(f"-DQC_VW={vector_width}")
+    key = (_SOURCE.read_bytes() + " ".join([*flags, _OPENMP, *_LIBS]).encode()
            + compiler_version(cc).encode() + _cpu_id().encode())
 
     def single_threaded(message: str) -> None:
@@ -89,7 +109,7 @@ def build(force: bool = False) -> Path:
 
     return build_library(
         cc, _SOURCE, "qcontract", key,
-        [[*_FLAGS, _OPENMP, str(_SOURCE), *_LIBS], [*_FLAGS, str(_SOURCE), *_LIBS]],
+        [[*flags, _OPENMP, str(_SOURCE), *_LIBS], [*flags, str(_SOURCE), *_LIBS]],
         force=force, on_retry=single_threaded,
     )
 
@@ -119,6 +139,11 @@ class Kernel:
         """Threads of the kernel's parallel regions: ``n > 0`` fixes them, 0 follows
         ``torch.get_num_threads()`` (the default)."""
         ctypes.c_int.in_dll(self._lib, "qc_threads").value = max(0, int(n))
+
+    @property
+    def vector_width(self) -> int:
+        """Doubles per vector the library was compiled with (8: AVX-512, 4: AVX2, 2: SSE2 / NEON)."""
+        return ctypes.c_int.in_dll(self._lib, "qc_vector_width").value
 
     @property
     def threads(self) -> int:
@@ -377,7 +402,7 @@ def choose(k: Kernel, *, remeasure: bool = False) -> dict:
     time, or ``remeasure``) a measurement, recorded next to the library.
 
     Returns:
-        ``{"use_fused", "fused_ms", "torch_ms", "threads", "cpu", "sizes"}``.
+        ``{"use_fused", "fused_ms", "torch_ms", "threads", "cpu", "vector_width", "sizes"}``.
     """
     import json
 
@@ -392,6 +417,7 @@ def choose(k: Kernel, *, remeasure: bool = False) -> dict:
     fused_ms, torch_ms = (1e3 * t for t in _time_paths(k))
     entry = {"use_fused": fused_ms <= torch_ms, "fused_ms": round(fused_ms, 3),
              "torch_ms": round(torch_ms, 3), "threads": threads, "cpu": _cpu_name(),
+             "vector_width": k.vector_width,
              "sizes": "exact GP, n = 200, E = 9 outputs, D = 20 inputs"}
     known[str(threads)] = entry
     tmp = record.with_suffix(f".{os.getpid()}.tmp")

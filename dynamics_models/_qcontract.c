@@ -16,7 +16,7 @@
  *
  * The m x m matrices are never stored: each block of RB rows is formed in a small L1-resident buffer by a
  * register-blocked micro-kernel, transformed and contracted at once. Plain C with GCC vector extensions
- * (compiled for the host CPU: AVX-512, AVX2 or NEON); pairs are shared among OpenMP threads.
+ * (compiled for the host CPU: AVX-512, AVX2 or NEON; the width and the register tiles follow it); pairs are shared among OpenMP threads.
  * expm1/exp: Cody-Waite reduction by ln 2 and a degree-13
  * Taylor polynomial on |r| <= ln2/2 (a few ulp; checked against torch.expm1 in the tests).
  *
@@ -28,14 +28,43 @@
 #include <math.h>
 #include <string.h>
 
-typedef double v8 __attribute__((vector_size(64), aligned(8)));
-typedef int64_t v8i __attribute__((vector_size(64), aligned(8)));
+/* The vector width follows the host: 8 doubles with AVX-512, 4 with AVX/AVX2, 2 otherwise (SSE2, NEON);
+ * -DQC_VW=N overrides it (the tests build the narrower widths on any x86 host). Register tiles are sized
+ * for the register file of each: 32 zmm with AVX-512, 16 ymm with AVX2. Every sum runs in the same order
+ * at every width except the lane reductions (hsum), so results agree to round-off across widths. */
+#ifndef QC_VW
+#if defined(__AVX512F__)
+#define QC_VW 8
+#elif defined(__AVX__)
+#define QC_VW 4
+#else
+#define QC_VW 2
+#endif
+#endif
+#define VW QC_VW  /* doubles per vector */
+typedef double vd __attribute__((vector_size(8 * VW), aligned(8)));
+typedef int64_t vdi __attribute__((vector_size(8 * VW), aligned(8)));
 
-#define RB 8      /* rows per block */
-#define VW 8      /* doubles per vector */
-#define CW 16     /* columns per micro tile: two vectors */
+#define RB 8      /* rows per block (the unit of the expm1 tier choice) */
+#define CW (2 * VW) /* columns per micro tile: two vectors */
+#define MP_ALIGN (CW > RB ? CW : RB) /* padded length: a multiple of both (powers of two) */
+#if VW >= 8
+#define FB_MR 8   /* rows of form_block's register tile (x two vectors) */
+#define CL_MR 8   /* rows x vectors of contract_l's register tile */
+#define CL_NV 4
+#define CB_NV 4   /* vectors of the backward's second contraction per column chunk (x RB rows held) */
+#else
+#define FB_MR 4
+#define CL_MR 4
+#define CL_NV 3
+#define CB_NV 1
+#endif
+#define K_MAX 32  /* contracted columns at most (the Python side's MAX_K) */
 #define EXP_MIN (-700.0)
 #define PARALLEL_ENTRIES 65536 /* fewer m x m entries in a call: one thread (forking costs more) */
+
+/* The vector width this library was compiled with (doubles), read by Kernel.vector_width. */
+const int qc_vector_width = VW;
 
 /* Threads of the kernel's parallel regions: qc_threads when set (> 0), else the caller's OpenMP default
  * (torch.set_num_threads). Set from Python with Kernel.set_threads. */
@@ -47,26 +76,44 @@ static inline int team(void) { return qc_threads > 0 ? qc_threads : omp_get_max_
 static inline int team(void) { return 1; }
 #endif
 
-static inline v8 bc(double x) { return (v8){x, x, x, x, x, x, x, x}; }
-static inline v8i bc_i(int64_t x) { return (v8i){x, x, x, x, x, x, x, x}; }
-static inline v8 ld(const double *p) { return *(const v8 *)p; }
-static inline void st(double *p, v8 v) { *(v8 *)p = v; }
-static inline double hsum(v8 v) {
-    return ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7]));
+static inline vd bc(double x) {
+    vd v;
+    for (int q = 0; q < VW; q++) v[q] = x;
+    return v;
 }
-static inline v8 sel(v8i mask, v8 a, v8 b) { return (v8)(((v8i)a & mask) | ((v8i)b & ~mask)); }
-static inline v8 vmin(v8 a, v8 b) { return sel(a < b, a, b); }
-static inline v8 vmax(v8 a, v8 b) { return sel(a > b, a, b); }
+static inline vdi bc_i(int64_t x) {
+    vdi v;
+    for (int q = 0; q < VW; q++) v[q] = x;
+    return v;
+}
+static inline vd ld(const double *p) { return *(const vd *)p; }
+static inline void st(double *p, vd v) { *(vd *)p = v; }
+static inline double hsum(vd v) {
+#if VW == 8
+    return ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7]));
+#elif VW == 4
+    return (v[0] + v[2]) + (v[1] + v[3]);
+#elif VW == 2
+    return v[0] + v[1];
+#else
+    double t = 0.0;
+    for (int q = 0; q < VW; q++) t += v[q];
+    return t;
+#endif
+}
+static inline vd sel(vdi mask, vd a, vd b) { return (vd)(((vdi)a & mask) | ((vdi)b & ~mask)); }
+static inline vd vmin(vd a, vd b) { return sel(a < b, a, b); }
+static inline vd vmax(vd a, vd b) { return sel(a > b, a, b); }
 
 /* x = k ln2 + r, |r| <= ln2/2; returns r, sets *s = 2^k (x must lie in [EXP_MIN, 710]). */
-static inline v8 reduce(v8 x, v8 *s) {
-    const v8 shifter = bc(6755399441055744.0); /* 1.5 * 2^52: adding it rounds to an integer */
-    v8 kf = x * bc(1.4426950408889634074) + shifter;
+static inline vd reduce(vd x, vd *s) {
+    const vd shifter = bc(6755399441055744.0); /* 1.5 * 2^52: adding it rounds to an integer */
+    vd kf = x * bc(1.4426950408889634074) + shifter;
     kf = kf - shifter;
-    v8 r = x - kf * bc(6.93147180369123816490e-01);
+    vd r = x - kf * bc(6.93147180369123816490e-01);
     r = r - kf * bc(1.90821492927058770002e-10);
-    v8i ki = __builtin_convertvector(kf, v8i);
-    *s = (v8)((ki + 1023) << 52);
+    vdi ki = __builtin_convertvector(kf, vdi);
+    *s = (vd)((ki + 1023) << 52);
     return r;
 }
 
@@ -76,18 +123,18 @@ static const double INV_FACTORIAL[14] = {
     1.0 / 362880.0, 1.0 / 3628800.0, 1.0 / 39916800.0, 1.0 / 479001600.0, 1.0 / 6227020800.0};
 
 /* expm1(r) by its Taylor polynomial of the given degree (at most 13), in Horner form. */
-static inline __attribute__((always_inline)) v8 expm1_taylor(v8 r, int degree) {
-    v8 p = bc(INV_FACTORIAL[degree]);
+static inline __attribute__((always_inline)) vd expm1_taylor(vd r, int degree) {
+    vd p = bc(INV_FACTORIAL[degree]);
 #pragma GCC unroll 16
     for (int k = degree - 1; k >= 1; k--) p = p * r + bc(INV_FACTORIAL[k]);
     return p * r;
 }
 
 /* expm1(r) for |r| <= ln2/2: degree 13 (truncation < 1e-17 relative). */
-static inline v8 expm1_small(v8 r) { return expm1_taylor(r, 13); }
+static inline vd expm1_small(vd r) { return expm1_taylor(r, 13); }
 
 /* expm1(r) for |r| <= 1/16: degree 9 (truncation < 5e-18 relative). */
-static inline v8 expm1_tiny(v8 r) { return expm1_taylor(r, 9); }
+static inline vd expm1_tiny(vd r) { return expm1_taylor(r, 9); }
 
 /* The exponents of a block are mostly tiny (a narrow input distribution against the lengthscales: |X| of
  * order 1e-3 to 0.5 along a swimmer rollout), so each block picks the cheapest evaluation that covers its
@@ -99,37 +146,37 @@ static inline v8 expm1_tiny(v8 r) { return expm1_taylor(r, 9); }
 static inline int exp_tier(double amax, double cap) {
     return amax <= TINY_X && cap >= TINY_X ? 0 : (amax <= HALF_LN2 && cap >= HALF_LN2 ? 1 : 2);
 }
-static inline v8 vabs(v8 x) { return (v8)((v8i)x & bc_i(INT64_MAX)); }
+static inline vd vabs(vd x) { return (vd)((vdi)x & bc_i(INT64_MAX)); }
 
 /* h = expm1(min(x, cap)) and *ex = [x <= cap] exp(x), for |x| within the tier's range. */
-static inline __attribute__((always_inline)) v8 expm1_exp(v8 x, int tier, v8 vcap, v8 *ex) {
+static inline __attribute__((always_inline)) vd expm1_exp(vd x, int tier, vd vcap, vd *ex) {
     if (tier == 0) {
-        v8 h = expm1_tiny(x);
+        vd h = expm1_tiny(x);
         *ex = h + bc(1.0);
         return h;
     }
     if (tier == 1) {
-        v8 h = expm1_small(x);
+        vd h = expm1_small(x);
         *ex = h + bc(1.0);
         return h;
     }
-    v8 s;
-    v8 e = expm1_small(reduce(vmax(vmin(x, vcap), bc(EXP_MIN)), &s)) * s;
-    *ex = (v8)((v8i)(e + s) & (x <= vcap)); /* exp, zero slope where capped */
+    vd s;
+    vd e = expm1_small(reduce(vmax(vmin(x, vcap), bc(EXP_MIN)), &s)) * s;
+    *ex = (vd)((vdi)(e + s) & (x <= vcap)); /* exp, zero slope where capped */
     return e + (s - bc(1.0));
 }
 
 /* Exported for the accuracy test: y[i] = expm1(clamp(x[i])) (which = 0) or exp (which = 1), each vector of
- * 8 through the tier its largest |x| selects (as the kernels' blocks do). */
+ * VW through the tier its largest |x| selects (as the kernels' blocks do). */
 void qc_vec_fn(int64_t n, const double *x, double *y, int64_t which) {
     double buf[VW];
-    const v8 vcap = bc(700.0);
+    const vd vcap = bc(700.0);
     for (int64_t i = 0; i < n; i += VW) {
         int64_t w = n - i < VW ? n - i : VW;
         memset(buf, 0, sizeof buf);
         memcpy(buf, x + i, (size_t)w * sizeof(double));
-        v8 v = vmax(vmin(ld(buf), vcap), bc(EXP_MIN)), ex, h;
-        v8 a = vabs(v);
+        vd v = vmax(vmin(ld(buf), vcap), bc(EXP_MIN)), ex, h;
+        vd a = vabs(v);
         double amax = 0.0;
         for (int q = 0; q < VW; q++) amax = a[q] > amax ? a[q] : amax;
         switch (exp_tier(amax, 700.0)) {
@@ -143,28 +190,32 @@ void qc_vec_fn(int64_t n, const double *x, double *y, int64_t which) {
 }
 
 /* Xt (RB x mp) = Lp[i0 : i0 + RB] (RB x K) @ RT (K x mp); returns the largest |Xt| (padding included:
- * zero). */
+ * zero). Register tiles of FB_MR rows x two vectors (each entry summed over c in order). */
 static inline double form_block(const double *Lp, const double *RT, double *Xt, int64_t i0, int64_t K,
                                 int64_t mp) {
-    v8 amax = bc(0.0);
-    for (int64_t j = 0; j < mp; j += CW) {
-        v8 acc[RB][2];
+    vd amax = bc(0.0);
+    for (int r0 = 0; r0 < RB; r0 += FB_MR) {
+        const double *Lr = Lp + (i0 + r0) * K;
+        double *Xr = Xt + r0 * mp;
+        for (int64_t j = 0; j < mp; j += CW) {
+            vd acc[FB_MR][2];
 #pragma GCC unroll 8
-        for (int r = 0; r < RB; r++) acc[r][0] = acc[r][1] = bc(0.0);
-        for (int64_t c = 0; c < K; c++) {
-            v8 b0 = ld(RT + c * mp + j), b1 = ld(RT + c * mp + j + VW);
+            for (int r = 0; r < FB_MR; r++) acc[r][0] = acc[r][1] = bc(0.0);
+            for (int64_t c = 0; c < K; c++) {
+                vd b0 = ld(RT + c * mp + j), b1 = ld(RT + c * mp + j + VW);
 #pragma GCC unroll 8
-            for (int r = 0; r < RB; r++) {
-                v8 a = bc(Lp[(i0 + r) * K + c]);
-                acc[r][0] += a * b0;
-                acc[r][1] += a * b1;
+                for (int r = 0; r < FB_MR; r++) {
+                    vd a = bc(Lr[r * K + c]);
+                    acc[r][0] += a * b0;
+                    acc[r][1] += a * b1;
+                }
             }
-        }
 #pragma GCC unroll 8
-        for (int r = 0; r < RB; r++) {
-            st(Xt + r * mp + j, acc[r][0]);
-            st(Xt + r * mp + j + VW, acc[r][1]);
-            amax = vmax(amax, vmax(vabs(acc[r][0]), vabs(acc[r][1])));
+            for (int r = 0; r < FB_MR; r++) {
+                st(Xr + r * mp + j, acc[r][0]);
+                st(Xr + r * mp + j + VW, acc[r][1]);
+                amax = vmax(amax, vmax(vabs(acc[r][0]), vabs(acc[r][1])));
+            }
         }
     }
     double a = 0.0;
@@ -172,8 +223,8 @@ static inline double form_block(const double *Lp, const double *RT, double *Xt, 
     return a; /* a NaN is skipped: it stays NaN through any tier */
 }
 
-/* Loads 8 entries of Wc's row i at column j (row length m); zeros past the row's end. */
-static inline v8 ld_wc(const double *wc, int64_t i, int64_t j, int64_t m) {
+/* Loads VW entries of Wc's row i at column j (row length m); zeros past the row's end. */
+static inline vd ld_wc(const double *wc, int64_t i, int64_t j, int64_t m) {
     if (j + VW <= m) return ld(wc + i * m + j);
     double buf[VW] = {0};
     if (j < m) memcpy(buf, wc + i * m + j, (size_t)(m - j) * sizeof(double));
@@ -189,7 +240,7 @@ static int work_alloc(work_t *w, int64_t m, int64_t K, int backward) {
     memset(w, 0, sizeof *w);
     w->m = m;
     w->K = K;
-    w->mp = (m + CW - 1) / CW * CW;
+    w->mp = (m + MP_ALIGN - 1) / MP_ALIGN * MP_ALIGN; /* whole tiles and whole row blocks */
     w->Kp = (K + VW - 1) / VW * VW;
     int64_t mp = w->mp;
     size_t sz[11] = {mp * K, K * mp, RB * mp, mp, mp, mp, backward ? mp * w->Kp : 0,
@@ -223,55 +274,82 @@ static void load_pair(work_t *w, const double *left, const double *right, const 
     memcpy(w->wrp, wr, (size_t)m * sizeof(double));
 }
 
-/* yl (RB x KV*8) = A_block (RB x mp) @ bR (mp x Kp). */
-#define DEFINE_CONTRACT_L(KV)                                                                            \
-    static void contract_l_##KV(const double *Xt, const double *bR, double *yl, int64_t mp) {           \
-        const int64_t Kp = KV * VW;                                                                      \
-        v8 acc[RB][KV];                                                                                  \
-        _Pragma("GCC unroll 8") for (int r = 0; r < RB; r++) for (int v = 0; v < KV; v++) acc[r][v] =    \
+/* One register tile of contract_l: CL_MR rows (from Xr, row stride mp) x NV vectors (from bR's column
+ * offset, row stride Kp): ylr[r][v] = sum_j Xr[r][j] bR[j][v], j in order. */
+#define DEFINE_CL_TILE(NV)                                                                               \
+    static inline void cl_tile_##NV(const double *Xr, const double *bR, double *ylr, int64_t Kp,        \
+                                    int64_t mp) {                                                        \
+        vd acc[CL_MR][NV];                                                                               \
+        _Pragma("GCC unroll 8") for (int r = 0; r < CL_MR; r++) for (int v = 0; v < NV; v++) acc[r][v] = \
             bc(0.0);                                                                                     \
         for (int64_t j = 0; j < mp; j++) {                                                               \
-            v8 bj[KV];                                                                                   \
-            for (int v = 0; v < KV; v++) bj[v] = ld(bR + j * Kp + v * VW);                               \
-            _Pragma("GCC unroll 8") for (int r = 0; r < RB; r++) {                                       \
-                v8 a = bc(Xt[r * mp + j]);                                                               \
-                for (int v = 0; v < KV; v++) acc[r][v] += a * bj[v];                                     \
+            vd bj[NV];                                                                                   \
+            for (int v = 0; v < NV; v++) bj[v] = ld(bR + j * Kp + v * VW);                               \
+            _Pragma("GCC unroll 8") for (int r = 0; r < CL_MR; r++) {                                    \
+                vd a = bc(Xr[r * mp + j]);                                                               \
+                for (int v = 0; v < NV; v++) acc[r][v] += a * bj[v];                                     \
             }                                                                                            \
         }                                                                                                \
-        for (int r = 0; r < RB; r++)                                                                     \
-            for (int v = 0; v < KV; v++) st(yl + r * Kp + v * VW, acc[r][v]);                            \
+        for (int r = 0; r < CL_MR; r++)                                                                  \
+            for (int v = 0; v < NV; v++) st(ylr + r * Kp + v * VW, acc[r][v]);                           \
     }
-/* contract_l, and yr (mp x Kp) += A_block' @ aL_block (RB x Kp). */
-#define DEFINE_CONTRACT(KV)                                                                              \
-    DEFINE_CONTRACT_L(KV)                                                                                \
-    static void contract_##KV(const double *Xt, const double *bR, const double *aL, double *yr,          \
-                              double *yl, int64_t mp) {                                                  \
-        const int64_t Kp = KV * VW;                                                                      \
-        contract_l_##KV(Xt, bR, yl, mp);                                                                 \
-        v8 al[RB][KV];                                                                                   \
-        _Pragma("GCC unroll 8") for (int r = 0; r < RB; r++) for (int v = 0; v < KV; v++) al[r][v] =     \
+/* One column chunk of the backward's yr (mp x Kp) += A_block' @ aL_block (RB x Kp): NV vectors, the RB rows
+ * of aL held in registers; each yr entry adds its RB terms in row order. */
+#define DEFINE_CB_TILE(NV)                                                                               \
+    static inline void cb_tile_##NV(const double *Xt, const double *aL, double *yr, int64_t Kp,         \
+                                    int64_t mp) {                                                        \
+        vd al[RB][NV];                                                                                   \
+        _Pragma("GCC unroll 8") for (int r = 0; r < RB; r++) for (int v = 0; v < NV; v++) al[r][v] =     \
             ld(aL + r * Kp + v * VW);                                                                    \
         for (int64_t j = 0; j < mp; j++) {                                                               \
-            v8 y[KV];                                                                                    \
-            for (int v = 0; v < KV; v++) y[v] = ld(yr + j * Kp + v * VW);                                \
+            vd y[NV];                                                                                    \
+            for (int v = 0; v < NV; v++) y[v] = ld(yr + j * Kp + v * VW);                                \
             _Pragma("GCC unroll 8") for (int r = 0; r < RB; r++) {                                       \
-                v8 a = bc(Xt[r * mp + j]);                                                               \
-                for (int v = 0; v < KV; v++) y[v] += a * al[r][v];                                       \
+                vd a = bc(Xt[r * mp + j]);                                                               \
+                for (int v = 0; v < NV; v++) y[v] += a * al[r][v];                                       \
             }                                                                                            \
-            for (int v = 0; v < KV; v++) st(yr + j * Kp + v * VW, y[v]);                                 \
+            for (int v = 0; v < NV; v++) st(yr + j * Kp + v * VW, y[v]);                                 \
         }                                                                                                \
     }
-DEFINE_CONTRACT(1)
-DEFINE_CONTRACT(2)
-DEFINE_CONTRACT(3)
-DEFINE_CONTRACT(4)
+DEFINE_CL_TILE(1)
+DEFINE_CL_TILE(2)
+DEFINE_CL_TILE(3)
+DEFINE_CL_TILE(4)
+DEFINE_CB_TILE(1)
+DEFINE_CB_TILE(2)
+DEFINE_CB_TILE(3)
+DEFINE_CB_TILE(4)
 
+/* yl (RB x KV*VW) = A_block (RB x mp) @ bR (mp x KV*VW), in register tiles of CL_MR rows x CL_NV vectors. */
 static void contract_l(int64_t KV, const double *Xt, const double *bR, double *yl, int64_t mp) {
-    switch (KV) {
-        case 1: contract_l_1(Xt, bR, yl, mp); break;
-        case 2: contract_l_2(Xt, bR, yl, mp); break;
-        case 3: contract_l_3(Xt, bR, yl, mp); break;
-        default: contract_l_4(Xt, bR, yl, mp); break;
+    const int64_t Kp = KV * VW;
+    for (int r0 = 0; r0 < RB; r0 += CL_MR)
+        for (int64_t v0 = 0; v0 < KV; v0 += CL_NV) {
+            const double *Xr = Xt + r0 * mp, *b = bR + v0 * VW;
+            double *y = yl + r0 * Kp + v0 * VW;
+            switch (KV - v0 < CL_NV ? KV - v0 : CL_NV) {
+                case 1: cl_tile_1(Xr, b, y, Kp, mp); break;
+                case 2: cl_tile_2(Xr, b, y, Kp, mp); break;
+                case 3: cl_tile_3(Xr, b, y, Kp, mp); break;
+                default: cl_tile_4(Xr, b, y, Kp, mp); break;
+            }
+        }
+}
+
+/* contract_l, and yr (mp x KV*VW) += A_block' @ aL_block (RB x KV*VW), in column chunks of CB_NV vectors. */
+static void contract(int64_t KV, const double *Xt, const double *bR, const double *aL, double *yr,
+                     double *yl, int64_t mp) {
+    const int64_t Kp = KV * VW;
+    contract_l(KV, Xt, bR, yl, mp);
+    for (int64_t v0 = 0; v0 < KV; v0 += CB_NV) {
+        const double *a = aL + v0 * VW;
+        double *y = yr + v0 * VW;
+        switch (KV - v0 < CB_NV ? KV - v0 : CB_NV) {
+            case 1: cb_tile_1(Xt, a, y, Kp, mp); break;
+            case 2: cb_tile_2(Xt, a, y, Kp, mp); break;
+            case 3: cb_tile_3(Xt, a, y, Kp, mp); break;
+            default: cb_tile_4(Xt, a, y, Kp, mp); break;
+        }
     }
 }
 
@@ -296,13 +374,13 @@ static void load_bR_split(work_t *w, const double *Rk, int64_t Kc, int64_t Kcp) 
  * ca += a A and, for the nt in-pass columns, y2[t] = sum_j A_ij b2[t][j]; with grad the row's A is left in
  * x for the block's contraction. */
 static inline __attribute__((always_inline)) double fwd_row(double *x, const work_t *w, const double *W,
-                                                           int64_t i, int tier, int grad, int nt, v8 vcap,
+                                                           int64_t i, int tier, int grad, int nt, vd vcap,
                                                            double *y2) {
     const int64_t m = w->m, mp = w->mp;
-    v8 acc = bc(0.0), a = bc(w->wlp[i]), s0 = bc(0.0), s1 = bc(0.0);
+    vd acc = bc(0.0), a = bc(w->wlp[i]), s0 = bc(0.0), s1 = bc(0.0);
     for (int64_t j = 0; j < mp; j += VW) {
-        v8 xv = ld(x + j), ex;
-        v8 h = expm1_exp(xv, tier, vcap, &ex);
+        vd xv = ld(x + j), ex;
+        vd h = expm1_exp(xv, tier, vcap, &ex);
         if (W) h *= ld_wc(W, i, j, m);
         acc += h * ld(w->wrp + j);
         st(w->hl + j, ld(w->hl + j) + a * h);
@@ -335,7 +413,7 @@ int qc_forward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, con
     const int grad = yl != NULL && ca != NULL;
     const int nt = K < 2 ? (int)K : 2;
     const int64_t Kc = K - nt, KV = (Kc + VW - 1) / VW, Kcp = KV * VW;
-    if (grad && KV > 4) return -2;
+    if (grad && Kcp > K_MAX) return -2;
     int failed = 0;
 #pragma omp parallel num_threads(team()) if (n_pairs * m * m >= PARALLEL_ENTRIES && n_pairs > 1) reduction(| : failed)
     {
@@ -343,8 +421,8 @@ int qc_forward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, con
     int ok = work_alloc(&w, m, K, grad) == 0;
     failed |= !ok;
     int64_t mp = w.mp;
-    const v8 vcap = bc(cap);
-    double ylb[RB * 4 * VW] __attribute__((aligned(64)));
+    const vd vcap = bc(cap);
+    double ylb[RB * K_MAX] __attribute__((aligned(64)));
     double y2[RB][2];
 #pragma omp for schedule(dynamic, 1) /* diagonal pairs (with Wc) cost more */
     for (int64_t k = 0; k < n_pairs; k++) {
@@ -392,9 +470,9 @@ int qc_forward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, con
 
 /* Row i of a backward block: x <- [x <= cap] exp(x) [* Wc_i] (rows past m: zero). */
 static inline __attribute__((always_inline)) void bwd_row(double *x, const double *W, int64_t i, int64_t m,
-                                                          int64_t mp, int tier, v8 vcap) {
+                                                          int64_t mp, int tier, vd vcap) {
     for (int64_t j = 0; j < mp; j += VW) {
-        v8 e;
+        vd e;
         expm1_exp(ld(x + j), tier, vcap, &e);
         if (W) e *= (i < m) ? ld_wc(W, i, j, m) : bc(0.0);
         st(x + j, e);
@@ -406,7 +484,7 @@ static inline __attribute__((always_inline)) void bwd_row(double *x, const doubl
 int qc_backward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, const double *left,
                 const double *right, const double *wl, const double *wr, const double *wc,
                 int64_t wc_bstride, double cap, const double *g, double *dleft, double *dright) {
-    if (K > 4 * VW) return -2;
+    if (K > K_MAX) return -2;
     int failed = 0;
 #pragma omp parallel num_threads(team()) if (n_pairs * m * m >= PARALLEL_ENTRIES && n_pairs > 1) reduction(| : failed)
     {
@@ -414,8 +492,8 @@ int qc_backward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, co
     int ok = work_alloc(&w, m, K, 1) == 0;
     failed |= !ok;
     int64_t mp = w.mp, Kp = w.Kp, KV = Kp / VW;
-    const v8 vcap = bc(cap);
-    double yl[RB * 4 * VW] __attribute__((aligned(64)));
+    const vd vcap = bc(cap);
+    double yl[RB * K_MAX] __attribute__((aligned(64)));
 #pragma omp for schedule(dynamic, 1) /* diagonal pairs (with Wc) cost more */
     for (int64_t k = 0; k < n_pairs; k++) {
         if (!ok) continue;
@@ -445,12 +523,7 @@ int qc_backward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, co
                 }
             }
             const double *aLb = w.aL + i0 * Kp;
-            switch (KV) {
-                case 1: contract_1(w.Xt, w.bR, aLb, w.yr, yl, mp); break;
-                case 2: contract_2(w.Xt, w.bR, aLb, w.yr, yl, mp); break;
-                case 3: contract_3(w.Xt, w.bR, aLb, w.yr, yl, mp); break;
-                default: contract_4(w.Xt, w.bR, aLb, w.yr, yl, mp); break;
-            }
+            contract(KV, w.Xt, w.bR, aLb, w.yr, yl, mp);
             int rows = m - i0 < RB ? (int)(m - i0) : RB;
             for (int r = 0; r < rows; r++) {
                 double s = gk * w.wlp[i0 + r];
@@ -477,22 +550,22 @@ int qc_backward(int64_t n_pairs, int64_t P, int64_t nd, int64_t m, int64_t K, co
  * exponent ea_i + eb_j + ua_i' T_k ub_j. Shapes (contiguous, row-major): u N x E x m x D, T N x P x D x D,
  * g N x E x m, cst N x P, left/right N x P x m x (D + 2). */
 #define PO_ROWS 4  /* rows per register block of the D x D products */
-#define PO_CW 24   /* columns per pass: three vectors */
+#define PO_CW (3 * VW) /* columns per pass: three vectors */
 #define PO_DMAX 64 /* largest D (the Python side checks) */
-#define PO_DQ 72   /* PO_DMAX rounded up to PO_CW */
+#define PO_DQ 72   /* PO_DMAX rounded up to a multiple of PO_CW (6, 12 or 24) */
 
 /* S (PO_ROWS x Dq) = X (PO_ROWS x D, row stride D) @ Tq (D x Dq), Dq a multiple of PO_CW: each column pass
  * keeps PO_ROWS x 3 accumulators in registers (the sum over c in order, as a scalar loop would). */
 static inline void rows_times(const double *X, const double *Tq, int64_t D, int64_t Dq, double *S) {
     for (int64_t j0 = 0; j0 < Dq; j0 += PO_CW) {
-        v8 acc[PO_ROWS][3];
+        vd acc[PO_ROWS][3];
         for (int r = 0; r < PO_ROWS; r++) acc[r][0] = acc[r][1] = acc[r][2] = bc(0.0);
         for (int64_t c = 0; c < D; c++) {
             const double *t = Tq + c * Dq + j0;
-            v8 t0 = ld(t), t1 = ld(t + VW), t2 = ld(t + 2 * VW);
+            vd t0 = ld(t), t1 = ld(t + VW), t2 = ld(t + 2 * VW);
 #pragma GCC unroll 4
             for (int r = 0; r < PO_ROWS; r++) {
-                v8 x = bc(X[r * D + c]);
+                vd x = bc(X[r * D + c]);
                 acc[r][0] += x * t0;
                 acc[r][1] += x * t1;
                 acc[r][2] += x * t2;
@@ -687,19 +760,19 @@ void pc_parts(int64_t N, int64_t E, int64_t P, int64_t m, int64_t D, const doubl
             }
             continue;
         }
-        /* NT = sum_i x_i t_i' + y_i h_i': blocks of 8 rows e x 24 columns q in registers, i in order */
+        /* NT = sum_i x_i t_i' + y_i h_i': blocks of VW rows e x PO_CW columns q in registers, i in order */
         for (int64_t e0 = 0; e0 < De; e0 += VW) {
             int er = D - e0 < VW ? (int)(D - e0) : VW;
             for (int64_t q0 = 0; q0 < Dq; q0 += PO_CW) {
-                v8 acc[VW][3];
+                vd acc[VW][3];
                 for (int a = 0; a < VW; a++) acc[a][0] = acc[a][1] = acc[a][2] = bc(0.0);
                 for (int64_t i = 0; i < m; i++) {
                     const double *ti = tb + i * Dq + q0, *hi = hb + i * Dq + q0;
                     const double *x = ua + i * D + e0, *y = ub + i * D + e0;
-                    v8 t0 = ld(ti), t1 = ld(ti + VW), t2 = ld(ti + 2 * VW);
-                    v8 h0 = ld(hi), h1 = ld(hi + VW), h2 = ld(hi + 2 * VW);
+                    vd t0 = ld(ti), t1 = ld(ti + VW), t2 = ld(ti + 2 * VW);
+                    vd h0 = ld(hi), h1 = ld(hi + VW), h2 = ld(hi + 2 * VW);
                     for (int a = 0; a < er; a++) {
-                        v8 xa = bc(x[a]), ya = bc(y[a]);
+                        vd xa = bc(x[a]), ya = bc(y[a]);
                         acc[a][0] += xa * t0 + ya * h0;
                         acc[a][1] += xa * t1 + ya * h1;
                         acc[a][2] += xa * t2 + ya * h2;

@@ -33,21 +33,34 @@ REAL_KERNEL = _fused.kernel  # the module's own chooser (tests below patch the a
 
 
 @pytest.fixture(autouse=True)
-def _through_the_kernel(monkeypatch):
-    """The kernel's own tests run through it, even on a CPU where torch is the faster default."""
-    k = _fused.built_kernel()
+def _through_the_kernel(request, monkeypatch):
+    """The kernel's own tests run through it (the test's width, else the host's), even on a CPU where torch
+    is the faster default."""
+    k = request.getfixturevalue("kern") if "kern" in request.fixturenames else _fused.built_kernel()
     if k is not None:
         monkeypatch.setattr(_fused, "kernel", lambda: k)
 
 
-@pytest.fixture(scope="module")
-def kern():
+@pytest.fixture(scope="module", params=_fused.VECTOR_WIDTHS, ids=lambda w: f"vw{w}")
+def kern(request):
+    """The kernel compiled for each vector width (2, 4, 8 doubles): the host's own is one of them, and every
+    width runs on any host, so the code each CPU family compiles is tested on this one."""
+    if _fused._compiler() is None:
+        pytest.skip("no C compiler: the fused kernel cannot be built here")
+    k = _fused.Kernel(_fused.build(vector_width=request.param))
+    assert k.vector_width == request.param
+    return k
+
+
+def test_the_host_build_has_the_host_vector_width():
     k = _fused.built_kernel()
     if k is None:
         if _fused._compiler() is not None:
             pytest.fail("a C compiler is present but the fused kernel did not build (see the log)")
         pytest.skip("no C compiler: the fused kernel cannot be built here")
-    return k
+    flags = _fused._cpu_id()
+    expect = 8 if " avx512f" in flags else 4 if " avx " in flags or " avx2" in flags else 2
+    assert k.vector_width == expect
 
 
 def test_kernel_expm1_and_exp_are_accurate_to_a_few_ulp(kern):
@@ -444,10 +457,13 @@ def _copy_of(kern, folder):
     return _fused.Kernel(path)
 
 
-def test_the_default_is_the_faster_path_measured_once_and_recorded(kern, tmp_path, monkeypatch, caplog):
+def test_the_default_is_the_faster_path_measured_once_and_recorded(tmp_path, monkeypatch, caplog):
     import json
 
-    k = _copy_of(kern, tmp_path)
+    host = _fused.built_kernel()
+    if host is None:
+        pytest.skip("no C compiler: the fused kernel cannot be built here")
+    k = _copy_of(host, tmp_path)
     entry = _fused.choose(k)  # a real measurement on this CPU
     assert entry["fused_ms"] > 0 and entry["torch_ms"] > 0
     assert entry["use_fused"] == (entry["fused_ms"] <= entry["torch_ms"])
