@@ -220,7 +220,8 @@ def main() -> None:
             print(f"torchrl not importable ({exc}); skipping the TorchRL comparison")
     Base = load_baseline(args.baseline) if args.baseline else None
     kern = _fused.built_kernel()  # the kernel itself, whichever path is this machine's default
-    print(f"fused Q-contraction kernel: {kern.path if kern else 'unavailable (torch path only)'}")
+    print(f"fused Q-contraction kernel: {kern.path if kern else 'unavailable (torch path only)'}"
+          + (f" ({kern.vector_width}-double vectors)" if kern else ""))
     if kern is not None:
         choice = _fused.choose(kern)
         print(f"default path here ({choice['threads']} thread(s), measured once and recorded): "

@@ -92,14 +92,12 @@ def build(force: bool = False, vector_width: int | None = None) -> Path:
         RuntimeError: no C compiler, or the compilation failed (with the compiler's message).
         ValueError: a vector width not in :data:`VECTOR_WIDTHS`.
     """
+    if vector_width is not None and vector_width not in VECTOR_WIDTHS:
+        raise ValueError(f"vector_width must be one of {VECTOR_WIDTHS} (doubles), got {vector_width!r}")
     cc = _compiler()
     if cc is None:
         raise RuntimeError("no C compiler found ($CC, cc, gcc or clang): the fused kernel cannot be built")
-    flags = list(_FLAGS)
-    if vector_width is not None:
-        if vector_width not in VECTOR_WIDTHS:
-            raise ValueError(f"vector_width must be one of {VECTOR_WIDTHS} (doubles), got {vector_width!r}")
-        flags.append(f"-DQC_VW={vector_width}")
+    flags = list(_FLAGS) + ([] if vector_width is None else [f"-DQC_VW={vector_width}"])
     key = (_SOURCE.read_bytes() + " ".join([*flags, _OPENMP, *_LIBS]).encode()
            + compiler_version(cc).encode() + _cpu_id().encode())
 

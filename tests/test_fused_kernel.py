@@ -52,6 +52,11 @@ def kern(request):
     return k
 
 
+def test_an_unknown_vector_width_is_a_clear_error():
+    with pytest.raises(ValueError, match=r"vector_width must be one of \(2, 4, 8\)"):
+        _fused.build(vector_width=3)
+
+
 def test_the_host_build_has_the_host_vector_width():
     k = _fused.built_kernel()
     if k is None:
