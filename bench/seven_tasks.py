@@ -16,6 +16,15 @@ random episodes' mean.
 
     python bench/seven_tasks.py [--seeds 12 | --seeds 4-15] [--tasks 1 2 3 4 5 6 7] [--robots source real]
     nohup python bench/seven_tasks.py > seven_tasks.log 2>&1 &      # in the background; resumable
+
+The whole protocol (7 tasks x 12 seeds x 2 robots = 168 learning runs of 5-10 min on one core) outlasts a
+working session, so it can run in slices, each its own resumable study, and the slices' tables merge into
+one set of pass rates (a unit's result does not depend on the other tasks in its study):
+
+    python bench/seven_tasks.py --tasks 1 --output results/seven-tasks/task1
+    python bench/seven_tasks.py --tasks 2 3 --output results/seven-tasks/task2-3
+    python bench/seven_tasks.py --merge results/seven-tasks/task1 results/seven-tasks/task2-3 \
+        --output results/seven-tasks
 """
 
 from __future__ import annotations
@@ -58,7 +67,12 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2, help="learning runs at once")
     parser.add_argument("--output", type=Path, default=ROOT / "results" / "seven-tasks")
     parser.add_argument("--set", dest="sets", action="append", default=[], help="extra study override k=v")
+    parser.add_argument("--merge", type=Path, nargs="+", default=None, metavar="SLICE",
+                        help="run nothing: merge the tables of these slice outputs into --output")
     args = parser.parse_args()
+    if args.merge is not None:
+        merge(args.merge, args.output)
+        return
     print(f"machine: {cpu_model()}, {os.cpu_count()} cores, python {platform.python_version()}", flush=True)
     from transfer.study import parse_override
 
@@ -69,7 +83,6 @@ def main() -> None:
         seeds = list(range(first, last + 1))
     elif args.seeds is not None:
         seeds = int(args.seeds)
-    tables = []
     successes = []
     calibrations = []
     for robot in args.robots:
@@ -92,23 +105,51 @@ def main() -> None:
             f"{time.time() - started:.0f} s -> {out}",
             flush=True,
         )
-        success = task_success(out).assign(robot=robot)
-        successes.append(success)
+        successes.append(task_success(out).assign(robot=robot))
         calibrations.append(prediction_calibration(out).assign(robot=robot))
-        tables.append(pass_rates(success).assign(robot=robot))
-    rates = pd.concat(tables, ignore_index=True)
-    args.output.mkdir(parents=True, exist_ok=True)
-    rates.to_csv(args.output / "pass_rates.csv", index=False)
-    success = pd.concat(successes, ignore_index=True)
-    success.to_csv(args.output / "success.csv", index=False)
-    outcomes = pd.concat([run_outcomes(s).assign(robot=s["robot"].iloc[0]) for s in successes if len(s)],
+    summarise(pd.concat(successes, ignore_index=True), pd.concat(calibrations, ignore_index=True),
+              args.output)
+
+
+def merge(slices: list[Path], output: Path) -> None:
+    """Merges the ``success.csv`` and ``calibration.csv`` of slice outputs (each a run of this bench on
+    some tasks) into ``output``'s tables and figure; a (robot, task, seed) in two slices is an error."""
+    success, z = [], []
+    for folder in slices:
+        for name, into in (("success.csv", success), ("calibration.csv", z)):
+            path = folder / name
+            if not path.exists():
+                raise SystemExit(f"{path}: not found (a slice is a finished output of this bench)")
+            into.append(pd.read_csv(path))
+    success_all = pd.concat(success, ignore_index=True)
+    runs = success_all.drop_duplicates(["robot", "task", "seed", "iteration"])
+    if len(runs) != len(success_all):
+        twice = success_all[success_all.duplicated(["robot", "task", "seed", "iteration"], keep=False)]
+        first = twice.iloc[0]
+        raise SystemExit(f"robot {first['robot']}, task {first['task']}, seed {first['seed']} is in more "
+                         "than one slice: merge slices of disjoint tasks or seeds")
+    print(f"merging {len(slices)} slices: {success_all.groupby(['robot', 'task', 'seed']).ngroups} runs")
+    summarise(success_all, pd.concat(z, ignore_index=True), output)
+
+
+def summarise(success: pd.DataFrame, z: pd.DataFrame, output: Path) -> None:
+    """Writes ``pass_rates.csv``, ``success.csv``, ``outcomes.csv``, ``calibration.csv`` and
+    ``pass_rates.png`` into ``output`` from every run's per-iteration success rows (``robot`` column) and
+    every learning episode's largest |z|, and prints the summary."""
+    by_robot = [g.sort_values(["task", "seed", "iteration"], kind="stable", ignore_index=True)
+                for _, g in success.groupby("robot", sort=False)]  # robots in the order they ran
+    success = pd.concat(by_robot, ignore_index=True)
+    rates = pd.concat([pass_rates(g).assign(robot=g["robot"].iloc[0]) for g in by_robot], ignore_index=True)
+    output.mkdir(parents=True, exist_ok=True)
+    rates.to_csv(output / "pass_rates.csv", index=False)
+    success.to_csv(output / "success.csv", index=False)
+    outcomes = pd.concat([run_outcomes(g).assign(robot=g["robot"].iloc[0]) for g in by_robot if len(g)],
                          ignore_index=True)
-    outcomes.to_csv(args.output / "outcomes.csv", index=False)
-    z = pd.concat(calibrations, ignore_index=True)
-    z.to_csv(args.output / "calibration.csv", index=False)
+    outcomes.to_csv(output / "outcomes.csv", index=False)
+    z.to_csv(output / "calibration.csv", index=False)
     plot_pass_rates(
         rates,
-        args.output / "pass_rates.png",
+        output / "pass_rates.png",
         title="Tabula rasa, two back flippers: pass rate "
         "of each task's criterion over seeds (95 % Wilson band)",
     )
@@ -129,8 +170,7 @@ def main() -> None:
               "the search's predicted marginals is at most 3 (goal: 0.9)")
         print(z.groupby(["robot", "angle"])["max_abs_z"].agg(
             median="median", within_3=lambda v: float((v <= 3).mean()), episodes="size").round(2).to_string())
-    print(f"written: {args.output / 'pass_rates.csv'}, {args.output / 'outcomes.csv'}, "
-          f"{args.output / 'pass_rates.png'}")
+    print(f"written: {output / 'pass_rates.csv'}, {output / 'outcomes.csv'}, {output / 'pass_rates.png'}")
 
 
 if __name__ == "__main__":
