@@ -20,7 +20,7 @@ implementation (same results; the reason is logged once).
 
 The vector width and the register tiles follow the host (8 doubles and 8-row tiles with AVX-512's 32
 registers, 4 doubles and 4-row tiles with AVX2's 16, 2 with SSE2 / NEON): written for AVX-512 alone, the
-kernel spilled its tiles on an AVX2 AMD EPYC and ran at 0.4-0.7x torch there; sized for AVX2 it is 3-5x
+kernel spilled its tiles on an AVX2 AMD EPYC and ran at 0.4-0.7x torch there; sized for AVX2 it is 2.5-3.6x
 faster than torch on that CPU (``docs/speed.md``).
 
 **The default is never the slower path.** So the first use on a machine
