@@ -16,7 +16,8 @@
  *
  * The m x m matrices are never stored: each block of RB rows is formed in a small L1-resident buffer by a
  * register-blocked micro-kernel, transformed and contracted at once. Plain C with GCC vector extensions
- * (compiled for the host CPU: AVX-512, AVX2 or NEON; the width and the register tiles follow it); pairs are shared among OpenMP threads.
+ * (compiled for the host CPU: AVX-512, AVX2 or NEON; the width and the register tiles follow it); pairs
+ * are shared among OpenMP threads.
  * expm1/exp: Cody-Waite reduction by ln 2 and a degree-13
  * Taylor polynomial on |r| <= ln2/2 (a few ulp; checked against torch.expm1 in the tests).
  *
@@ -40,6 +41,9 @@
 #else
 #define QC_VW 2
 #endif
+#endif
+#if QC_VW != 2 && QC_VW != 4 && QC_VW != 8
+#error "QC_VW must be 2, 4 or 8 (doubles per vector)"
 #endif
 #define VW QC_VW  /* doubles per vector */
 typedef double vd __attribute__((vector_size(8 * VW), aligned(8)));
@@ -93,12 +97,8 @@ static inline double hsum(vd v) {
     return ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7]));
 #elif VW == 4
     return (v[0] + v[2]) + (v[1] + v[3]);
-#elif VW == 2
-    return v[0] + v[1];
 #else
-    double t = 0.0;
-    for (int q = 0; q < VW; q++) t += v[q];
-    return t;
+    return v[0] + v[1];
 #endif
 }
 static inline vd sel(vdi mask, vd a, vd b) { return (vd)(((vdi)a & mask) | ((vdi)b & ~mask)); }
