@@ -129,7 +129,7 @@ _FORBID = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
 _LATER_LEARNING_OPTIONS: dict[str, Any] = {
     "disturbance_std": {}, "held_out_process_noise": False, "bootstrap_hold": 1, "exploration": 0.0,
-    "exact_phases": False,
+    "exact_phases": False, "loss_width": None,
 }
 """``learning`` options added after results were first committed, with their defaults: a study's identity
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
@@ -385,6 +385,15 @@ class LearningOptions(BaseModel):
         "sum of the loss's predicted standard deviations; negative b explores (optimism where the model is "
         "unsure), positive avoids uncertainty; 0: none, as pilcoV0.9 (LearnerConfig.exploration)",
     )
+    loss_width: float | tuple[float, ...] | None = Field(
+        None,
+        description="the saturating width(s) of every task's loss, replacing the task's own "
+        "(sim.tasks.Task.width, 1 for the paper's tasks): a number > 0, or a list of them for a scale "
+        "mixture (the mean of one saturating loss per width, pilcoV0.9's cost.width array: the wide terms "
+        "keep a gradient far from the target, the narrow ones reward precision near it); null: the task's "
+        "width. Episode losses, the random episodes' mean and the loss half of the run criterion are all "
+        "in this loss",
+    )
     disturbance_std: dict[str, float] = Field(
         default_factory=dict,
         description="standard deviation per command period (state units: rad/s, rad, m) of a random "
@@ -392,6 +401,26 @@ class LearningOptions(BaseModel):
         "search must then correct forces the model does not explain, and learns feedback "
         "(LearnerConfig.disturbance_std); {}: none, as pilcoV0.9",
     )
+
+    @field_validator("loss_width", mode="before")
+    @classmethod
+    def _widths(cls, value: Any) -> Any:
+        from sim.tasks import loss_widths
+
+        if value is None:
+            return None
+        widths = loss_widths(value) if not isinstance(value, (bool, str)) else None
+        if widths is None:
+            raise ValueError(
+                f"loss_width must be a finite number > 0 or a non-empty list of them (got {value!r})"
+            )
+        return widths[0] if np.ndim(value) == 0 else widths
+
+    def task_with_loss(self, task: Any) -> Any:
+        """``task`` (a ``sim.tasks.Task``) with :attr:`loss_width` as its loss width (itself when unset)."""
+        import dataclasses
+
+        return task if self.loss_width is None else dataclasses.replace(task, width=self.loss_width)
 
     @field_validator("disturbance_std")
     @classmethod

@@ -198,7 +198,7 @@ def make_learner(robot: Robot, task: Any, study: Study, seed: int, **kwargs: Any
     """A ``PILCOLearner`` for ``task`` on ``robot``."""
     from transfer.pilco import PILCOLearner, SaturatingLoss
 
-    loss = SaturatingLoss.from_task(task, robot.state_space)
+    loss = SaturatingLoss.from_task(study.learning.task_with_loss(task), robot.state_space)
     return PILCOLearner(robot, loss, config=learner_config(study, task.number), seed=seed, **kwargs)
 
 
