@@ -12,7 +12,8 @@ criterion margins), ``outcomes.csv`` (why each run learned or not: ``transfer.re
 A run "learned" its task when its last iteration's episode meets the task's criterion
 (``sim.tasks.Task.success``: every targeted angle within 20 degrees over the last 3 s, or the mean rate
 within 30 % over the second half) and the mean loss of its last three iterations is at most half of its
-random episodes' mean.
+random episodes' mean, both in the task's own loss (``sim.tasks.Task.loss``), whatever loss the learner
+optimises (``learning.loss_width`` shapes it).
 
     python bench/seven_tasks.py [--seeds 12 | --seeds 4-15] [--tasks 1 2 3 4 5 6 7] [--robots source real]
     nohup python bench/seven_tasks.py > seven_tasks.log 2>&1 &      # in the background; resumable

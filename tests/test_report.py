@@ -192,8 +192,48 @@ def test_task_success_and_pass_rates_from_episode_logs(tmp_path_factory: pytest.
     within = (success[["margin_roll", "margin_pitch", "margin_yaw"]] <= 1).all(axis=1)
     assert (success["success"] == within).all()
     assert not success["loss_half"].any()  # two iterations: no last-three mean
+    # the learner's loss is the task's own here, so the two columns agree
+    np.testing.assert_allclose(success["task_loss"], success["episode_loss"], rtol=1e-12)
+    np.testing.assert_allclose(success["random_mean"], success["random_episode_loss"], rtol=1e-12)
     rates = pass_rates(success)
     assert list(rates["n"]) == [1, 1] and rates["learned"].notna().sum() == 1
+
+
+def test_a_shaped_learner_loss_is_judged_in_the_tasks_own_loss(tmp_path: Path) -> None:
+    from sim.tasks import get_task
+    from transfer.plots import target_episodes
+    from transfer.report import episode_task_loss, run_outcomes, task_success
+    from transfer.study import load_study, run_study
+
+    out = tmp_path / "shaped"
+    study = load_study(Path(__file__).resolve().parents[1] / "studies" / "smoke.yaml", overrides={
+        "output": str(out), "setups": ["REAL-RAND/RAND"], "learning.target_iterations": 3,
+        "learning.loss_width": [1.0, 0.25], "executor.workers": 1})
+    run_study(study, progress=False)
+    success = task_success(out)
+    assert list(success["iteration"]) == [1, 2, 3]
+    episodes = target_episodes(out, 1, "REAL-RAND/RAND", 0)
+    task = get_task(1)
+    for row in success.itertuples():
+        manual = float(task.loss(episodes[row.iteration].states[1:],
+                                 _attitude_space(episodes[row.iteration])).sum())
+        assert row.task_loss == pytest.approx(manual, rel=1e-12)
+        assert row.task_loss == pytest.approx(episode_task_loss(task, episodes[row.iteration]), rel=1e-12)
+    # the narrow width raises the learner's loss wherever an angle is off: the columns differ
+    assert (success["episode_loss"] > success["task_loss"] + 1e-6).all()
+    assert (success["random_episode_loss"] > success["random_mean"]).all()
+    half = success["task_loss"].tail(3).mean() <= 0.5 * success["random_mean"].iloc[0]
+    assert (success["loss_half"] == half).all()
+    outcome = run_outcomes(success).iloc[0]
+    assert outcome["last3_loss"] == pytest.approx(success["task_loss"].tail(3).mean())
+    assert outcome["last3_episode_loss"] == pytest.approx(success["episode_loss"].tail(3).mean())
+
+
+def _attitude_space(episode):
+    from sim.interface import StateSpace
+
+    names = tuple(episode.metadata["state_names"])
+    return StateSpace(names, ("",) * len(names), tuple(names.index(n) for n in ("roll", "pitch", "yaw")))
 
 
 def test_prediction_calibration_reads_the_episodes_against_the_predictions(

@@ -343,3 +343,39 @@ def test_exact_phases_option() -> None:
     assert study_from_yaml(on.to_yaml()) == on
     assert "exact_phases" in _error("learning:\n  exact_phases: sometimes\n")
     assert "learning.exact_phases" in _error("learning:\n  gp: {linear_outputs: [[9, [0.0]]]}\n")
+
+
+def test_loss_width_option_replaces_every_tasks_width() -> None:
+    import numpy as np
+    import torch
+
+    from sim.robots import make_source_robot
+    from sim.tasks import get_task
+    from transfer.study._worker import make_learner
+
+    plain = study_from_yaml("{}")
+    assert plain.learning.loss_width is None
+    assert study_from_yaml("learning: {loss_width: null}\n").hash() == plain.hash()
+    mixed = study_from_yaml("learning: {loss_width: [1.0, 0.25]}\n")
+    assert mixed.learning.loss_width == (1.0, 0.25) and mixed.hash() != plain.hash()
+    assert study_from_yaml(mixed.to_yaml()) == mixed
+    narrow = study_from_yaml("learning: {loss_width: 0.5}\n")
+    assert narrow.learning.loss_width == 0.5 and narrow.hash() not in (plain.hash(), mixed.hash())
+    for bad in ("[]", "0", "-1", "[1.0, .nan]", "wide", "true"):
+        msg = _error(f"learning:\n  loss_width: {bad}\n")
+        assert "bad.yaml:2" in msg and "loss_width" in msg and "number > 0" in msg, msg
+
+    robot = make_source_robot()
+    try:
+        task = get_task(1)
+        states = np.random.default_rng(0).normal(size=(6, robot.state_space.dim))
+        costs = {}
+        for study in (plain, mixed, study_from_yaml("learning: {loss_width: 0.25}\n")):
+            loss = make_learner(robot, task, study, seed=0).loss
+            costs[study.learning.loss_width] = loss.point(torch.as_tensor(states)).numpy()
+        assert get_task(1).width == 1.0  # the task itself is left alone
+        # the mixture is the mean of one saturating loss per width, and differs from the task's own loss
+        np.testing.assert_allclose(costs[(1.0, 0.25)], 0.5 * (costs[None] + costs[0.25]), rtol=1e-12)
+        assert not np.allclose(costs[(1.0, 0.25)], costs[None])
+    finally:
+        robot.close()

@@ -528,16 +528,19 @@ def wilson_interval(passed: int, n: int, z: float = 1.96) -> tuple[float, float]
 
 def task_success(results: str | Path, setup: str = f"{TABULA_RASA[0]}/{TABULA_RASA[1]}") -> pd.DataFrame:
     """Did each learning iteration's episode do its task? One row per target iteration of ``setup``:
-    ``task, seed, iteration, episode_loss, predicted_loss`` (what the policy search expected of that
-    policy), ``success`` and one ``margin_<criterion>`` column per criterion
-    (error / tolerance, ``sim.tasks.Task.success_margins``), plus per run ``random_mean`` (the mean loss of
-    its random episodes) and ``loss_half`` (the mean of the last three iterations' losses at most half of
-    ``random_mean``, the same value on every row of the run).
+    ``task, seed, iteration``; ``episode_loss`` and ``predicted_loss`` (the loss the learner optimised, and
+    what its policy search expected of that policy); ``task_loss``, the episode's loss in the task's own
+    terms (``sim.tasks.Task.loss`` summed over steps ``t >= 1``: the same as ``episode_loss`` unless the study
+    shapes the learner's loss, ``learning.loss_width``); ``success`` and one ``margin_<criterion>`` column
+    per criterion (error / tolerance, ``sim.tasks.Task.success_margins``); and per run (the same value on
+    every row) ``random_mean``, the mean task loss of its random episodes, ``random_episode_loss``, their
+    mean in the learner's loss, and ``loss_half``, the mean task loss of the last three iterations at most
+    half of ``random_mean``. The run criterion is so judged in the task's loss, whatever loss a learner
+    optimises: runs with differently shaped losses stay comparable.
 
     Raises:
         ResultsError: the results keep no episode logs for a run (the criteria need the states).
     """
-    from sim.interface import StateSpace
     from sim.tasks import get_task
     from transfer.study._config import Setup
     from transfer.study._store import ResultsError
@@ -551,31 +554,58 @@ def task_success(results: str | Path, setup: str = f"{TABULA_RASA[0]}/{TABULA_RA
     rows = []
     for task_number in study.tasks:
         task = get_task(task_number)
+
+        def task_loss(episode: Any, task: Any = task) -> float:
+            return episode_task_loss(task, episode)
+
         for seed in study.seeds:
             unit = Unit("target", task_number, seed, chosen)
             sel = records[(records["unit"] == unit.id) & (records["iteration"] >= 1)].sort_values("iteration")
             if sel.empty:
                 continue
-            rand = records[(records["unit"] == Unit("target-rand", task_number, seed).id)]
-            random_mean = float(rand["episode_loss"].mean()) if len(rand) else float("nan")
-            losses = sel["episode_loss"].to_numpy()
-            loss_half = bool(len(losses) >= 3 and losses[-3:].mean() <= 0.5 * random_mean)
+            rand_unit = Unit("target-rand", task_number, seed)
+            rand = records[(records["unit"] == rand_unit.id)]
+            random_episode_loss = float(rand["episode_loss"].mean()) if len(rand) else float("nan")
+            rand_path = store.unit_dir(rand_unit.id) / "episodes.parquet"
+            if len(rand) and not rand_path.exists():
+                raise ResultsError(f"{rand_path} is missing: the loss half needs the random episodes' states")
+            random_losses = [task_loss(ep) for ep in read_episodes(rand_path)] if len(rand) else []
+            random_mean = float(np.mean(random_losses)) if random_losses else float("nan")
+            run = []
             for rec in sel.itertuples(index=False):
                 path = store.unit_dir(unit.id) / "episodes" / f"iter_{int(rec.iteration):03d}.parquet"
                 if not path.exists():
                     raise ResultsError(f"{path} is missing: the task criteria need the episodes' states")
                 episode = read_episodes(path)[0]
-                names = tuple(episode.metadata["state_names"])
-                space = StateSpace(names, ("",) * len(names), ())
-                margins = task.success_margins(episode.states, space)
-                rows.append({
+                margins = task.success_margins(episode.states, _task_space(episode))
+                run.append({
                     "task": task_number, "seed": seed, "iteration": int(rec.iteration),
                     "episode_loss": float(rec.episode_loss), "predicted_loss": float(rec.predicted_loss),
+                    "task_loss": task_loss(episode),
                     "success": all(m <= 1 for m in margins.values()),
                     **{f"margin_{k}": v for k, v in margins.items()},
-                    "random_mean": random_mean, "loss_half": loss_half,
+                    "random_mean": random_mean, "random_episode_loss": random_episode_loss,
                 })
+            losses = np.array([r["task_loss"] for r in run])
+            loss_half = bool(len(losses) >= 3 and losses[-3:].mean() <= 0.5 * random_mean)
+            rows.extend({**r, "loss_half": loss_half} for r in run)
     return pd.DataFrame(rows)
+
+
+def _task_space(episode: Any) -> Any:
+    """The state layout of a logged episode as ``sim.tasks.Task`` reads it: the attitude angles (roll,
+    pitch, yaw) are the angle entries."""
+    from sim.interface import StateSpace
+
+    names = tuple(episode.metadata["state_names"])
+    return StateSpace(names, ("",) * len(names), tuple(i for i, n in enumerate(names)
+                                                      if n in ("roll", "pitch", "yaw")))
+
+
+def episode_task_loss(task: Any, episode: Any) -> float:
+    """An episode's loss in ``task``'s own terms: ``sim.tasks.Task.loss`` of its states after the reset
+    (steps ``t = 1..T``), summed."""
+    return float(np.sum(task.loss(episode.states[1:], _task_space(episode))))
 
 
 def pass_rates(success: pd.DataFrame, z: float = 1.96) -> pd.DataFrame:
@@ -614,15 +644,20 @@ def run_outcomes(success: pd.DataFrame) -> pd.DataFrame:
 
     Columns ``task, seed, outcome`` (a key of :data:`RUN_OUTCOMES`, checked in that order after
     ``learned``: ``criterion`` and ``loss`` when exactly one half of the run criterion fails, else
-    ``search`` when the last three iterations' *predicted* loss is above half the random episodes' mean,
-    ``model`` when it is below), ``random_mean``, ``last3_loss`` and ``last3_predicted`` (means over the last
-    three iterations), ``criterion`` (met at the last iteration) and ``loss_half``.
+    ``search`` when the last three iterations' *predicted* loss is above half the random episodes' mean in
+    the learner's loss, ``model`` when it is below), ``random_mean`` and ``last3_loss`` (the task's loss,
+    what the run criterion reads), ``random_episode_loss``, ``last3_episode_loss`` and ``last3_predicted``
+    (the learner's loss: what it optimised and predicted), ``criterion`` (met at the last iteration) and
+    ``loss_half``. Means are over the last three iterations. A table without ``task_loss`` (written before
+    learners could shape their loss) reads its ``episode_loss`` as the task's.
     """
     rows = []
     for (task, seed), grp in success.groupby(["task", "seed"]):
         grp = grp.sort_values("iteration")
         last3 = grp.tail(3)
-        half = 0.5 * float(grp["random_mean"].iloc[0])
+        task_col = "task_loss" if "task_loss" in grp else "episode_loss"
+        random_learner = float(grp["random_episode_loss"].iloc[0] if "random_episode_loss" in grp
+                               else grp["random_mean"].iloc[0])
         criterion, loss_half = bool(grp["success"].iloc[-1]), bool(grp["loss_half"].iloc[-1])
         predicted = float(last3["predicted_loss"].mean())
         if criterion and loss_half:
@@ -632,9 +667,12 @@ def run_outcomes(success: pd.DataFrame) -> pd.DataFrame:
         elif criterion:
             outcome = "loss"
         else:
-            outcome = "search" if predicted > half else "model"
+            outcome = "search" if predicted > 0.5 * random_learner else "model"
         rows.append({"task": int(task), "seed": int(seed), "outcome": outcome,
-                     "random_mean": 2 * half, "last3_loss": float(last3["episode_loss"].mean()),
+                     "random_mean": float(grp["random_mean"].iloc[0]),
+                     "last3_loss": float(last3[task_col].mean()),
+                     "random_episode_loss": random_learner,
+                     "last3_episode_loss": float(last3["episode_loss"].mean()),
                      "last3_predicted": predicted, "criterion": criterion, "loss_half": loss_half})
     return pd.DataFrame(rows)
 
