@@ -283,3 +283,11 @@ def test_run_outcomes_name_why_each_run_did_or_did_not_learn() -> None:
     assert out.loc[(1, 2), "last3_predicted"] == pytest.approx(14 / 3)
     assert out.loc[(1, 2), "last3_loss"] == pytest.approx(43 / 3)
     assert out.loc[(1, 0), "random_mean"] == 16.0
+    # a newer table beside it (task loss and the learner's own): each run reads the columns it has
+    newer = run(3, 0, [6, 6, 6, 6], [6, 6, 6, 6], True).assign(
+        task_loss=[5.0, 4.0, 4.0, 4.0], random_episode_loss=20.0)
+    both = run_outcomes(pd.concat([table, newer], ignore_index=True)).set_index(["task", "seed"])
+    assert both.loc[(3, 0), "last3_loss"] == 4.0 and both.loc[(3, 0), "last3_episode_loss"] == 6.0
+    assert both.loc[(3, 0), "random_episode_loss"] == 20.0
+    assert both.loc[(1, 2), "last3_loss"] == pytest.approx(43 / 3)
+    assert both.loc[(1, 2), "random_episode_loss"] == 16.0

@@ -648,16 +648,17 @@ def run_outcomes(success: pd.DataFrame) -> pd.DataFrame:
     the learner's loss, ``model`` when it is below), ``random_mean`` and ``last3_loss`` (the task's loss,
     what the run criterion reads), ``random_episode_loss``, ``last3_episode_loss`` and ``last3_predicted``
     (the learner's loss: what it optimised and predicted), ``criterion`` (met at the last iteration) and
-    ``loss_half``. Means are over the last three iterations. A table without ``task_loss`` (written before
-    learners could shape their loss) reads its ``episode_loss`` as the task's.
+    ``loss_half``. Means are over the last three iterations. A run without ``task_loss`` (a table written
+    before learners could shape their loss, alone or merged with newer ones) reads its ``episode_loss`` as
+    the task's.
     """
     rows = []
     for (task, seed), grp in success.groupby(["task", "seed"]):
         grp = grp.sort_values("iteration")
         last3 = grp.tail(3)
-        task_col = "task_loss" if "task_loss" in grp else "episode_loss"
-        random_learner = float(grp["random_episode_loss"].iloc[0] if "random_episode_loss" in grp
-                               else grp["random_mean"].iloc[0])
+        task_col = "task_loss" if _has(grp, "task_loss") else "episode_loss"
+        random_learner = float(grp["random_episode_loss" if _has(grp, "random_episode_loss")
+                                   else "random_mean"].iloc[0])
         criterion, loss_half = bool(grp["success"].iloc[-1]), bool(grp["loss_half"].iloc[-1])
         predicted = float(last3["predicted_loss"].mean())
         if criterion and loss_half:
@@ -675,6 +676,11 @@ def run_outcomes(success: pd.DataFrame) -> pd.DataFrame:
                      "last3_episode_loss": float(last3["episode_loss"].mean()),
                      "last3_predicted": predicted, "criterion": criterion, "loss_half": loss_half})
     return pd.DataFrame(rows)
+
+
+def _has(table: pd.DataFrame, column: str) -> bool:
+    """Whether every row of ``table`` has ``column`` (a merge with older tables leaves it empty there)."""
+    return column in table and bool(table[column].notna().all())
 
 
 def prediction_calibration(
