@@ -554,10 +554,6 @@ def task_success(results: str | Path, setup: str = f"{TABULA_RASA[0]}/{TABULA_RA
     rows = []
     for task_number in study.tasks:
         task = get_task(task_number)
-
-        def task_loss(episode: Any, task: Any = task) -> float:
-            return episode_task_loss(task, episode)
-
         for seed in study.seeds:
             unit = Unit("target", task_number, seed, chosen)
             sel = records[(records["unit"] == unit.id) & (records["iteration"] >= 1)].sort_values("iteration")
@@ -569,7 +565,8 @@ def task_success(results: str | Path, setup: str = f"{TABULA_RASA[0]}/{TABULA_RA
             rand_path = store.unit_dir(rand_unit.id) / "episodes.parquet"
             if len(rand) and not rand_path.exists():
                 raise ResultsError(f"{rand_path} is missing: the loss half needs the random episodes' states")
-            random_losses = [task_loss(ep) for ep in read_episodes(rand_path)] if len(rand) else []
+            random_episodes = read_episodes(rand_path) if len(rand) else []
+            random_losses = [episode_task_loss(task, ep) for ep in random_episodes]
             random_mean = float(np.mean(random_losses)) if random_losses else float("nan")
             run = []
             for rec in sel.itertuples(index=False):
@@ -581,7 +578,7 @@ def task_success(results: str | Path, setup: str = f"{TABULA_RASA[0]}/{TABULA_RA
                 run.append({
                     "task": task_number, "seed": seed, "iteration": int(rec.iteration),
                     "episode_loss": float(rec.episode_loss), "predicted_loss": float(rec.predicted_loss),
-                    "task_loss": task_loss(episode),
+                    "task_loss": episode_task_loss(task, episode),
                     "success": all(m <= 1 for m in margins.values()),
                     **{f"margin_{k}": v for k, v in margins.items()},
                     "random_mean": random_mean, "random_episode_loss": random_episode_loss,

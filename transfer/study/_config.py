@@ -391,8 +391,8 @@ class LearningOptions(BaseModel):
         "(sim.tasks.Task.width, 1 for the paper's tasks): a number > 0, or a list of them for a scale "
         "mixture (the mean of one saturating loss per width, pilcoV0.9's cost.width array: the wide terms "
         "keep a gradient far from the target, the narrow ones reward precision near it); null: the task's "
-        "width. Episode losses, the random episodes' mean and the loss half of the run criterion are all "
-        "in this loss",
+        "width. Episode losses and the search's predictions are in this loss; the run criterion's loss "
+        "half stays in the task's own (transfer.report.task_success)",
     )
     disturbance_std: dict[str, float] = Field(
         default_factory=dict,
