@@ -12,7 +12,8 @@ said:
   each task's ``episode_length``, and 20 s for the tasks that need longer; default sensors, seeds 3 on:
   the controllers were tuned on seeds 0-2) against the zero-command loss, on the source and on the
   default ``real`` target (a controller written for the source, run on the target: the transfer gap of a
-  fixed controller).
+  fixed controller), and against the mean of the learner's random episodes, the baseline whose half the
+  run criterion asks for (``bench/_baselines.py``).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+from _baselines import random_episode_mean
 from _machine import cpu_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -102,8 +104,9 @@ def servo() -> None:
         print(f"  tracking at A = 1 rad, {freq} Hz: largest error {error:.3f} rad")
 
 
-def _ratio(robot, task, length: int, seeds: int) -> tuple[float, int]:
-    """Loss against the zero-command loss, and on how many seeds the task's criterion was met."""
+def _ratio(robot, task, length: int, seeds: int) -> tuple[float, float, int]:
+    """Loss against the zero-command loss and against the random episodes' mean (the run criterion's
+    baseline: ``bench/_baselines.py``), and on how many seeds the task's criterion was met."""
     policy = controller(task, robot.state_space)
     losses, still, met = [], [], 0
     for seed in range(3, 3 + seeds):
@@ -112,20 +115,21 @@ def _ratio(robot, task, length: int, seeds: int) -> tuple[float, int]:
         met += task.success(ep.states, robot.state_space)
         ep = run_episode(robot, lambda x, t: np.zeros(8), length, seed=seed)
         still.append(task.loss(ep.states[1:], robot.state_space).sum())
-    return float(np.mean(losses) / np.mean(still)), met
+    rand = random_episode_mean(robot, task, length)
+    return float(np.mean(losses) / np.mean(still)), float(np.mean(losses) / rand), met
 
 
 def tasks(seeds: int) -> None:
-    print(f"hand-written controllers, seeds 3-{seeds + 2} (loss / zero-command loss; the task's "
-          "criterion met on k of the seeds):")
-    print(f"  {'task':24s} {'episode':>8s} {'source':>12s} {'real':>12s}")
+    print(f"hand-written controllers, seeds 3-{seeds + 2} (loss / zero-command loss, loss / the mean of 10 "
+          "random episodes with commands held 4 periods; the task's criterion met on k of the seeds):")
+    print(f"  {'task':24s} {'episode':>8s} {'source':>19s} {'real':>19s}")
     robots = {"source": make_source_robot(), "real": make_target_robot("real")}
     for task in TASKS:
         lengths = sorted({task.episode_length, 20}, reverse=True)
         for length in lengths:
             cells = [_ratio(robot, task, length, seeds) for robot in robots.values()]
             label = f"{task.number} {task.name}" if length == task.episode_length else "  (in 20 s)"
-            text = " ".join(f"{r:7.2f} {k}/{seeds}" for r, k in cells)
+            text = " ".join(f"{r:7.2f} {q:5.2f} {k}/{seeds}" for r, q, k in cells)
             print(f"  {label:24s} {length:7d}s {text}")
 
 

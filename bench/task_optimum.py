@@ -1,4 +1,4 @@
-"""How low can a task's loss go on the source simulator? An open-loop search over the episode's commands.
+"""How low can a task's loss go on a robot? An open-loop search over the episode's commands.
 
 A bound from above on what any policy (learned or hand-written) can reach on one episode: the
 cross-entropy method over the sequence of commands of one seeded episode (the robot starts where
@@ -9,7 +9,14 @@ phase 0); the search chooses each period's two amplitudes and two offsets. Feedb
 open-loop sequence on a known seed, so a ratio above 0.5 here means the task cannot halve its loss in that
 episode length.
 
+The learner's run criterion (``transfer.report.task_success``) halves the mean loss of its random episodes,
+not the zero-command loss: the bench also prints the best loss against the mean of ``--random-episodes``
+episodes of the learner's bootstrap controller (``sim.interface.random_policy``, each command held for
+``--hold`` periods, as ``studies/seven_tasks.yaml``'s bootstrap). ``--robot`` names the robot: ``source``
+or a target profile of ``sim.robots.TARGET_PROFILES`` (``real`` is the studies' default target).
+
     python bench/task_optimum.py --task 7 --seconds 20 --seed 0
+    python bench/task_optimum.py --task 6 --robot real --seed 0
 
 Figures go in ``docs/swimmer-v2.md``.
 """
@@ -28,10 +35,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _baselines import random_episode_mean  # noqa: E402
 from _machine import cpu_model  # noqa: E402
 
 from sim.interface import run_episode  # noqa: E402
-from sim.robots import make_source_robot  # noqa: E402
+from sim.robots import TARGET_PROFILES, make_source_robot, make_target_robot  # noqa: E402
 from sim.tasks import get_task  # noqa: E402
 
 FREQUENCY = 3.5
@@ -41,9 +49,13 @@ _robot = None
 _job: tuple = ()
 
 
-def _init(task: int, seed: int, seconds: int) -> None:
+def _make_robot(name: str):
+    return make_source_robot() if name == "source" else make_target_robot(name)
+
+
+def _init(task: int, seed: int, seconds: int, robot: str) -> None:
     global _robot, _job
-    _robot = make_source_robot()
+    _robot = _make_robot(robot)
     _job = (get_task(task), seed, seconds)
 
 
@@ -76,19 +88,25 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=150, help="cross-entropy iterations")
     parser.add_argument("--population", type=int, default=60, help="command sequences per iteration")
     parser.add_argument("--elite", type=int, default=8, help="best sequences the next iteration is fit to")
+    parser.add_argument("--robot", default="source", choices=["source", *TARGET_PROFILES],
+                        help="the robot: the source simulator or a target profile")
+    parser.add_argument("--random-episodes", type=int, default=10,
+                        help="random-command episodes whose mean loss the best is also compared with")
+    parser.add_argument("--hold", type=int, default=4, help="periods each random command is held for")
     parser.add_argument("--processes", type=int, default=os.cpu_count() or 1, help="worker processes")
     args = parser.parse_args()
     task = get_task(int(args.task) if args.task.isdigit() else args.task)
     seconds = args.seconds or task.episode_length
     print(f"machine: {cpu_model()}, {os.cpu_count()} cores, python {platform.python_version()}")
-    print(f"task {task.number} ({task.name}), {seconds} s, seed {args.seed}: cross-entropy search over "
-          f"{seconds} x 4 command entries, {args.iterations} x {args.population} episodes")
+    print(f"task {task.number} ({task.name}) on {args.robot}, {seconds} s, seed {args.seed}: cross-entropy "
+          f"search over {seconds} x 4 command entries, {args.iterations} x {args.population} episodes")
     rng = np.random.default_rng(args.seed)
     dim = seconds * 4
     mean = np.tile([0.8, 0.0, 0.8, 0.0], seconds)
     spread = np.tile([0.5, 1.2, 0.5, 1.2], seconds)
     start = time.perf_counter()
-    with Pool(args.processes, initializer=_init, initargs=(task.number, args.seed, seconds)) as pool:
+    init = (task.number, args.seed, seconds, args.robot)
+    with Pool(args.processes, initializer=_init, initargs=init) as pool:
         still = pool.map(_loss, [np.zeros(dim)])[0]
         best, best_plan = math.inf, mean
         for it in range(args.iterations):
@@ -104,7 +122,11 @@ def main() -> None:
                 print(f"  iteration {it + 1:4d}: best {best / still:.3f} of the zero-command loss "
                       f"({time.perf_counter() - start:.0f} s)", flush=True)
     print(f"zero-command loss {still:.2f}; best found {best:.2f} = {best / still:.3f} of it")
-    _init(task.number, args.seed, seconds)
+    rand = random_episode_mean(_make_robot(args.robot), task, seconds, episodes=args.random_episodes,
+                               hold=args.hold, seed=args.seed)
+    print(f"random episodes' mean loss ({args.random_episodes} episodes, commands held {args.hold} periods) "
+          f"{rand:.2f}; best found = {best / rand:.3f} of it")
+    _init(task.number, args.seed, seconds, args.robot)
     plan = best_plan.reshape(seconds, 4)
     episode = run_episode(
         _robot, lambda x, t: _command(plan[t]), seconds, seed=args.seed, record_sensors=False

@@ -60,6 +60,9 @@ BODY_STATE = StateSpace(
 )
 """The body part of the swimmer's learner state, entries 0-6 (see the module docstring)."""
 
+BODY_RATES: tuple[str, ...] = BODY_STATE.names[:3]
+"""The body's angular rates (rad/s, body frame): ``roll_rate, pitch_rate, yaw_rate``."""
+
 
 VELOCITY_NAMES: tuple[str, ...] = ("surge_velocity", "sway_velocity", "heave_velocity")
 """State and sensor entry names of the velocity log's readings (body x, y, z; m/s)."""

@@ -345,6 +345,52 @@ def test_exact_phases_option() -> None:
     assert "learning.exact_phases" in _error("learning:\n  gp: {linear_outputs: [[9, [0.0]]]}\n")
 
 
+def test_hold_rate_weight_adds_the_body_rates_to_angle_tasks_losses_only() -> None:
+    import math
+
+    import numpy as np
+    import torch
+
+    from sim.robots import make_source_robot
+    from sim.tasks import get_task
+    from transfer.study._worker import make_learner
+
+    plain = study_from_yaml("{}")
+    assert plain.learning.hold_rate_weight is None
+    assert study_from_yaml("learning: {hold_rate_weight: null}\n").hash() == plain.hash()
+    held = study_from_yaml("learning: {hold_rate_weight: 10}\n")
+    assert held.learning.hold_rate_weight == 10.0 and held.hash() != plain.hash()
+    assert study_from_yaml(held.to_yaml()) == held
+    for bad in ("-1", ".nan", ".inf", "fast"):
+        msg = _error(f"learning:\n  hold_rate_weight: {bad}\n")
+        assert "bad.yaml:2" in msg and "hold_rate_weight" in msg, msg
+
+    u_turn = held.learning.task_with_loss(get_task(1))
+    assert {r: u_turn.weights[r] for r in ("roll_rate", "pitch_rate", "yaw_rate")} == dict.fromkeys(
+        ("roll_rate", "pitch_rate", "yaw_rate"), 10.0)
+    assert all(u_turn.target[r] == 0.0 for r in ("roll_rate", "pitch_rate", "yaw_rate"))
+    assert "yaw_rate" not in get_task(1).weights  # the task itself is left alone
+    assert held.learning.task_with_loss(get_task(4)) == get_task(4)  # a rate task keeps its loss
+
+    robot = make_source_robot()
+    try:
+        names = robot.state_space.names
+        at_target = np.zeros(robot.state_space.dim)
+        at_target[names.index("yaw")] = math.pi
+        at_target[names.index("depth")] = get_task(1).target["depth"]
+        turning = at_target.copy()
+        turning[names.index("yaw_rate")] = 0.1
+        states = torch.as_tensor(np.stack([at_target, turning]))
+        own = make_learner(robot, get_task(1), plain, seed=0).loss.point(states).numpy()
+        shaped = make_learner(robot, get_task(1), held, seed=0).loss.point(states).numpy()
+        # on the target at rest both are 0; passing it at 0.1 rad/s costs 1 - exp(-0.5 * 10 * 0.01) only
+        # in the shaped loss
+        np.testing.assert_allclose(own, [0.0, 0.0], atol=1e-12)
+        np.testing.assert_allclose(shaped, [0.0, 1 - math.exp(-0.05)], atol=1e-12)
+    finally:
+        robot.close()
+
+
 def test_loss_width_option_replaces_every_tasks_width() -> None:
     import numpy as np
     import torch

@@ -129,7 +129,7 @@ _FORBID = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
 _LATER_LEARNING_OPTIONS: dict[str, Any] = {
     "disturbance_std": {}, "held_out_process_noise": False, "bootstrap_hold": 1, "exploration": 0.0,
-    "exact_phases": False, "loss_width": None,
+    "exact_phases": False, "loss_width": None, "hold_rate_weight": None,
 }
 """``learning`` options added after results were first committed, with their defaults: a study's identity
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
@@ -394,6 +394,15 @@ class LearningOptions(BaseModel):
         "width. Episode losses and the search's predictions are in this loss; the run criterion's loss "
         "half stays in the task's own (transfer.report.task_success)",
     )
+    hold_rate_weight: float | None = Field(
+        None, ge=0, allow_inf_nan=False,
+        description="a loss weight, 1/(rad/s)^2, on each of the three body rates (roll_rate, pitch_rate, "
+        "yaw_rate) towards 0, added to every angle task's loss (a held attitude is one that does not turn "
+        "on: without it a turn that passes its target costs almost nothing until it is some 30 degrees "
+        "past). 10 makes a 0.1 rad/s (6 degrees/s) drift cost about what a 18-degree miss does; rate tasks "
+        "(sim.tasks.Task.kind 'rate') are left alone; null: the task's own weights. Like loss_width it "
+        "shapes the learner's loss only: the run criterion's loss half stays in the task's own",
+    )
     disturbance_std: dict[str, float] = Field(
         default_factory=dict,
         description="standard deviation per command period (state units: rad/s, rad, m) of a random "
@@ -417,10 +426,21 @@ class LearningOptions(BaseModel):
         return widths[0] if np.ndim(value) == 0 else widths
 
     def task_with_loss(self, task: Any) -> Any:
-        """``task`` (a ``sim.tasks.Task``) with :attr:`loss_width` as its loss width (itself when unset)."""
+        """``task`` (a ``sim.tasks.Task``) with the loss the learner optimises: :attr:`loss_width` as its
+        loss width and, for an angle task, :attr:`hold_rate_weight` on the body rates towards 0 (a rate the
+        task already targets keeps its own target and weight). ``task`` itself when neither is set."""
         import dataclasses
 
-        return task if self.loss_width is None else dataclasses.replace(task, width=self.loss_width)
+        from sim.sensors import BODY_RATES
+
+        if self.loss_width is not None:
+            task = dataclasses.replace(task, width=self.loss_width)
+        if self.hold_rate_weight is not None and task.kind == "angle":
+            extra = [r for r in BODY_RATES if r not in task.target]
+            task = dataclasses.replace(
+                task, target={**task.target, **{r: 0.0 for r in extra}},
+                weights={**task.weights, **{r: float(self.hold_rate_weight) for r in extra}})
+        return task
 
     @field_validator("disturbance_std")
     @classmethod
