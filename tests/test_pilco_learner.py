@@ -518,3 +518,44 @@ def test_policy_centres_from_experience_put_restart_centres_on_visited_states() 
     first.bootstrap()
     far = torch.cdist(first._random_policy(like=first.policy).centres.detach(), feats).min(dim=1).values
     assert float(far.min()) > 1e-6  # the default draws around the start
+
+
+def test_refined_loss_is_searched_only_while_the_last_episode_is_near_the_target(tmp_path) -> None:
+    robot = PendulumRobot()
+    space = robot.state_space
+    loss = SaturatingLoss.from_task(SwingUpTask(), space)
+    weights = loss.weights.copy()
+    weights[space.index("angular_velocity")] = 1.0  # the refined loss also asks the swing to stop there
+    refined = SaturatingLoss(space, loss.target, weights, 0.5)
+    with pytest.raises(ConfigError, match="go together"):
+        PILCOLearner(robot, loss, config=TINY, refined_loss=refined)
+    with pytest.raises(ConfigError, match="go together"):
+        PILCOLearner(robot, loss, config=TINY.model_copy(update={"refine_below": 0.5}))
+
+    def run(refine_below: float | None) -> PILCOLearner:
+        config = TINY.model_copy(update={"refine_below": refine_below})
+        learner = PILCOLearner(robot, loss, config=config, seed=5,
+                               refined_loss=None if refine_below is None else refined)
+        learner.bootstrap(2)
+        reference = float(np.mean([loss.episode_cost(ep.states) for ep in learner.experience]))
+        assert learner.reference_loss() == pytest.approx(reference, rel=1e-15)
+        assert learner.search_loss() is loss  # no episode of its own yet
+        learner.iterate()
+        learner.iterate()
+        assert learner.reference_loss() == pytest.approx(reference, rel=1e-15)  # its own episodes stay out
+        return learner
+
+    plain, never, always = run(None), run(1e-9), run(1e6)
+    assert _numbers(never) == _numbers(plain)  # no episode is that close: the plain run exactly
+    assert never.records[-1].optimiser["refined"] is False
+    assert always.records[0].policy_params == plain.records[0].policy_params  # the first search: the loss
+    rec = always.records[-1]
+    assert rec.optimiser["refined"] is True and rec.policy_params != plain.records[-1].policy_params
+    # the record is in the loss (the search's J was in the refined one, which also weighs the velocity)
+    assert rec.predicted_loss == pytest.approx(float(always.search_predictions[2].losses.sum()), abs=1e-12)
+    assert rec.episode_loss == pytest.approx(loss.episode_cost(rec.episode.states), abs=1e-12)
+    assert always.last_optimisation.objective != pytest.approx(rec.predicted_loss, abs=1e-9)
+
+    loaded = PILCOLearner.load(always.save(tmp_path / "run.json"), PendulumRobot())
+    assert loaded.refined_loss.to_dict() == refined.to_dict()
+    assert _numbers(loaded) == _numbers(always) and loaded.search_loss() is loaded.refined_loss

@@ -345,7 +345,7 @@ def test_exact_phases_option() -> None:
     assert "learning.exact_phases" in _error("learning:\n  gp: {linear_outputs: [[9, [0.0]]]}\n")
 
 
-def test_hold_rate_weight_adds_the_body_rates_to_angle_tasks_losses_only() -> None:
+def test_hold_rate_weight_adds_the_body_rates_to_angle_tasks_losses_only_and_refine_below_defers_it() -> None:
     import math
 
     import numpy as np
@@ -387,8 +387,22 @@ def test_hold_rate_weight_adds_the_body_rates_to_angle_tasks_losses_only() -> No
         # in the shaped loss
         np.testing.assert_allclose(own, [0.0, 0.0], atol=1e-12)
         np.testing.assert_allclose(shaped, [0.0, 1 - math.exp(-0.05)], atol=1e-12)
+
+        # refine_below: the learner's loss is the task's own and the shaped one its refined loss
+        refining = study_from_yaml("learning: {hold_rate_weight: 10, refine_below: 0.5}\n")
+        assert refining.hash() != held.hash() and study_from_yaml(refining.to_yaml()) == refining
+        learner = make_learner(robot, get_task(1), refining, seed=0)
+        assert learner.config.refine_below == 0.5
+        np.testing.assert_allclose(learner.loss.point(states).numpy(), own, atol=1e-15)
+        np.testing.assert_allclose(learner.refined_loss.point(states).numpy(), shaped, atol=1e-15)
+        assert make_learner(robot, get_task(1), held, seed=0).refined_loss is None
     finally:
         robot.close()
+    msg = _error("learning:\n  refine_below: 0.5\n")
+    assert "bad.yaml" in msg and "refine_below" in msg and "hold_rate_weight" in msg, msg
+    for bad in ("0", "-1", ".nan", "soon"):
+        msg = _error(f"learning:\n  hold_rate_weight: 10\n  refine_below: {bad}\n")
+        assert "bad.yaml:3" in msg and "refine_below" in msg, msg
 
 
 def test_loss_width_option_replaces_every_tasks_width() -> None:

@@ -122,6 +122,14 @@ class LearnerConfig(BaseModel):
         0.0, description="b, pilcoV0.9's cost.expl: the search minimises J + b * (sum over steps of the "
         "predicted sd of the loss); negative b is optimism (it tries what the model is unsure of), positive "
         "avoids uncertainty; 0: the expected loss only (pilcoV0.9's default). Records keep the expected J")
+    refine_below: float | None = Field(
+        None, gt=0, allow_inf_nan=False,
+        description="with a refined_loss given to the learner: a search minimises the refined loss (e.g. the "
+        "loss plus a term for holding the target) whenever the last episode's loss is at most this fraction "
+        "of the mean loss of the episodes the learner started from (its random bootstrap and any initial "
+        "experience), and the loss otherwise: a loss that sharpens near the target only once a run has "
+        "reached it, so it does not flatten the way there; records stay in the loss. None: always the loss "
+        "(pilcoV0.9)")
     gp_options: dict[str, Any] = Field(
         default_factory=dict,
         description="keyword arguments for dynamics_models.GPDynamicsModel (e.g. max_exact_points, "
@@ -249,6 +257,9 @@ class PILCOLearner:
             distribution, created when first needed.
         prior_mean: passed to ``GPDynamicsModel`` as its prior mean (e.g. a simulator model); None means a
             zero-mean GP. It is not saved: pass it again to :meth:`load`.
+        refined_loss: the loss the searches minimise once the runs have reached the target
+            (``config.refine_below``, which it needs); episode losses and predictions are recorded in
+            ``loss`` either way. None: every search minimises ``loss``.
 
     Raises:
         ConfigError: if the loss, policy or experience do not fit the robot's state and command spaces.
@@ -264,9 +275,11 @@ class PILCOLearner:
         initial_experience: list[Episode] | None = None,
         initial_policy: BasePolicy | None = None,
         prior_mean: Any = None,
+        refined_loss: SaturatingLoss | None = None,
     ) -> None:
         self.robot = robot
         self.loss = loss
+        self.refined_loss = refined_loss
         self.config = config or LearnerConfig()
         self.seed = int(seed)
         self.prior_mean = prior_mean
@@ -275,6 +288,17 @@ class PILCOLearner:
             raise ConfigError(
                 f"loss is for a {loss.state_space.dim}-entry state {loss.state_space.names}; the robot's "
                 f"state has {S} entries {robot.state_space.names}"
+            )
+        if refined_loss is not None and refined_loss.state_space.dim != S:
+            raise ConfigError(
+                f"refined_loss is for a {refined_loss.state_space.dim}-entry state; the robot's state has "
+                f"{S} entries {robot.state_space.names}"
+            )
+        if (refined_loss is None) != (self.config.refine_below is None):
+            raise ConfigError(
+                "a refined_loss and config.refine_below go together (refine_below says when the searches "
+                f"switch to the refined loss); got refined_loss={'set' if refined_loss else None} and "
+                f"refine_below={self.config.refine_below}"
             )
         if initial_policy is not None:
             self._check_policy(initial_policy)
@@ -551,6 +575,27 @@ class PILCOLearner:
             log.info("search starts from screened random policy %d of %d: predicted J %.4g (current %.4g)",
                         chosen, self.config.screen_starts, best, current)
 
+    def reference_loss(self) -> float:
+        """Mean ``loss`` of the episodes the learner started from (the experience that is not one of its
+        iterations' episodes: the random bootstrap and any initial experience).
+
+        Raises:
+            ConfigError: when there are none.
+        """
+        own = {id(r.episode) for r in self.records}
+        start = [ep for ep in self.experience if id(ep) not in own]
+        if not start:
+            raise ConfigError("no bootstrap or initial experience: the refined loss has no reference")
+        return float(np.mean([self.loss.episode_cost(ep.states) for ep in start]))
+
+    def search_loss(self) -> SaturatingLoss:
+        """The loss the next search minimises: ``refined_loss`` when there is one and the last recorded
+        episode's loss is at most ``config.refine_below`` times :meth:`reference_loss`, else ``loss``."""
+        if self.refined_loss is None or not self.records:
+            return self.loss
+        last = self.records[-1].episode_loss
+        return self.refined_loss if last <= self.config.refine_below * self.reference_loss() else self.loss
+
     def predict(self, policy: BasePolicy | None = None, horizon: int | None = None) -> Rollout:
         """The analytic rollout of ``policy`` (default the current one) under the last fitted model."""
         if self.model is None:
@@ -581,9 +626,10 @@ class PILCOLearner:
 
         noises = self._noises()
         b = self.config.exploration
+        loss = self.search_loss()
 
         def objective() -> torch.Tensor:
-            return rollout(policy, model, self.loss, m0, s0, T, *noises, exploration=b).objective
+            return rollout(policy, model, loss, m0, s0, T, *noises, exploration=b).objective
 
         def restart(k: int) -> np.ndarray:
             return self._random_policy(like=policy).get_params()
@@ -604,18 +650,20 @@ class PILCOLearner:
         if self.config.held_out_process_noise:
             self._compare_held_out(model, ep)
         predicted = result.objective
-        if b != 0.0:  # the objective holds the exploration term; the record holds the expected J
+        if b != 0.0 or loss is not self.loss:  # the record holds the expected J in the loss
             predicted = float(self.search_predictions[iteration].losses.sum())
         rec = IterationRecord(
             iteration, cost, _finite_or_none(predicted), n_data, fit_s, result.seconds, params, ep,
             optimiser={"n_evaluations": result.n_evaluations, "best_start": result.best_start,
                        "initial_objective": _finite_or_none(result.initial_objective),
                        "start_objectives": [_finite_or_none(v) for v in result.start_objectives],
-                       "stopped_by_clock": result.stopped_by_clock, "n_bad_trials": result.n_bad_trials},
+                       "stopped_by_clock": result.stopped_by_clock, "n_bad_trials": result.n_bad_trials,
+                       **({"refined": loss is not self.loss} if self.refined_loss is not None else {})},
         )
         self.records.append(rec)
-        log.info("iteration %d: loss %.4g (predicted %.4g), %d points, fit %.1f s, optimise %.1f s",
-                 iteration, cost, result.objective, n_data, fit_s, result.seconds)
+        log.info("iteration %d: loss %.4g (predicted %.4g), %d points, fit %.1f s, optimise %.1f s%s",
+                 iteration, cost, predicted, n_data, fit_s, result.seconds,
+                 ", searched the refined loss" if loss is not self.loss else "")
         return rec
 
     def learn(self, n_iterations: int) -> list[IterationRecord]:
@@ -639,6 +687,7 @@ class PILCOLearner:
             "config": self.config.model_dump(),
             "seed": self.seed,
             "loss": self.loss.to_dict(),
+            "refined_loss": None if self.refined_loss is None else self.refined_loss.to_dict(),
             **_space_to_dict(self.robot.state_space, self.robot.command_space),
             "policy": None if self._policy is None else self._policy.to_dict(),
             "experience": [_episode_to_dict(ep) for ep in self.experience],
@@ -686,9 +735,11 @@ class PILCOLearner:
                 f"robot has {robot.state_space.names} and {robot.command_space.names}"
             )
         loss = SaturatingLoss.from_dict(data["loss"], robot.state_space)
+        refined = data.get("refined_loss")  # absent in older saves
+        refined = None if refined is None else SaturatingLoss.from_dict(refined, robot.state_space)
         policy = None if data["policy"] is None else BasePolicy.from_dict(data["policy"])
         self = cls(robot, loss, config=LearnerConfig(**data["config"]), seed=data["seed"],
-                   initial_policy=policy, prior_mean=prior_mean)
+                   initial_policy=policy, prior_mean=prior_mean, refined_loss=refined)
         self.experience = [_episode_from_dict(e) for e in data["experience"]]
         for r in data["records"]:
             self.records.append(IterationRecord(

@@ -129,7 +129,7 @@ _FORBID = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
 _LATER_LEARNING_OPTIONS: dict[str, Any] = {
     "disturbance_std": {}, "held_out_process_noise": False, "bootstrap_hold": 1, "exploration": 0.0,
-    "exact_phases": False, "loss_width": None, "hold_rate_weight": None,
+    "exact_phases": False, "loss_width": None, "hold_rate_weight": None, "refine_below": None,
 }
 """``learning`` options added after results were first committed, with their defaults: a study's identity
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
@@ -403,6 +403,15 @@ class LearningOptions(BaseModel):
         "(sim.tasks.Task.kind 'rate') are left alone; null: the task's own weights. Like loss_width it "
         "shapes the learner's loss only: the run criterion's loss half stays in the task's own",
     )
+    refine_below: float | None = Field(
+        None, gt=0, allow_inf_nan=False,
+        description="use the loss that loss_width and hold_rate_weight shape only once a run has reached its "
+        "target: a search minimises it while the last episode's loss, in the task's own loss, is at most "
+        "this fraction of the run's random episodes' mean (0.5: the run criterion's loss half), and the "
+        "task's own loss otherwise (LearnerConfig.refine_below), so a loss sharper at the target does not "
+        "flatten the way there; episode losses and predictions are then in the task's own loss. Needs "
+        "loss_width or hold_rate_weight; null: the shaped loss (if any) in every search",
+    )
     disturbance_std: dict[str, float] = Field(
         default_factory=dict,
         description="standard deviation per command period (state units: rad/s, rad, m) of a random "
@@ -424,6 +433,15 @@ class LearningOptions(BaseModel):
                 f"loss_width must be a finite number > 0 or a non-empty list of them (got {value!r})"
             )
         return widths[0] if np.ndim(value) == 0 else widths
+
+    @model_validator(mode="after")
+    def _refine_a_shaped_loss(self) -> LearningOptions:
+        if self.refine_below is not None and self.loss_width is None and self.hold_rate_weight is None:
+            raise ValueError(
+                f"refine_below ({self.refine_below}) switches to the loss that loss_width and "
+                "hold_rate_weight shape, and neither is set: set one of them, or remove refine_below"
+            )
+        return self
 
     def task_with_loss(self, task: Any) -> Any:
         """``task`` (a ``sim.tasks.Task``) with the loss the learner optimises: :attr:`loss_width` as its
@@ -484,6 +502,7 @@ class LearningOptions(BaseModel):
             "disturbance_std": dict(self.disturbance_std),
             "held_out_process_noise": self.held_out_process_noise,
             "exploration": self.exploration,
+            "refine_below": self.refine_below,
         }
 
     @field_validator("process_noise", mode="before")

@@ -195,11 +195,17 @@ def _horizon(study: Study, task: int | None) -> int:
 
 
 def make_learner(robot: Robot, task: Any, study: Study, seed: int, **kwargs: Any) -> Any:
-    """A ``PILCOLearner`` for ``task`` on ``robot``."""
+    """A ``PILCOLearner`` for ``task`` on ``robot``: its loss is the task's as ``learning`` shapes it, or,
+    with ``learning.refine_below``, the task's own, and the shaped one its refined loss."""
     from transfer.pilco import PILCOLearner, SaturatingLoss
 
-    loss = SaturatingLoss.from_task(study.learning.task_with_loss(task), robot.state_space)
-    return PILCOLearner(robot, loss, config=learner_config(study, task.number), seed=seed, **kwargs)
+    shaped = SaturatingLoss.from_task(study.learning.task_with_loss(task), robot.state_space)
+    if study.learning.refine_below is None:
+        loss, refined = shaped, None
+    else:
+        loss, refined = SaturatingLoss.from_task(task, robot.state_space), shaped
+    return PILCOLearner(robot, loss, config=learner_config(study, task.number), seed=seed,
+                        refined_loss=refined, **kwargs)
 
 
 def load_learner(path: Path, robot: Robot, prior_mean: Any = None) -> Any:
