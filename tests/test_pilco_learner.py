@@ -559,3 +559,45 @@ def test_refined_loss_is_searched_only_while_the_last_episode_is_near_the_target
     loaded = PILCOLearner.load(always.save(tmp_path / "run.json"), PendulumRobot())
     assert loaded.refined_loss.to_dict() == refined.to_dict()
     assert _numbers(loaded) == _numbers(always) and loaded.search_loss() is loaded.refined_loss
+
+
+def test_restarts_skipped_once_the_first_start_is_below_the_restart_level() -> None:
+    policy = _toy_policy()
+    n = len(policy.get_params())
+    target = torch.linspace(-1, 1, n, dtype=torch.float64)
+
+    def objective() -> torch.Tensor:
+        theta = torch.cat([p.reshape(-1) for p in policy.parameters()])
+        return 1.0 - torch.exp(-0.5 * ((theta - target) ** 2).sum() / 0.3**2)
+
+    drawn = []
+
+    def restart(k: int) -> np.ndarray:
+        drawn.append(k)
+        return target.numpy() + 0.5
+
+    for above, expected in ((0.5, []), (-np.inf, [1, 2])):
+        drawn.clear()
+        policy.set_params(target.numpy() + 0.05)  # the first start lands in the basin, below 0.5
+        res = optimise_policy(policy, objective, max_iterations=20, restarts=2, restart_params=restart,
+                              restart_above=above)
+        assert drawn == expected and len(res.start_objectives) == 1 + len(expected)
+        assert res.objective < 1e-8
+    drawn.clear()
+    policy.set_params(target.numpy() + 3.0)  # on the plateau: the first start stays above 0.5, so restart 1
+    res = optimise_policy(policy, objective, max_iterations=20, restarts=2, restart_params=restart,
+                          restart_above=0.5)
+    assert drawn == [1] and res.best_start == 1  # ... which reaches the basin, so restart 2 is skipped
+
+    skipping = TINY.model_copy(update={"restarts": 2, "restart_level": 1.0, "plateau_restarts": 0})  # J < T
+    learner = _learner(config=skipping)
+    learner.bootstrap()
+    learner.iterate()
+    assert len(learner.last_optimisation.start_objectives) == 1
+    running = TINY.model_copy(update={"restarts": 2, "restart_level": 1e-9, "plateau_restarts": 0})
+    learner = _learner(config=running)
+    learner.bootstrap()
+    learner.iterate()
+    assert len(learner.last_optimisation.start_objectives) == 3
+    with pytest.raises(ValueError, match="restart_level"):
+        LearnerConfig(restart_level=1.5)

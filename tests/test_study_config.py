@@ -138,7 +138,7 @@ def test_gp_options_are_checked() -> None:
     assert study.learning.learner_options()["gp_options"] == {"ignored_states": ["yaw"]}
 
 
-def test_policy_inputs_and_screened_starts_are_checked_and_leave_old_hashes() -> None:
+def test_policy_inputs_screened_starts_and_restart_level_are_checked_and_leave_old_hashes() -> None:
     msg = _error("learning:\n  policy:\n    ignored_states: [heading]\n")
     assert "bad.yaml:3" in msg and "heading" in msg and "roll" in msg
     msg = _error("learning:\n  optimiser: {screen_starts: -2}\n")
@@ -160,6 +160,12 @@ def test_policy_inputs_and_screened_starts_are_checked_and_leave_old_hashes() ->
                            "centres: start}\n  optimiser: {screen_starts: 0}\n")
     assert plain.hash() == same.hash() != study_from_yaml("name: x\n" + "learning:\n  optimiser: "
                                                           "{screen_starts: 1}\n").hash()
+    skipping = study_from_yaml("name: x\nlearning:\n  optimiser: {restarts: 2, restart_level: 0.5}\n")
+    assert skipping.learning.learner_options()["restart_level"] == 0.5
+    assert study_from_yaml("name: x\nlearning:\n  optimiser: {restart_level: null}\n").hash() == plain.hash()
+    for bad in ("0", "1.5", ".nan", "soon"):
+        msg = _error(f"learning:\n  optimiser:\n    restart_level: {bad}\n")
+        assert "bad.yaml:3" in msg and "restart_level" in msg, msg
 
 
 def test_negative_counts() -> None:

@@ -106,6 +106,12 @@ class LearnerConfig(BaseModel):
         "1.25 x max_iterations",
     )
     restarts: int = Field(0, ge=0, description="extra optimiser starts from fresh random policies")
+    restart_level: float | None = Field(
+        None, gt=0, le=1, allow_inf_nan=False,
+        description="the restarts run only while the search's best predicted J is at or above this mean "
+        "loss per step times the horizon: a search whose start from the current policy already predicts a "
+        "low loss skips them (they seldom beat it there, and they are most of a search's time); None: "
+        "always (pilcoV0.9 has no restarts)")
     screen_starts: int = Field(
         0, ge=0, description="before each search, the predicted J (one rollout, no gradient) of this many "
         "fresh random policies of the current family is compared with the current policy's, and the search "
@@ -641,6 +647,7 @@ class PILCOLearner:
             max_evaluations=self.config.max_evaluations,
             max_seconds=self.config.max_seconds, restart_params=restart,
             plateau=self.config.plateau_level * T, plateau_restarts=self.config.plateau_restarts,
+            restart_above=-math.inf if self.config.restart_level is None else self.config.restart_level * T,
         )
         self.last_optimisation = result
         with torch.no_grad():

@@ -153,6 +153,7 @@ def optimise_policy(
     plateau: float = float("inf"),
     plateau_restarts: int = 0,
     max_evaluations: int | None = None,
+    restart_above: float = -float("inf"),
 ) -> OptimiseResult:
     """Minimise ``objective()`` over ``policy``'s parameters.
 
@@ -174,6 +175,8 @@ def optimise_policy(
         plateau_restarts: at most this many further starts from ``restart_params`` while the best value
             found is at or above ``plateau`` (after the ``restarts``); they stop as soon as one gets below.
         max_evaluations: objective evaluations per start (``None``: torch's 1.25 x ``max_iterations``).
+        restart_above: the ``restarts`` run only while the best value found is at or above this (a search
+            whose first start already found a good enough policy skips them); default: always.
 
     Returns:
         :class:`OptimiseResult`.
@@ -185,6 +188,8 @@ def optimise_policy(
     for k in range(restarts + 1 + plateau_restarts):
         if k > restarts and not search.best_value >= plateau:
             break
+        if 0 < k <= restarts and search.best_value < restart_above:
+            continue  # good enough already: skip the restarts (plateau starts keep their own rule)
         if search.out_of_time():
             break
         if k > 0:

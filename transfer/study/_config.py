@@ -134,7 +134,8 @@ _LATER_LEARNING_OPTIONS: dict[str, Any] = {
 """``learning`` options added after results were first committed, with their defaults: a study's identity
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
 
-_LATER_OPTIMISER_OPTIONS: dict[str, Any] = {"max_evaluations": None, "screen_starts": 0}
+_LATER_OPTIMISER_OPTIONS: dict[str, Any] = {"max_evaluations": None, "screen_starts": 0,
+                                             "restart_level": None}
 """The same for ``learning.optimiser``."""
 
 _LATER_POLICY_OPTIONS: dict[str, Any] = {"ignored_states": [], "bias_scale": 0.0, "centres": "start"}
@@ -311,6 +312,11 @@ class OptimiserOptions(BaseModel):
         description="objective evaluations per optimiser start (None: 1.25 x max_iterations, torch's cap)",
     )
     restarts: int = Field(0, ge=0, le=100, description="extra optimiser starts from fresh random policies")
+    restart_level: float | None = Field(
+        None, gt=0, le=1, allow_inf_nan=False,
+        description="the restarts run only while the search's best predicted loss per step is at or above "
+        "this (0-1 of the saturating loss): a search whose start from the current policy already predicts "
+        "a loss this low skips them (LearnerConfig.restart_level); null: always")
     screen_starts: int = Field(
         0, ge=0, le=10_000, description="fresh random policies whose predicted loss is compared with the "
         "current policy's before each search; the search starts from the best (0: none, pilcoV0.9)")
@@ -495,6 +501,7 @@ class LearningOptions(BaseModel):
             "max_iterations": self.optimiser.max_iterations,
             "max_evaluations": self.optimiser.max_evaluations,
             "restarts": self.optimiser.restarts,
+            "restart_level": self.optimiser.restart_level,
             "screen_starts": self.optimiser.screen_starts,
             "max_seconds": self.optimiser.max_seconds,
             "gp_options": dict(self.gp),
