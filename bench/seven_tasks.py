@@ -26,6 +26,13 @@ one set of pass rates (a unit's result does not depend on the other tasks in its
     python bench/seven_tasks.py --tasks 2 3 --output results/seven-tasks/task2-3
     python bench/seven_tasks.py --merge results/seven-tasks/task1 results/seven-tasks/task2-3 \
         --output results/seven-tasks
+
+A learner change is judged against the adopted learner on the same seeds, paired (``transfer.report.
+compare_learners``: runs learned, criterion met in the last three iterations, the misses' outcomes, the
+seeds only one learned, and the fit + search seconds of their records):
+
+    python bench/seven_tasks.py --compare results/seven-tasks/tuning-loss-width/width1 \
+        results/seven-tasks/tuning-hold-rate/hold10
 """
 
 from __future__ import annotations
@@ -45,6 +52,7 @@ from _machine import cpu_model  # noqa: E402
 from transfer.plots import plot_pass_rates  # noqa: E402
 from transfer.report import (  # noqa: E402
     RUN_OUTCOMES,
+    compare_learners,
     pass_rates,
     prediction_calibration,
     run_outcomes,
@@ -70,7 +78,12 @@ def main() -> None:
     parser.add_argument("--set", dest="sets", action="append", default=[], help="extra study override k=v")
     parser.add_argument("--merge", type=Path, nargs="+", default=None, metavar="SLICE",
                         help="run nothing: merge the tables of these slice outputs into --output")
+    parser.add_argument("--compare", type=Path, nargs=2, default=None, metavar=("A", "B"),
+                        help="run nothing: compare two finished outputs of this bench, paired")
     args = parser.parse_args()
+    if args.compare is not None:
+        compare(*args.compare)
+        return
     if args.merge is not None:
         merge(args.merge, args.output)
         return
@@ -131,6 +144,33 @@ def merge(slices: list[Path], output: Path) -> None:
                          "than one slice: merge slices of disjoint tasks or seeds")
     print(f"merging {len(slices)} slices: {success_all.groupby(['robot', 'task', 'seed']).ngroups} runs")
     summarise(success_all, pd.concat(z, ignore_index=True), output)
+
+
+def compare(a: Path, b: Path) -> None:
+    """Prints :func:`transfer.report.compare_learners` of two finished outputs (``success.csv``) and the
+    fit + search seconds of each one's runs per robot (every ``records.parquet`` under it, its robot read
+    off the folder it lies in, ``source`` or ``real``)."""
+    tables = []
+    for folder in (a, b):
+        path = folder / "success.csv"
+        if not path.exists():
+            raise SystemExit(f"{path}: not found (compare finished outputs of this bench)")
+        tables.append(pd.read_csv(path))
+    try:
+        table = compare_learners(*tables)
+    except ValueError as err:
+        raise SystemExit(f"cannot compare {a} with {b}: {err}") from None
+    print(f"A: {a}\nB: {b}\n")
+    print(table.to_string(index=False))
+    print("\nfit + search seconds of the learning iterations (from records.parquet), per robot:")
+    for name, folder in (("A", a), ("B", b)):
+        seconds: dict[str, float] = {}
+        for path in sorted(folder.glob("**/records.parquet")):
+            robot = next((p for p in reversed(path.relative_to(folder).parts[:-1]) if p in PROFILE), "?")
+            r = pd.read_parquet(path, columns=["phase", "fit_seconds", "optimise_seconds"])
+            r = r[r["phase"] != "bootstrap"]
+            seconds[robot] = seconds.get(robot, 0.0) + float((r["fit_seconds"] + r["optimise_seconds"]).sum())
+        print(f"  {name}: " + (", ".join(f"{k} {v:.0f} s" for k, v in seconds.items()) or "no records"))
 
 
 def summarise(success: pd.DataFrame, z: pd.DataFrame, output: Path) -> None:

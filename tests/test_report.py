@@ -291,3 +291,36 @@ def test_run_outcomes_name_why_each_run_did_or_did_not_learn() -> None:
     assert both.loc[(3, 0), "random_episode_loss"] == 20.0
     assert both.loc[(1, 2), "last3_loss"] == pytest.approx(43 / 3)
     assert both.loc[(1, 2), "random_episode_loss"] == 16.0
+
+
+def test_compare_learners_pairs_two_learners_on_the_same_runs() -> None:
+    from transfer.report import compare_learners
+
+    def run(seed, losses, success, robot="source"):
+        losses = np.asarray(losses, dtype=float)
+        return pd.DataFrame({"task": 1, "seed": seed, "iteration": np.arange(1, len(losses) + 1),
+                             "episode_loss": losses, "predicted_loss": losses, "success": success,
+                             "random_mean": 16.0, "loss_half": losses[-3:].mean() <= 8.0, "robot": robot})
+
+    a = pd.concat([
+        run(0, [12, 7, 6, 5], [False, True, True, True]),  # learned, late 3
+        run(1, [15, 15, 15, 15], False),  # search
+        run(0, [9, 6, 6, 6], [False, False, False, False], robot="real"),  # criterion
+    ], ignore_index=True)
+    b = pd.concat([
+        run(0, [15, 15, 15, 15], False),  # search
+        run(1, [12, 6, 6, 6], [False, False, True, True]),  # learned, late 2
+        run(0, [12, 7, 6, 5], [False, False, False, True], robot="real"),  # learned, late 1
+    ], ignore_index=True)
+    out = compare_learners(a, b).set_index("robot")
+    assert out.loc["source", ["runs", "learned_a", "learned_b", "late_a", "late_b", "late_n"]].tolist() == [
+        2, 1, 1, 3, 2, 6]
+    assert out.loc["source", "only_a"] == "0" and out.loc["source", "only_b"] == "1"
+    assert out.loc["source", "outcomes_a"] == "search 1" and out.loc["source", "outcomes_b"] == "search 1"
+    real = out.loc["real", ["learned_a", "learned_b", "late_a", "late_b", "late_n"]]
+    assert real.tolist() == [0, 1, 0, 1, 3]
+    assert out.loc["real", "outcomes_a"] == "criterion 1" and out.loc["real", "only_b"] == "0"
+    assert compare_learners(a, b, late=1).loc[0, "late_n"] == 2
+    # unpaired tables are an error that says which runs are missing
+    with pytest.raises(ValueError, match="different runs"):
+        compare_learners(a, b[b["seed"] == 0])

@@ -675,6 +675,54 @@ def run_outcomes(success: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def compare_learners(a: pd.DataFrame, b: pd.DataFrame, late: int = 3) -> pd.DataFrame:
+    """Two learners on the same runs, paired: one row per ``(robot, task)`` of two :func:`task_success`
+    tables (a ``robot`` column is optional; without one every row is robot ``""``).
+
+    Columns ``robot, task, runs`` and, for ``a`` and ``b``: ``learned_*`` (runs meeting the run criterion,
+    as :func:`run_outcomes` says), ``late_*`` (episodes of the last ``late`` iterations meeting the task's
+    criterion, of ``late_n``), ``outcomes_*`` (the misses' outcomes, ``"search 2, criterion 1"``); then
+    ``only_a`` and ``only_b`` (the seeds that one learner learned and the other did not, ``"3 19"``).
+
+    Raises:
+        ValueError: the two tables do not hold the same (robot, task, seed) runs and iterations: a paired
+            comparison needs each run on both sides.
+    """
+    def keyed(table: pd.DataFrame) -> pd.DataFrame:
+        return table.assign(robot=table["robot"].astype(str)) if "robot" in table else table.assign(robot="")
+
+    a, b = keyed(a), keyed(b)
+    runs = ["robot", "task", "seed", "iteration"]
+    key_a = set(map(tuple, a[runs].drop_duplicates().to_numpy().tolist()))
+    key_b = set(map(tuple, b[runs].drop_duplicates().to_numpy().tolist()))
+    if key_a != key_b:
+        missing = sorted(key_a ^ key_b)[:3]
+        raise ValueError(
+            f"the two tables hold different runs ({len(key_a ^ key_b)} (robot, task, seed, iteration) rows "
+            f"in one only, e.g. {missing}): compare learners on the same seeds, robots and iterations"
+        )
+    rows = []
+    for (robot, task), ga in a.groupby(["robot", "task"], sort=False):
+        gb = b[(b["robot"] == robot) & (b["task"] == task)]
+        row: dict[str, Any] = {"robot": robot, "task": int(task), "runs": int(ga["seed"].nunique())}
+        learned: dict[str, set[int]] = {}
+        for side, g in (("a", ga), ("b", gb)):
+            outcomes = run_outcomes(g)
+            learned[side] = set(outcomes.loc[outcomes["outcome"] == "learned", "seed"].astype(int))
+            last = g[g["iteration"] > g["iteration"].max() - late]
+            misses = outcomes.loc[outcomes["outcome"] != "learned", "outcome"].value_counts()
+            row[f"learned_{side}"] = len(learned[side])
+            row[f"late_{side}"] = int(last["success"].sum())
+            row["late_n"] = len(last)
+            row[f"outcomes_{side}"] = ", ".join(f"{k} {v}" for k, v in misses.items())
+        row["only_a"] = " ".join(str(s) for s in sorted(learned["a"] - learned["b"]))
+        row["only_b"] = " ".join(str(s) for s in sorted(learned["b"] - learned["a"]))
+        rows.append(row)
+    columns = ["robot", "task", "runs", "learned_a", "learned_b", "late_a", "late_b", "late_n",
+               "outcomes_a", "outcomes_b", "only_a", "only_b"]
+    return pd.DataFrame(rows, columns=columns)
+
+
 def _has(table: pd.DataFrame, column: str) -> bool:
     """Whether every row of ``table`` has ``column`` (a merge with older tables leaves it empty there)."""
     return column in table and bool(table[column].notna().all())

@@ -175,7 +175,7 @@ class SaturatingLoss:
         Args:
             states: `(T + 1) x S` states of one episode.
         """
-        x = torch.as_tensor(np.asarray(states, dtype=np.float64))
+        x = torch.as_tensor(np.array(states, dtype=np.float64))  # a copy: logs may be read-only
         if x.ndim != 2 or x.shape[1] != self.state_space.dim:
             raise ConfigError(
                 f"episode states have shape {tuple(x.shape)}; expected (T+1, {self.state_space.dim})"
