@@ -8,7 +8,10 @@
 # model's calibration), two extra optimiser starts per iteration (seeds stuck on a plateau) whose RBF
 # centres lie on visited states, random bootstrap commands held for 4 periods (so the robot shows the
 # model what a sustained command does), the flippers' oscillator phases predicted exactly, and a policy
-# that does not see those phases (two clocks that carry nothing it can act on; the GP still sees them).
+# that does not see those phases (two clocks that carry nothing it can act on; the GP still sees them),
+# and, once a run's last episode has halved the random episodes' loss, searches whose angle-task loss also
+# asks for body rates near zero (the hold of a found manoeuvre; the records and the run criterion keep the
+# task's own loss).
 #
 #   python bench/seven_tasks.py            # both robots, resumable, CSV + figure under results/seven-tasks/
 name: seven-tasks
@@ -27,6 +30,8 @@ learning:
   process_noise: true
   held_out_process_noise: true
   exact_phases: true
+  hold_rate_weight: 10     # 1/(rad/s)^2 on each body rate towards 0, in angle tasks' refined loss only
+  refine_below: 0.5        # ... searched once the last episode's loss is at most 0.5 x the random mean
 target:
   profile: identical
 executor:
