@@ -11,7 +11,8 @@
 # that does not see those phases (two clocks that carry nothing it can act on; the GP still sees them),
 # and, once a run's last episode has halved the random episodes' loss, searches whose angle-task loss also
 # asks for body rates near zero (the hold of a found manoeuvre; the records and the run criterion keep the
-# task's own loss).
+# task's own loss). Two speed settings: restarts only while a search is still far from the target, and
+# the FITC sparse GP (100 pseudo-inputs) past 150 points.
 #
 #   python bench/seven_tasks.py            # both robots, resumable, CSV + figure under results/seven-tasks/
 name: seven-tasks
@@ -26,7 +27,10 @@ learning:
   bootstrap_hold: 4
   target_iterations: 10
   policy: {n_basis: 10, centres: experience, ignored_states: [back_left_phase, back_right_phase]}
-  optimiser: {max_iterations: 20, restarts: 2, max_seconds: 1800}
+  optimiser: {max_iterations: 20, restarts: 2, restart_level: 0.5, max_seconds: 1800}  # restarts only
+                           # while the best predicted loss is >= half the horizon
+  gp: {max_exact_points: 150, n_inducing: 100}   # FITC past 150 points: 2.1x faster runs, measured on
+                                                 # the tuning seeds (docs/seven-tasks.md)
   process_noise: true
   held_out_process_noise: true
   exact_phases: true
