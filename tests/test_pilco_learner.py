@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -373,6 +374,19 @@ def _toy_policy() -> LinearPolicy:
     return LinearPolicy(robot.state_space, robot.command_space)
 
 
+def _saturating_toy() -> tuple[LinearPolicy, Callable[[], torch.Tensor], torch.Tensor]:
+    """A toy policy and a saturating objective of its parameters: 1 - exp(-|theta - t|^2 / (2 0.3^2)) with
+    t (returned) evenly spaced in [-1, 1]: a narrow basin on a flat plateau at 1."""
+    policy = _toy_policy()
+    target = torch.linspace(-1, 1, len(policy.get_params()), dtype=torch.float64)
+
+    def objective() -> torch.Tensor:
+        theta = torch.cat([p.reshape(-1) for p in policy.parameters()])
+        return 1.0 - torch.exp(-0.5 * ((theta - target) ** 2).sum() / 0.3**2)
+
+    return policy, objective, target
+
+
 def test_optimiser_never_returns_nan_params() -> None:
     """The objective is NaN beyond 2, its unconstrained minimum at 3: the best finite point is kept."""
     policy = _toy_policy()
@@ -437,13 +451,8 @@ def test_the_search_budget_in_evaluations_and_the_clock_warning(caplog) -> None:
 def test_optimiser_leaves_a_flat_plateau_by_fresh_starts() -> None:
     """A saturating objective whose start lies on its flat plateau: L-BFGS stops at once there, and only the
     plateau starts reach the basin; they stop at the first start below the plateau level."""
-    policy = _toy_policy()
+    policy, objective, target = _saturating_toy()
     n = len(policy.get_params())
-    target = torch.linspace(-1, 1, n, dtype=torch.float64)
-
-    def objective() -> torch.Tensor:
-        theta = torch.cat([p.reshape(-1) for p in policy.parameters()])
-        return 1.0 - torch.exp(-0.5 * ((theta - target) ** 2).sum() / 0.3**2)
 
     far = np.full(n, 40.0)
     starts = []
@@ -562,13 +571,7 @@ def test_refined_loss_is_searched_only_while_the_last_episode_is_near_the_target
 
 
 def test_restarts_skipped_once_the_first_start_is_below_the_restart_level() -> None:
-    policy = _toy_policy()
-    n = len(policy.get_params())
-    target = torch.linspace(-1, 1, n, dtype=torch.float64)
-
-    def objective() -> torch.Tensor:
-        theta = torch.cat([p.reshape(-1) for p in policy.parameters()])
-        return 1.0 - torch.exp(-0.5 * ((theta - target) ** 2).sum() / 0.3**2)
+    policy, objective, target = _saturating_toy()
 
     drawn = []
 
