@@ -43,15 +43,21 @@ learning:
     max_iterations: 20
     max_evaluations: null
     restarts: 2
+    restart_level: 0.5
     screen_starts: 0
     max_seconds: 1800.0
-  gp: {}
+  gp:
+    max_exact_points: 150
+    n_inducing: 100
   init_var_floor: 0.0001
   command_phases: true
   exact_phases: true
   process_noise: true
   held_out_process_noise: true
   exploration: 0.0
+  loss_width: null
+  hold_rate_weight: 10.0
+  refine_below: 0.5
   disturbance_std: {}
 source:
   hydro: {}
@@ -70,4 +76,4 @@ executor:
   workers: 2
   address: null
   threads_per_worker: 1
-output: /work/runs/seven-tasks-t1/real
+output: /work/runs/task1-v2/real
