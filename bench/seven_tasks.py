@@ -148,8 +148,8 @@ def merge(slices: list[Path], output: Path) -> None:
 
 def compare(a: Path, b: Path) -> None:
     """Prints :func:`transfer.report.compare_learners` of two finished outputs (``success.csv``) and the
-    fit + search seconds of each one's runs per robot (every ``records.parquet`` under it, its robot read
-    off the folder it lies in, ``source`` or ``real``)."""
+    fit + search seconds of each one's runs per robot (every study's ``records.parquet`` under it, not the
+    units' own, its robot read off the folder it lies in, ``source`` or ``real``)."""
     tables = []
     for folder in (a, b):
         path = folder / "success.csv"
@@ -166,6 +166,8 @@ def compare(a: Path, b: Path) -> None:
     for name, folder in (("A", a), ("B", b)):
         seconds: dict[str, float] = {}
         for path in sorted(folder.glob("**/records.parquet")):
+            if "units" in path.relative_to(folder).parts:
+                continue  # a unit's own records: its study's records.parquet holds them too
             robot = next((p for p in reversed(path.relative_to(folder).parts[:-1]) if p in PROFILE), "?")
             r = pd.read_parquet(path, columns=["phase", "fit_seconds", "optimise_seconds"])
             r = r[r["phase"] != "bootstrap"]
