@@ -40,7 +40,7 @@ setups:
   - REAL-RAND/RAND/GP-SIM-PRIOR                        # tabula rasa data, a simulator prior mean
   - REAL-RAND/RAND/GP-SIM-CAL-PRIOR                    # ... the calibrated simulator's
   - REAL-RAND/SIM-CAL-FROM-REAL/GP-SIM-CAL-PRIOR       # calibrated prior mean and initial policy
-seeds: 5
+seeds: [4, 5, 6, 7, 8]   # as studies/table1.yaml: not the seeds the learner was tuned on
 robot:
   active_flippers: [back_left, back_right]
   episode_length: 20     # control periods (20 s at 1 Hz)
@@ -50,8 +50,15 @@ learning:
   target_iterations: 10  # N on the target
   sim_iterations: 10     # N of each shared simulated run (source and calibrated)
   sim_policy: best
-  policy: {kind: rbf, n_basis: 10}
-  optimiser: {max_iterations: 100, restarts: 0, max_seconds: 3600}
+  bootstrap_hold: 4      # the learner of studies/table1.yaml (and seven_tasks.yaml), the same budget
+  policy: {kind: rbf, n_basis: 10, centres: experience, ignored_states: [back_left_phase, back_right_phase]}
+  optimiser: {max_iterations: 20, restarts: 2, restart_level: 0.5, max_seconds: 1800}
+  gp: {max_exact_points: 150, n_inducing: 100}
+  process_noise: true
+  held_out_process_noise: true
+  exact_phases: true
+  hold_rate_weight: 10
+  refine_below: 0.5
 target:
   profile: real          # sim.robots.TARGET_PROFILES
 calibration:

@@ -35,6 +35,20 @@ def test_table1_is_the_papers_protocol() -> None:
     assert study.robot.active_flippers == ("back_left", "back_right")
     assert study.robot.command_period == 1.0
     assert study.learning.bootstrap_episodes == 5
+    assert study.learning.target_iterations == 10 and study.learning.sim_iterations == 10
+    assert study.target.profile == "real"
+
+
+def test_table1_learns_with_the_seven_tasks_learner(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Table I (and the study beyond it) uses the learner chosen on the seven tasks, so a row compares
+    transfer, not learner settings; and none of its seeds is one that learner was tuned on (0-3, 16-19)."""
+    monkeypatch.chdir(STUDIES[0].parents[1])  # beyond_table1 names its calibration file from the root
+    seven = load_study(STUDIES[0].parent / "seven_tasks.yaml")
+    for name in ("table1.yaml", "beyond_table1.yaml"):
+        study = load_study(STUDIES[0].parent / name)
+        assert study.learning == seven.learning, name
+        assert study.robot.active_flippers == seven.robot.active_flippers, name
+        assert not set(study.seeds) & {0, 1, 2, 3, 16, 17, 18, 19}, name
 
 
 def test_defaults_and_short_forms() -> None:
