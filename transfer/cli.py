@@ -8,6 +8,7 @@
     swimgait status results/quickstart              # which units are finished
     swimgait table results/quickstart               # Table I (Markdown + CSV under RESULTS/report)
     swimgait plot results/quickstart                # learning curves and state trajectories
+    swimgait merge runs/t1-seed4 runs/t1-seed5 -o results/table1   # slices of one study (seeds, tasks)
     swimgait render results/quickstart --task 1 --setup REAL-RAND/RAND --iteration 5
     swimgait robot-server --robot real --listen 127.0.0.1:50051 --new-token   # a robot for remote studies
     swimgait collect --robot parametric --episodes 12 -o logs/   # episode logs, as recorded on a robot
@@ -278,6 +279,29 @@ def plot(
         typer.echo(f"written: {p}")
     for note in skipped:
         typer.echo(f"not drawn: {note}")
+
+
+@app.command()
+def merge(
+    slices: Annotated[list[Path], typer.Argument(help="Finished results directories of one study, each with "
+                                                      "some of its seeds or tasks.", show_default=False)],
+    output: Annotated[Path, typer.Option("--output", "-o", help="The merged results directory (new, empty, "
+                                                                "or an earlier merge: replaced).")],
+    units: Annotated[bool, typer.Option(help="Also copy the slices' unit folders (episode logs: the "
+                                             "trajectory figures need them).")] = False,
+) -> None:
+    """Merge slices of one study (run apart: `--set seeds=[4]`, ...) into one results directory with its
+    Table I; every report command works on it."""
+    from sim.errors import ConfigError
+    from transfer.study import ResultsStore, merge_results
+
+    try:
+        out = merge_results(slices, output, units=units)
+    except ConfigError as exc:
+        raise _fail(exc, 2) from None
+    study = ResultsStore(out).study()
+    typer.echo(f"merged {len(slices)} slices -> {out} (tasks {list(study.tasks)}, seeds {list(study.seeds)}, "
+               f"hash {study.hash()}); table: {out / 'report' / 'table1.md'}")
 
 
 @app.command()

@@ -13,6 +13,8 @@ Public surface (everything else is private)::
 - :func:`run_study` / :func:`resume_study`: run or continue a study on an executor (``process`` — the
   default local process pool —, ``ray``, or ``serial``); re-running skips finished work.
 - :class:`ResultsStore`: the results directory (layout in ``transfer.study._store``).
+- :func:`merge_results`: finished slices of one study (fewer seeds or tasks each, run apart) merged into
+  one results directory that every report reads.
 - :func:`plan_units` / :class:`Unit`: the work units and their dependencies, including the iteration
   numbering (iteration 0 = a non-random initial policy run as is; iteration k >= 1 = the k-th episode of
   a policy optimised on the target's model).
@@ -46,6 +48,7 @@ from transfer.study._config import (
 )
 from transfer.study._engine import StudyError, StudyRun, make_report, resume_study, run_study, study_status
 from transfer.study._executors import Executor, ProcessExecutor, RayExecutor, SerialExecutor, make_executor
+from transfer.study._merge import merge_results
 from transfer.study._store import ResultsError, ResultsStore
 from transfer.study._units import Unit, plan_units
 
@@ -68,6 +71,7 @@ __all__ = [
     "load_study",
     "make_executor",
     "make_report",
+    "merge_results",
     "parse_override",
     "plan_units",
     "resume_study",

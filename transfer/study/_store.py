@@ -227,6 +227,11 @@ class ResultsStore:
                 another run holds its lock; nothing in it is touched.
         """
         manifest = self.manifest()
+        if manifest is not None and manifest.get("merged_from"):
+            raise ResultsError(
+                f"{self.root} is a merge of {len(manifest['merged_from'])} slices (`swimgait merge`): "
+                "nothing runs into it. Run or resume the slices themselves, then merge them again."
+            )
         if manifest is not None and manifest.get("hash") != study_hash:
             raise self._another_study(manifest, study_hash, study_name)
         if manifest is None and self.root.exists() and self._foreign_files():
