@@ -490,3 +490,20 @@ def test_the_shipped_beyond_table1_study_plans_every_setup(monkeypatch: pytest.M
     per_pair = len(study.tasks) * len(study.seeds)
     assert sum(u.kind == "calibration" for u in units) == per_pair
     assert sum(u.kind == "target" for u in units) == len(study.setups) * per_pair
+
+
+def test_reuse_takes_no_calibrated_unit_of_another_calibration(beyond: Path, tmp_path: Path) -> None:
+    """``--reuse`` of a finished study whose calibration differs takes over only the units that do not read
+    the calibrated simulator (``transfer.study._reuse``)."""
+    from transfer.study._reuse import reuse_units
+
+    other = {**CALIBRATION, "search": {"trials": 8}}
+    study = study_from_yaml(_study_text(calibration=other), check_output=False)
+    taken = reuse_units(study, ResultsStore(tmp_path / "other"), [beyond])
+    plain = {u.id for u in plan_units(study)
+             if u.kind in ("target-rand", "source-rand", "sim-from-sim", "prior-sim")
+             or (u.kind == "target" and not u.setup.calibrated)}
+    assert set(taken) == plain and len(plain) == 6
+    same = study_from_yaml(_study_text(), check_output=False)
+    everything = {u.id for u in plan_units(same)}
+    assert set(reuse_units(same, ResultsStore(tmp_path / "same"), [beyond])) == everything

@@ -1,5 +1,6 @@
 """Slices of one study, run apart and merged (``transfer.study.merge_results``, ``swimgait merge``), give the
-records, hash and Table I of the whole study run at once; bad merges are refused and write nothing."""
+records, hash and Table I of the whole study run at once; bad merges are refused and write nothing. A study
+that overlaps finished ones takes their units over (``run_study(reuse=...)``, ``swimgait run --reuse``)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from typer.testing import CliRunner
 from transfer.cli import app
 from transfer.report import table1
 from transfer.study import ResultsError, ResultsStore, load_study, merge_results, run_study
+from transfer.study._reuse import reuse_units
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "studies" / "smoke.yaml"
@@ -113,3 +115,30 @@ def test_a_slice_without_units_merges_from_its_records(runs: dict[str, Path], tm
     shutil.rmtree(bare / "units")
     out = merge_results([runs["seed0"], bare], tmp_path / "merged", report=False)
     pd.testing.assert_frame_equal(_records(out), _records(runs["whole"]))
+
+
+def test_a_study_takes_over_the_units_another_computed(runs: dict[str, Path], tmp_path: Path) -> None:
+    """A study with one more setup than the slices copies their units in (``--reuse``) and runs only the new
+    setup's; the copied units' records are the ones the whole study computed."""
+    more = [*SETUPS, "SIM-ALL/SIM-FROM-SIM"]
+    study = load_study(SMOKE, overrides={"output": str(tmp_path / "more"), "seeds": [0, 1], "setups": more})
+    run = run_study(study, progress=False, reuse=[runs["seed0"], runs["seed1"]])
+    whole = ResultsStore(runs["whole"]).records()
+    assert set(run.reused) == set(whole["unit"]) and len(run.reused) == 10
+    assert sorted(run.completed) == ["target_SIM-ALL__SIM-FROM-SIM_task1_seed0",
+                                     "target_SIM-ALL__SIM-FROM-SIM_task1_seed1"]
+    assert {str(p) for p in run.reused.values()} == {str(runs["seed0"]), str(runs["seed1"])}
+    rec = ResultsStore(run.results).records().drop(columns=TIMING)
+    pd.testing.assert_frame_equal(rec[rec["unit"].isin(set(whole["unit"]))].reset_index(drop=True),
+                                  _records(runs["whole"]))
+    log = (run.results / "run.log").read_text()
+    assert "reuse: unit target_REAL-RAND__RAND_task1_seed1 copied from" in log
+
+
+def test_units_of_another_computation_are_not_taken(runs: dict[str, Path], tmp_path: Path) -> None:
+    other = load_study(SMOKE, overrides={"seeds": [0], "setups": SETUPS, "learning.target_iterations": 3})
+    store = ResultsStore(tmp_path / "other")
+    assert reuse_units(other, store, [runs["seed0"]]) == {}
+    assert not (tmp_path / "other").exists()
+    with pytest.raises(ResultsError, match="not a directory"):
+        reuse_units(other, store, [tmp_path / "missing"])

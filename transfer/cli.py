@@ -4,6 +4,7 @@
 
     swimgait run studies/quickstart.yaml            # run (or continue) a study; writes table + figures
     swimgait run --resume results/quickstart        # continue the study of a results directory
+    swimgait run studies/beyond_table1.yaml --reuse results/table1   # take over units already computed
     swimgait validate studies/table1.yaml           # check a study; print it resolved, with its units
     swimgait status results/quickstart              # which units are finished
     swimgait table results/quickstart               # Table I (Markdown + CSV under RESULTS/report)
@@ -117,6 +118,11 @@ def run(
             "without this, such a study is refused).",
         ),
     ] = False,
+    reuse: Annotated[
+        list[Path] | None,
+        typer.Option("--reuse", help="Another results directory whose finished units with the same "
+                                     "computation are copied in instead of run (repeatable)."),
+    ] = None,
 ) -> None:
     """Run a study (re-running, or --resume, skips finished work)."""
     from sim.errors import ConfigError
@@ -147,10 +153,12 @@ def run(
             progress=progress,
             report=report,
             allow_import=allow_import,
+            reuse=reuse or (),
         )
+    reused = f" ({len(result.reused)} of them copied: --reuse)" if result.reused else ""
     typer.echo(
         f"study {result.study.name!r}: {len(result.completed)} unit(s) run, {len(result.skipped)} already "
-        f"finished, {result.seconds:.1f} s -> {result.results}"
+        f"finished{reused}, {result.seconds:.1f} s -> {result.results}"
     )
     if result.report:
         typer.echo(f"table: {result.report['markdown']}")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +22,7 @@ import pandas as pd
 from sim.errors import ConfigError, SwimgaitError
 from transfer.study._config import Study
 from transfer.study._executors import Executor, check_executor, make_executor
+from transfer.study._reuse import reuse_units
 from transfer.study._store import ResultsStore, read_json, write_json, write_parquet
 from transfer.study._units import Unit, plan_units
 from transfer.study._worker import resolve_factory, run_unit
@@ -46,6 +48,7 @@ class StudyRun:
         report: paths written by the report (empty if no report was made).
         faults: a remote robot's broken episodes (each discarded, its unit run again), also appended to
             ``RESULTS/faults.json``.
+        reused: unit id → the results directory it was copied from (``reuse``; counted in ``skipped``).
     """
 
     study: Study
@@ -56,6 +59,7 @@ class StudyRun:
     seconds: float = 0.0
     report: dict[str, Any] = field(default_factory=dict)
     faults: list[dict[str, Any]] = field(default_factory=list)
+    reused: dict[str, Path] = field(default_factory=dict)
 
     @property
     def records(self) -> pd.DataFrame:
@@ -132,6 +136,7 @@ def run_study(
     report: bool = False,
     poll_seconds: float = 0.5,
     allow_import: bool = False,
+    reuse: Sequence[str | Path] = (),
 ) -> StudyRun:
     """Run (or continue) a study.
 
@@ -149,6 +154,8 @@ def run_study(
         allow_import: let the study import and run the code its ``target.import`` names (the command
             line's ``--allow-import``). A study file is data someone may have sent; without this, a study
             that names code to import is refused before anything is imported.
+        reuse: other results directories whose finished units this study may take over instead of running
+            them (those with the same computation: ``transfer.study._reuse``); copied in before the run.
 
     Returns:
         A :class:`StudyRun`.
@@ -183,6 +190,8 @@ def run_study(
     started = time.time()
     run = StudyRun(study=study, results=store.root)
     try:
+        if reuse:
+            run.reused = reuse_units(study, store, reuse)
         _run(study, store, executor, run, progress, poll_seconds, resumed)
         run.seconds = time.time() - started
         if run.failed:

@@ -1,0 +1,104 @@
+"""Finished units of another results directory, taken over instead of run again.
+
+Studies overlap: ``studies/beyond_table1.yaml`` holds the paper's six setups of ``studies/table1.yaml``, a
+study with more seeds holds the units of one with fewer. A unit's computation is decided by its id (kind,
+task, seed, setup) and by the study's identity apart from which tasks, seeds and setups it lists (and,
+for a unit that reads the calibrated simulator, its calibration), so a finished unit of another directory
+whose study agrees on those is this study's unit already: :func:`reuse_units` copies it in
+(``swimgait run STUDY --reuse DIR``). Its records, episodes and models are the same files; the log says
+which units came from where.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from transfer.study._config import Study
+from transfer.study._store import ResultsError, ResultsStore
+from transfer.study._units import CALIBRATED_KINDS, Unit, plan_units
+
+log = logging.getLogger("swimgait.study")  # the engine's: into RESULTS/run.log
+
+_LISTED = ("setups", "seeds", "tasks", "calibration")
+"""Study fields that say which units a study has, not what any unit computes (the calibration is compared
+separately, for the units that read the calibrated simulator)."""
+
+_READS_CALIBRATION = CALIBRATED_KINDS | {"calibration", "prior-cal"}
+
+
+def _unit_identity(study: Study) -> dict[str, Any]:
+    data = study.identity()
+    for key in _LISTED:
+        data.pop(key, None)
+    return data
+
+
+def _calibration_identity(study: Study) -> Any:
+    return None if study.calibration is None else study.calibration.identity()
+
+
+def _reads_calibration(unit: Unit) -> bool:
+    if unit.kind == "target":
+        return unit.setup is not None and unit.setup.calibrated
+    return unit.kind in _READS_CALIBRATION
+
+
+def reuse_units(study: Study, store: ResultsStore, sources: Sequence[str | Path]) -> dict[str, Path]:
+    """Copy into ``store`` every unit of ``study`` that is not finished there and is finished in one of
+    ``sources`` with the same computation.
+
+    Args:
+        study: the study being run (its units are planned from it).
+        store: its results directory (claimed: this runs under its lock).
+        sources: other results directories (any study); the first that has a unit finished gives it.
+
+    Returns:
+        ``{unit id: the directory it was copied from}``.
+
+    Raises:
+        ResultsError: a source is not a results directory; nothing is copied then.
+    """
+    mine = _unit_identity(study)
+    cal = _calibration_identity(study)
+    candidates: list[tuple[Path, ResultsStore, bool, bool]] = []
+    for source in sources:
+        path = Path(source)
+        if not path.is_dir():
+            raise ResultsError(f"--reuse {path}: not a directory")
+        other_store = ResultsStore(path)
+        if path.resolve() == store.root.resolve():
+            continue
+        other = other_store.study()
+        same = _unit_identity(other) == mine
+        if not same:
+            log.info("reuse: %s computes its units differently (another learner, robot or target): "
+                     "none taken", path)
+        candidates.append((path, other_store, same, _calibration_identity(other) == cal))
+    taken: dict[str, Path] = {}
+    for unit in plan_units(study):
+        if store.is_done(unit.id):
+            continue
+        for path, other_store, same, same_cal in candidates:
+            if not same or (_reads_calibration(unit) and not same_cal) or not other_store.is_done(unit.id):
+                continue
+            _copy_unit(other_store.unit_dir(unit.id), store, unit.id)
+            taken[unit.id] = path
+            log.info("reuse: unit %s copied from %s", unit.id, path)
+            break
+    return taken
+
+
+def _copy_unit(src: Path, store: ResultsStore, unit_id: str) -> None:
+    """Copy a finished unit's folder in whole or not at all (an unfinished one there is cleared first)."""
+    dst = store.unit_dir(unit_id)
+    if dst.exists():
+        store.clear_unit(unit_id)
+    tmp = dst.with_name(f".{unit_id}.reuse-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    os.replace(tmp, dst)
