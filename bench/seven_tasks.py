@@ -27,6 +27,11 @@ one set of pass rates (a unit's result does not depend on the other tasks in its
     python bench/seven_tasks.py --merge results/seven-tasks/task1 results/seven-tasks/task2-3 \
         --output results/seven-tasks
 
+Units another results directory already computed (the tabula rasa units of a ``studies/table1.yaml`` run
+on tasks 1, 3, 4, 6 are this bench's units on ``real``: the same learner and seeds) are copied, not run:
+
+    python bench/seven_tasks.py --tasks 3 --robots real --reuse results/table1-slices/seed4
+
 A learner change is judged against the adopted learner on the same seeds, paired (``transfer.report.
 compare_learners``: runs learned, criterion met in the last three iterations, the misses' outcomes, the
 seeds only one learned, and the fit + search seconds of their records):
@@ -76,6 +81,10 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2, help="learning runs at once")
     parser.add_argument("--output", type=Path, default=ROOT / "results" / "seven-tasks")
     parser.add_argument("--set", dest="sets", action="append", default=[], help="extra study override k=v")
+    parser.add_argument("--reuse", type=Path, nargs="+", default=[], metavar="RESULTS",
+                        help="results directories whose finished units with the same computation are copied "
+                             "in (e.g. a studies/table1.yaml run: its tabula rasa units are this bench's "
+                             "units on `real`)")
     parser.add_argument("--merge", type=Path, nargs="+", default=None, metavar="SLICE",
                         help="run nothing: merge the tables of these slice outputs into --output")
     parser.add_argument("--compare", type=Path, nargs=2, default=None, metavar=("A", "B"),
@@ -113,9 +122,10 @@ def main() -> None:
             },
         )
         started = time.time()
-        run = run_study(study, progress=False)
+        run = run_study(study, progress=False, reuse=args.reuse)
         print(
-            f"{robot}: {len(run.completed)} units run, {len(run.skipped)} already finished, "
+            f"{robot}: {len(run.completed)} units run, {len(run.skipped)} already finished "
+            f"({len(run.reused)} copied from --reuse), "
             f"{time.time() - started:.0f} s -> {out}",
             flush=True,
         )

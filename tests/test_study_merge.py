@@ -142,3 +142,20 @@ def test_units_of_another_computation_are_not_taken(runs: dict[str, Path], tmp_p
     assert not (tmp_path / "other").exists()
     with pytest.raises(ResultsError, match="not a directory"):
         reuse_units(other, store, [tmp_path / "missing"])
+
+
+def test_table1s_tabula_rasa_units_are_the_seven_tasks_units_on_real() -> None:
+    """``studies/table1.yaml`` and ``studies/seven_tasks.yaml`` on the ``real`` target (as
+    ``bench/seven_tasks.py`` runs it) compute the same REAL-RAND/RAND units, so either reuses the other's;
+    on another target, or with another learner, they do not."""
+    from transfer.study._reuse import _unit_identity
+
+    table = load_study(ROOT / "studies" / "table1.yaml")
+    seven = load_study(ROOT / "studies" / "seven_tasks.yaml", overrides={"target.profile": "real"})
+    assert all(_unit_identity(table, t) == _unit_identity(seven, t) for t in table.tasks)
+    source = seven.with_overrides({"target.profile": "identical"})
+    assert _unit_identity(table, 1) != _unit_identity(source, 1)
+    other = seven.with_overrides({"learning.bootstrap_hold": 12})
+    assert _unit_identity(table, 1) != _unit_identity(other, 1)
+    longer = table.with_overrides({"robot.episode_length": 30})
+    assert _unit_identity(longer, 1) != _unit_identity(seven, 1)

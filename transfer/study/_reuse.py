@@ -2,8 +2,9 @@
 
 Studies overlap: ``studies/beyond_table1.yaml`` holds the paper's six setups of ``studies/table1.yaml``, a
 study with more seeds holds the units of one with fewer. A unit's computation is decided by its id (kind,
-task, seed, setup) and by the study's identity apart from which tasks, seeds and setups it lists (and,
-for a unit that reads the calibrated simulator, its calibration), so a finished unit of another directory
+task, seed, setup) and by the study's identity apart from which tasks, seeds and setups it lists, with
+its episode length resolved for the unit's task (and, for a unit that reads the calibrated simulator, by
+the calibration), so a finished unit of another directory
 whose study agrees on those is this study's unit already: :func:`reuse_units` copies it in
 (``swimgait run STUDY --reuse DIR``). Its records, episodes and models are the same files; the log says
 which units came from where.
@@ -31,10 +32,13 @@ separately, for the units that read the calibrated simulator)."""
 _READS_CALIBRATION = CALIBRATED_KINDS | {"calibration", "prior-cal"}
 
 
-def _unit_identity(study: Study) -> dict[str, Any]:
+def _unit_identity(study: Study, task: int) -> dict[str, Any]:
+    """What decides a unit of ``task``: the study's identity without its lists, with the episode length
+    resolved (``robot.episode_length: task`` and the task's own length in periods compute the same)."""
     data = study.identity()
     for key in _LISTED:
         data.pop(key, None)
+    data["robot"]["episode_length"] = study.episode_length(task)
     return data
 
 
@@ -63,9 +67,8 @@ def reuse_units(study: Study, store: ResultsStore, sources: Sequence[str | Path]
     Raises:
         ResultsError: a source is not a results directory; nothing is copied then.
     """
-    mine = _unit_identity(study)
     cal = _calibration_identity(study)
-    candidates: list[tuple[Path, ResultsStore, bool, bool]] = []
+    candidates: list[tuple[Path, ResultsStore, set[int], bool]] = []
     for source in sources:
         path = Path(source)
         if not path.is_dir():
@@ -74,7 +77,7 @@ def reuse_units(study: Study, store: ResultsStore, sources: Sequence[str | Path]
         if path.resolve() == store.root.resolve():
             continue
         other = other_store.study()
-        same = _unit_identity(other) == mine
+        same = {t for t in study.tasks if _unit_identity(other, t) == _unit_identity(study, t)}
         if not same:
             log.info("reuse: %s computes its units differently (another learner, robot or target): "
                      "none taken", path)
@@ -83,8 +86,10 @@ def reuse_units(study: Study, store: ResultsStore, sources: Sequence[str | Path]
     for unit in plan_units(study):
         if store.is_done(unit.id):
             continue
-        for path, other_store, same, same_cal in candidates:
-            if not same or (_reads_calibration(unit) and not same_cal) or not other_store.is_done(unit.id):
+        for path, other_store, same_tasks, same_cal in candidates:
+            if unit.task not in same_tasks or (_reads_calibration(unit) and not same_cal):
+                continue
+            if not other_store.is_done(unit.id):
                 continue
             _copy_unit(other_store.unit_dir(unit.id), store, unit.id)
             taken[unit.id] = path
