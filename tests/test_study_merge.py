@@ -15,7 +15,15 @@ from typer.testing import CliRunner
 
 from transfer.cli import app
 from transfer.report import table1
-from transfer.study import ResultsError, ResultsStore, load_study, merge_results, run_study
+from transfer.study import (
+    ResultsError,
+    ResultsStore,
+    load_study,
+    merge_results,
+    plan_units,
+    run_study,
+    study_status,
+)
 from transfer.study._reuse import reuse_units
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,6 +64,8 @@ def test_merged_slices_equal_the_whole_study(runs: dict[str, Path], tmp_path: Pa
     # every report command reads it; merging again replaces the earlier merge
     res = CliRunner().invoke(app, ["table", str(out)])
     assert res.exit_code == 0, res.output
+    status = study_status(out)  # no units/ folder: judged by the records
+    assert status["done"].all() and len(status) == len(plan_units(whole.study()))
     slices = [str(runs["seed0"]), str(runs["seed1"])]
     res = CliRunner().invoke(app, ["merge", *slices, "-o", str(out), "--units"])
     assert res.exit_code == 0, res.output
@@ -98,9 +108,11 @@ def test_bad_merges_are_refused_and_write_nothing(runs: dict[str, Path], tmp_pat
     short = _copy(runs["seed1"], tmp_path / "short")
     shutil.rmtree(short / "units")
     rec = pd.read_parquet(short / "records.parquet")
-    rec[rec["iteration"] < 2].to_parquet(short / "records.parquet")
+    rec[(rec["kind"] != "target") | (rec["iteration"] < 2)].to_parquet(short / "records.parquet")
     with pytest.raises(ResultsError, match="not finished"):
         merge_results([runs["seed0"], short], out)
+    status = study_status(short).set_index("unit")["done"]
+    assert not status["target_REAL-RAND__RAND_task1_seed1"] and status["target-rand_task1_seed1"]
     assert not out.exists()
     kept = tmp_path / "kept"
     kept.mkdir()

@@ -24,7 +24,7 @@ from transfer.study._config import Study
 from transfer.study._executors import Executor, check_executor, make_executor
 from transfer.study._reuse import reuse_units
 from transfer.study._store import ResultsStore, read_json, write_json, write_parquet
-from transfer.study._units import Unit, plan_units
+from transfer.study._units import Unit, plan_units, units_finished_by_records
 from transfer.study._worker import resolve_factory, run_unit
 
 log = logging.getLogger("swimgait.study")
@@ -475,18 +475,22 @@ def _append_robot_log(store: ResultsStore, rows: list[dict[str, Any]]) -> None:
 
 
 def study_status(results: str | Path) -> pd.DataFrame:
-    """Per unit of a results directory: ``unit, done, iterations, planned``."""
+    """Per unit of a results directory: ``unit, done, iterations, planned``, ``seconds``. A directory kept
+    without its ``units/`` folder (committed results, a merge) is judged by its records."""
     store = ResultsStore(results)
     study = store.study()
+    kept = (store.root / "units").is_dir()
+    by_records = set() if kept else units_finished_by_records(study, store.records())
     rows = []
     for unit in plan_units(study):
         prog = store.progress(unit.id) or {}
         summary = read_json(store.unit_dir(unit.id) / "done.json") if store.is_done(unit.id) else {}
+        done = store.is_done(unit.id) if kept else unit.id in by_records
         rows.append(
             {
                 "unit": unit.id,
-                "done": store.is_done(unit.id),
-                "iterations": prog.get("done", 0),
+                "done": done,
+                "iterations": prog.get("done", unit.planned_iterations(study) if done and not kept else 0),
                 "planned": unit.planned_iterations(study),
                 "seconds": summary.get("seconds"),
             }

@@ -41,7 +41,7 @@ from transfer.study._store import (
     write_parquet,
     write_text,
 )
-from transfer.study._units import Unit, plan_units
+from transfer.study._units import Unit, plan_units, units_finished_by_records
 
 SLICED = ("seeds", "tasks")
 """The study fields slices may differ in (every other field of their identity must be equal)."""
@@ -144,23 +144,9 @@ def _finished_slice(path: Path) -> Study:
 
 
 def _unfinished_by_records(store: ResultsStore, study: Study, units: list[Unit]) -> list[str]:
-    """Units of a slice without its ``units/`` folder whose records stop before their last iteration (units
-    that write no records, the calibrations and prior fits, cannot be checked and are taken as done)."""
-    records = store.records()
-    last = records.groupby("unit")["iteration"].max().to_dict()
-    out = []
-    for unit in units:
-        if unit.kind == "target":
-            planned = study.learning.target_iterations
-        elif unit.kind.startswith("sim-from") or unit.kind.startswith("cal-from"):
-            planned = study.learning.sim_iterations
-        elif unit.kind.endswith("-rand"):
-            planned = study.learning.bootstrap_episodes  # one record per random episode
-        else:
-            continue
-        if planned and last.get(unit.id, -1) < planned:
-            out.append(unit.id)
-    return out
+    """Units of a slice without its ``units/`` folder that its records do not show finished."""
+    done = units_finished_by_records(study, store.records())
+    return [u.id for u in units if u.id not in done]
 
 
 def _identity_without_slices(study: Study) -> dict[str, Any]:

@@ -46,6 +46,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pandas as pd
 
 from transfer.study._config import Setup, Study
 
@@ -175,3 +176,25 @@ def plan_units(study: Study) -> list[Unit]:
     for setup in study.setups:
         units += [Unit("target", t, s, setup) for t in study.tasks for s in study.seeds]
     return units
+
+
+def units_finished_by_records(study: Study, records: pd.DataFrame) -> set[str]:
+    """The units of ``study`` that a results directory's records show finished, for a directory kept without
+    its ``units/`` folder (committed results, a merge): every unit that records its iterations and has all
+    it planned (:meth:`Unit.planned_iterations`), and every calibration or prior fit (they record none)
+    whose (task, seed)'s recording units all finished.
+
+    Args:
+        study: the directory's study.
+        records: its ``records.parquet`` (``unit`` column; one row per recorded iteration).
+    """
+    counts = records.groupby("unit").size().to_dict() if len(records) else {}
+    units = plan_units(study)
+    silent = {"calibration"} | PRIOR_KINDS
+    done = {u.id for u in units
+            if u.kind not in silent and counts.get(u.id, 0) >= u.planned_iterations(study)}
+    complete = {(u.task, u.seed) for u in units}
+    for u in units:
+        if u.kind not in silent and u.id not in done:
+            complete.discard((u.task, u.seed))
+    return done | {u.id for u in units if u.kind in silent and (u.task, u.seed) in complete}
