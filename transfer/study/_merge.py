@@ -190,10 +190,10 @@ def _check_output(out: Path, slices: list[Path]) -> None:
         raise ResultsError(f"the merged directory {out} may not be a slice or lie inside one")
     if not out.exists():
         return
-    if not out.is_dir() or not any(out.iterdir()):
-        if out.is_dir():
-            return
+    if not out.is_dir():
         raise ResultsError(f"{out} is a file: give a directory for the merged results")
+    if not any(out.iterdir()):
+        return
     manifest = ResultsStore(out).manifest()
     if manifest is None or not manifest.get("merged_from"):
         raise ResultsError(
