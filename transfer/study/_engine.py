@@ -480,7 +480,8 @@ def study_status(results: str | Path) -> pd.DataFrame:
     store = ResultsStore(results)
     study = store.study()
     kept = (store.root / "units").is_dir()
-    by_records = set() if kept else units_finished_by_records(study, store.records())
+    recorded = not kept and ((store.root / "records.parquet").exists())
+    by_records = units_finished_by_records(study, store.records()) if recorded else set()
     rows = []
     for unit in plan_units(study):
         prog = store.progress(unit.id) or {}
