@@ -15,6 +15,7 @@ setups:
 - MIXED-ALL/SIM-FROM-REAL
 seeds:
 - 4
+- 5
 robot:
   active_flippers:
   - back_left
