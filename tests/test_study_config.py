@@ -13,7 +13,9 @@ STUDIES = sorted((Path(__file__).resolve().parents[1] / "studies").glob("*.yaml"
 
 
 @pytest.mark.parametrize("path", STUDIES, ids=[p.stem for p in STUDIES])
-def test_every_shipped_study_loads(path: Path) -> None:
+def test_every_shipped_study_loads(path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # the shipped studies are run from the repository root (a calibration file is read from the cwd)
+    monkeypatch.chdir(path.parents[1])
     study = load_study(path)
     units = plan_units(study)
     assert units, "a study must have work"
