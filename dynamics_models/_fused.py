@@ -39,6 +39,7 @@ import functools
 import logging
 import os
 import platform
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -430,8 +431,9 @@ def _time_paths(
     k: Kernel, n: int = 200, E: int = 9, D: int = 20, repeats: int = 7
 ) -> tuple[float, float]:
     """Fastest of ``repeats`` timings of one exact moment-matching step with its gradient, through ``k`` and
-    through torch (the minimum: the best estimate of the uncontended cost on a shared machine)."""
-    import time
+    through torch (the minimum: the best estimate of the uncontended cost on a shared machine). Measured
+    with gradients on whatever the caller's mode: the first moment-matching call of a process may come
+    under ``torch.no_grad()`` (a prediction without a search)."""
 
     from dynamics_models.moment_match import GPMomentMatcher
 
@@ -455,16 +457,24 @@ def _time_paths(
     for path in (k, None):
         _MEASURING.append(path)
         try:
-            step()  # warm-up
-            times = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                step()
-                times.append(time.perf_counter() - t0)
+            with torch.enable_grad():
+                out.append(_fastest(step, repeats))
         finally:
             _MEASURING.pop()
-        out.append(min(times))
     return out[0], out[1]
+
+
+def _fastest(step: Callable[[], None], repeats: int) -> float:
+    """The fastest of ``repeats`` timed calls of ``step`` after one warm-up call, in seconds."""
+    import time
+
+    step()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t0)
+    return min(times)
 
 
 def _cpu_name() -> str:

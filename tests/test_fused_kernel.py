@@ -469,7 +469,8 @@ def test_the_default_is_the_faster_path_measured_once_and_recorded(tmp_path, mon
     if host is None:
         pytest.skip("no C compiler: the fused kernel cannot be built here")
     k = _copy_of(host, tmp_path)
-    entry = _fused.choose(k)  # a real measurement on this CPU
+    with torch.no_grad():  # a process's first moment matching may be a prediction, without gradients
+        entry = _fused.choose(k)  # a real measurement on this CPU, its gradients included
     assert entry["fused_ms"] > 0 and entry["torch_ms"] > 0
     assert entry["use_fused"] == (entry["fused_ms"] <= entry["torch_ms"])
     record = json.loads(k.path.with_suffix(".choice.json").read_text())
