@@ -225,6 +225,8 @@ def test_a_damaged_checkpoint_or_episode_log_names_the_file(tmp_path: Path) -> N
     log.write_bytes(b"PAR1 truncated")
     with pytest.raises(ResultsError, match=r"episodes.parquet \(episode log\) cannot be read"):
         read_episodes(log)
+    with pytest.raises(ResultsError, match=r"missing.parquet \(episode log\) cannot be read.*FileNotFound"):
+        read_episodes(str(tmp_path / "missing.parquet"))  # a str path, and a file that is not there
 
 
 # ---------------------------------------------------------------------- processes

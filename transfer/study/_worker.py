@@ -255,7 +255,7 @@ def write_episodes(
     write_log(path, frames)
 
 
-def read_episodes(path: Path) -> list[Any]:
+def read_episodes(path: str | Path) -> list[Any]:
     """Read a log written by :func:`write_episodes`.
 
     Raises:
@@ -263,6 +263,7 @@ def read_episodes(path: Path) -> list[Any]:
     """
     from sim.logs import read_episodes as _read
 
+    path = Path(path)
     try:
         return _read(path)
     except (OSError, ValueError, KeyError) as exc:
