@@ -514,6 +514,29 @@ def test_exploration_changes_the_search_but_records_the_expected_loss() -> None:
     assert plain.iterate().policy_params != rec.policy_params
 
 
+def test_explore_above_explores_until_an_episode_comes_near_the_target() -> None:
+    def run(explore_above: float | None) -> PILCOLearner:
+        config = TINY.model_copy(update={"exploration": -1.0, "explore_above": explore_above})
+        learner = _learner(seed=4, config=config)
+        learner.bootstrap()
+        assert learner.search_exploration() == -1.0  # the first search always explores
+        learner.iterate()
+        learner.iterate()
+        return learner
+
+    always, never_near, at_once = run(None), run(1e-9), run(1e6)
+    assert _numbers(never_near) == _numbers(always)  # no episode that close: it explores throughout
+    assert [r.optimiser["explored"] for r in never_near.records] == [True, True]
+    assert "explored" not in always.records[0].optimiser
+    assert at_once.records[0].policy_params == always.records[0].policy_params  # the first search explored
+    second = at_once.records[1]
+    assert second.optimiser["explored"] is False and second.policy_params != always.records[1].policy_params
+    # without the bonus the search's objective is the expected J the record keeps
+    assert at_once.last_optimisation.objective == pytest.approx(second.predicted_loss, rel=1e-9)
+    reference = at_once.reference_loss()
+    assert at_once.search_exploration() == (0.0 if second.episode_loss <= 1e6 * reference else -1.0)
+
+
 def test_policy_centres_from_experience_put_restart_centres_on_visited_states() -> None:
     learner = _learner(seed=6, config=TINY.model_copy(update={"policy_centres": "experience", "n_basis": 4}))
     learner.bootstrap()

@@ -427,6 +427,23 @@ def test_hold_rate_weight_adds_the_body_rates_to_angle_tasks_losses_only_and_ref
         assert "bad.yaml:3" in msg and "refine_below" in msg, msg
 
 
+def test_explore_above_reaches_the_learner_and_needs_an_exploration_weight() -> None:
+    plain = study_from_yaml("learning: {exploration: -1.0}\n")
+    until = study_from_yaml("learning: {exploration: -1.0, explore_above: 0.6}\n")
+    assert until.hash() != plain.hash() and study_from_yaml(until.to_yaml()) == until
+    assert "explore_above" not in str(plain.identity())  # unset: earlier studies keep their hashes
+    from transfer.study._worker import learner_config
+
+    config = learner_config(until, task=1)
+    assert config.explore_above == 0.6 and config.exploration == -1.0
+    assert learner_config(plain, task=1).explore_above is None
+    msg = _error("learning:\n  explore_above: 0.6\n")
+    assert "bad.yaml" in msg and "explore_above" in msg and "exploration" in msg, msg
+    for bad in ("0", "-1", ".nan"):
+        msg = _error(f"learning:\n  exploration: -1\n  explore_above: {bad}\n")
+        assert "bad.yaml:3" in msg and "explore_above" in msg, msg
+
+
 def test_loss_width_option_replaces_every_tasks_width() -> None:
     import numpy as np
     import torch

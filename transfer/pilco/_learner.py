@@ -128,6 +128,13 @@ class LearnerConfig(BaseModel):
         0.0, description="b, pilcoV0.9's cost.expl: the search minimises J + b * (sum over steps of the "
         "predicted sd of the loss); negative b is optimism (it tries what the model is unsure of), positive "
         "avoids uncertainty; 0: the expected loss only (pilcoV0.9's default). Records keep the expected J")
+    explore_above: float | None = Field(
+        None, gt=0, allow_inf_nan=False,
+        description="the exploration weight applies only while a run has not reached its target: in the "
+        "first search, and whenever the last episode's loss is above this fraction of the mean loss of the "
+        "episodes the learner started from (reference_loss, as refine_below); at or below it the search "
+        "minimises the expected J (b = 0), so an optimism that finds the manoeuvre does not also push the "
+        "run past it. None: the exploration weight in every search (pilcoV0.9)")
     refine_below: float | None = Field(
         None, gt=0, allow_inf_nan=False,
         description="with a refined_loss given to the learner: a search minimises the refined loss (e.g. the "
@@ -594,6 +601,16 @@ class PILCOLearner:
             raise ConfigError("no bootstrap or initial experience: the refined loss has no reference")
         return float(np.mean([self.loss.episode_cost(ep.states) for ep in start]))
 
+    def search_exploration(self) -> float:
+        """The exploration weight ``b`` of the next search: ``config.exploration``, or 0 when
+        ``config.explore_above`` is set and the last recorded episode's loss is at most that fraction of
+        :meth:`reference_loss` (the first search always explores)."""
+        b = self.config.exploration
+        if b == 0.0 or self.config.explore_above is None or not self.records:
+            return b
+        last = self.records[-1].episode_loss
+        return b if last > self.config.explore_above * self.reference_loss() else 0.0
+
     def search_loss(self) -> SaturatingLoss:
         """The loss the next search minimises: ``refined_loss`` when there is one and the last recorded
         episode's loss is at most ``config.refine_below`` times :meth:`reference_loss`, else ``loss``."""
@@ -631,7 +648,7 @@ class PILCOLearner:
         T = self.config.horizon
 
         noises = self._noises()
-        b = self.config.exploration
+        b = self.search_exploration()
         loss = self.search_loss()
 
         def objective() -> torch.Tensor:
@@ -665,7 +682,8 @@ class PILCOLearner:
                        "initial_objective": _finite_or_none(result.initial_objective),
                        "start_objectives": [_finite_or_none(v) for v in result.start_objectives],
                        "stopped_by_clock": result.stopped_by_clock, "n_bad_trials": result.n_bad_trials,
-                       **({"refined": loss is not self.loss} if self.refined_loss is not None else {})},
+                       **({"refined": loss is not self.loss} if self.refined_loss is not None else {}),
+                       **({"explored": b != 0.0} if self.config.explore_above is not None else {})},
         )
         self.records.append(rec)
         log.info("iteration %d: loss %.4g (predicted %.4g), %d points, fit %.1f s, optimise %.1f s%s",

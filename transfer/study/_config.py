@@ -130,6 +130,7 @@ _FORBID = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 _LATER_LEARNING_OPTIONS: dict[str, Any] = {
     "disturbance_std": {}, "held_out_process_noise": False, "bootstrap_hold": 1, "exploration": 0.0,
     "exact_phases": False, "loss_width": None, "hold_rate_weight": None, "refine_below": None,
+    "explore_above": None,
 }
 """``learning`` options added after results were first committed, with their defaults: a study's identity
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
@@ -391,6 +392,13 @@ class LearningOptions(BaseModel):
         "sum of the loss's predicted standard deviations; negative b explores (optimism where the model is "
         "unsure), positive avoids uncertainty; 0: none, as pilcoV0.9 (LearnerConfig.exploration)",
     )
+    explore_above: float | None = Field(
+        None, gt=0, allow_inf_nan=False,
+        description="explore (the exploration weight above) only until a run has reached its target: in its "
+        "first search and while the last episode's loss, in the learner's loss, is above this fraction of "
+        "the run's random episodes' mean; at or below it the search minimises the expected loss "
+        "(LearnerConfig.explore_above). Needs a non-zero exploration; null: explore in every search",
+    )
     loss_width: float | tuple[float, ...] | None = Field(
         None,
         description="the saturating width(s) of every task's loss, replacing the task's own "
@@ -446,6 +454,11 @@ class LearningOptions(BaseModel):
             raise ValueError(
                 f"refine_below ({self.refine_below}) switches to the loss that loss_width and "
                 "hold_rate_weight shape, and neither is set: set one of them, or remove refine_below"
+            )
+        if self.explore_above is not None and self.exploration == 0.0:
+            raise ValueError(
+                f"explore_above ({self.explore_above}) says when the exploration weight stops applying, and "
+                "exploration is 0: set exploration (e.g. -1.0, optimism), or remove explore_above"
             )
         return self
 
@@ -509,6 +522,7 @@ class LearningOptions(BaseModel):
             "disturbance_std": dict(self.disturbance_std),
             "held_out_process_noise": self.held_out_process_noise,
             "exploration": self.exploration,
+            "explore_above": self.explore_above,
             "refine_below": self.refine_below,
         }
 
