@@ -16,6 +16,7 @@ setups:
 seeds:
 - 4
 - 5
+- 6
 robot:
   active_flippers:
   - back_left
@@ -53,6 +54,7 @@ learning:
   process_noise: true
   held_out_process_noise: true
   exploration: 0.0
+  explore_above: null
   loss_width: null
   hold_rate_weight: 10.0
   refine_below: 0.5
