@@ -39,7 +39,6 @@ import functools
 import logging
 import os
 import platform
-from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -434,6 +433,7 @@ def _time_paths(
     through torch (the minimum: the best estimate of the uncontended cost on a shared machine). Measured
     with gradients on whatever the caller's mode: the first moment-matching call of a process may come
     under ``torch.no_grad()`` (a prediction without a search)."""
+    import time
 
     from dynamics_models.moment_match import GPMomentMatcher
 
@@ -458,23 +458,16 @@ def _time_paths(
         _MEASURING.append(path)
         try:
             with torch.enable_grad():
-                out.append(_fastest(step, repeats))
+                step()  # warm-up
+                times = []
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    step()
+                    times.append(time.perf_counter() - t0)
         finally:
             _MEASURING.pop()
+        out.append(min(times))
     return out[0], out[1]
-
-
-def _fastest(step: Callable[[], None], repeats: int) -> float:
-    """The fastest of ``repeats`` timed calls of ``step`` after one warm-up call, in seconds."""
-    import time
-
-    step()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def _cpu_name() -> str:
