@@ -160,14 +160,106 @@ def test_table1s_tabula_rasa_units_are_the_seven_tasks_units_on_real() -> None:
     """``studies/table1.yaml`` and ``studies/seven_tasks.yaml`` on the ``real`` target (as
     ``bench/seven_tasks.py`` runs it) compute the same REAL-RAND/RAND units, so either reuses the other's;
     on another target, or with another learner, they do not."""
-    from transfer.study._reuse import _unit_identity
+    from transfer.study._reuse import unit_identity
 
     table = load_study(ROOT / "studies" / "table1.yaml")
     seven = load_study(ROOT / "studies" / "seven_tasks.yaml", overrides={"target.profile": "real"})
-    assert all(_unit_identity(table, t) == _unit_identity(seven, t) for t in table.tasks)
+    assert all(unit_identity(table, t) == unit_identity(seven, t) for t in table.tasks)
     source = seven.with_overrides({"target.profile": "identical"})
-    assert _unit_identity(table, 1) != _unit_identity(source, 1)
+    assert unit_identity(table, 1) != unit_identity(source, 1)
     other = seven.with_overrides({"learning.bootstrap_hold": 12})
-    assert _unit_identity(table, 1) != _unit_identity(other, 1)
+    assert unit_identity(table, 1) != unit_identity(other, 1)
     longer = table.with_overrides({"robot.episode_length": 30})
-    assert _unit_identity(longer, 1) != _unit_identity(seven, 1)
+    assert unit_identity(longer, 1) != unit_identity(seven, 1)
+
+
+@pytest.fixture(scope="module")
+def more_setups(runs: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A slice of one more setup over both seeds, run apart from the slices of the first two setups."""
+    out = tmp_path_factory.mktemp("setups") / "sim-all"
+    study = load_study(SMOKE, overrides={"output": str(out), "seeds": [0, 1],
+                                         "setups": ["SIM-ALL/SIM-FROM-SIM"]})
+    run_study(study, progress=False, report=False)
+    return out
+
+
+def test_slices_of_other_setups_merge_into_the_union(runs: dict[str, Path], more_setups: Path,
+                                                     tmp_path: Path) -> None:
+    """Slices that differ in their setups merge: each target run from its slice, each shared unit (random
+    episodes, simulated runs) from the first slice that has it, with the others' copies compared."""
+    out = merge_results([runs["seed0"], runs["seed1"], more_setups], tmp_path / "merged", report=False)
+    more = [*SETUPS, "SIM-ALL/SIM-FROM-SIM"]
+    whole = load_study(SMOKE, overrides={"seeds": [0, 1], "setups": more})
+    merged = ResultsStore(out)
+    assert merged.study().hash() == whole.hash()
+    assert [s.name for s in merged.study().setups] == more
+    rec = _records(out)
+    assert set(rec["unit"]) == {u.id for u in plan_units(whole)}
+    new = rec[rec["setup"] == "SIM-ALL/SIM-FROM-SIM"].reset_index(drop=True)
+    theirs = _records(more_setups)
+    theirs = theirs[theirs["setup"] == "SIM-ALL/SIM-FROM-SIM"].reset_index(drop=True)
+    pd.testing.assert_frame_equal(new, theirs)
+    pd.testing.assert_frame_equal(rec[rec["unit"].isin(set(_records(runs["whole"])["unit"]))]
+                                  .reset_index(drop=True), _records(runs["whole"]))
+    manifest = json.loads((out / "manifest.json").read_text())
+    shared = {s["unit"]: s for s in manifest["shared"]}
+    assert set(shared) == {"sim-from-sim_task1_seed0", "sim-from-sim_task1_seed1",
+                           "source-rand_task1_seed0", "source-rand_task1_seed1"}
+    assert all(s["records_agree"] and s["also_in"] == [str(more_setups)] for s in shared.values())
+    assert shared["sim-from-sim_task1_seed1"]["taken_from"] == str(runs["seed1"])
+
+
+def test_a_shared_unit_with_other_records_is_named(runs: dict[str, Path], more_setups: Path,
+                                                   tmp_path: Path) -> None:
+    """Another CPU's round-off gives a shared simulated run other records: the merge keeps the first slice's
+    and says which units differ."""
+    other = _copy(more_setups, tmp_path / "other-cpu")
+    rec = pd.read_parquet(other / "records.parquet")
+    rec.loc[rec["unit"] == "sim-from-sim_task1_seed0", "episode_loss"] += 1e-9
+    rec.to_parquet(other / "records.parquet")
+    res = CliRunner().invoke(app, ["merge", str(runs["seed0"]), str(runs["seed1"]), str(other),
+                                   "-o", str(tmp_path / "merged")])
+    assert res.exit_code == 0, res.output
+    assert "note: 1 shared unit(s) have other records" in res.output
+    assert "sim-from-sim_task1_seed0" in res.output
+    manifest = json.loads((tmp_path / "merged" / "manifest.json").read_text())
+    agree = {s["unit"]: s["records_agree"] for s in manifest["shared"]}
+    assert agree["sim-from-sim_task1_seed0"] is False and agree["sim-from-sim_task1_seed1"] is True
+    merged = pd.read_parquet(tmp_path / "merged" / "records.parquet")
+    kept = merged[merged["unit"] == "sim-from-sim_task1_seed0"]["episode_loss"].to_numpy()
+    first = _records(runs["seed0"])
+    assert (kept == first[first["unit"] == "sim-from-sim_task1_seed0"]["episode_loss"].to_numpy()).all()
+
+
+def test_a_merge_into_a_named_study_takes_its_units_from_other_studies(runs: dict[str, Path], tmp_path: Path,
+                                                                       ) -> None:
+    """``--study``: the merge is the named study; slices of other studies give the units they compute the
+    same way, the rest of theirs is left out; a slice that computes them otherwise, or gives nothing, is
+    refused and nothing is written."""
+    named = tmp_path / "tabula-rasa.yaml"
+    data = yaml.safe_load(SMOKE.read_text())
+    data.update(name="tabula_rasa", setups=["REAL-RAND/RAND"], seeds=[0, 1])
+    named.write_text(yaml.safe_dump(data))
+    out = tmp_path / "merged"
+    res = CliRunner().invoke(app, ["merge", str(runs["seed0"]), str(runs["seed1"]), "-o", str(out),
+                                   "--study", str(named)])
+    assert res.exit_code == 0, res.output
+    study = load_study(named)
+    merged = ResultsStore(out)
+    assert merged.study().name == "tabula_rasa" and merged.study().hash() == study.hash()
+    assert set(_records(out)["unit"]) == {u.id for u in plan_units(study)}
+    manifest = json.loads((out / "manifest.json").read_text())
+    # each seed's REAL-RAND/SIM-FROM-SIM run, and the simulated run and random episodes it alone reads
+    assert [m["units_left_out"] for m in manifest["merged_from"]] == [3, 3]
+    with pytest.raises(ResultsError, match=r"task 1's units differently .*target_iterations: 3 against 2"):
+        merge_results([runs["seed0"]], tmp_path / "other", study=study.with_overrides(
+            {"learning.target_iterations": 3, "seeds": [0]}))
+    with pytest.raises(ResultsError, match="has none of the merged study's units"):
+        merge_results([runs["seed0"], runs["seed1"]], tmp_path / "other", study=study.with_overrides(
+            {"seeds": [0]}))
+    with pytest.raises(ResultsError, match=r"leave 2 unit\(s\) .* e.g. target-rand_task1_seed1"):
+        merge_results([runs["seed0"]], tmp_path / "other", study=study)
+    assert not (tmp_path / "other").exists()
+    res = CliRunner().invoke(app, ["merge", str(runs["seed0"]), "-o", str(tmp_path / "other"),
+                                   "--set", "seeds=[0]"])
+    assert res.exit_code == 2 and "give --study FILE" in res.output

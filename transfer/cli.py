@@ -9,7 +9,7 @@
     swimgait status results/quickstart              # which units are finished
     swimgait table results/quickstart               # Table I (Markdown + CSV under RESULTS/report)
     swimgait plot results/quickstart                # learning curves and state trajectories
-    swimgait merge runs/t1-seed4 runs/t1-seed5 -o results/table1   # slices of one study (seeds, tasks)
+    swimgait merge runs/t1-seed4 runs/t1-seed5 -o results/table1   # slices (seeds, tasks, setups)
     swimgait render results/quickstart --task 1 --setup REAL-RAND/RAND --iteration 5
     swimgait robot-server --robot real --listen 127.0.0.1:50051 --new-token   # a robot for remote studies
     swimgait collect --robot parametric --episodes 12 -o logs/   # episode logs, as recorded on a robot
@@ -292,24 +292,40 @@ def plot(
 @app.command()
 def merge(
     slices: Annotated[list[Path], typer.Argument(help="Finished results directories of one study, each with "
-                                                      "some of its seeds or tasks.", show_default=False)],
+                                                      "some of its seeds, tasks or setups.",
+                                                 show_default=False)],
     output: Annotated[Path, typer.Option("--output", "-o", help="The merged results directory (new, empty, "
                                                                 "or an earlier merge: replaced).")],
+    study_file: Annotated[Path | None, typer.Option(
+        "--study", help="The study the merge is (its name, setups, seeds, tasks): the slices may be of "
+                        "other studies that compute its units the same way. Default: their union.")] = None,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", "-s", help="With --study, override a field: key.path=value.")
+    ] = None,
     units: Annotated[bool, typer.Option(help="Also copy the slices' unit folders (episode logs: the "
                                              "trajectory figures need them).")] = False,
 ) -> None:
-    """Merge slices of one study (run apart: `--set seeds=[4]`, ...) into one results directory with its
-    Table I; every report command works on it."""
+    """Merge slices of one study (run apart: `--set seeds=[4]`, `--set setups=[...]`, ...) into one results
+    directory with its Table I; every report command works on it."""
     from sim.errors import ConfigError
-    from transfer.study import ResultsStore, merge_results
+    from transfer.study import ResultsStore, load_study, merge_results
 
     try:
-        out = merge_results(slices, output, units=units)
+        if set_ and study_file is None:
+            raise ConfigError("--set applies to the study named by --study; give --study FILE")
+        study = None if study_file is None else load_study(study_file, overrides=_overrides(set_) or None)
+        out = merge_results(slices, output, study=study, units=units)
     except ConfigError as exc:
         raise _fail(exc, 2) from None
-    study = ResultsStore(out).study()
-    typer.echo(f"merged {len(slices)} slices -> {out} (tasks {list(study.tasks)}, seeds {list(study.seeds)}, "
-               f"hash {study.hash()}); table: {out / 'report' / 'table1.md'}")
+    merged = ResultsStore(out).study()
+    manifest = ResultsStore(out).manifest() or {}
+    differ = [s["unit"] for s in manifest.get("shared", []) if not s["records_agree"]]
+    typer.echo(f"merged {len(slices)} slices -> {out} (study {merged.name!r}: tasks {list(merged.tasks)}, "
+               f"seeds {list(merged.seeds)}, {len(merged.setups)} setups, hash {merged.hash()}); "
+               f"table: {out / 'report' / 'table1.md'}")
+    if differ:
+        typer.echo(f"note: {len(differ)} shared unit(s) have other records in another slice (taken from the "
+                   f"first; e.g. {differ[0]}): manifest.json's 'shared' lists them")
 
 
 @app.command()

@@ -31,6 +31,7 @@ from typing import Any
 import pandas as pd
 
 from transfer.study._config import Study, study_from_dict
+from transfer.study._reuse import calibration_identity, reads_calibration, unit_identity
 from transfer.study._store import (
     FORMAT_VERSION,
     MANIFEST,
@@ -43,62 +44,74 @@ from transfer.study._store import (
 )
 from transfer.study._units import Unit, plan_units, units_finished_by_records
 
-SLICED = ("seeds", "tasks")
-"""The study fields slices may differ in (every other field of their identity must be equal)."""
+_TIMING = ("fit_seconds", "optimise_seconds", "episode_seconds")
+"""Record columns that say how long an iteration took (they differ between runs of the same unit)."""
+
+SLICED = ("seeds", "tasks", "setups")
+"""The study fields slices may differ in (every other field of their identity must be equal; the calibration
+counts only for the units that read it)."""
+
 
 def merge_results(
-    slices: Sequence[str | Path], output: str | Path, *, units: bool = False, report: bool = True
+    slices: Sequence[str | Path],
+    output: str | Path,
+    *,
+    study: Study | None = None,
+    units: bool = False,
+    report: bool = True,
 ) -> Path:
     """Merge finished slices of one study into ``output``.
 
     Args:
-        slices: results directories of the same study up to its ``seeds`` and ``tasks``; their (task,
-            seed) pairs must be disjoint and together make the whole study's units.
+        slices: finished results directories. Without ``study``, of one study up to its ``seeds``,
+            ``tasks`` and ``setups``, and the merge is their union; with ``study``, of any studies that
+            compute the units they share with it the same way (:func:`transfer.study._reuse.unit_identity`).
         output: the merged results directory: new, empty, or an earlier merge (then replaced).
-        units: also copy every slice's ``units/`` folder (episode logs, policies, models) into
+        study: the study the merge is (its name, setups, seeds and tasks); None: the union of the slices.
+            A slice may hold units the study does not have (they are left out, and counted in the
+            manifest), but every slice must give it at least one.
+        units: also copy the units taken from each slice (episode logs, policies, models) into
             ``output/units`` (the trajectory figures need them; they can be large).
         report: write Table I and the figures under ``output/report``.
+
+    A learning run on the target (a setup's unit) must come from exactly one slice. A shared unit (random
+    episodes, a simulated run, a calibration, a prior) that several slices hold, as slices of different
+    setups do, is taken from the first; the manifest's ``shared`` lists each such unit with the slices that
+    also hold it and whether their records agree (they differ when the slices ran on CPUs with another
+    round-off; each slice's target runs read their own slice's copy).
 
     Returns:
         ``output``.
 
     Raises:
-        ResultsError: a slice is not a finished results directory, the slices are of different studies
-            (naming the first field that differs), overlap, or leave units of the whole study out, or
-            ``output`` holds anything but an earlier merge; nothing is written then.
+        ResultsError: a slice is not a finished results directory, the slices (or a slice and ``study``)
+            compute a unit differently (naming the first field that differs), hold the same target run,
+            leave units of the merged study out, or a slice gives it nothing; or ``output`` holds anything
+            but an earlier merge. Nothing is written then.
     """
     if not slices:
         raise ResultsError("merge needs at least one slice (a results directory)")
     paths = [Path(s) for s in slices]
     studies = [_finished_slice(p) for p in paths]
-    whole = _union(paths, studies)
+    whole = _union(paths, studies) if study is None else study
     out = Path(output)
     _check_output(out, paths)
+    owner, shared = _owners(whole, paths, studies)
 
-    planned = {u.id for u in plan_units(whole)}
-    owner: dict[str, Path] = {}
-    for path, study in zip(paths, studies, strict=True):
-        for unit in plan_units(study):
-            if unit.id in owner:
-                raise ResultsError(
-                    f"unit {unit.id} is in two slices ({owner[unit.id]} and {path}): merge slices whose "
-                    "(task, seed) pairs are disjoint"
-                )
-            owner[unit.id] = path
-    missing = sorted(planned - set(owner))
-    if missing:
-        raise ResultsError(
-            f"the slices leave {len(missing)} unit(s) of the merged study (tasks {list(whole.tasks)}, seeds "
-            f"{list(whole.seeds)}) out, e.g. {missing[0]}: every (task, seed) pair needs a slice"
-        )
-    records = pd.concat([ResultsStore(p).records() for p in paths], ignore_index=True)
-    records = records.sort_values(["unit", "iteration"], kind="stable").reset_index(drop=True)
+    records = []
+    for path in paths:
+        rec = ResultsStore(path).records()
+        mine = {uid for uid, p in owner.items() if p == path}
+        records.append(rec[rec["unit"].isin(mine)])
+    merged = pd.concat(records, ignore_index=True)
+    merged = merged.sort_values(["unit", "iteration"], kind="stable").reset_index(drop=True)
+    notes = _compare_shared(shared, owner)
 
     if out.exists():
         shutil.rmtree(out)  # an earlier merge (checked above): derived data, rebuilt from the slices
     out.mkdir(parents=True)
     write_text(out / STUDY_FILE, whole.to_yaml())
-    write_parquet(out / "records.parquet", records)
+    write_parquet(out / "records.parquet", merged)
     logs = []
     for path in paths:
         log = path / "run.log"
@@ -106,19 +119,101 @@ def merge_results(
             logs.append(f"===== slice {path} =====\n{log.read_text()}")
     write_text(out / "run.log", "\n".join(logs))
     if units:
-        for path in paths:
-            if (path / "units").is_dir():
-                shutil.copytree(path / "units", out / "units", dirs_exist_ok=True)
+        for uid, path in owner.items():
+            src = path / "units" / uid
+            if src.is_dir():
+                shutil.copytree(src, out / "units" / uid, dirs_exist_ok=True)
+    planned = {u.id for u in plan_units(whole)}
+    taken = {p: sum(1 for q in owner.values() if q == p) for p in paths}
     write_json(out / MANIFEST, {
         "hash": whole.hash(), "name": whole.name, "format": FORMAT_VERSION, "created": time.time(),
-        "merged_from": [{"path": str(p), "hash": s.hash(), "tasks": list(s.tasks), "seeds": list(s.seeds)}
+        "merged_from": [{"path": str(p), "hash": s.hash(), "tasks": list(s.tasks), "seeds": list(s.seeds),
+                         "setups": [x.name for x in s.setups], "units_taken": taken[p],
+                         "units_left_out": len({u.id for u in plan_units(s)} - planned)}
                         for p, s in zip(paths, studies, strict=True)],
+        "shared": notes,
     })
     if report:
         from transfer.study._engine import make_report
 
         make_report(out)
     return out
+
+
+def _owners(
+    whole: Study, paths: list[Path], studies: list[Study]
+) -> tuple[dict[str, Path], dict[str, list[Path]]]:
+    """Which slice gives each unit of ``whole``, and the other slices that hold a shared unit too.
+
+    Raises:
+        ResultsError: a slice computes a unit of ``whole`` differently, two slices hold one target run,
+            a unit of ``whole`` is in no slice, or a slice gives nothing.
+    """
+    cal = calibration_identity(whole)
+    holds: list[set[str]] = []
+    for path, study in zip(paths, studies, strict=True):
+        ids = set()
+        for unit in plan_units(study):
+            if unit.task not in whole.tasks:
+                continue
+            mine, theirs = unit_identity(study, unit.task), unit_identity(whole, unit.task)
+            if mine != theirs:
+                raise ResultsError(
+                    f"slice {path} computes task {unit.task}'s units differently from the merged study "
+                    f"{whole.name!r}: {_first_difference(theirs, mine)}"
+                )
+            if reads_calibration(unit) and calibration_identity(study) != cal:
+                raise ResultsError(
+                    f"slice {path} has unit {unit.id}, which reads the calibrated simulator, with another "
+                    f"calibration than the merged study {whole.name!r}: "
+                    f"{_first_difference(cal, calibration_identity(study))}"
+                )
+            ids.add(unit.id)
+        holds.append(ids)
+    owner: dict[str, Path] = {}
+    shared: dict[str, list[Path]] = {}
+    for unit in plan_units(whole):
+        having = [p for p, ids in zip(paths, holds, strict=True) if unit.id in ids]
+        if not having:
+            continue
+        if unit.kind == "target" and len(having) > 1:
+            raise ResultsError(
+                f"unit {unit.id} is in two slices ({having[0]} and {having[1]}): merge slices whose "
+                "(task, seed, setup) learning runs are disjoint"
+            )
+        owner[unit.id] = having[0]
+        if len(having) > 1:
+            shared[unit.id] = having[1:]
+    missing = [u.id for u in plan_units(whole) if u.id not in owner]
+    if missing:
+        raise ResultsError(
+            f"the slices leave {len(missing)} unit(s) of the merged study (tasks {list(whole.tasks)}, seeds "
+            f"{list(whole.seeds)}, setups {[s.name for s in whole.setups]}) out, e.g. {missing[0]}: every "
+            "unit needs a slice"
+        )
+    for path in paths:
+        if path not in owner.values() and not any(path in ps for ps in shared.values()):
+            raise ResultsError(f"slice {path} has none of the merged study's units ({whole.name!r})")
+    return owner, shared
+
+
+def _compare_shared(shared: dict[str, list[Path]], owner: dict[str, Path]) -> list[dict[str, Any]]:
+    """Per shared unit: where it was taken from, the other slices that hold it, whether their records agree
+    (timing columns aside)."""
+    cache: dict[Path, pd.DataFrame] = {}
+
+    def rows(path: Path, uid: str) -> pd.DataFrame:
+        if path not in cache:
+            cache[path] = ResultsStore(path).records().drop(columns=list(_TIMING), errors="ignore")
+        rec = cache[path]
+        return rec[rec["unit"] == uid].sort_values("iteration", kind="stable").reset_index(drop=True)
+
+    notes = []
+    for uid, others in shared.items():
+        first = rows(owner[uid], uid)
+        notes.append({"unit": uid, "taken_from": str(owner[uid]), "also_in": [str(p) for p in others],
+                      "records_agree": all(first.equals(rows(p, uid)) for p in others)})
+    return notes
 
 
 def _finished_slice(path: Path) -> Study:
@@ -151,8 +246,8 @@ def _unfinished_by_records(store: ResultsStore, study: Study, units: list[Unit])
 
 def _identity_without_slices(study: Study) -> dict[str, Any]:
     data = study.identity()
-    for key in SLICED:
-        data.pop(key)
+    for key in (*SLICED, "calibration"):
+        data.pop(key, None)
     return data
 
 
@@ -166,7 +261,8 @@ def _first_difference(a: Any, b: Any, where: str = "") -> str:
 
 
 def _union(paths: list[Path], studies: list[Study]) -> Study:
-    """The whole study: the first slice with the union of the slices' seeds and tasks (sorted)."""
+    """The whole study: the first slice with the union of the slices' seeds, tasks and setups (sorted; setups
+    in the order they first appear) and the calibration of those that have one."""
     first = _identity_without_slices(studies[0])
     for path, study in zip(paths[1:], studies[1:], strict=True):
         other = _identity_without_slices(study)
@@ -175,11 +271,22 @@ def _union(paths: list[Path], studies: list[Study]) -> Study:
                 f"slices {paths[0]} and {path} are of different studies (they may differ only in "
                 f"{', '.join(SLICED)}): {_first_difference(first, other)}"
             )
+    used = [s for s in studies if s.calibration is not None and s.uses_calibration]
+    for study in used[1:]:
+        a, b = calibration_identity(used[0]), calibration_identity(study)
+        if a != b:
+            raise ResultsError(f"the slices calibrate the simulator differently: {_first_difference(a, b)}")
     data = studies[0].model_dump(mode="json", by_alias=True)
-    data["setups"] = [s.name for s in studies[0].setups]
+    names: list[str] = []
+    for study in studies:
+        names += [s.name for s in study.setups if s.name not in names]
+    data["setups"] = names
     data["seeds"] = sorted({s for study in studies for s in study.seeds})
     data["tasks"] = sorted({t for study in studies for t in study.tasks})
-    if data.get("calibration") is None:
+    with_cal = (used or [s for s in studies if s.calibration is not None] or [None])[0]
+    if with_cal is not None:
+        data["calibration"] = with_cal.model_dump(mode="json", by_alias=True)["calibration"]
+    else:
         data.pop("calibration", None)
     return study_from_dict(data, source=f"the union of {len(paths)} slices")
 

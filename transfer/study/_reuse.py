@@ -32,7 +32,7 @@ separately, for the units that read the calibrated simulator)."""
 _READS_CALIBRATION = CALIBRATED_KINDS | {"calibration", "prior-cal"}
 
 
-def _unit_identity(study: Study, task: int) -> dict[str, Any]:
+def unit_identity(study: Study, task: int) -> dict[str, Any]:
     """What decides a unit of ``task``: the study's identity without its lists, with the episode length
     resolved (``robot.episode_length: task`` and the task's own length in periods compute the same)."""
     data = study.identity()
@@ -42,11 +42,13 @@ def _unit_identity(study: Study, task: int) -> dict[str, Any]:
     return data
 
 
-def _calibration_identity(study: Study) -> Any:
+def calibration_identity(study: Study) -> Any:
+    """What decides the calibrated simulator's units (None without a calibration section)."""
     return None if study.calibration is None else study.calibration.identity()
 
 
-def _reads_calibration(unit: Unit) -> bool:
+def reads_calibration(unit: Unit) -> bool:
+    """Whether the unit's result depends on the study's calibration section."""
     if unit.kind == "target":
         return unit.setup is not None and unit.setup.calibrated
     return unit.kind in _READS_CALIBRATION
@@ -67,7 +69,7 @@ def reuse_units(study: Study, store: ResultsStore, sources: Sequence[str | Path]
     Raises:
         ResultsError: a source is not a results directory; nothing is copied then.
     """
-    cal = _calibration_identity(study)
+    cal = calibration_identity(study)
     candidates: list[tuple[Path, ResultsStore, set[int], bool]] = []
     for source in sources:
         path = Path(source)
@@ -77,17 +79,17 @@ def reuse_units(study: Study, store: ResultsStore, sources: Sequence[str | Path]
         if path.resolve() == store.root.resolve():
             continue
         other = other_store.study()
-        same = {t for t in study.tasks if _unit_identity(other, t) == _unit_identity(study, t)}
+        same = {t for t in study.tasks if unit_identity(other, t) == unit_identity(study, t)}
         if not same:
             log.info("reuse: %s computes its units differently (another learner, robot or target): "
                      "none taken", path)
-        candidates.append((path, other_store, same, _calibration_identity(other) == cal))
+        candidates.append((path, other_store, same, calibration_identity(other) == cal))
     taken: dict[str, Path] = {}
     for unit in plan_units(study):
         if store.is_done(unit.id):
             continue
         for path, other_store, same_tasks, same_cal in candidates:
-            if unit.task not in same_tasks or (_reads_calibration(unit) and not same_cal):
+            if unit.task not in same_tasks or (reads_calibration(unit) and not same_cal):
                 continue
             if not other_store.is_done(unit.id):
                 continue
