@@ -13,8 +13,9 @@ Public surface (everything else is private)::
 - :func:`run_study` / :func:`resume_study`: run or continue a study on an executor (``process`` — the
   default local process pool —, ``ray``, or ``serial``); re-running skips finished work.
 - :class:`ResultsStore`: the results directory (layout in ``transfer.study._store``).
-- :func:`merge_results`: finished slices of one study (fewer seeds or tasks each, run apart) merged into
-  one results directory that every report reads.
+- :func:`merge_results`: finished slices of one study (fewer seeds, tasks or setups each, run apart; or of
+  other studies that compute its units the same way) merged into one results directory that every report
+  reads.
 - :func:`plan_units` / :class:`Unit`: the work units and their dependencies, including the iteration
   numbering (iteration 0 = a non-random initial policy run as is; iteration k >= 1 = the k-th episode of
   a policy optimised on the target's model).

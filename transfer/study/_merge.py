@@ -1,19 +1,22 @@
 """Merge finished slices of one study into one results directory.
 
-A long study can run in slices: the same study file with fewer seeds or tasks (``--set seeds=[4]``), each
-slice its own resumable results directory, on whatever machine or day is free. Every unit's learner and
-episode seeds are a function of its (seed, task, kind) only (``transfer.study._units``), so a unit's
-records do not depend on which other seeds or tasks its study had, and the slices' records together are
-the whole study's. :func:`merge_results` checks that, and writes a results directory on which every
-report command works (``swimgait table``, ``swimgait plot``, the notebook):
+A long study can run in slices: the same study file with fewer seeds, tasks or setups (``--set
+seeds=[4]``), each slice its own resumable results directory, on whatever machine or day is free. Every
+unit's learner and episode seeds are a function of its (seed, task, kind) only (``transfer.study._units``),
+so a unit's records do not depend on which other seeds, tasks or setups its study had, and the slices'
+records together are the whole study's. :func:`merge_results` checks that, and writes a results directory
+on which every report command works (``swimgait table``, ``swimgait plot``, the notebook). Given a
+``study``, the merge is that study, and its slices may be of other studies that compute the units they
+share with it the same way (Table I's slices give ``studies/beyond_table1.yaml`` the paper's six rows):
 
     RESULTS/
-      study.yaml       the whole study (the slices' union of seeds and tasks), resolved
-      manifest.json    its hash, and the slices it was merged from (path, hash, units)
-      records.parquet  every slice's records
+      study.yaml       the whole study (the slices' union of seeds, tasks and setups, or ``study``), resolved
+      manifest.json    its hash, the slices it was merged from (path, hash, units taken and left out),
+                       and the shared units several slices hold (whether their records agree)
+      records.parquet  the records of every unit of the whole study, each from the slice it was taken from
       run.log          the slices' logs, one after the other
       report/          Table I and the figures (when ``report``)
-      units/           the slices' unit folders, only when ``units`` (episode logs: trajectory figures)
+      units/           the units taken, only when ``units`` (episode logs: trajectory figures)
 
 A merged directory is derived data: merging into it again replaces it; running a study into it is refused
 (run the slices, then merge again).
