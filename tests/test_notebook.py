@@ -54,7 +54,7 @@ def test_the_notebook_runs_on_a_fresh_study(smoke: Path, tmp_path: Path, monkeyp
         assert (tmp_path / f"{name}.png").exists(), name
 
 
-@pytest.mark.parametrize("name", ["quickstart", "table1-reduced"])
+@pytest.mark.parametrize("name", ["quickstart", "table1-reduced", "table1"])
 def test_the_notebook_runs_on_the_committed_results(name: str, tmp_path: Path, monkeypatch) -> None:
     text = _execute(ROOT / "results" / name, tmp_path, monkeypatch)
     assert "Table I" in text and (tmp_path / "learning_curves.png").exists()
