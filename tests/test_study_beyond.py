@@ -22,6 +22,7 @@ from sim.errors import ConfigError
 from transfer.report import table1, write_report
 from transfer.study import (
     PAPER_SETUPS,
+    ResultsError,
     ResultsStore,
     StudyError,
     Unit,
@@ -507,3 +508,20 @@ def test_reuse_takes_no_calibrated_unit_of_another_calibration(beyond: Path, tmp
     same = study_from_yaml(_study_text(), check_output=False)
     everything = {u.id for u in plan_units(same)}
     assert set(reuse_units(same, ResultsStore(tmp_path / "same"), [beyond])) == everything
+
+
+def test_a_merge_takes_calibrated_units_only_from_the_same_calibration(beyond: Path, tmp_path: Path) -> None:
+    """``merge_results(study=...)`` on a slice calibrated otherwise: refused for a study with calibrated
+    setups (naming the field), taken for one whose setups do not read the calibration."""
+    from transfer.study import merge_results
+
+    other = {**CALIBRATION, "search": {"trials": 8}}
+    study = study_from_yaml(_study_text(calibration=other), check_output=False)
+    with pytest.raises(ResultsError, match="another calibration than the merged study .*search.trials"):
+        merge_results([beyond], tmp_path / "refused", study=study)
+    assert not (tmp_path / "refused").exists()
+    plain = study.with_overrides({"setups": [s.name for s in study.setups if not s.calibrated]})
+    out = merge_results([beyond], tmp_path / "plain", study=plain, report=False)
+    units = plan_units(plain)
+    assert set(_records(out)["unit"]) == {u.id for u in units if u.kind not in ("prior-sim", "prior-cal")}
+    assert json.loads((out / "manifest.json").read_text())["merged_from"][0]["units_taken"] == len(units)

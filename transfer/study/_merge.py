@@ -153,11 +153,13 @@ def _owners(
             a unit of ``whole`` is in no slice, or a slice gives nothing.
     """
     cal = calibration_identity(whole)
+    planned = plan_units(whole)
+    wanted = {u.id for u in planned}
     holds: list[set[str]] = []
     for path, study in zip(paths, studies, strict=True):
         ids = set()
         for unit in plan_units(study):
-            if unit.task not in whole.tasks:
+            if unit.id not in wanted:
                 continue
             mine, theirs = unit_identity(study, unit.task), unit_identity(whole, unit.task)
             if mine != theirs:
@@ -175,7 +177,7 @@ def _owners(
         holds.append(ids)
     owner: dict[str, Path] = {}
     shared: dict[str, list[Path]] = {}
-    for unit in plan_units(whole):
+    for unit in planned:
         having = [p for p, ids in zip(paths, holds, strict=True) if unit.id in ids]
         if not having:
             continue
@@ -187,7 +189,7 @@ def _owners(
         owner[unit.id] = having[0]
         if len(having) > 1:
             shared[unit.id] = having[1:]
-    missing = [u.id for u in plan_units(whole) if u.id not in owner]
+    missing = [u.id for u in planned if u.id not in owner]
     if missing:
         raise ResultsError(
             f"the slices leave {len(missing)} unit(s) of the merged study (tasks {list(whole.tasks)}, seeds "
