@@ -17,6 +17,7 @@ seeds:
 - 4
 - 5
 - 6
+- 7
 robot:
   active_flippers:
   - back_left
