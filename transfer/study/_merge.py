@@ -126,7 +126,7 @@ def merge_results(
             src = path / "units" / uid
             if src.is_dir():
                 shutil.copytree(src, out / "units" / uid, dirs_exist_ok=True)
-    planned = {u.id for u in plan_units(whole)}
+    planned = set(owner)  # every unit of the whole study (_owners refuses a merge that leaves one out)
     taken = {p: sum(1 for q in owner.values() if q == p) for p in paths}
     write_json(out / MANIFEST, {
         "hash": whole.hash(), "name": whole.name, "format": FORMAT_VERSION, "created": time.time(),
@@ -158,15 +158,18 @@ def _owners(
     holds: list[set[str]] = []
     for path, study in zip(paths, studies, strict=True):
         ids = set()
+        checked: set[int] = set()
         for unit in plan_units(study):
             if unit.id not in wanted:
                 continue
-            mine, theirs = unit_identity(study, unit.task), unit_identity(whole, unit.task)
-            if mine != theirs:
-                raise ResultsError(
-                    f"slice {path} computes task {unit.task}'s units differently from the merged study "
-                    f"{whole.name!r}: {_first_difference(theirs, mine)}"
-                )
+            if unit.task not in checked:
+                mine, theirs = unit_identity(study, unit.task), unit_identity(whole, unit.task)
+                if mine != theirs:
+                    raise ResultsError(
+                        f"slice {path} computes task {unit.task}'s units differently from the merged study "
+                        f"{whole.name!r}: {_first_difference(theirs, mine)}"
+                    )
+                checked.add(unit.task)
             if reads_calibration(unit) and calibration_identity(study) != cal:
                 raise ResultsError(
                     f"slice {path} has unit {unit.id}, which reads the calibrated simulator, with another "
