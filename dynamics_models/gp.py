@@ -296,9 +296,11 @@ def _curbed_mll_class():
 
 
 def _linear_outputs(
-    spec: Sequence[Sequence[Any]], state_space: StateSpace, command_dim: int
+    spec: Sequence[Sequence[Any]], state_space: StateSpace, command_dim: int, *,
+    what: str = "linear_outputs", all_allowed: bool = False,
 ) -> list[list[Any]]:
-    """Validated ``linear_outputs``: ``[[state index, [S + F coefficients]], ...]`` sorted by index."""
+    """Validated ``linear_outputs`` (or ``linear_mean``): ``[[state index, [S + F coefficients]], ...]``
+    sorted by index."""
     S, width = state_space.dim, state_space.dim + command_dim
     out: dict[int, list[float]] = {}
     for item in spec:
@@ -307,15 +309,15 @@ def _linear_outputs(
             j, a = int(j), [float(c) for c in coefficients]
         except (TypeError, ValueError):
             raise ConfigError(
-                f"linear_outputs entry {item!r}: each is (state index, {width} coefficients over (x, u))"
+                f"{what} entry {item!r}: each is (state index, {width} coefficients over (x, u))"
             ) from None
         if not 0 <= j < S or j in out or len(a) != width or not all(math.isfinite(c) for c in a):
             raise ConfigError(
-                f"linear_outputs entry {item!r}: the state index must be a distinct one of 0..{S - 1} "
+                f"{what} entry {item!r}: the state index must be a distinct one of 0..{S - 1} "
                 f"({', '.join(state_space.names)}) and the {width} coefficients finite"
             )
         out[j] = a
-    if len(out) == S:
+    if len(out) == S and not all_allowed:
         raise ConfigError("linear_outputs covers every state entry: the GP would model nothing")
     return [[j, out[j]] for j in sorted(out)]
 
@@ -364,6 +366,14 @@ class GPDynamicsModel:
             outputs are exact), and the GP models the other entries (:attr:`outputs`). A PLC oscillator
             phase advances by ``2 pi T f`` over a control period ``T`` (``sim.plc.plc_phase_advances``).
             :meth:`fit` checks that the training data obey the map. ``()``: every entry is modelled.
+        linear_mean: a linear prior mean for modelled entries, ``E[Delta_j] = a_j . (x, u)`` before the
+            data: each ``(state_index, a_j)`` with ``S + F`` coefficients; the GP learns the residual
+            ``Delta_j - a_j . (x, u)``, so far from the data the prediction reverts to the map instead of to
+            zero (e.g. an angle's change over a control period ``T`` is about ``T`` times its rate: a
+            sustained rotation the data have not shown at this angle still goes on in the model). Its
+            moments under a Gaussian ``(x, u)`` and its covariance with the GP's outputs are exact, as for
+            ``linear_outputs``. With a GP ``prior_mean`` the two models must have the same ``linear_mean``
+            (the prior's posterior mean carries it). ``()``: a zero prior mean (pilcoV0.9).
         prior_mean: None (zero prior mean), a fitted :class:`GPDynamicsModel` (e.g. fitted to simulator
             data; its posterior mean is used as this model's prior mean, and :meth:`predict_moments` stays
             exact), or a callable ``prior(x (N, S), u (N, F)) -> (N, S)`` on float64 tensors (then only
@@ -396,6 +406,7 @@ class GPDynamicsModel:
         ignored_states: Sequence[str] = (),
         command_phases: Sequence[Sequence[float]] = (),
         linear_outputs: Sequence[Sequence[Any]] = (),
+        linear_mean: Sequence[Sequence[Any]] = (),
         prior_mean: GPDynamicsModel | PriorMean | None = None,
         name: str = "dynamics GP",
     ) -> None:
@@ -438,11 +449,23 @@ class GPDynamicsModel:
                 f"with distinct indices in 0..{int(command_dim) - 1}"
             )
         linear = _linear_outputs(linear_outputs, state_space, F)
+        lin_mean = _linear_outputs(linear_mean, state_space, F, what="linear_mean", all_allowed=True)
+        both = sorted({j for j, _ in linear} & {j for j, _ in lin_mean})
+        if both:
+            raise ConfigError(
+                f"linear_mean and linear_outputs both name {[state_space.names[j] for j in both]}: an entry"
+                " is either known exactly (linear_outputs) or modelled around a linear prior mean"
+            )
         if isinstance(prior_mean, GPDynamicsModel):
             if prior_mean.options.get("linear_outputs", []) != linear:
                 raise ConfigError(
                     f"prior_mean {prior_mean.name!r} has other linear_outputs than this model: the analytic "
                     "sum of the two needs the same modelled outputs"
+                )
+            if prior_mean.options.get("linear_mean", []) != lin_mean:
+                raise ConfigError(
+                    f"prior_mean {prior_mean.name!r} has another linear_mean than this model: the prior's "
+                    "posterior mean carries its linear mean, so the two must agree"
                 )
             if [tuple(c) for c in prior_mean.options.get("command_phases", ())] != phases:
                 raise ConfigError(f"prior_mean {prior_mean.name!r} has other command_phases than this model")
@@ -460,6 +483,8 @@ class GPDynamicsModel:
             raise ConfigError(
                 "prior_mean must be None, a fitted GPDynamicsModel or a callable (x, u) -> Delta"
             )
+        elif prior_mean is not None and lin_mean:
+            raise ConfigError("linear_mean with a callable prior_mean: put the linear part in the callable")
         self.state_space = state_space
         self.command_dim = int(command_dim)
         self.options = {
@@ -483,6 +508,8 @@ class GPDynamicsModel:
         }
         if linear:  # only when set: saved models and their options stay as they were without it
             self.options["linear_outputs"] = linear
+        if lin_mean:
+            self.options["linear_mean"] = lin_mean
         self.prior_mean = prior_mean
         self.name = name
         S = state_space.dim
@@ -500,6 +527,11 @@ class GPDynamicsModel:
         # where each state entry sits in [GP outputs, linear outputs]: the join's permutation, once
         self._join_order = torch.tensor(self._outputs + known, dtype=torch.long).argsort()
         self._linear_map = torch.tensor([a for _, a in linear], dtype=DT).reshape(len(linear), self.input_dim)
+        # the linear prior mean of the GP outputs, E x (S + F) (zero rows for outputs without one)
+        mean_map = torch.zeros(len(self._outputs), self.input_dim, dtype=DT)
+        for j, a in lin_mean:
+            mean_map[self._outputs.index(j)] = torch.tensor(a, dtype=DT)
+        self._mean_map = mean_map if lin_mean else None
         self._state: dict[str, Tensor | None] | None = None
         self._matcher: GPMomentMatcher | None = None
         self.fit_log: list[str] = []
@@ -733,10 +765,15 @@ class GPDynamicsModel:
         return out[0], out[1], out[2], inducing
 
     def _prior_at(self, x: Tensor, u: Tensor) -> Tensor:
-        if self.prior_mean is None:
-            return torch.zeros_like(x)
+        """`N x S` prior mean of ``Delta``: a GP prior's posterior mean (its linear mean included), the
+        callable's value, or the linear mean (zero without one)."""
         if isinstance(self.prior_mean, GPDynamicsModel):
             return self.prior_mean.predict(x, u)[0]
+        if self.prior_mean is None:
+            out = torch.zeros_like(x)
+            if self._mean_map is not None:
+                out[:, self._outputs] = torch.cat([x, u], dim=-1) @ self._mean_map.to(x.device).T
+            return out
         out = _to_tensor(self.prior_mean(x, u), "prior_mean(x, u)")
         if out.shape != x.shape:
             raise DataError(f"prior_mean(x, u) returned shape {tuple(out.shape)}; expected {tuple(x.shape)}")
@@ -1211,6 +1248,8 @@ class GPDynamicsModel:
         Vz = Vz * ys
         C = Cxz @ Vz
         V = Vxz @ Vz if return_v else None
+        if self._mean_map is not None:
+            M, Sd, C, V = self._with_linear_mean(mean, cov, M, Sd, C, V)
         if self._known:
             M, Sd, C, V = self._with_linear(mean, cov, M, Sd, C, V)
         if include_noise:
@@ -1218,6 +1257,21 @@ class GPDynamicsModel:
         if return_v:
             return M, Sd, C, V
         return M, Sd, C
+
+    def _with_linear_mean(
+        self, mean: Tensor, cov: Tensor, M: Tensor, Sd: Tensor, C: Tensor, V: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+        """The GP outputs' moments with the linear prior mean ``L (x, u)`` added: mean ``+ L mean``,
+        covariance ``+ L cov L^T + L C + C^T L^T`` (``C = Cov[(x, u), Delta_gp]``), ``C + cov L^T``."""
+        L = self._mean_map.to(mean.device)  # E x D_in
+        cl = cov @ L.T  # Cov[(x, u), L (x, u)], ... x D_in x E
+        lc = L @ C  # Cov[L (x, u), Delta_gp], ... x E x E
+        M = M + mean @ L.T
+        Sd = Sd + L @ cl + lc + lc.transpose(-1, -2)
+        C = C + cl
+        if V is not None:  # inv(cov) cov L^T = L^T
+            V = V + L.T
+        return M, Sd, C, V
 
     def _with_linear(
         self, mean: Tensor, cov: Tensor, M: Tensor, Sd: Tensor, C: Tensor, V: Tensor | None

@@ -109,6 +109,35 @@ def swimmer_state_space(
     )
 
 
+def angle_rate_means(
+    state_space: StateSpace, command_dim: int, angles: Sequence[str], period: float
+) -> list[tuple[int, list[float]]]:
+    """A linear prior mean for attitude angles, as the option
+    ``dynamics_models.GPDynamicsModel(linear_mean=...)``: over a control period ``T`` the angle changes by
+    about ``T`` times its own body rate (``roll`` by ``T roll_rate``; exact for roll at zero pitch, for
+    pitch and yaw near level flight: the Euler-angle rates mix the body rates with the attitude).
+
+    Args:
+        state_space: the learner's state (:func:`swimmer_state_space`).
+        command_dim: the number of command entries ``F``.
+        angles: some of ``roll``, ``pitch``, ``yaw``.
+        period: the control period ``T``, seconds.
+
+    Returns:
+        ``(angle state index, S + F coefficients over (x, u))`` per angle: ``T`` on its rate, 0 elsewhere.
+    """
+    names = list(state_space.names)
+    out = []
+    for angle in angles:
+        rate = f"{angle}_rate"
+        if angle not in names or rate not in names:
+            raise ConfigError(f"angle_rate_means: {angle!r} needs {angle!r} and {rate!r} in {names}")
+        a = [0.0] * (len(names) + int(command_dim))
+        a[names.index(rate)] = float(period)
+        out.append((names.index(angle), a))
+    return out
+
+
 @dataclass(frozen=True)
 class SensorConfig:
     """Noise, slow errors and latency of the swimmer's sensors.

@@ -367,6 +367,22 @@ def test_exact_phases_option() -> None:
     assert "learning.exact_phases" in _error("learning:\n  gp: {linear_outputs: [[9, [0.0]]]}\n")
 
 
+def test_angle_rate_mean_option() -> None:
+    from transfer.study._worker import learner_config
+
+    plain = study_from_yaml("{}")
+    assert "linear_mean" not in learner_config(plain).gp_options
+    assert study_from_yaml("learning: {angle_rate_mean: []}\n").hash() == plain.hash()
+    on = study_from_yaml("robot: {command_period: 0.5}\nlearning: {angle_rate_mean: [roll, yaw]}\n")
+    mean = learner_config(on).gp_options["linear_mean"]
+    # state: roll_rate, pitch_rate, yaw_rate, roll, pitch, yaw, ...: roll follows 0.5 x roll_rate
+    assert [j for j, _ in mean] == [3, 5]
+    assert [a.index(0.5) for _, a in mean] == [0, 2] and [sum(a) for _, a in mean] == [0.5, 0.5]
+    assert on.hash() != plain.hash() and study_from_yaml(on.to_yaml()) == on
+    assert "'roll', 'pitch' or 'yaw'" in _error("learning:\n  angle_rate_mean: [depth]\n")
+    assert "learning.angle_rate_mean" in _error("learning:\n  gp: {linear_mean: [[3, [0.0]]]}\n")
+
+
 def test_hold_rate_weight_adds_the_body_rates_to_angle_tasks_losses_only_and_refine_below_defers_it() -> None:
     import math
 

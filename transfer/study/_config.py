@@ -130,7 +130,7 @@ _FORBID = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 _LATER_LEARNING_OPTIONS: dict[str, Any] = {
     "disturbance_std": {}, "held_out_process_noise": False, "bootstrap_hold": 1, "exploration": 0.0,
     "exact_phases": False, "loss_width": None, "hold_rate_weight": None, "refine_below": None,
-    "explore_above": None,
+    "explore_above": None, "angle_rate_mean": [],
 }
 """``learning`` options added after results were first committed, with their defaults: a study's identity
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
@@ -371,6 +371,15 @@ class LearningOptions(BaseModel):
         "over a control period: sim.plc.plc_phase_advances, the GP's linear_outputs) instead of by the "
         "dynamics GP, which then models two fewer outputs; false: the GP models every state entry",
     )
+    angle_rate_mean: tuple[Literal["roll", "pitch", "yaw"], ...] = Field(
+        (),
+        description="attitude angles whose change over a control period T has the dynamics GP's prior mean "
+        "T times the angle's own body rate (roll: roll_rate; the GP's linear_mean, dynamics_models."
+        "GPDynamicsModel): the GP learns the rest, and where the data have not shown a rotation at this "
+        "attitude the model lets it go on instead of stopping it (a zero prior mean predicts no change "
+        "far from the data); exact moments. T p is the roll angle's rate at small pitch; pitch and yaw "
+        "follow their body rates only near level flight. []: a zero prior mean, as pilcoV0.9",
+    )
     process_noise: bool | Literal["encoders"] | tuple[str, ...] = Field(
         "encoders",
         description="state entries whose dynamics-GP noise the predicted rollouts add at every step as "
@@ -499,6 +508,9 @@ class LearningOptions(BaseModel):
         if "linear_outputs" in value:  # indices into one state layout: the study names what it means
             raise ValueError("linear_outputs is set by learning.exact_phases: true (the flippers' PLC phases "
                              "predicted exactly), not by hand")
+        if "linear_mean" in value:
+            raise ValueError("linear_mean is set by learning.angle_rate_mean (angles whose prior mean "
+                             "follows their body rates), not by hand")
         _check_gp_values(value)
         return value
 

@@ -166,7 +166,7 @@ def learner_config(study: Study, task: int | None = None) -> Any:
     """The ``LearnerConfig`` of the study's learning runs of ``task`` (its episode length may be the task's
     own: ``robot.episode_length: task``)."""
     from sim.plc import plc_command_phases, plc_command_space, plc_phase_advances
-    from sim.sensors import swimmer_state_space
+    from sim.sensors import angle_rate_means, swimmer_state_space
     from transfer.pilco import LearnerConfig
 
     options = study.learning.learner_options()
@@ -178,6 +178,10 @@ def learner_config(study: Study, task: int | None = None) -> Any:
         states = swimmer_state_space(study.robot.active_flippers)
         options["gp_options"] = {**options["gp_options"], "linear_outputs": plc_phase_advances(
             states, space, study.robot.command_period)}
+    if study.learning.angle_rate_mean:
+        states = swimmer_state_space(study.robot.active_flippers)
+        options["gp_options"] = {**options["gp_options"], "linear_mean": angle_rate_means(
+            states, space.dim, study.learning.angle_rate_mean, study.robot.command_period)}
     return LearnerConfig(
         horizon=_horizon(study, task),
         n_bootstrap=study.learning.bootstrap_episodes,

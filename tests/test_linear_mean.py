@@ -1,0 +1,104 @@
+"""Tests of ``GPDynamicsModel(linear_mean=...)``: a linear prior mean for modelled state entries (the GP
+learns the residual), with exact moments under a Gaussian input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dynamics_models import GPDynamicsModel
+from sim.errors import ConfigError
+from tests.test_linear_outputs import ADVANCE, PHASED, episodes, gaussian
+
+DT = torch.float64
+INTEGRATES = [1, [0.1, 0.0, 0.0, 0.0, 0.0]]  # the angle changes by about 0.1 x the rate (test_linear_outputs)
+
+
+@pytest.fixture(scope="module")
+def model() -> GPDynamicsModel:
+    model = GPDynamicsModel(PHASED, 2, seed=0, linear_outputs=[ADVANCE], linear_mean=[INTEGRATES])
+    return model.fit(episodes())
+
+
+def test_the_gp_learns_the_residual_and_reverts_to_the_map_far_from_the_data(model):
+    eps = episodes()
+    x = np.concatenate([e.states[:-1] for e in eps])
+    delta = np.concatenate([np.diff(e.states, axis=0) for e in eps])
+    torch.testing.assert_close(model.train_targets[:, 1], torch.as_tensor(delta[:, 1] - 0.1 * x[:, 0]))
+    torch.testing.assert_close(model.train_targets[:, 0], torch.as_tensor(delta[:, 0]))  # no mean: as is
+    plain = GPDynamicsModel(PHASED, 2, seed=0, linear_outputs=[ADVANCE]).fit(eps)
+    far = np.array([[6.0, 2.5, 0.0], [-6.0, -2.5, 1.0]])  # rates 12 training sds away
+    u = np.array([[0.5, 1.0], [-0.5, 0.3]])
+    mu, _ = model.predict(far, u)
+    torch.testing.assert_close(mu[:, 1], torch.tensor([0.6, -0.6], dtype=DT), atol=0.02, rtol=0)
+    assert float(plain.predict(far, u)[0][:, 1].abs().max()) < 0.1  # the zero mean: the rotation stops
+
+
+def test_moments_match_monte_carlo_and_the_cross_covariance(model):
+    mean, cov = gaussian()
+    M, S, C, V = model.predict_moments(mean, cov, return_v=True)
+    torch.testing.assert_close(C, cov @ V)
+    torch.testing.assert_close(S, S.T, rtol=0, atol=0)
+    assert float(torch.linalg.eigvalsh(S)[0]) > -1e-12
+    g = torch.Generator().manual_seed(0)
+    n = 200_000
+    xu = mean + torch.randn(n, 5, generator=g, dtype=DT) @ torch.linalg.cholesky(cov).T
+    mu, var = model.predict(xu[:, :3], xu[:, 3:])
+    d = mu - mu.mean(0)
+    prod = d[:, :, None] * d[:, None, :]
+    cx = (xu - xu.mean(0))[:, :, None] * d[:, None, :]
+    se = n**-0.5
+    assert bool(((M - mu.mean(0)).abs() <= 5 * d.std(0) * se + 1e-9).all()), M - mu.mean(0)
+    target = prod.mean(0) + torch.diag(var.mean(0))
+    assert bool(((S - target).abs() <= 5 * (prod.std(0) + torch.diag(var.std(0))) * se + 1e-9).all()), (
+        S - target)
+    assert float((C - cx.mean(0)).abs().max()) < 0.02  # sin/cos chained as pilco does: approximate
+    # the map's own part is exact: its covariance with (x, u) is cov a
+    a = torch.tensor(INTEGRATES[1], dtype=DT)
+    residual_only = GPDynamicsModel.from_dict({**model.to_dict(), "options": {
+        k: v for k, v in model.to_dict()["options"].items() if k != "linear_mean"}})
+    Mr, Sr, Cr = residual_only.predict_moments(mean, cov)
+    torch.testing.assert_close(M[1], Mr[1] + a @ mean)
+    torch.testing.assert_close(C[:, 1], Cr[:, 1] + cov @ a)
+    torch.testing.assert_close(S[1, 1], Sr[1, 1] + a @ cov @ a + 2 * a @ Cr[:, 1])
+
+
+def test_gradients_match_finite_differences(model):
+    mean, cov = gaussian()
+    root = torch.linalg.cholesky(cov)
+
+    def fn(m, r):
+        return model.predict_moments(m, r @ r.T + 1e-3 * torch.eye(5, dtype=DT))
+
+    args = (mean.clone().requires_grad_(True), root.clone().requires_grad_(True))
+    assert torch.autograd.gradcheck(fn, args, eps=1e-4, atol=1e-6, rtol=1e-5)
+
+
+def test_round_trip(model):
+    again = GPDynamicsModel.from_dict(model.to_dict())
+    mean, cov = gaussian()
+    for a, b in zip(model.predict_moments(mean, cov), again.predict_moments(mean, cov), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_a_gp_prior_mean_carries_the_same_linear_mean_once(model):
+    with pytest.raises(ConfigError, match="another linear_mean"):
+        GPDynamicsModel(PHASED, 2, prior_mean=model, linear_outputs=[ADVANCE])
+    residual = GPDynamicsModel(PHASED, 2, prior_mean=model, linear_outputs=[ADVANCE],
+                               linear_mean=[INTEGRATES]).fit(episodes(4, seed=9))
+    far, u = np.array([[6.0, 2.5, 0.0]]), np.array([[0.5, 1.0]])
+    assert abs(float(residual.predict(far, u)[0][0, 1]) - 0.6) < 0.03  # once, not 1.2
+    mean, cov = gaussian()
+    M, _, _ = residual.predict_moments(mean, 1e-10 * cov)  # a point: the moments' mean is the prediction
+    torch.testing.assert_close(M, residual.predict(mean[None, :3], mean[None, 3:])[0][0], atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"linear_outputs": [ADVANCE], "linear_mean": [[2, [0.0] * 5]]}, "both name"),
+    ({"linear_mean": [[1, [0.0] * 4]]}, "linear_mean entry .* 5 coefficients"),
+    ({"linear_mean": [INTEGRATES], "prior_mean": lambda x, u: x * 0}, "callable prior_mean"),
+])
+def test_invalid_linear_means_are_config_errors(kwargs, message):
+    with pytest.raises(ConfigError, match=message):
+        GPDynamicsModel(PHASED, 2, **kwargs)
