@@ -1,7 +1,7 @@
 """Does a learning run's model know a controller that does the task? The model's view of the task's
 hand-written controller beside the policy its search returned.
 
-Run: ``python bench/model_knows_controller.py RESULTS UNIT [--seed 123]``.
+Run: ``python bench/model_knows_controller.py RESULTS UNIT [--seed 123] [--angle-rate-mean roll ...]``.
 
 Loads the unit's checkpoint (``RESULTS/units/UNIT/learner.ckpt``: the state after its last finished
 iteration), refits its GP on the experience it holds (the fit the next iteration would make), and runs two
@@ -16,6 +16,11 @@ simulator otherwise), one seeded episode each: the task's hand-written controlle
   moment-matched J; the policy's is printed too);
 - the one-step predictions along the robot's episode for roll, pitch, yaw and their rates: the mean
   difference per period on the robot and in the model, and the share of steps with ``|z| > 3``.
+
+With ``--angle-rate-mean`` the same experience is also fitted by a GP whose prior mean of those angles'
+change is the control period times their body rate (the study option ``learning.angle_rate_mean``), and
+the two controllers are printed for that model too, with the roll angle every 4 periods on the robot and
+in each model's mean trajectory.
 
 Reading it: if the model's mean trajectory scores the hand controller far below the policy, the search
 ended where its own model knows a better controller (a search failure); if the model scores the hand
@@ -81,6 +86,8 @@ def main() -> None:
     parser.add_argument("results", type=Path)
     parser.add_argument("unit")
     parser.add_argument("--seed", type=int, default=123, help="the robot episodes' seed")
+    parser.add_argument("--angle-rate-mean", nargs="+", default=[], choices=("roll", "pitch", "yaw"),
+                        help="also refit with this linear prior mean (learning.angle_rate_mean)")
     args = parser.parse_args()
     print(f"machine: {cpu_model()}")
     store = ResultsStore(args.results)
@@ -105,16 +112,33 @@ def main() -> None:
         analytic = float(learner.predict().objective)
     hand = controller(task, robot.state_space)
     policy = learner.policy
-    for label, ctrl in (("hand controller", hand), ("current policy", policy)):
-        ep = run_episode(robot, ctrl, horizon, seed=args.seed)
-        traj = mean_trajectory(learner.model, ctrl, ep.states[0], horizon)
-        line = (f"  {label}: robot loss {loss.episode_cost(ep.states):.2f}, "
-                f"model mean-trajectory loss {loss.episode_cost(traj):.2f}")
-        if ctrl is policy:
-            line += f", analytic J {analytic:.2f}"
-        print(line)
-        for name, (real, model, share) in one_step(learner.model, ep, names).items():
-            print(f"    {name:10s} per period: robot {real:+.3f}, model {model:+.3f}; |z| > 3 in {share:.0%}")
+    models = [("learner's model", learner.model)]
+    if args.angle_rate_mean:
+        from dynamics_models import GPDynamicsModel
+        from sim.sensors import angle_rate_means
+
+        options = {**learner.config.gp_options, "linear_mean": angle_rate_means(
+            robot.state_space, robot.command_space.dim, args.angle_rate_mean, robot.control_period)}
+        model = GPDynamicsModel(robot.state_space, robot.command_space.dim, **options)
+        models.append((f"angle_rate_mean {args.angle_rate_mean}", model.fit(learner.experience)))
+    roll = names.index("roll")
+    episodes = {label: run_episode(robot, ctrl, horizon, seed=args.seed)
+                for label, ctrl in (("hand controller", hand), ("current policy", policy))}
+    for model_label, model in models:
+        print(f"{model_label}:")
+        for label, ctrl in (("hand controller", hand), ("current policy", policy)):
+            ep = episodes[label]
+            traj = mean_trajectory(model, ctrl, ep.states[0], horizon)
+            line = (f"  {label}: robot loss {loss.episode_cost(ep.states):.2f}, "
+                    f"model mean-trajectory loss {loss.episode_cost(traj):.2f}")
+            if ctrl is policy and model is learner.model:
+                line += f", analytic J {analytic:.2f}"
+            print(line)
+            print(f"    roll every 4 periods: robot {np.round(ep.states[::4, roll], 2).tolist()}, "
+                  f"model {np.round(traj[::4, roll], 2).tolist()}")
+            for name, (real, pred, share) in one_step(model, ep, names).items():
+                print(f"    {name:10s} per period: robot {real:+.3f}, model {pred:+.3f}; "
+                      f"|z| > 3 in {share:.0%}")
 
 
 if __name__ == "__main__":
