@@ -9,7 +9,15 @@ import torch
 
 from dynamics_models import GPDynamicsModel
 from sim.errors import ConfigError
-from tests.test_linear_outputs import ADVANCE, PHASED, episodes, gaussian
+from tests.test_linear_outputs import (
+    ADVANCE,
+    PHASED,
+    assert_moment_gradients,
+    assert_moments_match_monte_carlo,
+    assert_round_trip,
+    episodes,
+    gaussian,
+)
 
 DT = torch.float64
 INTEGRATES = [1, [0.1, 0.0, 0.0, 0.0, 0.0]]  # the angle changes by about 0.1 x the rate (test_linear_outputs)
@@ -37,23 +45,8 @@ def test_the_gp_learns_the_residual_and_reverts_to_the_map_far_from_the_data(mod
 
 def test_moments_match_monte_carlo_and_the_cross_covariance(model):
     mean, cov = gaussian()
-    M, S, C, V = model.predict_moments(mean, cov, return_v=True)
-    torch.testing.assert_close(C, cov @ V)
-    torch.testing.assert_close(S, S.T, rtol=0, atol=0)
-    assert float(torch.linalg.eigvalsh(S)[0]) > -1e-12
-    g = torch.Generator().manual_seed(0)
-    n = 200_000
-    xu = mean + torch.randn(n, 5, generator=g, dtype=DT) @ torch.linalg.cholesky(cov).T
-    mu, var = model.predict(xu[:, :3], xu[:, 3:])
-    d = mu - mu.mean(0)
-    prod = d[:, :, None] * d[:, None, :]
-    cx = (xu - xu.mean(0))[:, :, None] * d[:, None, :]
-    se = n**-0.5
-    assert bool(((M - mu.mean(0)).abs() <= 5 * d.std(0) * se + 1e-9).all()), M - mu.mean(0)
-    target = prod.mean(0) + torch.diag(var.mean(0))
-    assert bool(((S - target).abs() <= 5 * (prod.std(0) + torch.diag(var.std(0))) * se + 1e-9).all()), (
-        S - target)
-    assert float((C - cx.mean(0)).abs().max()) < 0.02  # sin/cos chained as pilco does: approximate
+    assert_moments_match_monte_carlo(model, mean, cov)
+    M, S, C = model.predict_moments(mean, cov)
     # the map's own part is exact: its covariance with (x, u) is cov a
     a = torch.tensor(INTEGRATES[1], dtype=DT)
     residual_only = GPDynamicsModel.from_dict({**model.to_dict(), "options": {
@@ -65,21 +58,11 @@ def test_moments_match_monte_carlo_and_the_cross_covariance(model):
 
 
 def test_gradients_match_finite_differences(model):
-    mean, cov = gaussian()
-    root = torch.linalg.cholesky(cov)
-
-    def fn(m, r):
-        return model.predict_moments(m, r @ r.T + 1e-3 * torch.eye(5, dtype=DT))
-
-    args = (mean.clone().requires_grad_(True), root.clone().requires_grad_(True))
-    assert torch.autograd.gradcheck(fn, args, eps=1e-4, atol=1e-6, rtol=1e-5)
+    assert_moment_gradients(model)
 
 
 def test_round_trip(model):
-    again = GPDynamicsModel.from_dict(model.to_dict())
-    mean, cov = gaussian()
-    for a, b in zip(model.predict_moments(mean, cov), again.predict_moments(mean, cov), strict=True):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert assert_round_trip(model).options["linear_mean"] == [INTEGRATES]
 
 
 def test_a_gp_prior_mean_carries_the_same_linear_mean_once(model):

@@ -73,17 +73,15 @@ def test_the_gp_models_only_the_other_entries(model):
     assert (rmse < 0.5 * np.sqrt((truth[:, :2] ** 2).mean(0))).all(), rmse  # it learned them
 
 
-def test_moments_are_exact_for_the_linear_entries_and_match_monte_carlo(model):
-    mean, cov = gaussian()
+def assert_moments_match_monte_carlo(model: GPDynamicsModel, mean: torch.Tensor, cov: torch.Tensor) -> None:
+    """``model.predict_moments(mean, cov)`` against Monte Carlo over ``(x, u)`` of the model's own point
+    predictions (latent variance added on the diagonal): mean and covariance within 5 standard errors
+    (exact moment matching), the cross-covariance within 0.02 (sin/cos chained through pilco's linear
+    approximation), ``C = cov V``, a symmetric PSD covariance."""
     M, S, C, V = model.predict_moments(mean, cov, return_v=True)
-    a = torch.tensor(ADVANCE[1], dtype=DT)
-    torch.testing.assert_close(M[2], a @ mean, rtol=1e-14, atol=0)
-    torch.testing.assert_close(S[2, 2], a @ cov @ a, rtol=1e-14, atol=0)
-    torch.testing.assert_close(C[:, 2], cov @ a, rtol=1e-14, atol=0)
     torch.testing.assert_close(C, cov @ V)
     torch.testing.assert_close(S, S.T, rtol=0, atol=0)
     assert float(torch.linalg.eigvalsh(S)[0]) > -1e-12
-    # Monte Carlo over (x, u) of the model's own point predictions (latent variance added on the diagonal)
     g = torch.Generator().manual_seed(0)
     n = 200_000
     xu = mean + torch.randn(n, 5, generator=g, dtype=DT) @ torch.linalg.cholesky(cov).T
@@ -99,6 +97,16 @@ def test_moments_are_exact_for_the_linear_entries_and_match_monte_carlo(model):
     assert bool(((S - target).abs() <= 5 * (prod.std(0) + torch.diag(var.std(0))) * se + 1e-9).all()), (
         S - target)
     assert float((C - cx.mean(0)).abs().max()) < 0.02
+
+
+def test_moments_are_exact_for_the_linear_entries_and_match_monte_carlo(model):
+    mean, cov = gaussian()
+    M, S, C, V = model.predict_moments(mean, cov, return_v=True)
+    a = torch.tensor(ADVANCE[1], dtype=DT)
+    torch.testing.assert_close(M[2], a @ mean, rtol=1e-14, atol=0)
+    torch.testing.assert_close(S[2, 2], a @ cov @ a, rtol=1e-14, atol=0)
+    torch.testing.assert_close(C[:, 2], cov @ a, rtol=1e-14, atol=0)
+    assert_moments_match_monte_carlo(model, mean, cov)
 
 
 def test_same_as_an_unconstrained_model_on_the_other_entries():
@@ -117,7 +125,8 @@ def test_same_as_an_unconstrained_model_on_the_other_entries():
     torch.testing.assert_close(Cp[:, :2], Cf[:, :2])
 
 
-def test_gradients_match_finite_differences(model):
+def assert_moment_gradients(model: GPDynamicsModel) -> None:
+    """``model.predict_moments``'s gradients at :func:`gaussian` match finite differences."""
     mean, cov = gaussian()
     root = torch.linalg.cholesky(cov)
 
@@ -127,6 +136,19 @@ def test_gradients_match_finite_differences(model):
     args = (mean.clone().requires_grad_(True), root.clone().requires_grad_(True))
     # the exponentials and solves inside make the moments noisy at ~1e-12: differences over 1e-4
     assert torch.autograd.gradcheck(fn, args, eps=1e-4, atol=1e-6, rtol=1e-5)
+
+
+def assert_round_trip(model: GPDynamicsModel) -> GPDynamicsModel:
+    """``model`` saved and restored predicts the same moments, bit for bit; returns the restored one."""
+    again = GPDynamicsModel.from_dict(model.to_dict())
+    mean, cov = gaussian()
+    for a, b in zip(model.predict_moments(mean, cov), again.predict_moments(mean, cov), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    return again
+
+
+def test_gradients_match_finite_differences(model):
+    assert_moment_gradients(model)
 
 
 def test_rollout_gradient_matches_finite_differences(model):
@@ -182,11 +204,7 @@ def test_invalid_linear_outputs_are_config_errors(spec, message):
 
 
 def test_round_trip_and_warm_start(model):
-    again = GPDynamicsModel.from_dict(model.to_dict())
-    assert again.outputs == [0, 1]
-    mean, cov = gaussian()
-    for a, b in zip(model.predict_moments(mean, cov), again.predict_moments(mean, cov), strict=True):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert assert_round_trip(model).outputs == [0, 1]
     warm = GPDynamicsModel(PHASED, 2, seed=0, linear_outputs=[ADVANCE]).fit(episodes(7), init=model)
     assert warm.hyperparameters()["lengthscales"].shape == (2, model.gp_input_dim)
     with pytest.raises(ConfigError, match="lengthscales has shape"):
