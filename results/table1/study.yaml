@@ -18,6 +18,7 @@ seeds:
 - 5
 - 6
 - 7
+- 8
 robot:
   active_flippers:
   - back_left
@@ -52,6 +53,7 @@ learning:
   init_var_floor: 0.0001
   command_phases: true
   exact_phases: true
+  angle_rate_mean: []
   process_noise: true
   held_out_process_noise: true
   exploration: 0.0
