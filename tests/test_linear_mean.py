@@ -49,8 +49,9 @@ def test_moments_match_monte_carlo_and_the_cross_covariance(model):
     M, S, C = model.predict_moments(mean, cov)
     # the map's own part is exact: its covariance with (x, u) is cov a
     a = torch.tensor(INTEGRATES[1], dtype=DT)
-    residual_only = GPDynamicsModel.from_dict({**model.to_dict(), "options": {
-        k: v for k, v in model.to_dict()["options"].items() if k != "linear_mean"}})
+    saved = model.to_dict()
+    residual_only = GPDynamicsModel.from_dict(
+        {**saved, "options": {k: v for k, v in saved["options"].items() if k != "linear_mean"}})
     Mr, Sr, Cr = residual_only.predict_moments(mean, cov)
     torch.testing.assert_close(M[1], Mr[1] + a @ mean)
     torch.testing.assert_close(C[:, 1], Cr[:, 1] + cov @ a)

@@ -174,12 +174,11 @@ def learner_config(study: Study, task: int | None = None) -> Any:
     if study.learning.command_phases and "command_phases" not in options["gp_options"]:
         options["gp_options"] = {**options["gp_options"],
                                  "command_phases": plc_command_phases(space, study.robot.command_period)}
+    states = swimmer_state_space(study.robot.active_flippers)
     if study.learning.exact_phases and "linear_outputs" not in options["gp_options"]:
-        states = swimmer_state_space(study.robot.active_flippers)
         options["gp_options"] = {**options["gp_options"], "linear_outputs": plc_phase_advances(
             states, space, study.robot.command_period)}
     if study.learning.angle_rate_mean:
-        states = swimmer_state_space(study.robot.active_flippers)
         options["gp_options"] = {**options["gp_options"], "linear_mean": angle_rate_means(
             states, space.dim, study.learning.angle_rate_mean, study.robot.command_period)}
     return LearnerConfig(
