@@ -324,3 +324,65 @@ def test_compare_learners_pairs_two_learners_on_the_same_runs() -> None:
     # unpaired tables are an error that says which runs are missing
     with pytest.raises(ValueError, match="different runs"):
         compare_learners(a, b[b["seed"] == 0])
+
+
+def _reach_records(with_random_episodes: bool = False) -> pd.DataFrame:
+    """Tabula rasa's curve 20 - k + seed (k = 1..10), an informed setup's 14 - k + seed (k = 0..10), a
+    simulator setup's 30 - k (never as low as tabula rasa's last); two tasks with equal losses."""
+    rows = []
+    curves = ((TR, 20.0, 1.0, 1), (INFORMED, 14.0, 1.0, 0), (SIM, 30.0, 0.0, 1))
+    for setup, start, slope_seed, first in curves:
+        exp, pol = setup.split("/")
+        for task in (1, 3):
+            for seed in (0, 1, 2):
+                for k in range(first, 11):
+                    rows.append({"kind": "target", "setup": setup, "experience": exp, "policy": pol,
+                                 "task": task, "seed": seed, "iteration": k,
+                                 "episode_loss": start - k + slope_seed * seed})
+    if with_random_episodes:
+        rows += [{"kind": "target-rand", "setup": None, "experience": None, "policy": None, "task": task,
+                  "seed": seed, "iteration": j, "episode_loss": 50.0}
+                 for task in (1, 3) for seed in (0, 1, 2) for j in range(4)]
+    return pd.DataFrame(rows)
+
+
+def test_iterations_to_tabula_rasas_final_loss() -> None:
+    from transfer.report import iterations_to_baseline_final
+
+    reach = iterations_to_baseline_final(_reach_records(), TR, bootstrap_episodes=5, n_boot=300)
+    reach = reach.set_index("setup")
+    # tabula rasa ends at 10 + mean seed = 11; the informed setup is at 15 - k there: k = 4
+    assert reach.loc[INFORMED, "to_baseline_final"] == 4
+    # paired over seeds: every resample moves both curves by the same mean seed, so the interval is exact
+    assert reach.loc[INFORMED, ["to_baseline_final_lo", "to_baseline_final_hi"]].tolist() == [4.0, 4.0]
+    assert reach.loc[INFORMED, "target_episodes"] == 5 + 5  # J random ones, then iterations 0..4
+    assert reach.loc[TR, "to_baseline_final"] == 10 and reach.loc[TR, "target_episodes"] == 5 + 10
+    # never reached: N + 1, no episode count
+    assert reach.loc[SIM, "to_baseline_final"] == 11 and reach.loc[SIM, "horizon"] == 10
+    assert np.isnan(reach.loc[SIM, "target_episodes"])
+    # J read from the random episodes' records when not given
+    counted = iterations_to_baseline_final(_reach_records(True), TR, n_boot=50).set_index("setup")
+    assert counted.loc[INFORMED, "target_episodes"] == 4 + 5
+    # in the table and its Markdown
+    tab = table1(_reach_records(), n_boot=100, bootstrap_episodes=5)
+    assert tab.summary.set_index("setup").loc[INFORMED, "to_baseline_final"] == 4
+    md = tab.to_markdown()
+    assert "## Data: iterations until tabula rasa's final loss" in md
+    assert "| REAL-RAND/SIM-FROM-SIM | 4 [4, 4] | 10 |" in md
+    assert "| SIM-RAND/RAND | > 10 [> 10, > 10] | - |" in md
+
+
+def test_which_setups_spend_the_targets_random_episodes() -> None:
+    from transfer.study import Setup
+    from transfer.study._units import reads_target_episodes
+
+    spends = {name: reads_target_episodes(Setup.model_validate(name)) for name in (
+        "REAL-RAND/RAND", "SIM-RAND/RAND", "SIM-ALL/SIM-FROM-SIM", "SIM-RAND/SIM-FROM-REAL",
+        "SIM-CAL-RAND/RAND", "SIM-CAL-ALL/SIM-CAL-FROM-SIM", "REAL-RAND/RAND/GP-SIM-PRIOR",
+    )}
+    assert spends == {
+        "REAL-RAND/RAND": True, "SIM-RAND/RAND": False, "SIM-ALL/SIM-FROM-SIM": False,
+        "SIM-RAND/SIM-FROM-REAL": True,  # its policy learned in the simulator from REAL-RAND
+        "SIM-CAL-RAND/RAND": True, "SIM-CAL-ALL/SIM-CAL-FROM-SIM": True,  # calibrated against REAL-RAND
+        "REAL-RAND/RAND/GP-SIM-PRIOR": True,
+    }

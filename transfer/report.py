@@ -14,6 +14,10 @@ How the numbers are made (the paper ran one seed; this reports every seed):
    count one half), with a bootstrap interval over pairs (Agarwal et al. 2021).
 6. Paired difference to tabula rasa: the mean over the same (task, seed) pairs of the setup's mean loss
    minus tabula rasa's (negative: the setup does better), with a bootstrap interval over pairs.
+7. Data to tabula rasa's final loss: the first iteration (0: the initial policy, where the setup runs one)
+   at which the setup's curve, averaged over seeds, is at or below tabula rasa's at its last iteration,
+   with a bootstrap interval over seeds, and the target episodes run by then
+   (:func:`iterations_to_baseline_final`).
 
 Rows: the paper's setups first (in the study's order), then the setups beyond the paper
 (``transfer.study._config``: calibrated simulators, prior means).
@@ -75,7 +79,8 @@ class Table1:
             bootstrap bounds, ``paper_*`` values, ``rank``/``paper_rank`` (by mean loss), ``iteration0``,
             ``p_improve`` with ``p_improve_lo``/``p_improve_hi`` (probability of beating tabula rasa), and
             ``diff`` with ``diff_lo``/``diff_hi`` (paired mean loss difference to tabula rasa; ``prior``: the
-            setup's prior mean, empty for none).
+            setup's prior mean, empty for none), ``to_baseline_final`` with ``_lo``/``_hi``, ``horizon``
+            and ``target_episodes`` (:func:`iterations_to_baseline_final`, against tabula rasa).
         per_seed: one row per (setup, seed): ``first, min, mean, max`` of the task-averaged curve.
         curves: one row per (setup, seed, iteration): ``loss`` averaged over tasks.
         confidence: level of the intervals.
@@ -161,6 +166,7 @@ class Table1:
             row.append(_with_ci(r.diff, r.diff_lo, r.diff_hi))
             rows.append(row)
         lines += _md_table(head, rows)
+        lines += self._reach_markdown()
         lines += ["", "## Per seed (task-averaged curve of each seed)", ""]
         seed_rows = [
             [r.setup, str(r.seed)] + [_num(getattr(r, s)) for s in STATS]
@@ -168,6 +174,34 @@ class Table1:
         ]
         lines += _md_table(["setup", "seed", *STATS], seed_rows)
         return "\n".join(lines) + "\n"
+
+    def _reach_markdown(self) -> list[str]:
+        """The section on the data each setup needs to reach tabula rasa's final loss (empty without it)."""
+        if "to_baseline_final" not in self.summary or self.summary["to_baseline_final"].isna().all():
+            return []
+        pct = int(round(self.confidence * 100))
+
+        def its(value: float, horizon: float) -> str:
+            return "-" if pd.isna(value) else (f"> {int(horizon)}" if value > horizon else str(int(value)))
+
+        rows = []
+        for r in self.summary.itertuples(index=False):
+            k = its(r.to_baseline_final, r.horizon)
+            if not pd.isna(r.to_baseline_final_lo):
+                k += f" [{its(r.to_baseline_final_lo, r.horizon)}, {its(r.to_baseline_final_hi, r.horizon)}]"
+            rows.append([str(r.setup), k, _int(r.target_episodes)])
+        return [
+            "",
+            "## Data: iterations until tabula rasa's final loss",
+            "",
+            "The first iteration at which the setup's loss (averaged over tasks, then seeds) is at or below "
+            "tabula rasa's at its last iteration (0: the setup's initial policy, before any learning on the "
+            f"target; `> N`: not within its N iterations), [{pct}% bootstrap CI over seeds]. Target "
+            "episodes: those run on the target by then, the J random ones included where the setup reads "
+            "them (directly, or through a simulated run from them or a calibration against them).",
+            "",
+            *_md_table(["setup", "iterations", "target episodes"], rows),
+        ]
 
     def write(self, folder: str | Path) -> dict[str, Path]:
         """Write ``table1.md``, ``table1.csv``, ``table1_per_seed.csv`` and ``curves.csv`` into ``folder``.
@@ -348,6 +382,103 @@ def paired_difference(
     return pd.DataFrame(rows, columns=["setup", "diff", "diff_lo", "diff_hi", "n_pairs"])
 
 
+def iterations_to_baseline_final(
+    records: pd.DataFrame,
+    baseline: str,
+    *,
+    bootstrap_episodes: int | None = None,
+    confidence: float = 0.95,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """Data each setup needs on the target to reach ``baseline``'s final loss.
+
+    The baseline's final loss is its task-averaged learning curve at its last iteration, averaged over
+    seeds. A setup's value is the first iteration ``k`` (0: its initial policy, for a setup that runs one)
+    at which its own task-averaged curve, averaged over the same seeds, is at or below it; a setup that does
+    not get there within its iterations gets ``N + 1`` (printed ``> N``). The interval resamples the seeds
+    (the same resampled seeds for the setup and the baseline; percentile bootstrap; from
+    :data:`MIN_SEEDS_FOR_INTERVAL` seeds on).
+
+    Args:
+        records: a study's records (``kind == "target"`` rows, iterations 0..N, are used; with
+            ``bootstrap_episodes`` unknown, the ``target-rand`` rows give it).
+        baseline: the setup whose final loss is the bar (tabula rasa).
+        bootstrap_episodes: random-command episodes J a setup that reads REAL-RAND spent on the target.
+        confidence: interval level.
+        n_boot: bootstrap resamples of the seeds.
+        seed: resampling seed.
+
+    Returns:
+        One row per setup: ``setup, to_baseline_final, to_baseline_final_lo, to_baseline_final_hi,
+        horizon`` (the setup's last iteration N), ``target_episodes`` (episodes run on the target up to and
+        including iteration ``to_baseline_final``: its own iterations plus the J random ones where the setup
+        reads them, directly or through a simulated run or a calibration; NaN when not reached or J is not
+        known) and ``n_seeds`` (seeds shared with the baseline). Empty when the baseline has no runs.
+    """
+    from transfer.study._config import Setup
+    from transfer.study._units import reads_target_episodes
+
+    _require(records, ["kind", "setup", "task", "seed", "iteration", "episode_loss"])
+    columns = ["setup", "to_baseline_final", "to_baseline_final_lo", "to_baseline_final_hi", "horizon",
+               "target_episodes", "n_seeds"]
+    target = records[records["kind"] == "target"]
+    if bootstrap_episodes is None:
+        rand = records[records["kind"] == "target-rand"]
+        bootstrap_episodes = int(rand.groupby(["task", "seed"]).size().max()) if not rand.empty else None
+    # seed x iteration matrices of the task-averaged curve, per setup
+    curves = {
+        setup: grp.groupby(["seed", "iteration"])["episode_loss"].mean().unstack("iteration").sort_index(
+            axis=1
+        )
+        for setup, grp in target.groupby("setup", sort=False)
+    }
+    if baseline not in curves:
+        return pd.DataFrame(columns=columns)
+    base = curves[baseline]
+    alpha = (1.0 - confidence) / 2.0
+    rows = []
+    for setup, mine in curves.items():
+        seeds = mine.index.intersection(base.index)
+        if seeds.empty:
+            continue
+        x = mine.loc[seeds].to_numpy(np.float64)  # seeds x iterations of the setup
+        bar = base.loc[seeds].iloc[:, -1].to_numpy(np.float64)  # the baseline's last iteration, per seed
+        iterations = mine.columns.to_numpy(int)
+        horizon = int(iterations.max())
+        k = int(_first_reach(x, bar, iterations, np.arange(len(seeds))[None, :])[0])
+        lo = hi = np.nan
+        if len(seeds) >= MIN_SEEDS_FOR_INTERVAL:
+            rng = np.random.default_rng(seed)
+            ks = _first_reach(x, bar, iterations, rng.integers(0, len(seeds), size=(n_boot, len(seeds))))
+            lo, hi = float(np.quantile(ks, alpha)), float(np.quantile(ks, 1.0 - alpha))
+        episodes = np.nan
+        if k <= horizon and bootstrap_episodes is not None:
+            spent = bootstrap_episodes if reads_target_episodes(Setup.model_validate(setup)) else 0
+            episodes = spent + int((iterations <= k).sum())
+        rows.append({"setup": setup, "to_baseline_final": k, "to_baseline_final_lo": lo,
+                     "to_baseline_final_hi": hi, "horizon": horizon, "target_episodes": episodes,
+                     "n_seeds": len(seeds)})
+    return pd.DataFrame(rows, columns=columns)
+
+
+def _first_reach(x: np.ndarray, bar: np.ndarray, iterations: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """The first iteration at which each resample of seeds reaches its bar.
+
+    Args:
+        x: `S x K` curves (seeds x iterations; NaN where a seed has not run an iteration).
+        bar: `S` the bar's value per seed (the baseline's last iteration).
+        iterations: `K` the iteration numbers of ``x``'s columns, increasing.
+        idx: `B x S` resampled seed indices.
+
+    Returns:
+        `B` iterations; ``iterations.max() + 1`` where a resample's mean curve never gets to its mean bar.
+    """
+    curve = np.nanmean(x[idx], axis=-2)  # B x K
+    hit = curve <= np.nanmean(bar[idx], axis=-1)[..., None]
+    return np.where(hit.any(axis=-1), iterations[hit.argmax(axis=-1)], iterations.max() + 1)
+
+
 def report_order(setups: list[str]) -> list[str]:
     """``setups`` with the paper's six (those present) first, each group in its given order."""
     def in_paper(name: str) -> bool:
@@ -365,6 +496,7 @@ def table1(
     seed: int = 0,
     setups: list[str] | None = None,
     episode_length: int | tuple[int, ...] | None = None,
+    bootstrap_episodes: int | None = None,
 ) -> Table1:
     """Compute Table I from iteration records (see the module docstring for the method).
 
@@ -375,6 +507,8 @@ def table1(
         seed: bootstrap seed.
         setups: the order of the rows (default: as they first appear in the records, the study's order).
         episode_length: the study's control periods per episode (whether the paper's columns compare).
+        bootstrap_episodes: the study's random-command episodes J, for the target episodes a setup has
+            run by the time it reaches tabula rasa's final loss (default: counted from the records).
 
     Returns:
         The :class:`Table1`.
@@ -422,6 +556,11 @@ def table1(
         scores.reset_index(), baseline, confidence=confidence, n_boot=n_boot, seed=seed
     ).set_index("setup")
 
+    reach = iterations_to_baseline_final(
+        records, baseline, bootstrap_episodes=bootstrap_episodes, confidence=confidence, n_boot=n_boot,
+        seed=seed,
+    ).set_index("setup")
+
     init = records[(records["kind"] == "target") & (records["iteration"] == 0)]
     init_mean = init.groupby("setup")["episode_loss"].mean() if not init.empty else pd.Series(dtype=float)
 
@@ -458,6 +597,9 @@ def table1(
         for col in ("diff", "diff_lo", "diff_hi"):
             row[col] = float(diffs[col].get(setup, np.nan)) if enough else np.nan
         row["prior"] = prior[0] if prior else ""
+        for col in ("to_baseline_final", "to_baseline_final_lo", "to_baseline_final_hi", "horizon",
+                    "target_episodes"):
+            row[col] = float(reach[col].get(setup, np.nan)) if setup in reach.index else np.nan
         rows.append(row)
     summary = pd.DataFrame(rows)
     summary["rank"] = summary["mean"].rank(method="min").astype("Int64")
@@ -801,6 +943,7 @@ def write_report(
         n_boot=n_boot,
         setups=[s.name for s in study.setups],
         episode_length=_episode_lengths(study, records),
+        bootstrap_episodes=study.learning.bootstrap_episodes,
     )
     out = Path(folder) if folder is not None else store.root / "report"
     paths: dict[str, Any] = table.write(out)

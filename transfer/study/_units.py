@@ -86,6 +86,32 @@ _DEPS = {
 }
 
 
+def shared_closure(kinds: frozenset[str] | set[str]) -> frozenset[str]:
+    """The shared unit kinds ``kinds`` read, directly or through each other, ``kinds`` included.
+
+    Args:
+        kinds: shared unit kinds (:data:`SHARED_KINDS`), e.g. a setup's :attr:`Setup.needs`.
+
+    Returns:
+        ``kinds`` and every kind they depend on (``calibration`` and ``sim-from-real`` read
+        ``target-rand``; ``cal-from-sim`` reads ``calibration`` and ``cal-rand``; ...).
+    """
+    out = set(kinds)
+    todo = list(kinds)
+    while todo:
+        for dep in _DEPS.get(todo.pop(), ()):
+            if dep not in out:
+                out.add(dep)
+                todo.append(dep)
+    return frozenset(out)
+
+
+def reads_target_episodes(setup: Setup) -> bool:
+    """Whether a target run of ``setup`` reads the target's random episodes (REAL-RAND), as data or through a
+    unit made from them (a simulated run from REAL-RAND, a calibration against them)."""
+    return "target-rand" in shared_closure(setup.needs)
+
+
 @dataclass(frozen=True)
 class Unit:
     """One work unit.
