@@ -53,6 +53,25 @@ def test_table1_learns_with_the_seven_tasks_learner(monkeypatch: pytest.MonkeyPa
         assert not set(study.seeds) & {0, 1, 2, 3, 16, 17, 18, 19}, name
 
 
+def test_the_parametric_upper_bound_differs_from_beyond_table1_in_its_target_only(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """studies/beyond_table1_parametric.yaml is the beyond-Table-I study on the `parametric` target, whose
+    calibration fits every HydroParams entry that profile changes (so it can be exact), on fewer seeds."""
+    from sim.robots import TARGET_PROFILES
+
+    monkeypatch.chdir(STUDIES[0].parents[1])
+    beyond = load_study(STUDIES[0].parent / "beyond_table1.yaml")
+    bound = load_study(STUDIES[0].parent / "beyond_table1_parametric.yaml")
+    assert bound.target.profile == "parametric"
+    assert (bound.tasks, bound.setups, bound.learning, bound.robot) == (
+        beyond.tasks, beyond.setups, beyond.learning, beyond.robot)
+    assert set(bound.seeds) <= set(beyond.seeds) and len(bound.seeds) >= 3
+    profile = TARGET_PROFILES["parametric"]
+    assert set(bound.calibration.parameters) == set(profile.hydro)
+    assert not profile.sensors  # nothing but HydroParams differs, so the fit can be exact
+
+
 def test_defaults_and_short_forms() -> None:
     study = study_from_yaml("tasks: [u_turn, 6]\nseeds: 2\nsetups: [1, SIM-ALL/SIM-FROM-SIM]")
     assert study.tasks == (1, 6)
