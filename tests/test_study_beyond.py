@@ -372,6 +372,35 @@ def test_the_report_puts_the_papers_setups_first_and_compares_with_tabula_rasa(b
     assert list(shuffled.summary["setup"]) == ["REAL-RAND/RAND"] + SETUPS[:0:-1]
 
 
+def test_the_report_says_how_each_calibration_went_and_a_merge_keeps_it(beyond: Path, tmp_path: Path) -> None:
+    from transfer.report import calibration_outcomes
+    from transfer.study import merge_results
+
+    outcomes = calibration_outcomes(beyond).set_index("unit")
+    unit = beyond / "units" / "calibration_task1_seed0" / "calibration"
+    summary = json.loads((unit / "summary.json").read_text())
+    row = outcomes.loc["calibration_task1_seed0"]
+    assert (row["task"], row["seed"], row["trials"]) == (1, 0, summary["trials"])
+    assert row["train_after"] == summary["best_value"] <= row["train_before"] == summary["train_before"]
+    assert row["source_kept"] == (summary["best_trial"] == 0)
+    calibrated = yaml.safe_load((unit / "calibrated.yaml").read_text())["hydro"]
+    assert {k: row[f"estimate.{k}"] for k in calibrated} == pytest.approx(calibrated)
+    _, paths = write_report(beyond, n_boot=50)
+    page = paths["calibrations"].read_text()
+    assert "| 1 | 0 |" in page and f"{len(outcomes)} calibrations" in page
+    # a merge keeps no units, and still reports the calibrations, from its slices
+    merged = merge_results([beyond], tmp_path / "merged")
+    assert not (merged / "units").exists()
+    again = calibration_outcomes(merged).set_index("unit")
+    pd.testing.assert_frame_equal(again, outcomes, check_dtype=False)
+    assert (merged / "report" / "calibrations.md").read_text() == page
+    # a study without calibrated setups has no such page
+    study = study_from_yaml(_study_text(), check_output=False)
+    plain = study.with_overrides({"setups": [s.name for s in study.setups if not s.calibrated]})
+    out = merge_results([beyond], tmp_path / "plain", study=plain)
+    assert calibration_outcomes(out) is None and not (out / "report" / "calibrations.md").exists()
+
+
 def test_the_paired_difference_to_tabula_rasa() -> None:
     """Five (task, seed) pairs: the paired mean difference, with its bootstrap interval."""
     rows = []

@@ -914,6 +914,80 @@ def prediction_calibration(
     return pd.DataFrame(rows, columns=["task", "seed", "iteration", "angle", "max_abs_z"])
 
 
+CALIBRATIONS_CSV = "calibrations.csv"
+"""The calibration outcomes of a study, under its ``report/`` (:func:`calibration_outcomes`)."""
+
+
+def calibration_outcomes(results: str | Path) -> pd.DataFrame | None:
+    """How each in-the-loop calibration of a study went (``calibration`` units: the ``SIM-CAL-*`` setups').
+
+    Args:
+        results: a results directory. Its units' ``calibration/summary.json`` are read where the units are
+            there; a directory without them (a committed slice, a merge) is read from its
+            ``report/calibrations.csv``.
+
+    Returns:
+        One row per calibration unit, sorted by task and seed: ``unit, task, seed, trials, stopped``
+        (``budget`` or ``patience``), ``train_before``/``train_after`` and ``heldout_before``/
+        ``heldout_after`` (the objective at the source's and at the calibrated parameters; dimensionless:
+        the weighted mean squared residual in units of each signal's noise), ``heldout_reduction``
+        (fraction), ``source_kept`` (no trial beat the uncalibrated source, trial 0: the calibrated
+        simulator is the source), then one ``estimate.<name>`` column per fitted HydroParams entry. None
+        when the study has no calibration.
+    """
+    import json
+
+    root = Path(results)
+    summaries = sorted((root / "units").glob("calibration_*/calibration/summary.json"))
+    if not summaries:
+        saved = root / "report" / CALIBRATIONS_CSV
+        return pd.read_csv(saved) if saved.exists() else None
+    rows = []
+    for path in summaries:
+        unit = path.parent.parent.name
+        data = json.loads(path.read_text())
+        _, task, seed = unit.rsplit("_", 2)
+        row = {
+            "unit": unit, "task": int(task.removeprefix("task")), "seed": int(seed.removeprefix("seed")),
+            "trials": int(data["trials"]), "stopped": data.get("stopped", ""),
+            "train_before": data["train_before"], "train_after": data["best_value"],
+            "heldout_before": data.get("heldout_before", np.nan),
+            "heldout_after": data.get("heldout_after", np.nan),
+            "heldout_reduction": data.get("heldout_reduction", np.nan),
+            "source_kept": int(data["best_trial"]) == 0,
+        }
+        row.update({f"estimate.{k}": v for k, v in sorted(data["estimate"].items())})
+        rows.append(row)
+    return pd.DataFrame(rows).sort_values(["task", "seed"]).reset_index(drop=True)
+
+
+def calibrations_markdown(outcomes: pd.DataFrame) -> str:
+    """:func:`calibration_outcomes` as a Markdown page (one row per calibration, then a summary line)."""
+    lines = [
+        "# The in-the-loop calibrations (the SIM-CAL-* setups' simulators)",
+        "",
+        "Per (task, seed): the calibration's objective (the weighted mean squared residual in units of each "
+        "signal's noise) at the source's parameters and at the fitted ones, on its training episodes and its "
+        "held-out ones. "
+        "`source kept`: no trial beat the uncalibrated source, so the calibrated simulator is the source and "
+        "every SIM-CAL-* row of that (task, seed) repeats its uncalibrated twin.",
+        "",
+    ]
+    rows = [
+        [str(r.task), str(r.seed), str(r.trials), str(r.stopped),
+         f"{r.train_before:.4g} -> {r.train_after:.4g}", f"{r.heldout_before:.4g} -> {r.heldout_after:.4g}",
+         f"{100 * r.heldout_reduction:.1f} %",
+         "yes" if r.source_kept else "no"]
+        for r in outcomes.itertuples(index=False)
+    ]
+    lines += _md_table(["task", "seed", "trials", "stopped", "training objective", "held-out objective",
+                        "held-out reduction", "source kept"], rows)
+    kept = int(outcomes["source_kept"].sum())
+    lines += ["", f"{len(outcomes)} calibrations; the source kept in {kept}; median held-out reduction "
+              f"{100 * float(outcomes['heldout_reduction'].median()):.1f} %."]
+    return "\n".join(lines) + "\n"
+
+
 def load_records(results: str | Path) -> pd.DataFrame:
     """The iteration records of a results directory (see :class:`transfer.study.ResultsStore`)."""
     return ResultsStore(results).records()
@@ -965,4 +1039,9 @@ def write_report(
             + "\n",
         )
     write_parquet(out / "table1.parquet", table.summary)
+    calibrations = calibration_outcomes(store.root)
+    if calibrations is not None and not calibrations.empty:
+        write_text(out / CALIBRATIONS_CSV, calibrations.to_csv(index=False))
+        write_text(out / "calibrations.md", calibrations_markdown(calibrations))
+        paths["calibrations"] = out / "calibrations.md"
     return table, paths

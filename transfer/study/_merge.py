@@ -15,6 +15,7 @@ share with it the same way (Table I's slices give ``studies/beyond_table1.yaml``
                        and the shared units several slices hold (whether their records agree)
       records.parquet  the records of every unit of the whole study, each from the slice it was taken from
       run.log          the slices' logs, one after the other
+      report/calibrations.csv  each calibration unit's outcome, from its slice (where the study calibrates)
       report/          Table I and the figures (when ``report``)
       units/           the units taken, only when ``units`` (episode logs: trajectory figures)
 
@@ -136,11 +137,28 @@ def merge_results(
                         for p, s in zip(paths, studies, strict=True)],
         "shared": notes,
     })
+    _merge_calibrations(out, paths, owner)
     if report:
         from transfer.study._engine import make_report
 
         make_report(out)
     return out
+
+
+def _merge_calibrations(out: Path, paths: list[Path], owner: dict[str, Path]) -> None:
+    """``out/report/calibrations.csv``: each calibration unit's outcome from the slice it was taken from
+    (:func:`transfer.report.calibration_outcomes`), so that a merge without units still reports them."""
+    from transfer.report import CALIBRATIONS_CSV, calibration_outcomes
+
+    parts = []
+    for path in paths:
+        outcomes = calibration_outcomes(path)
+        mine = None if outcomes is None else outcomes[outcomes["unit"].map(owner.get) == path]
+        if mine is not None and not mine.empty:
+            parts.append(mine)
+    if parts:
+        merged = pd.concat(parts, ignore_index=True).sort_values(["task", "seed"]).reset_index(drop=True)
+        write_text(out / "report" / CALIBRATIONS_CSV, merged.to_csv(index=False))
 
 
 def _owners(
