@@ -937,8 +937,10 @@ def calibration_outcomes(results: str | Path) -> pd.DataFrame | None:
     """
     import json
 
+    from transfer.study._worker import CALIBRATION_FOLDER
+
     root = Path(results)
-    summaries = sorted((root / "units").glob("calibration_*/calibration/summary.json"))
+    summaries = sorted((root / "units").glob(f"calibration_*/{CALIBRATION_FOLDER}/summary.json"))
     if not summaries:
         saved = root / "report" / CALIBRATIONS_CSV
         return pd.read_csv(saved) if saved.exists() else None
