@@ -34,9 +34,12 @@ RECOVER = """
 parameters:
   thrust_gain: [0.1, 1.0]
   added_inertia_roll: [0.05, 0.8]
-search: {sampler: cmaes, seed: 3, trials: 48, batch_size: 6}
+search: {sampler: cmaes, seed: 3, trials: 72, batch_size: 6}
 held_out: 1
 """
+"""Started at the source, this seed's search was still improving at 48 trials (0.65 of the true values'
+held-out reduction); at 72 it has converged. Over sampler seeds 0-7 at 72 trials, 6 reach 0.9 and all 8
+are within 7.5 % of TRUE (docs/calibration.md, "Where CMA-ES starts")."""
 
 SMALL = """
 parameters:
@@ -182,6 +185,32 @@ def test_results_do_not_depend_on_the_workers_and_patience_stops(short_logs: Pat
     values = [t.value for t in outcome.study.trials]
     best_at = values.index(min(values))
     assert len(values) - 1 - best_at >= 4 and len(values) < 200
+
+
+def test_cma_es_starts_at_the_source_unless_told_the_middle(short_logs: Path, tmp_path: Path) -> None:
+    # ranges whose middle (thrust 0.55, servo 45) is far from the source (0.33, 50) in thrust_gain
+    text = SMALL.replace("search: {", "search: {sampler: cmaes, ")
+    config, problem = _problem(short_logs, text)
+    assert config.search.start == "source"
+    low, high = problem.low[0], problem.high[0]
+
+    def thrust_of_cma_proposals(search) -> list[float]:
+        outcome = run_search(problem, search, f"sqlite:///{tmp_path / search.start}.db", Executor(problem))
+        trials = outcome.study.trials
+        assert trials[0].params == problem.start()  # the source is trial 0 either way
+        # the first batch is drawn before any trial is finished, so independently; CMA-ES proposes the rest
+        return [(t.params["thrust_gain"] - low) / (high - low) for t in trials[4:]]
+
+    source = (problem.start()["thrust_gain"] - low) / (high - low)  # 0.26 of the range
+    at_source = thrust_of_cma_proposals(config.search)
+    at_middle = thrust_of_cma_proposals(config.search.model_copy(update={"start": "middle"}))
+    # twelve draws with a step of a sixth of the range: each mean is nearer its own start than the other
+    mean_s, mean_m = sum(at_source) / len(at_source), sum(at_middle) / len(at_middle)
+    assert abs(mean_s - source) < abs(mean_s - 0.5), at_source
+    assert abs(mean_m - 0.5) < abs(mean_m - source), at_middle
+    # the legacy start keeps the hashes of calibrations made before the option; the new one does not
+    legacy = config.model_copy(update={"search": config.search.model_copy(update={"start": "middle"})})
+    assert "start" not in legacy.identity()["search"] and config.identity()["search"]["start"] == "source"
 
 
 def test_ray_tasks_give_the_serial_values(short_logs: Path) -> None:

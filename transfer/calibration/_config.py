@@ -143,6 +143,11 @@ class ObjectiveSection(BaseModel):
         return {**default_noise(), **value}
 
 
+_LEGACY_START = "middle"
+"""Where CMA-ES started before ``search.start`` existed (an identity leaves ``start`` out while it has this
+value, so results made then keep their hashes)."""
+
+
 class SearchSection(BaseModel):
     """The optuna search."""
 
@@ -163,6 +168,13 @@ class SearchSection(BaseModel):
         None, ge=1, description="stop when the best has not improved for this many trials (None: never)"
     )
     popsize: int | None = Field(None, ge=2, description="CMA-ES population (None: its default)")
+    start: Literal["source", "middle"] = Field(
+        "source",
+        description="where CMA-ES's search distribution is centred at first: the source's values "
+        "(clipped into the ranges; the default) or the ranges' middle (optuna's own default, which "
+        "calibrations before this option used); its step is a sixth of each range either way. TPE "
+        "ignores it: its first startup_trials are random. The source is trial 0 with either sampler",
+    )
 
 
 class ReportSection(BaseModel):
@@ -233,6 +245,10 @@ class CalibrationConfig(BaseModel):
         data = self.model_dump(mode="json")
         data.pop("description")
         data.pop("execution")
+        # search.start came later: a calibration that starts at the ranges' middle (as every one did before
+        # it) keeps its hash
+        if data["search"].get("start") == _LEGACY_START:
+            data["search"].pop("start")
         return data
 
     def hash(self, logs_digest: str) -> str:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -28,7 +29,7 @@ from sim.errors import ConfigError
 from transfer.calibration._config import SearchSection
 from transfer.calibration._problem import CalibrationProblem
 
-__all__ = ["STUDY_NAME", "SearchOutcome", "distributions", "finished_trials", "run_search"]
+__all__ = ["STUDY_NAME", "SearchOutcome", "cma_start", "distributions", "finished_trials", "run_search"]
 
 STUDY_NAME = "calibration"
 """The optuna study's name inside ``DIR/calibration.db``."""
@@ -45,7 +46,21 @@ def distributions(problem: CalibrationProblem) -> dict[str, FloatDistribution]:
     }
 
 
-def _sampler(search: SearchSection, seed: int) -> optuna.samplers.BaseSampler:
+def cma_start(problem: CalibrationProblem, search: SearchSection) -> dict[str, float] | None:
+    """CMA-ES's initial mean (``search.start``): the source's values clipped into the ranges, or None for
+    the ranges' middle (optuna's default)."""
+    if search.start == "middle":
+        return None
+    start = problem.start()
+    return {
+        n: float(min(max(start[n], lo), hi))
+        for n, lo, hi in zip(problem.names, problem.low, problem.high, strict=True)
+    }
+
+
+def _sampler(
+    search: SearchSection, seed: int, x0: Mapping[str, float] | None = None
+) -> optuna.samplers.BaseSampler:
     if search.sampler == "tpe":
         return optuna.samplers.TPESampler(
             seed=seed, n_startup_trials=search.startup_trials, multivariate=True
@@ -56,12 +71,17 @@ def _sampler(search: SearchSection, seed: int) -> optuna.samplers.BaseSampler:
         raise ConfigError(
             "search.sampler: cmaes needs the `cmaes` package (a swimgait dependency); pip install cmaes"
         ) from None
-    return optuna.samplers.CmaEsSampler(
-        seed=seed,
-        popsize=search.popsize,
-        n_startup_trials=0,
-        warn_independent_sampling=False,
-    )
+    with warnings.catch_warnings():
+        # optuna 4.9 deprecated x0 (to move to OptunaHub in 6.0; pyproject keeps optuna below 6): it is
+        # still CMA-ES's own initial mean, which no other argument sets
+        warnings.filterwarnings("ignore", message=".*`x0`", category=FutureWarning)
+        return optuna.samplers.CmaEsSampler(
+            x0=None if x0 is None else dict(x0),
+            seed=seed,
+            popsize=search.popsize,
+            n_startup_trials=0,
+            warn_independent_sampling=False,
+        )
 
 
 def _batch_seed(seed: int, finished: int, position: int) -> int:
@@ -130,7 +150,7 @@ def run_search(
         study_name=STUDY_NAME, storage=storage, direction="minimize", load_if_exists=True
     )
     space = distributions(problem)
-    start = problem.start()
+    start, x0 = problem.start(), cma_start(problem, search)
     inside = all(
         lo <= start[n] <= hi for n, lo, hi in zip(problem.names, problem.low, problem.high, strict=True)
     )
@@ -178,7 +198,7 @@ def run_search(
         for position in range(size):
             if position in taken:
                 continue
-            study.sampler = _sampler(search, _batch_seed(search.seed, first, position))
+            study.sampler = _sampler(search, _batch_seed(search.seed, first, position), x0)
             trial = study.ask(space)
             for key, value in (("batch_start", first), ("batch_size", size), ("position", position)):
                 trial.set_user_attr(key, value)

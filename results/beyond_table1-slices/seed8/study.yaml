@@ -130,6 +130,7 @@ calibration:
     startup_trials: 24
     patience: 120
     popsize: null
+    start: middle
   held_out: 1
   report:
     near_optimum: 0.1

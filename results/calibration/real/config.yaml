@@ -50,6 +50,7 @@ search:
   startup_trials: 24
   patience: 120
   popsize: null
+  start: middle
 held_out: 2
 report:
   near_optimum: 0.1
