@@ -539,6 +539,42 @@ def test_reuse_takes_no_calibrated_unit_of_another_calibration(beyond: Path, tmp
     assert set(reuse_units(same, ResultsStore(tmp_path / "same"), [beyond])) == everything
 
 
+def test_results_written_under_other_defaults_are_neither_reused_nor_resumed(
+    beyond: Path, tmp_path: Path
+) -> None:
+    """A results directory whose study.yaml, read by this version, no longer gives the hash it was written
+    under (an option added since, with a new default that is not what ran) is refused by ``--reuse`` and
+    ``--resume``, naming the file; nothing is copied or run."""
+    import shutil
+
+    from transfer.study import resume_study
+    from transfer.study._reuse import reuse_units
+
+    old = tmp_path / "old"
+    shutil.copytree(beyond, old)
+    # what a calibration made before search.start existed looks like: CMA-ES at the ranges' middle, said
+    # explicitly, under the hash that leaves the legacy value out
+    text = (old / "study.yaml").read_text()
+    assert "start: source" in text
+    (old / "study.yaml").write_text(text.replace("start: source", "start: middle"))
+    legacy = ResultsStore(old).study()
+    manifest = json.loads((old / "manifest.json").read_text())
+    (old / "manifest.json").write_text(json.dumps({**manifest, "hash": legacy.hash()}))
+    assert ResultsStore(old).check_study_file() == legacy
+    # ...and the same directory as an older swimgait wrote it, without the option at all
+    (old / "study.yaml").write_text(text.replace("    start: source\n", ""))
+    assert ResultsStore(old).study().hash() != legacy.hash()
+    study = study_from_yaml(_study_text(), check_output=False)
+    fresh = ResultsStore(tmp_path / "fresh")
+    with pytest.raises(ResultsError, match=r"study\.yaml now gives study hash .*`start: middle`"):
+        reuse_units(study, fresh, [old])
+    assert not (tmp_path / "fresh" / "units").exists()
+    before = sorted(p.name for p in (old / "units").iterdir())
+    with pytest.raises(ResultsError, match="defaults"):
+        resume_study(old, progress=False)
+    assert sorted(p.name for p in (old / "units").iterdir()) == before
+
+
 def test_a_merge_takes_calibrated_units_only_from_the_same_calibration(beyond: Path, tmp_path: Path) -> None:
     """``merge_results(study=...)`` on a slice calibrated otherwise: refused for a study with calibrated
     setups (naming the field), taken for one whose setups do not read the calibration."""

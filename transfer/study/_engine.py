@@ -275,7 +275,7 @@ def check_import_allowed(study: Study, allow_import: bool) -> None:
 def resume_study(results: str | Path, **kwargs: Any) -> StudyRun:
     """Continue the study of a results directory (its ``study.yaml``); arguments as :func:`run_study`."""
     store = ResultsStore(results)
-    study = store.study()
+    study = store.check_study_file()
     kwargs.setdefault("output", store.root)
     return run_study(study, **kwargs)
 

@@ -67,7 +67,8 @@ def reuse_units(study: Study, store: ResultsStore, sources: Sequence[str | Path]
         ``{unit id: the directory it was copied from}``.
 
     Raises:
-        ResultsError: a source is not a results directory; nothing is copied then.
+        ResultsError: a source is not a results directory, or its study file no longer gives the hash
+            its results were written under (:meth:`ResultsStore.check_study_file`); nothing is copied then.
     """
     cal = calibration_identity(study)
     candidates: list[tuple[Path, ResultsStore, set[int], bool]] = []
@@ -78,7 +79,7 @@ def reuse_units(study: Study, store: ResultsStore, sources: Sequence[str | Path]
         other_store = ResultsStore(path)
         if path.resolve() == store.root.resolve():
             continue
-        other = other_store.study()
+        other = other_store.check_study_file()
         same = {t for t in study.tasks if unit_identity(other, t) == unit_identity(study, t)}
         if not same:
             log.info("reuse: %s computes its units differently (another learner, robot or target): "

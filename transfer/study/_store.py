@@ -326,6 +326,27 @@ class ResultsStore:
 
         return study_from_yaml(self.study_yaml(), source=str(self.root / STUDY_FILE), check_output=False)
 
+    def check_study_file(self) -> Any:
+        """:meth:`study`, checked against the manifest: the study file must still give the hash the results
+        were written under.
+
+        Raises:
+            ResultsError: it gives another hash. The directory was written by a swimgait whose defaults
+                differ from this one's (an option added since, whose new default is not what ran), so its
+                units cannot be matched to this version's; nothing is read from it.
+        """
+        study = self.study()
+        manifest = self.manifest()
+        if manifest is not None and manifest.get("hash") not in (None, study.hash()):
+            raise ResultsError(
+                f"{self.root / STUDY_FILE} now gives study hash {study.hash()}, not the {manifest['hash']} "
+                f"its {MANIFEST} was written under: these results were made by a swimgait whose defaults "
+                "differ from this one's (an option added since, e.g. calibration.search.start, whose "
+                "behaviour before 2026-12-24 is `start: middle`). Nothing was read from it. Write the "
+                "option's old value into that study.yaml if that is what ran"
+            )
+        return study
+
     # ------------------------------------------------------------------ units
 
     def unit_dir(self, unit_id: str) -> Path:
