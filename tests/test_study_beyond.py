@@ -539,6 +539,31 @@ def test_reuse_takes_no_calibrated_unit_of_another_calibration(beyond: Path, tmp
     assert set(reuse_units(same, ResultsStore(tmp_path / "same"), [beyond])) == everything
 
 
+def test_a_study_on_another_target_reuses_only_the_simulators_units(beyond: Path, tmp_path: Path) -> None:
+    """The simulator's random episodes, its run from them and the prior fitted to it never touch the
+    target: run under another target they give the same records, so ``--reuse`` takes exactly those."""
+    from transfer.study._reuse import SOURCE_ONLY_KINDS, reuse_units
+
+    text = _study_text(setups=["REAL-RAND/RAND/GP-SIM-PRIOR"], target={"profile": "parametric"})
+    other = study_from_yaml(text, check_output=False)
+    assert other.target.profile == "parametric"
+    (tmp_path / "other.yaml").write_text(text)
+    ran = tmp_path / "ran"
+    run_study(load_study(tmp_path / "other.yaml", overrides={"output": str(ran)}), progress=False)
+    mine, theirs = _records(ran), _records(beyond)
+    source_only = mine[mine["kind"].isin(SOURCE_ONLY_KINDS)].reset_index(drop=True)
+    assert set(source_only["kind"]) == {"source-rand", "sim-from-sim"} and len(source_only)
+    pd.testing.assert_frame_equal(
+        source_only, theirs[theirs["kind"].isin(SOURCE_ONLY_KINDS)].reset_index(drop=True)
+    )
+    # ... while what reads the target differs (the random episodes on the target, the run on it)
+    target = mine[mine["kind"] == "target-rand"]["episode_loss"].to_numpy()
+    assert not (target == theirs[theirs["kind"] == "target-rand"]["episode_loss"].to_numpy()).all()
+
+    taken = reuse_units(other, ResultsStore(tmp_path / "reused"), [beyond])
+    assert set(taken) == {u.id for u in plan_units(other) if u.kind in SOURCE_ONLY_KINDS} and len(taken) == 3
+
+
 def test_results_written_under_other_defaults_are_neither_reused_nor_resumed(
     beyond: Path, tmp_path: Path
 ) -> None:

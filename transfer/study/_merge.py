@@ -35,7 +35,12 @@ from typing import Any
 import pandas as pd
 
 from transfer.study._config import Study, study_from_dict
-from transfer.study._reuse import calibration_identity, reads_calibration, unit_identity
+from transfer.study._reuse import (
+    SOURCE_ONLY_KINDS,
+    calibration_identity,
+    reads_calibration,
+    unit_identity,
+)
 from transfer.study._store import (
     FORMAT_VERSION,
     MANIFEST,
@@ -176,18 +181,20 @@ def _owners(
     holds: list[set[str]] = []
     for path, study in zip(paths, studies, strict=True):
         ids = set()
-        checked: set[int] = set()
+        checked: set[tuple[int, bool]] = set()
         for unit in plan_units(study):
             if unit.id not in wanted:
                 continue
-            if unit.task not in checked:
-                mine, theirs = unit_identity(study, unit.task), unit_identity(whole, unit.task)
+            key = (unit.task, unit.kind in SOURCE_ONLY_KINDS)
+            if key not in checked:
+                mine = unit_identity(study, unit.task, unit.kind)
+                theirs = unit_identity(whole, unit.task, unit.kind)
                 if mine != theirs:
                     raise ResultsError(
                         f"slice {path} computes task {unit.task}'s units differently from the merged study "
                         f"{whole.name!r}: {_first_difference(theirs, mine)}"
                     )
-                checked.add(unit.task)
+                checked.add(key)
             if reads_calibration(unit) and calibration_identity(study) != cal:
                 raise ResultsError(
                     f"slice {path} has unit {unit.id}, which reads the calibrated simulator, with another "

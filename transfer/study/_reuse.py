@@ -32,13 +32,22 @@ separately, for the units that read the calibrated simulator)."""
 _READS_CALIBRATION = CALIBRATED_KINDS | {"calibration", "prior-cal"}
 
 
-def unit_identity(study: Study, task: int) -> dict[str, Any]:
-    """What decides a unit of ``task``: the study's identity without its lists, with the episode length
-    resolved (``robot.episode_length: task`` and the task's own length in periods compute the same)."""
+SOURCE_ONLY_KINDS = frozenset({"source-rand", "sim-from-sim", "prior-sim"})
+"""Unit kinds that never touch the target, not even through the units they read: the simulator's random
+episodes, its run from them and the GP fitted to that run. The target does not decide them."""
+
+
+def unit_identity(study: Study, task: int, kind: str | None = None) -> dict[str, Any]:
+    """What decides a unit of ``task`` (of ``kind``; None: any kind): the study's identity without its lists,
+    with the episode length resolved (``robot.episode_length: task`` and the task's own length in periods
+    compute the same), and without the target for a kind in :data:`SOURCE_ONLY_KINDS` (so a study on
+    another target, `parametric` beside `real`, takes those units over)."""
     data = study.identity()
     for key in _LISTED:
         data.pop(key, None)
     data["robot"]["episode_length"] = study.episode_length(task)
+    if kind in SOURCE_ONLY_KINDS:
+        data.pop("target")
     return data
 
 
@@ -80,17 +89,26 @@ def reuse_units(study: Study, store: ResultsStore, sources: Sequence[str | Path]
         if path.resolve() == store.root.resolve():
             continue
         other = other_store.check_study_file()
-        same = {t for t in study.tasks if unit_identity(other, t) == unit_identity(study, t)}
+        same = {
+            (t, source_only)
+            for t in study.tasks
+            for source_only, kind in ((False, None), (True, "sim-from-sim"))
+            if unit_identity(other, t, kind) == unit_identity(study, t, kind)
+        }
         if not same:
-            log.info("reuse: %s computes its units differently (another learner, robot or target): "
-                     "none taken", path)
+            log.info("reuse: %s computes its units differently (another learner or robot): none taken",
+                     path)
+        elif not any(not source_only for _, source_only in same):
+            log.info("reuse: %s runs another target: only its simulator's units (%s) can be taken",
+                     path, ", ".join(sorted(SOURCE_ONLY_KINDS)))
         candidates.append((path, other_store, same, calibration_identity(other) == cal))
     taken: dict[str, Path] = {}
     for unit in plan_units(study):
         if store.is_done(unit.id):
             continue
+        key = (unit.task, unit.kind in SOURCE_ONLY_KINDS)
         for path, other_store, same_tasks, same_cal in candidates:
-            if unit.task not in same_tasks or (reads_calibration(unit) and not same_cal):
+            if key not in same_tasks or (reads_calibration(unit) and not same_cal):
                 continue
             if not other_store.is_done(unit.id):
                 continue
