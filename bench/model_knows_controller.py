@@ -1,7 +1,8 @@
 """Does a learning run's model know a controller that does the task? The model's view of the task's
 hand-written controller beside the policy its search returned.
 
-Run: ``python bench/model_knows_controller.py RESULTS UNIT [--seed 123] [--angle-rate-mean roll ...]``.
+Run: ``python bench/model_knows_controller.py RESULTS UNIT [--seed 123] [--angle-rate-mean roll ...]
+[--gp JSON]``.
 
 Loads the unit's checkpoint (``RESULTS/units/UNIT/learner.ckpt``: the state after its last finished
 iteration), refits its GP on the experience it holds (the fit the next iteration would make), and runs two
@@ -20,7 +21,9 @@ simulator otherwise), one seeded episode each: the task's hand-written controlle
 With ``--angle-rate-mean`` the same experience is also fitted by a GP whose prior mean of those angles'
 change is the control period times their body rate (the study option ``learning.angle_rate_mean``), and
 the two controllers are printed for that model too, with the roll angle every 4 periods on the robot and
-in each model's mean trajectory.
+in each model's mean trajectory. With ``--gp`` likewise for a GP with those options on top of the learner's
+(``'{"ignored_states": ["roll"]}'``: a model blind to the roll angle, which carries what it learns at one
+roll angle to every other).
 
 Reading it: if the model's mean trajectory scores the hand controller far below the policy, the search
 ended where its own model knows a better controller (a search failure); if the model scores the hand
@@ -31,6 +34,7 @@ controller does (it has no data there: a model or exploration failure).
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -88,6 +92,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=123, help="the robot episodes' seed")
     parser.add_argument("--angle-rate-mean", nargs="+", default=[], choices=("roll", "pitch", "yaw"),
                         help="also refit with this linear prior mean (learning.angle_rate_mean)")
+    parser.add_argument("--gp", type=json.loads, default=None, metavar="JSON",
+                        help='also refit with these GPDynamicsModel options on top of the learner\'s, e.g. '
+                        '\'{"ignored_states": ["roll"]}\'')
     args = parser.parse_args()
     print(f"machine: {cpu_model()}")
     store = ResultsStore(args.results)
@@ -121,6 +128,12 @@ def main() -> None:
             robot.state_space, robot.command_space.dim, args.angle_rate_mean, robot.control_period)}
         model = GPDynamicsModel(robot.state_space, robot.command_space.dim, **options)
         models.append((f"angle_rate_mean {args.angle_rate_mean}", model.fit(learner.experience)))
+    if args.gp:
+        from dynamics_models import GPDynamicsModel
+
+        options = {**learner.config.gp_options, **args.gp}
+        model = GPDynamicsModel(robot.state_space, robot.command_space.dim, **options)
+        models.append((f"gp {json.dumps(args.gp)}", model.fit(learner.experience)))
     roll = names.index("roll")
     episodes = {label: run_episode(robot, ctrl, horizon, seed=args.seed)
                 for label, ctrl in (("hand controller", hand), ("current policy", policy))}
