@@ -359,8 +359,8 @@ def test_the_committed_results_keep_their_study_hashes() -> None:
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1] / "results"
-    dirs = [d for d in root.iterdir() if (d / "manifest.json").exists()]
-    assert dirs
+    dirs = [m.parent for m in root.rglob("manifest.json")]  # slices and tuning runs too
+    assert len(dirs) > 10
     for d in dirs:
         study = study_from_yaml((d / "study.yaml").read_text(), check_output=False)
         assert study.hash() == json.loads((d / "manifest.json").read_text())["hash"], d
