@@ -213,6 +213,22 @@ def test_cma_es_starts_at_the_source_unless_told_the_middle(short_logs: Path, tm
     assert "start" not in legacy.identity()["search"] and config.identity()["search"]["start"] == "source"
 
 
+def test_the_committed_calibrations_keep_their_hashes() -> None:
+    """An option added later (``search.start``) leaves the hash of a calibration that says its old value, so
+    the committed results still resume and are recognised."""
+    import json
+
+    from transfer.calibration import load_calibration_config
+
+    dirs = [d for d in (ROOT / "results" / "calibration").iterdir() if (d / "identity.json").exists()]
+    assert dirs
+    for d in dirs:
+        identity = json.loads((d / "identity.json").read_text())
+        config = load_calibration_config(d / "config.yaml")
+        assert config.search.start == "middle", d  # what ran before the option existed
+        assert config.hash(identity["logs_digest"]) == identity["hash"], d
+
+
 def test_ray_tasks_give_the_serial_values(short_logs: Path) -> None:
     pytest.importorskip("ray")
     from transfer.calibration._config import ExecutionSection
