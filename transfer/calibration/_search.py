@@ -8,6 +8,12 @@ trials is a function of the config and the logs only, not of the number of worke
 killed calibration leaves its unfinished batch in the storage as RUNNING trials with their parameters,
 and the resumed run evaluates those same parameters first, then goes on as the uninterrupted run would.
 
+Where the search starts. The source's own values are trial 0 with either sampler. CMA-ES's first
+generation is centred on them too (``search.start: source``, :func:`cma_start`), or on the ranges' middle
+(``start: middle``, optuna's default, what calibrations before the option did); TPE's first
+``startup_trials`` are random. The first batch is drawn before any trial has finished, so its proposals
+beside the source are independent draws with either sampler.
+
 The budget (``search.trials``) and the patience stop (the best value has not improved for
 ``search.patience`` trials) are checked between batches, on the finished trials.
 """
