@@ -21,7 +21,7 @@ setups:
 - REAL-RAND/RAND/GP-SIM-CAL-PRIOR
 - REAL-RAND/SIM-CAL-FROM-REAL/GP-SIM-CAL-PRIOR
 seeds:
-- 8
+- 7
 robot:
   active_flippers:
   - back_left
@@ -136,7 +136,7 @@ calibration:
     startup_trials: 24
     patience: 120
     popsize: null
-    start: middle
+    start: source
   held_out: 1
   report:
     near_optimum: 0.1
