@@ -80,7 +80,7 @@ def reuse_units(study: Study, store: ResultsStore, sources: Sequence[str | Path]
             its results were written under (:meth:`ResultsStore.check_study_file`); nothing is copied then.
     """
     cal = calibration_identity(study)
-    candidates: list[tuple[Path, ResultsStore, set[int], bool]] = []
+    candidates: list[tuple[Path, ResultsStore, set[tuple[int, bool]], bool]] = []
     for source in sources:
         path = Path(source)
         if not path.is_dir():

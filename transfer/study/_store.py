@@ -336,10 +336,10 @@ class ResultsStore:
                 units cannot be matched to this version's; nothing is read from it.
         """
         study = self.study()
-        manifest = self.manifest()
-        if manifest is not None and manifest.get("hash") not in (None, study.hash()):
+        manifest, found = self.manifest(), study.hash()
+        if manifest is not None and manifest.get("hash") not in (None, found):
             raise ResultsError(
-                f"{self.root / STUDY_FILE} now gives study hash {study.hash()}, not the {manifest['hash']} "
+                f"{self.root / STUDY_FILE} now gives study hash {found}, not the {manifest['hash']} "
                 f"its {MANIFEST} was written under: these results were made by a swimgait whose defaults "
                 "differ from this one's (an option added since, e.g. calibration.search.start, whose "
                 "behaviour before 2026-12-24 is `start: middle`). Nothing was read from it. Write the "
