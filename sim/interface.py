@@ -58,6 +58,10 @@ class StateSpace:
             raise KeyError(f"unknown state entry {name!r}; valid: {', '.join(self.names)}") from None
 
 
+COMMAND_DISTRIBUTIONS = ("uniform", "binary")
+"""How random commands can be drawn (:meth:`CommandSpace.sample`)."""
+
+
 @dataclass(frozen=True)
 class CommandSpace:
     """Layout and bounds of a robot's command vector.
@@ -87,9 +91,23 @@ class CommandSpace:
         """Number of command entries ``F``."""
         return len(self.names)
 
-    def sample(self, rng: np.random.Generator) -> np.ndarray:
-        """A command drawn uniformly within the bounds (the paper's random commands), shape `F`."""
-        return rng.uniform(self.low, self.high)
+    def sample(self, rng: np.random.Generator, distribution: str = "uniform") -> np.ndarray:
+        """A random command, shape `F`.
+
+        Args:
+            rng: the generator drawn from.
+            distribution: ``"uniform"``: uniformly within the bounds (the paper's random commands);
+                ``"binary"``: each entry at its lower or its upper bound with probability 1/2 (a random binary
+                excitation, as system identification uses: the commands that drive the largest responses
+                are at the bounds, and a uniform draw seldom has several entries there at once).
+        """
+        if distribution == "uniform":
+            return rng.uniform(self.low, self.high)
+        if distribution == "binary":
+            return np.where(rng.random(self.dim) < 0.5, self.low, self.high)
+        raise ValueError(
+            f"unknown command distribution {distribution!r}; valid: {', '.join(COMMAND_DISTRIBUTIONS)}"
+        )
 
     def validate(self, command: Any) -> np.ndarray:
         """Return ``command`` as a float64 `F` vector, or raise :class:`CommandError` naming the entry."""
@@ -241,8 +259,10 @@ def run_episode(
     return Episode(np.stack(states), np.stack(commands), meta, sensors)
 
 
-def random_policy(command_space: CommandSpace, rng: np.random.Generator, hold: int = 1) -> Policy:
-    """The paper's bootstrap controller: a fresh uniform random command every ``hold`` periods.
+def random_policy(
+    command_space: CommandSpace, rng: np.random.Generator, hold: int = 1, distribution: str = "uniform"
+) -> Policy:
+    """The paper's bootstrap controller: a fresh random command every ``hold`` periods.
 
     Args:
         command_space: where the commands are drawn (uniformly within its bounds).
@@ -250,19 +270,25 @@ def random_policy(command_space: CommandSpace, rng: np.random.Generator, hold: i
         hold: control periods each random command is held for (>= 1). 1 is the paper's (and pilcoV0.9's)
             white-noise exploration; longer holds explore the sustained manoeuvres that a command must be
             kept up for (a full roll, a turn), which commands changing every period average out.
+        distribution: how each command is drawn (:meth:`CommandSpace.sample`): ``"uniform"`` (the paper's)
+            or ``"binary"`` (every entry at one of its bounds).
 
     Raises:
-        ValueError: if ``hold`` is not a positive int.
+        ValueError: if ``hold`` is not a positive int or ``distribution`` is unknown.
     """
     if isinstance(hold, bool) or not isinstance(hold, int | np.integer) or hold < 1:
         raise ValueError(f"hold must be a positive int (control periods), got {hold!r}")
+    if distribution not in COMMAND_DISTRIBUTIONS:
+        raise ValueError(
+            f"unknown command distribution {distribution!r}; valid: {', '.join(COMMAND_DISTRIBUTIONS)}"
+        )
     if hold == 1:
-        return lambda state, t: command_space.sample(rng)
+        return lambda state, t: command_space.sample(rng, distribution)
     held: list[np.ndarray] = []
 
     def policy(state: np.ndarray, t: int) -> np.ndarray:
         if t % hold == 0 or not held:
-            held[:] = [command_space.sample(rng)]
+            held[:] = [command_space.sample(rng, distribution)]
         return held[0]
 
     return policy

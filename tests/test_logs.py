@@ -235,3 +235,22 @@ def test_random_policy_holds_each_command_for_hold_periods():
     np.testing.assert_array_equal(white, c[[0, 3, 6]])  # hold 1: a fresh draw every period, same stream
     with pytest.raises(ValueError, match="hold must be a positive int"):
         random_policy(space, np.random.default_rng(0), hold=0)
+
+
+def test_binary_random_commands_sit_at_the_bounds_and_uniform_ones_are_unchanged():
+    space = CommandSpace(("a", "b", "c"), np.array([-1.0, 0.0, 2.0]), np.array([1.0, 5.0, 3.0]))
+    draws = np.array([space.sample(np.random.default_rng(k), "binary") for k in range(200)])
+    at_low, at_high = draws == space.low, draws == space.high
+    assert np.all(at_low | at_high)  # every entry at one of its bounds
+    assert np.all(at_low.mean(0) > 0.35) and np.all(at_high.mean(0) > 0.35)  # both bounds, about evenly
+    assert len({tuple(row) for row in draws}) == 8  # every corner of the box
+    rng, ref = np.random.default_rng(4), np.random.default_rng(4)
+    np.testing.assert_array_equal(space.sample(rng), ref.uniform(space.low, space.high))  # the default
+    held = run_episode(_Drifter(), random_policy(_Drifter().command_space, np.random.default_rng(2), hold=2,
+                                                 distribution="binary"), 6, seed=1).commands[:, 0]
+    box = _Drifter().command_space
+    assert np.all(np.isin(held, [box.low[0], box.high[0]])) and held[0] == held[1] and held[2] == held[3]
+    with pytest.raises(ValueError, match="valid: uniform, binary"):
+        random_policy(space, np.random.default_rng(0), distribution="gaussian")
+    with pytest.raises(ValueError, match="valid: uniform, binary"):
+        space.sample(np.random.default_rng(0), "gaussian")

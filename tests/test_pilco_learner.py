@@ -502,6 +502,15 @@ def test_bootstrap_hold_keeps_each_random_command_for_that_many_periods() -> Non
     np.testing.assert_array_equal(h.commands[0::2], w.commands[:3])  # same stream, one draw per hold
 
 
+def test_binary_bootstrap_commands_sit_at_the_command_bounds() -> None:
+    binary = _learner(seed=5, config=TINY.model_copy(update={"bootstrap_commands": "binary"}))
+    (ep,) = binary.bootstrap()
+    space = binary.robot.command_space
+    assert np.all((ep.commands == space.low) | (ep.commands == space.high))
+    (uniform,) = _learner(seed=5).bootstrap()
+    assert not np.any((uniform.commands == space.low) | (uniform.commands == space.high))
+
+
 def test_exploration_changes_the_search_but_records_the_expected_loss() -> None:
     explored = _learner(seed=4, config=TINY.model_copy(update={"exploration": -1.0}))
     explored.bootstrap()

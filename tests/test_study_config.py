@@ -313,6 +313,19 @@ def test_bootstrap_hold_option() -> None:
     assert "bad.yaml:2" in msg and "bootstrap_hold" in msg and "greater than 0" in msg
 
 
+def test_bootstrap_commands_option() -> None:
+    from transfer.study._worker import learner_config
+
+    plain = study_from_yaml("{}")
+    assert learner_config(plain).bootstrap_commands == "uniform"
+    assert study_from_yaml("learning: {bootstrap_commands: uniform}\n").hash() == plain.hash()
+    binary = study_from_yaml("learning: {bootstrap_commands: binary}\n")
+    assert learner_config(binary).bootstrap_commands == "binary" and binary.hash() != plain.hash()
+    assert study_from_yaml(binary.to_yaml()) == binary
+    msg = _error("learning:\n  bootstrap_commands: gaussian\n")
+    assert "bad.yaml:2" in msg and "bootstrap_commands" in msg and "'uniform' or 'binary'" in msg
+
+
 def test_exploration_option() -> None:
     from transfer.study._worker import learner_config
 

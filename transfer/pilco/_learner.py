@@ -76,6 +76,10 @@ class LearnerConfig(BaseModel):
         1, ge=1, description="control periods each random bootstrap command is held for "
         "(sim.interface.random_policy): 1 is pilcoV0.9's fresh command every period; longer holds reach the "
         "states that need a command kept up (temporally correlated exploration)")
+    bootstrap_commands: Literal["uniform", "binary"] = Field(
+        "uniform", description="how each random bootstrap command is drawn (sim.interface.CommandSpace."
+        "sample): uniform within the bounds (pilcoV0.9, the paper) or binary, every entry at one of its "
+        "bounds (a random binary excitation)")
     policy: Literal["rbf", "rbf_linear", "linear"] = Field(
         "rbf", description="policy family for the random initial policy (rbf_linear: an RBF network plus a "
         "linear feedback, which starts at zero)")
@@ -466,7 +470,8 @@ class PILCOLearner:
 
     def bootstrap(self, n_episodes: int | None = None) -> list[Episode]:
         """Run random-command episodes (``sim.interface.random_policy``, each command held for
-        ``config.bootstrap_hold`` periods) and add them to the experience.
+        ``config.bootstrap_hold`` periods, drawn as ``config.bootstrap_commands``) and add them to the
+        experience.
 
         Args:
             n_episodes: how many; None means ``config.n_bootstrap``.
@@ -478,7 +483,8 @@ class PILCOLearner:
         out = []
         for i in range(n):
             seed = self._episode_seed()
-            pol = random_policy(self.robot.command_space, self._rng["robot"], hold=self.config.bootstrap_hold)
+            pol = random_policy(self.robot.command_space, self._rng["robot"], hold=self.config.bootstrap_hold,
+                                distribution=self.config.bootstrap_commands)
             ep = run_episode(self.robot, pol, self.config.horizon, seed=seed,
                              metadata={"kind": "bootstrap", "index": i})
             ep.check_finite(len(self.experience))

@@ -128,8 +128,9 @@ MAX_SEEDS = 10_000
 _FORBID = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
 _LATER_LEARNING_OPTIONS: dict[str, Any] = {
-    "disturbance_std": {}, "held_out_process_noise": False, "bootstrap_hold": 1, "exploration": 0.0,
-    "exact_phases": False, "loss_width": None, "hold_rate_weight": None, "refine_below": None,
+    "disturbance_std": {}, "held_out_process_noise": False, "bootstrap_hold": 1,
+    "bootstrap_commands": "uniform", "exploration": 0.0, "exact_phases": False, "loss_width": None,
+    "hold_rate_weight": None, "refine_below": None,
     "explore_above": None, "angle_rate_mean": [],
 }
 """``learning`` options added after results were first committed, with their defaults: a study's identity
@@ -341,6 +342,12 @@ class LearningOptions(BaseModel):
         1, gt=0, le=1000, description="command periods each random bootstrap command is held for: 1 is the "
         "paper's fresh random command every period; longer holds explore manoeuvres a command must be kept "
         "up for (a full roll), which commands changing every period average out"
+    )
+    bootstrap_commands: Literal["uniform", "binary"] = Field(
+        "uniform", description="how each random bootstrap command is drawn: uniform within the bounds (the "
+        "paper's), or binary, every entry at its lower or upper bound (a random binary excitation: the full "
+        "amplitude, frequency and offset a manoeuvre needs are at the bounds, which a uniform draw seldom "
+        "reaches in several entries at once)"
     )
     target_iterations: int = Field(10, gt=0, le=1000, description="learning iterations N on the target robot")
     sim_iterations: int = Field(

@@ -185,6 +185,7 @@ def learner_config(study: Study, task: int | None = None) -> Any:
         horizon=_horizon(study, task),
         n_bootstrap=study.learning.bootstrap_episodes,
         bootstrap_hold=study.learning.bootstrap_hold,
+        bootstrap_commands=study.learning.bootstrap_commands,
         process_noise=study.learning.process_noise_entries(study.robot.active_flippers),
         **options,
     )
