@@ -13,14 +13,14 @@
 #   - a dynamics GP whose prior mean is a GP fitted to a simulator's experience (GP-SIM-PRIOR: the source
 #     simulator's, GP-SIM-CAL-PRIOR: the calibrated one's), alone and with a calibrated initial policy.
 #
-# Cost (an estimate, not a measurement of this file): 4 tasks x 5 seeds x 14 setups = 280 target runs,
-# plus per (task, seed) 4 simulated runs, 1 calibration and 2 prior fits. The reduced Table I
-# (results/table1-reduced: 24 target and 8 simulated runs, at 30 L-BFGS iterations) took 91 min on 2
-# cores; at that budget this study's 360 learning runs would take about 17 hours on 2 cores, and at this
-# file's budget (100 L-BFGS iterations per search) several times that: days of CPU. A prior-mean run's
-# search propagates through two GPs (not timed; by its RBF centres about twice a plain run's). One
-# calibration (300 CMA-ES trials on four 20 s episodes) took 118 s on one core of a 2-core Intel Xeon
-# (measured once), about 40 core-minutes for all 20. Run it on a cluster: --executor ray --workers N.
+# Cost, measured on a 2-core AMD EPYC (docs/beyond-table1.md, "What it costs"): 4 tasks x 5 seeds x 14
+# setups = 280 target runs, plus per (task, seed) 4 simulated runs, 1 calibration and 2 prior fits. The
+# paper's six setups are studies/table1.yaml's units (about 65 min a seed). The eight new ones, run as a
+# slice of one seed beside Table I's units of that seed (--reuse), took 119 min for seed 7; without
+# Table I's units a slice also runs the source's 4 simulated learning runs: about 2.2 hours by seed 7's
+# unit times (not yet measured as such). A prior-mean target run takes 380-490 s on one core, a plain
+# one 210-410 s, a calibration (300 CMA-ES trials on four 20 s episodes) about 160 s. The whole file is
+# some 16 hours on 2 cores; on a cluster: --executor ray --workers N.
 # Killed, it resumes with `swimgait run --resume DIR`.
 name: beyond_table1
 description: Calibrated-simulator and prior-mean transfer beside the paper's six setups.
