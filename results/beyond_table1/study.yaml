@@ -22,6 +22,7 @@ setups:
 - REAL-RAND/SIM-CAL-FROM-REAL/GP-SIM-CAL-PRIOR
 seeds:
 - 7
+- 8
 robot:
   active_flippers:
   - back_left
@@ -31,6 +32,7 @@ robot:
 learning:
   bootstrap_episodes: 5
   bootstrap_hold: 4
+  bootstrap_commands: uniform
   target_iterations: 10
   sim_iterations: 10
   sim_policy: best
