@@ -265,7 +265,7 @@ def random_policy(
     """The paper's bootstrap controller: a fresh random command every ``hold`` periods.
 
     Args:
-        command_space: where the commands are drawn (uniformly within its bounds).
+        command_space: where the commands are drawn (within its bounds).
         rng: the generator drawn from (one command per ``hold`` periods, at ``t = 0, hold, 2 hold, ...``).
         hold: control periods each random command is held for (>= 1). 1 is the paper's (and pilcoV0.9's)
             white-noise exploration; longer holds explore the sustained manoeuvres that a command must be
