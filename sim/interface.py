@@ -62,6 +62,13 @@ COMMAND_DISTRIBUTIONS = ("uniform", "binary")
 """How random commands can be drawn (:meth:`CommandSpace.sample`)."""
 
 
+def _check_distribution(distribution: str) -> None:
+    if distribution not in COMMAND_DISTRIBUTIONS:
+        raise ValueError(
+            f"unknown command distribution {distribution!r}; valid: {', '.join(COMMAND_DISTRIBUTIONS)}"
+        )
+
+
 @dataclass(frozen=True)
 class CommandSpace:
     """Layout and bounds of a robot's command vector.
@@ -101,13 +108,10 @@ class CommandSpace:
                 excitation, as system identification uses: the commands that drive the largest responses
                 are at the bounds, and a uniform draw seldom has several entries there at once).
         """
-        if distribution == "uniform":
-            return rng.uniform(self.low, self.high)
+        _check_distribution(distribution)
         if distribution == "binary":
             return np.where(rng.random(self.dim) < 0.5, self.low, self.high)
-        raise ValueError(
-            f"unknown command distribution {distribution!r}; valid: {', '.join(COMMAND_DISTRIBUTIONS)}"
-        )
+        return rng.uniform(self.low, self.high)
 
     def validate(self, command: Any) -> np.ndarray:
         """Return ``command`` as a float64 `F` vector, or raise :class:`CommandError` naming the entry."""
@@ -278,10 +282,7 @@ def random_policy(
     """
     if isinstance(hold, bool) or not isinstance(hold, int | np.integer) or hold < 1:
         raise ValueError(f"hold must be a positive int (control periods), got {hold!r}")
-    if distribution not in COMMAND_DISTRIBUTIONS:
-        raise ValueError(
-            f"unknown command distribution {distribution!r}; valid: {', '.join(COMMAND_DISTRIBUTIONS)}"
-        )
+    _check_distribution(distribution)
     if hold == 1:
         return lambda state, t: command_space.sample(rng, distribution)
     held: list[np.ndarray] = []
