@@ -58,7 +58,7 @@ class StateSpace:
             raise KeyError(f"unknown state entry {name!r}; valid: {', '.join(self.names)}") from None
 
 
-COMMAND_DISTRIBUTIONS = ("uniform", "binary")
+COMMAND_DISTRIBUTIONS = ("uniform", "binary", "grouped_binary")
 """How random commands can be drawn (:meth:`CommandSpace.sample`)."""
 
 
@@ -77,11 +77,16 @@ class CommandSpace:
         names: one name per entry, e.g. ``("back_left.amplitude", "back_left.frequency", ...)``.
         low: `F` lower bounds.
         high: `F` upper bounds (``high > low`` everywhere).
+        binary_groups: groups of entry names that act only together, so that a ``"grouped_binary"`` draw
+            (:meth:`sample`) puts a group's entries at the same side of their bounds at once (a flipper
+            pushes only with its amplitude *and* its frequency up). The robot declares them; an entry in
+            no group is drawn on its own. Default: none.
     """
 
     names: tuple[str, ...]
     low: np.ndarray
     high: np.ndarray
+    binary_groups: tuple[tuple[str, ...], ...] = ()
 
     def __post_init__(self) -> None:
         low = np.asarray(self.low, dtype=np.float64).reshape(-1)
@@ -92,6 +97,30 @@ class CommandSpace:
             raise ValueError("CommandSpace: every upper bound must exceed its lower bound")
         object.__setattr__(self, "low", low)
         object.__setattr__(self, "high", high)
+        groups = tuple(tuple(str(n) for n in g) for g in self.binary_groups)
+        seen: set[str] = set()
+        for g in groups:
+            unknown = [n for n in g if n not in self.names]
+            if unknown:
+                raise ValueError(
+                    f"CommandSpace: binary group {list(g)} names unknown entries {unknown}; "
+                    f"valid: {', '.join(self.names)}"
+                )
+            twice = sorted(seen.intersection(g)) or sorted({n for n in g if g.count(n) > 1})
+            if twice:
+                raise ValueError(f"CommandSpace: entries {twice} are listed twice in binary_groups")
+            seen.update(g)
+        object.__setattr__(self, "binary_groups", groups)
+
+    def _coin_of_entry(self) -> np.ndarray:
+        """`F` ints: which coin of a grouped binary draw sets each entry (groups first, then the others in
+        entry order)."""
+        coin = np.full(self.dim, -1)
+        for k, g in enumerate(self.binary_groups):
+            coin[[self.names.index(n) for n in g]] = k
+        loose = np.flatnonzero(coin < 0)
+        coin[loose] = len(self.binary_groups) + np.arange(loose.size)
+        return coin
 
     @property
     def dim(self) -> int:
@@ -106,11 +135,16 @@ class CommandSpace:
             distribution: ``"uniform"``: uniformly within the bounds (the paper's random commands);
                 ``"binary"``: each entry at its lower or its upper bound with probability 1/2 (a random binary
                 excitation, as system identification uses: the commands that drive the largest responses
-                are at the bounds, and a uniform draw seldom has several entries there at once).
+                are at the bounds, and a uniform draw seldom has several entries there at once);
+                ``"grouped_binary"``: binary, with one draw per group of :attr:`binary_groups` (its entries
+                all at their lower or all at their upper bounds) and one per entry in no group.
         """
         _check_distribution(distribution)
         if distribution == "binary":
             return np.where(rng.random(self.dim) < 0.5, self.low, self.high)
+        if distribution == "grouped_binary":
+            coin = self._coin_of_entry()
+            return np.where(rng.random(int(coin.max()) + 1)[coin] < 0.5, self.low, self.high)
         return rng.uniform(self.low, self.high)
 
     def validate(self, command: Any) -> np.ndarray:
@@ -275,7 +309,8 @@ def random_policy(
             white-noise exploration; longer holds explore the sustained manoeuvres that a command must be
             kept up for (a full roll, a turn), which commands changing every period average out.
         distribution: how each command is drawn (:meth:`CommandSpace.sample`): ``"uniform"`` (the paper's)
-            or ``"binary"`` (every entry at one of its bounds).
+            , ``"binary"`` (every entry at one of its bounds) or ``"grouped_binary"`` (binary, the robot's
+            :attr:`CommandSpace.binary_groups` together).
 
     Raises:
         ValueError: if ``hold`` is not a positive int or ``distribution`` is unknown.

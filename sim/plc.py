@@ -81,10 +81,18 @@ def validate_flippers(flippers: Sequence[str]) -> tuple[str, ...]:
 
 
 def plc_command_space(active_flippers: Sequence[str]) -> CommandSpace:
-    """The command vector for ``active_flippers``: 4 entries per flipper, ``"<flipper>.<field>"``."""
+    """The command vector for ``active_flippers``: 4 entries per flipper, ``"<flipper>.<field>"``.
+
+    Each flipper's amplitude and frequency form a binary group (:attr:`CommandSpace.binary_groups`): a
+    flipper pushes only when both are up, so a ``"grouped_binary"`` random command either flaps a flipper
+    at full amplitude and frequency or holds it still, and draws its phase and offset on their own.
+    """
     flippers = validate_flippers(active_flippers)
     names = tuple(f"{f}.{k}" for f in flippers for k in PLC_FIELDS)
-    return CommandSpace(names, np.tile(PLC_LOW, len(flippers)), np.tile(PLC_HIGH, len(flippers)))
+    groups = tuple((f"{f}.amplitude", f"{f}.frequency") for f in flippers)
+    return CommandSpace(
+        names, np.tile(PLC_LOW, len(flippers)), np.tile(PLC_HIGH, len(flippers)), binary_groups=groups
+    )
 
 
 def plc_command_phases(command_space: CommandSpace, period: float) -> list[tuple[int, int, float]]:

@@ -250,7 +250,28 @@ def test_binary_random_commands_sit_at_the_bounds_and_uniform_ones_are_unchanged
                                                  distribution="binary"), 6, seed=1).commands[:, 0]
     box = _Drifter().command_space
     assert np.all(np.isin(held, [box.low[0], box.high[0]])) and held[0] == held[1] and held[2] == held[3]
-    with pytest.raises(ValueError, match="valid: uniform, binary"):
+    with pytest.raises(ValueError, match="valid: uniform, binary, grouped_binary"):
         random_policy(space, np.random.default_rng(0), distribution="gaussian")
-    with pytest.raises(ValueError, match="valid: uniform, binary"):
+    with pytest.raises(ValueError, match="valid: uniform, binary, grouped_binary"):
         space.sample(np.random.default_rng(0), "gaussian")
+
+
+def test_grouped_binary_commands_set_each_group_together():
+    names = ("a", "b", "c", "d")
+    low, high = np.array([-1.0, 0.0, 2.0, 0.0]), np.array([1.0, 5.0, 3.0, 1.0])
+    space = CommandSpace(names, low, high, binary_groups=(("a", "c"),))
+    rng = np.random.default_rng(0)
+    draws = np.array([space.sample(rng, "grouped_binary") for _ in range(300)])
+    at_high = draws == space.high
+    assert np.all(at_high | (draws == space.low))
+    assert np.array_equal(at_high[:, 0], at_high[:, 2])  # the group moves together
+    assert len({tuple(row) for row in at_high}) == 8  # 2 x 2 x 2: the group and the two loose entries
+    assert np.all(np.abs(at_high.mean(0) - 0.5) < 0.12)  # 4 sd of 300 draws
+    plain = CommandSpace(names, low, high)  # no groups: the same as binary, draw for draw
+    for k in range(5):
+        np.testing.assert_array_equal(plain.sample(np.random.default_rng(k), "grouped_binary"),
+                                      plain.sample(np.random.default_rng(k), "binary"))
+    with pytest.raises(ValueError, match=r"unknown entries \['e'\]; valid: a, b, c, d"):
+        CommandSpace(names, low, high, binary_groups=(("a", "e"),))
+    with pytest.raises(ValueError, match=r"\['a'\] are listed twice"):
+        CommandSpace(names, low, high, binary_groups=(("a", "b"), ("c", "a")))

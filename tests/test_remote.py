@@ -85,6 +85,7 @@ def test_episodes_over_the_link_equal_the_robot_in_process() -> None:
         assert (
             remote.state_space == local.state_space
             and remote.command_space.names == local.command_space.names
+            and remote.command_space.binary_groups == local.command_space.binary_groups != ()
         )
         assert np.array_equal(remote.safe_command(), local.safe_command())
         assert remote.metadata() == local.metadata()

@@ -322,8 +322,12 @@ def test_bootstrap_commands_option() -> None:
     binary = study_from_yaml("learning: {bootstrap_commands: binary}\n")
     assert learner_config(binary).bootstrap_commands == "binary" and binary.hash() != plain.hash()
     assert study_from_yaml(binary.to_yaml()) == binary
+    grouped = study_from_yaml("learning: {bootstrap_commands: grouped_binary}\n")
+    assert learner_config(grouped).bootstrap_commands == "grouped_binary"
+    assert len({plain.hash(), binary.hash(), grouped.hash()}) == 3
     msg = _error("learning:\n  bootstrap_commands: gaussian\n")
-    assert "bad.yaml:2" in msg and "bootstrap_commands" in msg and "'uniform' or 'binary'" in msg
+    assert "bad.yaml:2" in msg and "bootstrap_commands" in msg
+    assert "'uniform', 'binary' or 'grouped_binary'" in msg
 
 
 def test_exploration_option() -> None:

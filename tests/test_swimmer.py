@@ -11,7 +11,7 @@ import pytest
 
 from sim import CommandError, ConfigError, SimulationDivergedError, hydro_plugin, run_episode
 from sim.hydro import FLIPPERS, HydroParams
-from sim.plc import PLC_HIGH, PLC_LOW, commands_from_mapping
+from sim.plc import PLC_HIGH, PLC_LOW, commands_from_mapping, plc_command_space
 from sim.robots import TARGET_PROFILES, make_source_robot, make_target_robot
 from sim.sensors import (
     BODY_STATE,
@@ -585,3 +585,15 @@ def test_without_a_compiler_the_plugin_says_how_to_get_one(monkeypatch):
     monkeypatch.setattr(hydro_plugin, "compiler", lambda: None)
     with pytest.raises(ConfigError, match="needs a C compiler.*apt-get install gcc"):
         hydro_plugin.build(force=True)
+
+
+def test_the_swimmers_commands_pair_each_flippers_amplitude_and_frequency():
+    space = plc_command_space(["back_left", "back_right"])
+    assert space.binary_groups == (("back_left.amplitude", "back_left.frequency"),
+                                   ("back_right.amplitude", "back_right.frequency"))
+    rng = np.random.default_rng(0)
+    draws = np.array([space.sample(rng, "grouped_binary") for _ in range(400)])
+    pushing = draws[:, [0, 4]] == space.high[[0, 4]]
+    np.testing.assert_array_equal(pushing, draws[:, [1, 5]] == space.high[[1, 5]])
+    both = np.all(pushing, axis=1).mean()  # both flippers flap: 1/4 of draws (binary: 1/16)
+    assert abs(both - 0.25) < 0.1  # 4.6 sd of 400 draws

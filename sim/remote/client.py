@@ -270,6 +270,7 @@ class RemoteRobot(Robot):
             tuple(spaces.command_names),
             np.asarray(list(spaces.command_low), dtype=np.float64),
             np.asarray(list(spaces.command_high), dtype=np.float64),
+            binary_groups=tuple(tuple(g) for g in json.loads(spaces.command_binary_groups_json or "[]")),
         )
         self.control_period = float(spaces.control_period)
         self.step_deadline = float(spaces.step_deadline)

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16sim/remote/robot.proto\x12\x11swimgait.robot.v1\"!\n\x0f\x44\x65scribeRequest\x12\x0e\n\x06\x63lient\x18\x01 \x01(\t\"\xbe\x02\n\x06Spaces\x12\x16\n\x0eschema_version\x18\x01 \x01(\r\x12\x12\n\nrobot_name\x18\x02 \x01(\t\x12\x13\n\x0bstate_names\x18\x03 \x03(\t\x12\x13\n\x0bstate_units\x18\x04 \x03(\t\x12\x15\n\rangle_indices\x18\x05 \x03(\r\x12\x15\n\rcommand_names\x18\x06 \x03(\t\x12\x13\n\x0b\x63ommand_low\x18\x07 \x03(\x01\x12\x14\n\x0c\x63ommand_high\x18\x08 \x03(\x01\x12\x16\n\x0e\x63ontrol_period\x18\t \x01(\x01\x12\x14\n\x0csafe_command\x18\n \x03(\x01\x12\x15\n\rstep_deadline\x18\x0b \x01(\x01\x12\x15\n\rmetadata_json\x18\x0c \x01(\t\x12\x14\n\x0cinitial_mean\x18\r \x03(\x01\x12\x13\n\x0binitial_cov\x18\x0e \x03(\x01\">\n\x0c\x42\x65ginRequest\x12\x0e\n\x06\x63lient\x18\x01 \x01(\t\x12\x10\n\x08has_seed\x18\x02 \x01(\x08\x12\x0c\n\x04seed\x18\x03 \x01(\x03\"\xb7\x01\n\nStateReply\x12\x0f\n\x07\x65pisode\x18\x01 \x01(\t\x12\x0c\n\x04step\x18\x02 \x01(\r\x12\r\n\x05state\x18\x03 \x03(\x01\x12;\n\x07sensors\x18\x04 \x03(\x0b\x32*.swimgait.robot.v1.StateReply.SensorsEntry\x12\x0e\n\x06waited\x18\x05 \x01(\x01\x1a.\n\x0cSensorsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"=\n\x0bStepRequest\x12\x0f\n\x07\x65pisode\x18\x01 \x01(\t\x12\x0c\n\x04step\x18\x02 \x01(\r\x12\x0f\n\x07\x63ommand\x18\x03 \x03(\x01\"\x1d\n\nEpisodeRef\x12\x0f\n\x07\x65pisode\x18\x01 \x01(\t\"/\n\nEndRequest\x12\x0f\n\x07\x65pisode\x18\x01 \x01(\t\x12\x10\n\x08\x63omplete\x18\x02 \x01(\x08\"\x13\n\x03\x41\x63k\x12\x0c\n\x04note\x18\x01 \x01(\t\"\x0c\n\nLogRequest\"\x7f\n\rEpisodeRecord\x12\x0f\n\x07\x65pisode\x18\x01 \x01(\t\x12\x0e\n\x06\x63lient\x18\x02 \x01(\t\x12\x11\n\trequested\x18\x03 \x01(\x01\x12\r\n\x05start\x18\x04 \x01(\x01\x12\x0b\n\x03\x65nd\x18\x05 \x01(\x01\x12\r\n\x05steps\x18\x06 \x01(\r\x12\x0f\n\x07outcome\x18\x07 \x01(\t\">\n\x08LogReply\x12\x32\n\x08\x65pisodes\x18\x01 \x03(\x0b\x32 .swimgait.robot.v1.EpisodeRecord2\xc0\x03\n\tRobotLink\x12I\n\x08\x44\x65scribe\x12\".swimgait.robot.v1.DescribeRequest\x1a\x19.swimgait.robot.v1.Spaces\x12N\n\x0c\x42\x65ginEpisode\x12\x1f.swimgait.robot.v1.BeginRequest\x1a\x1d.swimgait.robot.v1.StateReply\x12\x45\n\x04Step\x12\x1e.swimgait.robot.v1.StepRequest\x1a\x1d.swimgait.robot.v1.StateReply\x12\x42\n\tHeartbeat\x12\x1d.swimgait.robot.v1.EpisodeRef\x1a\x16.swimgait.robot.v1.Ack\x12\x43\n\nEndEpisode\x12\x1d.swimgait.robot.v1.EndRequest\x1a\x16.swimgait.robot.v1.Ack\x12H\n\nEpisodeLog\x12\x1d.swimgait.robot.v1.LogRequest\x1a\x1b.swimgait.robot.v1.LogReplyb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16sim/remote/robot.proto\x12\x11swimgait.robot.v1\"!\n\x0f\x44\x65scribeRequest\x12\x0e\n\x06\x63lient\x18\x01 \x01(\t\"\xe2\x02\n\x06Spaces\x12\x16\n\x0eschema_version\x18\x01 \x01(\r\x12\x12\n\nrobot_name\x18\x02 \x01(\t\x12\x13\n\x0bstate_names\x18\x03 \x03(\t\x12\x13\n\x0bstate_units\x18\x04 \x03(\t\x12\x15\n\rangle_indices\x18\x05 \x03(\r\x12\x15\n\rcommand_names\x18\x06 \x03(\t\x12\x13\n\x0b\x63ommand_low\x18\x07 \x03(\x01\x12\x14\n\x0c\x63ommand_high\x18\x08 \x03(\x01\x12\x16\n\x0e\x63ontrol_period\x18\t \x01(\x01\x12\x14\n\x0csafe_command\x18\n \x03(\x01\x12\x15\n\rstep_deadline\x18\x0b \x01(\x01\x12\x15\n\rmetadata_json\x18\x0c \x01(\t\x12\x14\n\x0cinitial_mean\x18\r \x03(\x01\x12\x13\n\x0binitial_cov\x18\x0e \x03(\x01\x12\"\n\x1a\x63ommand_binary_groups_json\x18\x0f \x01(\t\">\n\x0c\x42\x65ginRequest\x12\x0e\n\x06\x63lient\x18\x01 \x01(\t\x12\x10\n\x08has_seed\x18\x02 \x01(\x08\x12\x0c\n\x04seed\x18\x03 \x01(\x03\"\xb7\x01\n\nStateReply\x12\x0f\n\x07\x65pisode\x18\x01 \x01(\t\x12\x0c\n\x04step\x18\x02 \x01(\r\x12\r\n\x05state\x18\x03 \x03(\x01\x12;\n\x07sensors\x18\x04 \x03(\x0b\x32*.swimgait.robot.v1.StateReply.SensorsEntry\x12\x0e\n\x06waited\x18\x05 \x01(\x01\x1a.\n\x0cSensorsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"=\n\x0bStepRequest\x12\x0f\n\x07\x65pisode\x18\x01 \x01(\t\x12\x0c\n\x04step\x18\x02 \x01(\r\x12\x0f\n\x07\x63ommand\x18\x03 \x03(\x01\"\x1d\n\nEpisodeRef\x12\x0f\n\x07\x65pisode\x18\x01 \x01(\t\"/\n\nEndRequest\x12\x0f\n\x07\x65pisode\x18\x01 \x01(\t\x12\x10\n\x08\x63omplete\x18\x02 \x01(\x08\"\x13\n\x03\x41\x63k\x12\x0c\n\x04note\x18\x01 \x01(\t\"\x0c\n\nLogRequest\"\x7f\n\rEpisodeRecord\x12\x0f\n\x07\x65pisode\x18\x01 \x01(\t\x12\x0e\n\x06\x63lient\x18\x02 \x01(\t\x12\x11\n\trequested\x18\x03 \x01(\x01\x12\r\n\x05start\x18\x04 \x01(\x01\x12\x0b\n\x03\x65nd\x18\x05 \x01(\x01\x12\r\n\x05steps\x18\x06 \x01(\r\x12\x0f\n\x07outcome\x18\x07 \x01(\t\">\n\x08LogReply\x12\x32\n\x08\x65pisodes\x18\x01 \x03(\x0b\x32 .swimgait.robot.v1.EpisodeRecord2\xc0\x03\n\tRobotLink\x12I\n\x08\x44\x65scribe\x12\".swimgait.robot.v1.DescribeRequest\x1a\x19.swimgait.robot.v1.Spaces\x12N\n\x0c\x42\x65ginEpisode\x12\x1f.swimgait.robot.v1.BeginRequest\x1a\x1d.swimgait.robot.v1.StateReply\x12\x45\n\x04Step\x12\x1e.swimgait.robot.v1.StepRequest\x1a\x1d.swimgait.robot.v1.StateReply\x12\x42\n\tHeartbeat\x12\x1d.swimgait.robot.v1.EpisodeRef\x1a\x16.swimgait.robot.v1.Ack\x12\x43\n\nEndEpisode\x12\x1d.swimgait.robot.v1.EndRequest\x1a\x16.swimgait.robot.v1.Ack\x12H\n\nEpisodeLog\x12\x1d.swimgait.robot.v1.LogRequest\x1a\x1b.swimgait.robot.v1.LogReplyb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -36,27 +36,27 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_DESCRIBEREQUEST']._serialized_start=45
   _globals['_DESCRIBEREQUEST']._serialized_end=78
   _globals['_SPACES']._serialized_start=81
-  _globals['_SPACES']._serialized_end=399
-  _globals['_BEGINREQUEST']._serialized_start=401
-  _globals['_BEGINREQUEST']._serialized_end=463
-  _globals['_STATEREPLY']._serialized_start=466
-  _globals['_STATEREPLY']._serialized_end=649
-  _globals['_STATEREPLY_SENSORSENTRY']._serialized_start=603
-  _globals['_STATEREPLY_SENSORSENTRY']._serialized_end=649
-  _globals['_STEPREQUEST']._serialized_start=651
-  _globals['_STEPREQUEST']._serialized_end=712
-  _globals['_EPISODEREF']._serialized_start=714
-  _globals['_EPISODEREF']._serialized_end=743
-  _globals['_ENDREQUEST']._serialized_start=745
-  _globals['_ENDREQUEST']._serialized_end=792
-  _globals['_ACK']._serialized_start=794
-  _globals['_ACK']._serialized_end=813
-  _globals['_LOGREQUEST']._serialized_start=815
-  _globals['_LOGREQUEST']._serialized_end=827
-  _globals['_EPISODERECORD']._serialized_start=829
-  _globals['_EPISODERECORD']._serialized_end=956
-  _globals['_LOGREPLY']._serialized_start=958
-  _globals['_LOGREPLY']._serialized_end=1020
-  _globals['_ROBOTLINK']._serialized_start=1023
-  _globals['_ROBOTLINK']._serialized_end=1471
+  _globals['_SPACES']._serialized_end=435
+  _globals['_BEGINREQUEST']._serialized_start=437
+  _globals['_BEGINREQUEST']._serialized_end=499
+  _globals['_STATEREPLY']._serialized_start=502
+  _globals['_STATEREPLY']._serialized_end=685
+  _globals['_STATEREPLY_SENSORSENTRY']._serialized_start=639
+  _globals['_STATEREPLY_SENSORSENTRY']._serialized_end=685
+  _globals['_STEPREQUEST']._serialized_start=687
+  _globals['_STEPREQUEST']._serialized_end=748
+  _globals['_EPISODEREF']._serialized_start=750
+  _globals['_EPISODEREF']._serialized_end=779
+  _globals['_ENDREQUEST']._serialized_start=781
+  _globals['_ENDREQUEST']._serialized_end=828
+  _globals['_ACK']._serialized_start=830
+  _globals['_ACK']._serialized_end=849
+  _globals['_LOGREQUEST']._serialized_start=851
+  _globals['_LOGREQUEST']._serialized_end=863
+  _globals['_EPISODERECORD']._serialized_start=865
+  _globals['_EPISODERECORD']._serialized_end=992
+  _globals['_LOGREPLY']._serialized_start=994
+  _globals['_LOGREPLY']._serialized_end=1056
+  _globals['_ROBOTLINK']._serialized_start=1059
+  _globals['_ROBOTLINK']._serialized_end=1507
 # @@protoc_insertion_point(module_scope)

@@ -76,10 +76,11 @@ class LearnerConfig(BaseModel):
         1, ge=1, description="control periods each random bootstrap command is held for "
         "(sim.interface.random_policy): 1 is pilcoV0.9's fresh command every period; longer holds reach the "
         "states that need a command kept up (temporally correlated exploration)")
-    bootstrap_commands: Literal["uniform", "binary"] = Field(
+    bootstrap_commands: Literal["uniform", "binary", "grouped_binary"] = Field(
         "uniform", description="how each random bootstrap command is drawn (sim.interface.CommandSpace."
-        "sample): uniform within the bounds (pilcoV0.9, the paper) or binary, every entry at one of its "
-        "bounds (a random binary excitation)")
+        "sample): uniform within the bounds (pilcoV0.9, the paper), binary, every entry at one of its "
+        "bounds (a random binary excitation), or grouped_binary, binary with the entries of each of the "
+        "robot's CommandSpace.binary_groups at the same side together")
     policy: Literal["rbf", "rbf_linear", "linear"] = Field(
         "rbf", description="policy family for the random initial policy (rbf_linear: an RBF network plus a "
         "linear feedback, which starts at zero)")

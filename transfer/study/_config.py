@@ -343,11 +343,13 @@ class LearningOptions(BaseModel):
         "paper's fresh random command every period; longer holds explore manoeuvres a command must be kept "
         "up for (a full roll), which commands changing every period average out"
     )
-    bootstrap_commands: Literal["uniform", "binary"] = Field(
+    bootstrap_commands: Literal["uniform", "binary", "grouped_binary"] = Field(
         "uniform", description="how each random bootstrap command is drawn: uniform within the bounds (the "
-        "paper's), or binary, every entry at its lower or upper bound (a random binary excitation: the full "
+        "paper's); binary, every entry at its lower or upper bound (a random binary excitation: the full "
         "amplitude, frequency and offset a manoeuvre needs are at the bounds, which a uniform draw seldom "
-        "reaches in several entries at once)"
+        "reaches in several entries at once); or grouped_binary, binary with each flipper's amplitude and "
+        "frequency at the same bound together (the robot's command groups: a flipper pushes only with both "
+        "up)"
     )
     target_iterations: int = Field(10, gt=0, le=1000, description="learning iterations N on the target robot")
     sim_iterations: int = Field(
