@@ -21,6 +21,7 @@ setups:
 - REAL-RAND/RAND/GP-SIM-CAL-PRIOR
 - REAL-RAND/SIM-CAL-FROM-REAL/GP-SIM-CAL-PRIOR
 seeds:
+- 4
 - 7
 - 8
 robot:
