@@ -98,7 +98,6 @@ class CommandSpace:
         object.__setattr__(self, "low", low)
         object.__setattr__(self, "high", high)
         groups = tuple(tuple(str(n) for n in g) for g in self.binary_groups)
-        seen: set[str] = set()
         for g in groups:
             unknown = [n for n in g if n not in self.names]
             if unknown:
@@ -106,10 +105,10 @@ class CommandSpace:
                     f"CommandSpace: binary group {list(g)} names unknown entries {unknown}; "
                     f"valid: {', '.join(self.names)}"
                 )
-            twice = sorted(seen.intersection(g)) or sorted({n for n in g if g.count(n) > 1})
-            if twice:
-                raise ValueError(f"CommandSpace: entries {twice} are listed twice in binary_groups")
-            seen.update(g)
+        grouped = [n for g in groups for n in g]
+        twice = sorted({n for n in grouped if grouped.count(n) > 1})
+        if twice:
+            raise ValueError(f"CommandSpace: entries {twice} are listed twice in binary_groups")
         object.__setattr__(self, "binary_groups", groups)
 
     def _coin_of_entry(self) -> np.ndarray:
@@ -308,9 +307,9 @@ def random_policy(
         hold: control periods each random command is held for (>= 1). 1 is the paper's (and pilcoV0.9's)
             white-noise exploration; longer holds explore the sustained manoeuvres that a command must be
             kept up for (a full roll, a turn), which commands changing every period average out.
-        distribution: how each command is drawn (:meth:`CommandSpace.sample`): ``"uniform"`` (the paper's)
-            , ``"binary"`` (every entry at one of its bounds) or ``"grouped_binary"`` (binary, the robot's
-            :attr:`CommandSpace.binary_groups` together).
+        distribution: how each command is drawn (:meth:`CommandSpace.sample`): ``"uniform"`` (the
+            paper's), ``"binary"`` (every entry at one of its bounds) or ``"grouped_binary"`` (binary, the
+            robot's :attr:`CommandSpace.binary_groups` together).
 
     Raises:
         ValueError: if ``hold`` is not a positive int or ``distribution`` is unknown.

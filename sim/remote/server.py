@@ -125,9 +125,7 @@ class _Link(pb_grpc.RobotLinkServicer):
             safe_command=np.asarray(r.safe_command(), dtype=np.float64).tolist(),
             step_deadline=self.step_deadline,
             metadata_json=json.dumps(r.metadata(), default=str),
-            command_binary_groups_json=json.dumps([list(g) for g in r.command_space.binary_groups])
-            if r.command_space.binary_groups
-            else "",
+            command_binary_groups_json=json.dumps([list(g) for g in r.command_space.binary_groups]),
             initial_mean=[]
             if mean_cov is None
             else np.asarray(mean_cov[0], dtype=np.float64).ravel().tolist(),
