@@ -330,6 +330,50 @@ def test_bootstrap_commands_option() -> None:
     assert "'uniform', 'binary' or 'grouped_binary'" in msg
 
 
+def test_a_task_may_have_its_own_learning_options() -> None:
+    """``task_learning`` writes one task's options over ``learning``'s: only that task's learner changes,
+    the other tasks' units keep their computation, and a study that does not run the task keeps its hash."""
+    from transfer.study._reuse import unit_identity
+    from transfer.study._worker import learner_config
+
+    text = "tasks: [1, 4]\nlearning: {bootstrap_hold: 4, optimiser: {restarts: 2}}\n"
+    plain = study_from_yaml(text)
+    own = study_from_yaml(text + "task_learning:\n  fast_corkscrew: {bootstrap_commands: grouped_binary, "
+                          "optimiser: {max_iterations: 7}}\n")
+    assert set(own.task_learning) == {4} and own.hash() != plain.hash()
+    four, one = learner_config(own, 4), learner_config(own, 1)
+    assert (four.bootstrap_commands, four.max_iterations, four.restarts, four.bootstrap_hold) == (
+        "grouped_binary", 7, 2, 4)  # merged key by key over learning's
+    assert one == learner_config(plain, 1) and one.bootstrap_commands == "uniform"
+    assert unit_identity(own, 1) == unit_identity(plain, 1)
+    assert unit_identity(own, 4) != unit_identity(plain, 4)
+    assert own.with_overrides({"tasks": [1]}).hash() == plain.with_overrides({"tasks": [1]}).hash()
+    assert study_from_yaml(text + "task_learning: {4: {bootstrap_hold: 4}}\n").hash() == plain.hash()
+    assert study_from_yaml(own.to_yaml()) == own
+    # a command-line override reaches one task's options by number
+    over = own.with_overrides({"task_learning.1.bootstrap_commands": "binary"})
+    assert learner_config(over, 1).bootstrap_commands == "binary" and over.hash() != own.hash()
+
+
+@pytest.mark.parametrize(
+    ("entry", "expected"),
+    [
+        ("  9: {bootstrap_hold: 2}\n", "unknown task 9; valid tasks: 1 (u_turn)"),
+        ("  4: {bootstrap_comands: binary}\n",
+         "bad.yaml:3: task_learning.4.bootstrap_comands: unknown field 'bootstrap_comands'; valid fields"),
+        ("  4:\n    optimiser: {restarts: -1}\n",
+         "bad.yaml:4: task_learning.4.optimiser.restarts: Input should be greater than or equal to 0"),
+        ("  4: {target_iterations: 3}\n", "task_learning.4.target_iterations: the episode and iteration "
+         "counts (bootstrap_episodes, target_iterations, sim_iterations) are the study's"),
+        ("  4: grouped_binary\n", "task_learning.4: learning options, a mapping"),
+        ("  4: {}\n  fast_corkscrew: {}\n", "task 4 is given twice"),
+    ],
+)
+def test_bad_task_learning_names_the_task_and_field(entry: str, expected: str) -> None:
+    msg = _error("tasks: [1, 4]\ntask_learning:\n" + entry)
+    assert expected in msg, msg
+
+
 def test_exploration_option() -> None:
     from transfer.study._worker import learner_config
 

@@ -201,6 +201,33 @@ def test_single_robot_mode_queues_target_episodes(full: Path, tmp_path: Path) ->
     assert util is not None and 0 < util["utilisation"] <= 1 and util["episodes"] == n_target_episodes
 
 
+def test_a_tasks_own_learning_options_reach_only_its_units(tmp_path: Path) -> None:
+    """``task_learning`` changes the learner of its task's units and nothing else: the task's random
+    episodes are drawn its way, the other task's are the plain study's, which ``--reuse`` then takes over."""
+    import numpy as np
+
+    from sim.logs import read_episodes
+    from sim.plc import plc_command_space
+    from transfer.study._reuse import reuse_units
+
+    base = {"setups": ["REAL-RAND/RAND"], "tasks": [1, 2], "target.profile": "real"}
+    own = load_study(SMOKE, overrides={**base, "output": str(tmp_path / "own"),
+                                       "task_learning": {2: {"bootstrap_commands": "binary"}}})
+    run_study(own, progress=False)
+    space = plc_command_space(own.robot.active_flippers)
+
+    def commands(task: int) -> np.ndarray:
+        folder = tmp_path / "own" / "units" / f"target-rand_task{task}_seed0"
+        return np.concatenate([e.commands for e in read_episodes(folder / "episodes.parquet")])
+
+    two, one = commands(2), commands(1)
+    assert np.all((two == space.low) | (two == space.high))  # binary: every entry at a bound
+    assert not np.any((one == space.low) | (one == space.high))  # uniform within the bounds
+    plain = load_study(SMOKE, overrides={**base, "output": str(tmp_path / "plain")})
+    taken = reuse_units(plain, ResultsStore(tmp_path / "plain"), [tmp_path / "own"])
+    assert set(taken) == {u.id for u in plan_units(plain) if u.task == 1} and len(taken) == 2
+
+
 def test_failing_unit_is_reported_and_others_kept(tmp_path: Path) -> None:
     out = tmp_path / "fail"
     study = load_study(

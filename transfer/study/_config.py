@@ -144,6 +144,10 @@ _LATER_POLICY_OPTIONS: dict[str, Any] = {"ignored_states": [], "bias_scale": 0.0
 """The same for ``learning.policy``."""
 
 
+TASK_WIDE_LEARNING = ("bootstrap_episodes", "target_iterations", "sim_iterations")
+"""``learning`` options that are the study's for every task (``Study.task_learning`` may not set them)."""
+
+
 class Setup(BaseModel):
     """One transfer setup: a (seed experience, initial policy[, prior mean]) combination.
 
@@ -749,6 +753,8 @@ class Study(BaseModel):
         seeds: seeds (``3`` in YAML means ``[0, 1, 2]``).
         robot: options shared by source and target robots.
         learning: PILCO options.
+        task_learning: per task number, learning options written over ``learning``'s for that task's units
+            (:meth:`learning_for`).
         source: the source simulator.
         target: the target robot.
         executor: how the work runs (not part of the study hash).
@@ -780,6 +786,15 @@ class Study(BaseModel):
         "source and its robot the study's robot; search.seed is combined with the study seed and task",
     )
 
+    task_learning: dict[int, Any] = Field(
+        default_factory=dict,
+        description="learning options of one task's units, written over `learning`'s for that task (mappings "
+        "merged key by key), e.g. `{4: {bootstrap_commands: grouped_binary}}`; keys are task numbers or "
+        "names. The episode and iteration counts (" + ", ".join(TASK_WIDE_LEARNING) + ") stay the "
+        "study's: every task's runs have the same iterations. An entry for a task the study does not list "
+        "changes nothing (nor the hash); {}: every task learns with `learning`",
+    )
+
     @field_validator("tasks", mode="before")
     @classmethod
     def _resolve_tasks(cls, value: Any) -> Any:
@@ -787,18 +802,25 @@ class Study(BaseModel):
             value = [value]
         if not isinstance(value, Sequence) or not value:
             raise ValueError("tasks must be a non-empty list of task numbers or names")
-        out: list[int] = []
-        for item in value:
-            if isinstance(item, bool) or not isinstance(item, (int, str)):
-                raise ValueError(f"a task is a number or a name (got {item!r})")
-            try:
-                task = get_task(item)
-            except (KeyError, ValueError, LookupError) as exc:
-                valid = ", ".join(f"{t.number} ({t.name})" for t in TASKS)
-                raise ValueError(f"unknown task {item!r}; valid tasks: {valid}") from exc
-            out.append(int(task.number))
+        out = [_task_number(item) for item in value]
         if len(set(out)) != len(out):
             raise ValueError(f"tasks repeat: {out}")
+        return out
+
+    @field_validator("task_learning", mode="before")
+    @classmethod
+    def _resolve_task_keys(cls, value: Any) -> Any:
+        if value is None:
+            return {}
+        if not isinstance(value, Mapping):
+            raise ValueError("task_learning maps a task (number or name) to learning options, e.g. "
+                             f"{{4: {{bootstrap_commands: grouped_binary}}}} (got {value!r})")
+        out: dict[int, Any] = {}
+        for key, options in value.items():
+            number = _task_number(int(key) if isinstance(key, str) and key.isdigit() else key)
+            if number in out:
+                raise ValueError(f"task {number} is given twice")
+            out[number] = options
         return out
 
     @field_validator("setups", mode="before")
@@ -876,7 +898,47 @@ class Study(BaseModel):
     def _cross_checks(self) -> Study:
         for problem in transfer_problems(self):
             raise ValueError(problem)
+        for task in self.task_learning:
+            self.learning_for(task)  # raises on options that are not learning's
         return self
+
+    def learning_for(self, task: int) -> LearningOptions:
+        """The learning options of ``task``'s units: ``learning`` with ``task_learning[task]`` written over
+        it (mappings merged key by key); ``learning`` itself for a task without an entry.
+
+        Raises:
+            ValueError: the entry is not a mapping of learning options, sets a study-wide count, or gives a
+                value ``learning`` refuses; the message starts with the field (``task_learning.4.x: ...``).
+        """
+        options = self.task_learning.get(int(task))
+        if options is None:
+            return self.learning
+        where = f"task_learning.{int(task)}"
+        if not isinstance(options, Mapping):
+            raise ValueError(f"{where}: learning options, a mapping of learning's fields, e.g. "
+                             f"{{bootstrap_commands: grouped_binary}} (got {options!r})")
+        fixed = [k for k in options if k in TASK_WIDE_LEARNING]
+        if fixed:
+            raise ValueError(
+                f"{where}.{fixed[0]}: the episode and iteration counts ({', '.join(TASK_WIDE_LEARNING)}) "
+                "are the study's, the same for every task (the pass rates and the table compare tasks at the "
+                "same iteration); set it in learning"
+            )
+        merged = _deep_merge(self.learning.model_dump(mode="json", by_alias=True), options)
+        try:
+            return LearningOptions.model_validate(merged)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            loc = _strip_loc(tuple(err["loc"]))
+            msg = err["msg"].removeprefix("Value error, ")
+            if err["type"] == "extra_forbidden":
+                model = _model_at(loc, LearningOptions)
+                valid = ", ".join(_field_names(model)) if model else "?"
+                msg = f"unknown field {loc[-1]!r}; valid fields here: {valid}"
+            elif "input" in err and not isinstance(err["input"], (dict, list)) and "(got " not in msg:
+                msg = f"{msg} (got {err['input']!r})"
+            dotted = where + ("." + _format_loc(loc) if loc else "")
+            raise ValueError(f"{dotted}: {msg}") from None
 
     # ------------------------------------------------------------------ identity
 
@@ -894,14 +956,14 @@ class Study(BaseModel):
         if remote is not None:
             data["target"]["remote"] = True
         # options added later count only when set, so studies that leave them alone keep their hashes
-        for section, later in (
-            (data["learning"], _LATER_LEARNING_OPTIONS),
-            (data["learning"]["optimiser"], _LATER_OPTIMISER_OPTIONS),
-            (data["learning"]["policy"], _LATER_POLICY_OPTIONS),
-        ):
-            for key, default in later.items():
-                if key in section and section[key] == default:
-                    section.pop(key)
+        data["learning"] = learning_identity(self.learning)
+        # a task's own options count for the tasks the study runs, where they change something
+        task_learning = {str(t): learning_identity(self.learning_for(t)) for t in self.tasks
+                         if t in self.task_learning}
+        data.pop("task_learning")
+        task_learning = {t: v for t, v in task_learning.items() if v != data["learning"]}
+        if task_learning:
+            data["task_learning"] = task_learning
         for setup in data["setups"]:  # the prior mean came later: a setup without one keeps its hash
             if setup.get("prior") is None:
                 setup.pop("prior", None)
@@ -977,6 +1039,33 @@ class Study(BaseModel):
                 "search": cal.search.model_copy(update={"seed": search_seed}),
             }
         )
+
+
+def learning_identity(learning: LearningOptions) -> dict[str, Any]:
+    """What of ``learning`` decides results: its fields as JSON, without each option added after results
+    were first committed while it has its default (so studies that leave those alone keep their hashes)."""
+    data = learning.model_dump(mode="json", by_alias=True)
+    for section, later in (
+        (data, _LATER_LEARNING_OPTIONS),
+        (data["optimiser"], _LATER_OPTIMISER_OPTIONS),
+        (data["policy"], _LATER_POLICY_OPTIONS),
+    ):
+        for key, default in later.items():
+            if key in section and section[key] == default:
+                section.pop(key)
+    return data
+
+
+def _task_number(item: Any) -> int:
+    """A task's number from its number or name (``ValueError`` listing the valid tasks)."""
+    if isinstance(item, bool) or not isinstance(item, (int, str)):
+        raise ValueError(f"a task is a number or a name (got {item!r})")
+    try:
+        task = get_task(item)
+    except (KeyError, ValueError, LookupError) as exc:
+        valid = ", ".join(f"{t.number} ({t.name})" for t in TASKS)
+        raise ValueError(f"unknown task {item!r}; valid tasks: {valid}") from exc
+    return int(task.number)
 
 
 def _deep_merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
@@ -1170,13 +1259,13 @@ def _line_marks(node: yaml.Node, path: tuple[Any, ...] = (), out: dict | None = 
     return out
 
 
-_NAMED_FIELD = re.compile(r"^([a-z_]+(?:\[\d+\]|\.[a-z_]+)*): ")
+_NAMED_FIELD = re.compile(r"^([a-z_]+(?:\[\d+\]|\.[a-z0-9_]+)*): ")
 
 
 def _parse_loc(dotted: str) -> tuple[Any, ...]:
     """``"setups[2].policy"`` -> ``("setups", 2, "policy")`` (the inverse of :func:`_format_loc`)."""
     out: list[Any] = []
-    for name, index in re.findall(r"([a-z_]+)|\[(\d+)\]", dotted):
+    for name, index in re.findall(r"([a-z0-9_]+)|\[(\d+)\]", dotted):
         out.append(int(index) if index else name)
     return tuple(out)
 
@@ -1191,9 +1280,10 @@ def _format_loc(loc: Sequence[Any]) -> str:
     return text or "(top level)"
 
 
-def _model_at(loc: Sequence[Any]) -> type[BaseModel] | None:
-    """The pydantic model that owns the field at ``loc`` (for listing valid field names)."""
-    model: type[BaseModel] = Study
+def _model_at(loc: Sequence[Any], root: type[BaseModel] | None = None) -> type[BaseModel] | None:
+    """The pydantic model that owns the field at ``loc`` below ``root`` (default :class:`Study`), for
+    listing valid field names."""
+    model: type[BaseModel] = Study if root is None else root
     for part in loc[:-1]:
         if isinstance(part, int):
             continue

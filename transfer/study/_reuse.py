@@ -19,7 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from transfer.study._config import Study
+from transfer.study._config import Study, learning_identity
 from transfer.study._store import ResultsError, ResultsStore
 from transfer.study._units import CALIBRATED_KINDS, Unit, plan_units
 
@@ -39,12 +39,15 @@ episodes, its run from them and the GP fitted to that run. The target does not d
 
 def unit_identity(study: Study, task: int, kind: str | None = None) -> dict[str, Any]:
     """What decides a unit of ``task`` (of ``kind``; None: any kind): the study's identity without its lists,
-    with the episode length resolved (``robot.episode_length: task`` and the task's own length in periods
+    with the task's learning options (``Study.learning_for``: ``task_learning`` over ``learning``), the
+    episode length resolved (``robot.episode_length: task`` and the task's own length in periods
     compute the same), and without the target for a kind in :data:`SOURCE_ONLY_KINDS` (so a study on
     another target, `parametric` beside `real`, takes those units over)."""
     data = study.identity()
     for key in _LISTED:
         data.pop(key, None)
+    data.pop("task_learning", None)  # the task's own learning options, in place of the study's
+    data["learning"] = learning_identity(study.learning_for(task))
     data["robot"]["episode_length"] = study.episode_length(task)
     if kind in SOURCE_ONLY_KINDS:
         data.pop("target")

@@ -169,24 +169,25 @@ def learner_config(study: Study, task: int | None = None) -> Any:
     from sim.sensors import angle_rate_means, swimmer_state_space
     from transfer.pilco import LearnerConfig
 
-    options = study.learning.learner_options()
+    learning = study.learning if task is None else study.learning_for(task)
+    options = learning.learner_options()
     space = plc_command_space(study.robot.active_flippers)
-    if study.learning.command_phases and "command_phases" not in options["gp_options"]:
+    if learning.command_phases and "command_phases" not in options["gp_options"]:
         options["gp_options"] = {**options["gp_options"],
                                  "command_phases": plc_command_phases(space, study.robot.command_period)}
     states = swimmer_state_space(study.robot.active_flippers)
-    if study.learning.exact_phases and "linear_outputs" not in options["gp_options"]:
+    if learning.exact_phases and "linear_outputs" not in options["gp_options"]:
         options["gp_options"] = {**options["gp_options"], "linear_outputs": plc_phase_advances(
             states, space, study.robot.command_period)}
-    if study.learning.angle_rate_mean:
+    if learning.angle_rate_mean:
         options["gp_options"] = {**options["gp_options"], "linear_mean": angle_rate_means(
-            states, space.dim, study.learning.angle_rate_mean, study.robot.command_period)}
+            states, space.dim, learning.angle_rate_mean, study.robot.command_period)}
     return LearnerConfig(
         horizon=_horizon(study, task),
-        n_bootstrap=study.learning.bootstrap_episodes,
-        bootstrap_hold=study.learning.bootstrap_hold,
-        bootstrap_commands=study.learning.bootstrap_commands,
-        process_noise=study.learning.process_noise_entries(study.robot.active_flippers),
+        n_bootstrap=learning.bootstrap_episodes,
+        bootstrap_hold=learning.bootstrap_hold,
+        bootstrap_commands=learning.bootstrap_commands,
+        process_noise=learning.process_noise_entries(study.robot.active_flippers),
         **options,
     )
 
@@ -203,8 +204,9 @@ def make_learner(robot: Robot, task: Any, study: Study, seed: int, **kwargs: Any
     with ``learning.refine_below``, the task's own, and the shaped one its refined loss."""
     from transfer.pilco import PILCOLearner, SaturatingLoss
 
-    shaped = SaturatingLoss.from_task(study.learning.task_with_loss(task), robot.state_space)
-    if study.learning.refine_below is None:
+    learning = study.learning_for(task.number)
+    shaped = SaturatingLoss.from_task(learning.task_with_loss(task), robot.state_space)
+    if learning.refine_below is None:
         loss, refined = shaped, None
     else:
         loss, refined = SaturatingLoss.from_task(task, robot.state_space), shaped
@@ -613,7 +615,7 @@ def _learning_unit(unit: Unit, study: Study, store: ResultsStore, channel: Any) 
             timing[str(int(rec.iteration))] = time.time() - t0 - rec.fit_seconds - rec.optimise_seconds
             _checkpoint(unit, learner, robot, store, timing, planned)
         if unit.kind in SIM_RUN_KINDS:
-            _hand_over_policy(unit, learner, store, study.learning.sim_policy)
+            _hand_over_policy(unit, learner, store, study.learning_for(unit.task).sim_policy)
         write_episodes(
             folder / "experience.parquet",
             list(learner.experience),
