@@ -185,6 +185,29 @@ def test_ray_gives_the_same_records_as_the_process_pool(full: Path, tmp_path: Pa
 
 
 @pytest.mark.slow
+def test_a_local_ray_cluster_gets_time_to_start_on_a_busy_machine(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ray's own 30 s wait for its GCS server to start fails on a loaded 2-core machine: a local cluster
+    gets ``LOCAL_START_WAIT_S``, an explicit setting in the environment wins, a remote one is left alone."""
+    from transfer._ray import LOCAL_START_WAIT_S, init_ray
+
+    calls: list[dict] = []
+
+    class Recorder:  # stands in for the ray module: records what init is given
+        @staticmethod
+        def init(**kwargs) -> None:
+            calls.append({**kwargs, "wait": os.environ.get("RAY_gcs_server_port_wait_time_s")})
+
+    monkeypatch.setenv("RAY_gcs_server_port_wait_time_s", "0")  # (so the test's end restores the original)
+    monkeypatch.delenv("RAY_gcs_server_port_wait_time_s")
+    init_ray(Recorder, "10.0.0.1:6379", 2)
+    assert calls[-1]["wait"] is None and calls[-1]["num_cpus"] is None
+    init_ray(Recorder, None, 2)
+    assert calls[-1]["wait"] == str(LOCAL_START_WAIT_S) and calls[-1]["num_cpus"] == 2
+    monkeypatch.setenv("RAY_gcs_server_port_wait_time_s", "300")
+    init_ray(Recorder, None, 2)
+    assert calls[-1]["wait"] == "300"
+
+
 def test_single_robot_mode_queues_target_episodes(full: Path, tmp_path: Path) -> None:
     from transfer.report import robot_utilisation
 

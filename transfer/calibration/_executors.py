@@ -13,6 +13,7 @@ from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 from sim.errors import ConfigError
+from transfer._ray import init_ray
 from transfer.calibration._config import ExecutionSection
 from transfer.calibration._problem import CalibrationProblem
 
@@ -83,12 +84,7 @@ class _RayExecutor(Executor):
         self._ray = ray
         self._owns = not ray.is_initialized()
         if self._owns:
-            ray.init(
-                address=address,
-                num_cpus=None if address else workers,
-                include_dashboard=False,
-                log_to_driver=False,
-            )
+            init_ray(ray, address, workers)
         self._problem_ref = ray.put(problem)
 
         @ray.remote(num_cpus=1)

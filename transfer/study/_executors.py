@@ -25,6 +25,7 @@ from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from typing import Any
 
 from sim.errors import ConfigError
+from transfer._ray import init_ray
 
 
 def _exit_with_parent(parent: int, seconds: float = 1.0) -> None:
@@ -170,10 +171,7 @@ class RayExecutor(Executor):
         self._ray = ray
         self._owns = not ray.is_initialized()
         if self._owns:
-            kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
-            if address is None:
-                kwargs["num_cpus"] = workers
-            ray.init(address=address, **kwargs)
+            init_ray(ray, address, workers)
         self._remote = ray.remote(num_cpus=1, max_retries=0)(_call_in_worker)
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> Future:
