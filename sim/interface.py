@@ -16,7 +16,7 @@ from __future__ import annotations
 import abc
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -58,7 +58,10 @@ class StateSpace:
             raise KeyError(f"unknown state entry {name!r}; valid: {', '.join(self.names)}") from None
 
 
-COMMAND_DISTRIBUTIONS = ("uniform", "binary", "grouped_binary")
+CommandDraw = Literal["uniform", "binary", "grouped_binary"]
+"""How random commands can be drawn (:meth:`CommandSpace.sample`), as a type."""
+
+COMMAND_DISTRIBUTIONS: tuple[str, ...] = get_args(CommandDraw)
 """How random commands can be drawn (:meth:`CommandSpace.sample`)."""
 
 

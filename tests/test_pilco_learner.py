@@ -511,6 +511,21 @@ def test_binary_bootstrap_commands_sit_at_the_command_bounds() -> None:
     assert not np.any((uniform.commands == space.low) | (uniform.commands == space.high))
 
 
+def test_a_list_of_bootstrap_draws_cycles_over_the_episodes() -> None:
+    from transfer.pilco import LearnerConfig
+
+    mixed = _learner(seed=5, config=TINY.model_copy(update={"bootstrap_commands": ("uniform", "binary")}))
+    episodes = mixed.bootstrap(3)
+    space = mixed.robot.command_space
+    at_bound = [np.mean((e.commands == space.low) | (e.commands == space.high)) for e in episodes]
+    assert at_bound[1] == 1.0 and at_bound[0] == 0.0 and at_bound[2] == 0.0  # uniform, binary, uniform
+    assert [mixed.config.bootstrap_draw(i) for i in range(3)] == ["uniform", "binary", "uniform"]
+    with pytest.raises(ValueError, match="at least 1 item"):
+        LearnerConfig(bootstrap_commands=())
+    with pytest.raises(ValueError, match="'uniform', 'binary' or 'grouped_binary'"):
+        LearnerConfig(bootstrap_commands=("uniform", "gaussian"))
+
+
 def test_exploration_changes_the_search_but_records_the_expected_loss() -> None:
     explored = _learner(seed=4, config=TINY.model_copy(update={"exploration": -1.0}))
     explored.bootstrap()

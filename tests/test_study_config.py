@@ -324,7 +324,11 @@ def test_bootstrap_commands_option() -> None:
     assert study_from_yaml(binary.to_yaml()) == binary
     grouped = study_from_yaml("learning: {bootstrap_commands: grouped_binary}\n")
     assert learner_config(grouped).bootstrap_commands == "grouped_binary"
-    assert len({plain.hash(), binary.hash(), grouped.hash()}) == 3
+    mixed = study_from_yaml("learning: {bootstrap_commands: [uniform, grouped_binary]}\n")
+    assert learner_config(mixed).bootstrap_commands == ("uniform", "grouped_binary")
+    assert study_from_yaml(mixed.to_yaml()) == mixed
+    assert len({plain.hash(), binary.hash(), grouped.hash(), mixed.hash()}) == 4
+    assert "at least 1 item" in _error("learning:\n  bootstrap_commands: []\n")
     msg = _error("learning:\n  bootstrap_commands: gaussian\n")
     assert "bad.yaml:2" in msg and "bootstrap_commands" in msg
     assert "'uniform', 'binary' or 'grouped_binary'" in msg

@@ -11,7 +11,13 @@ Public surface:
 - :class:`PILCOLearner`, :class:`LearnerConfig`, :class:`IterationRecord`: the episodic learner.
 """
 
-from transfer.pilco._learner import IterationRecord, LearnerConfig, PILCOLearner, check_disturbance_std
+from transfer.pilco._learner import (
+    BootstrapCommands,
+    IterationRecord,
+    LearnerConfig,
+    PILCOLearner,
+    check_disturbance_std,
+)
 from transfer.pilco._loss import SaturatingLoss
 from transfer.pilco._optimise import OptimiseResult, optimise_policy
 from transfer.pilco._policy import BasePolicy, LinearPolicy, RBFLinearPolicy, RBFPolicy
@@ -20,6 +26,7 @@ from transfer.pilco._squash import squash, squash_moments
 
 __all__ = [
     "BasePolicy",
+    "BootstrapCommands",
     "IterationRecord",
     "LearnerConfig",
     "LinearPolicy",

@@ -23,14 +23,14 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from sim.errors import ConfigError, DataError
-from sim.interface import Episode, Robot, as_episodes, random_policy, run_episode
+from sim.interface import CommandDraw, Episode, Robot, as_episodes, random_policy, run_episode
 from transfer.pilco._loss import SaturatingLoss
 from transfer.pilco._optimise import OptimiseResult, optimise_policy
 from transfer.pilco._policy import (
@@ -62,6 +62,11 @@ def check_disturbance_std(value: dict[str, float]) -> dict[str, float]:
     return value
 
 
+BootstrapCommands = CommandDraw | Annotated[tuple[CommandDraw, ...], Field(min_length=1)]
+"""How bootstrap episodes draw their random commands: one draw for all, or a non-empty list cycled over the
+episodes (:meth:`LearnerConfig.bootstrap_draw`)."""
+
+
 class LearnerConfig(BaseModel):
     """Settings of a :class:`PILCOLearner` (defaults follow pilcoV0.9 / the paper where they say).
 
@@ -76,11 +81,18 @@ class LearnerConfig(BaseModel):
         1, ge=1, description="control periods each random bootstrap command is held for "
         "(sim.interface.random_policy): 1 is pilcoV0.9's fresh command every period; longer holds reach the "
         "states that need a command kept up (temporally correlated exploration)")
-    bootstrap_commands: Literal["uniform", "binary", "grouped_binary"] = Field(
+    bootstrap_commands: BootstrapCommands = Field(
         "uniform", description="how each random bootstrap command is drawn (sim.interface.CommandSpace."
         "sample): uniform within the bounds (pilcoV0.9, the paper), binary, every entry at one of its "
         "bounds (a random binary excitation), or grouped_binary, binary with the entries of each of the "
-        "robot's CommandSpace.binary_groups at the same side together")
+        "robot's CommandSpace.binary_groups at the same side together; a list cycles over a bootstrap's "
+        "episodes (episode i of a bootstrap() call draws as entry i mod its length), so one bootstrap "
+        "holds episodes of each kind")
+
+    def bootstrap_draw(self, episode: int) -> str:
+        """How episode ``episode`` (0-based, within a bootstrap) draws its random commands."""
+        draws = self.bootstrap_commands
+        return draws if isinstance(draws, str) else draws[episode % len(draws)]
     policy: Literal["rbf", "rbf_linear", "linear"] = Field(
         "rbf", description="policy family for the random initial policy (rbf_linear: an RBF network plus a "
         "linear feedback, which starts at zero)")
@@ -471,8 +483,8 @@ class PILCOLearner:
 
     def bootstrap(self, n_episodes: int | None = None) -> list[Episode]:
         """Run random-command episodes (``sim.interface.random_policy``, each command held for
-        ``config.bootstrap_hold`` periods, drawn as ``config.bootstrap_commands``) and add them to the
-        experience.
+        ``config.bootstrap_hold`` periods, episode ``i`` drawn as ``config.bootstrap_draw(i)``) and add them
+        to the experience.
 
         Args:
             n_episodes: how many; None means ``config.n_bootstrap``.
@@ -485,7 +497,7 @@ class PILCOLearner:
         for i in range(n):
             seed = self._episode_seed()
             pol = random_policy(self.robot.command_space, self._rng["robot"], hold=self.config.bootstrap_hold,
-                                distribution=self.config.bootstrap_commands)
+                                distribution=self.config.bootstrap_draw(i))
             ep = run_episode(self.robot, pol, self.config.horizon, seed=seed,
                              metadata={"kind": "bootstrap", "index": i})
             ep.check_finite(len(self.experience))

@@ -66,6 +66,7 @@ from sim.robots import DEFAULT_TARGET_PROFILE, TARGET_PROFILES
 from sim.sensors import BODY_STATE, encoder_name, phase_name
 from sim.tasks import TASKS, get_task
 from transfer.calibration._config import CalibrationConfig
+from transfer.pilco import BootstrapCommands
 
 Experience = Literal[
     "REAL-RAND", "SIM-RAND", "SIM-ALL", "MIXED-ALL", "SIM-CAL-RAND", "SIM-CAL-ALL", "MIXED-CAL-ALL"
@@ -347,13 +348,14 @@ class LearningOptions(BaseModel):
         "paper's fresh random command every period; longer holds explore manoeuvres a command must be kept "
         "up for (a full roll), which commands changing every period average out"
     )
-    bootstrap_commands: Literal["uniform", "binary", "grouped_binary"] = Field(
+    bootstrap_commands: BootstrapCommands = Field(
         "uniform", description="how each random bootstrap command is drawn: uniform within the bounds (the "
         "paper's); binary, every entry at its lower or upper bound (a random binary excitation: the full "
         "amplitude, frequency and offset a manoeuvre needs are at the bounds, which a uniform draw seldom "
         "reaches in several entries at once); or grouped_binary, binary with each flipper's amplitude and "
         "frequency at the same bound together (the robot's command groups: a flipper pushes only with both "
-        "up)"
+        "up); a list cycles over the bootstrap episodes, e.g. [uniform, grouped_binary]: episodes 1, 3, 5 "
+        "uniform, 2, 4 grouped binary"
     )
     target_iterations: int = Field(10, gt=0, le=1000, description="learning iterations N on the target robot")
     sim_iterations: int = Field(
