@@ -89,10 +89,6 @@ class LearnerConfig(BaseModel):
         "episodes (episode i of a bootstrap() call draws as entry i mod its length), so one bootstrap "
         "holds episodes of each kind")
 
-    def bootstrap_draw(self, episode: int) -> str:
-        """How episode ``episode`` (0-based, within a bootstrap) draws its random commands."""
-        draws = self.bootstrap_commands
-        return draws if isinstance(draws, str) else draws[episode % len(draws)]
     policy: Literal["rbf", "rbf_linear", "linear"] = Field(
         "rbf", description="policy family for the random initial policy (rbf_linear: an RBF network plus a "
         "linear feedback, which starts at zero)")
@@ -203,6 +199,11 @@ class LearnerConfig(BaseModel):
         0.0, ge=0, description="standard deviation (state units) added to every entry of the start-state "
         "distribution the policy search propagates, so the search sees more spread than the robot's reset "
         "(pilcoV0.9's cart-pole starts its predictions from S0 = 0.1^2 I); 0: none")
+
+    def bootstrap_draw(self, episode: int) -> str:
+        """How episode ``episode`` (0-based, within a bootstrap) draws its random commands."""
+        draws = self.bootstrap_commands
+        return draws if isinstance(draws, str) else draws[episode % len(draws)]
 
 
 @dataclass
