@@ -164,6 +164,118 @@ def test_a_killed_calibration_resumes_to_the_uninterrupted_best(short_logs: Path
     assert resumed.summary["best_trial"] == whole.summary["best_trial"]
 
 
+QUADRATIC = """
+import sys, time
+from transfer.calibration._config import SearchSection
+from transfer.calibration._search import run_search
+
+
+class Problem:  # what the search reads of a CalibrationProblem: six parameters, the source inside
+    names = ("a", "b", "c", "d", "e", "f")
+    low, high = (0.1,) * 6, (2.0,) * 6
+    log = (False, True, False, True, False, False)
+
+    def start(self):
+        return {n: 0.33 + 0.1 * i for i, n in enumerate(self.names)}
+
+
+def evaluate(settings):
+    time.sleep(0.002 * len(settings))
+    return [sum((v - 0.7 - 0.05 * i) ** 2 for i, v in enumerate(s.values())) for s in settings]
+
+
+search = SearchSection(sampler=sys.argv[2], trials=int(sys.argv[3]), batch_size=4, seed=0)
+run_search(Problem(), search, sys.argv[1], evaluate)
+"""
+"""A search whose score costs nothing: its time goes to asking and telling, where a kill is most likely to
+land (the store's transactions)."""
+
+
+def _told(storage: str) -> list[tuple[str, dict, float | None, dict]]:
+    from transfer.calibration._search import finished_trials
+
+    study = optuna.load_study(study_name="calibration", storage=storage)
+    return [(t.state.name, t.params, t.value, t.user_attrs) for t in finished_trials(study)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sampler", ["cmaes", "tpe"])
+def test_killed_at_any_moment_the_search_resumes_to_the_same_trials(sampler: str, tmp_path: Path) -> None:
+    """SIGKILLs at seeded random moments, so inside ask and tell too: a trial half-written by a kill used to
+    shift the later trial numbers, which seed CMA-ES's draws (11 of 28 resumed searches parted from the
+    uninterrupted one before proposals were stored whole; one crashed on a trial without its position)."""
+    import random
+
+    script = tmp_path / "search.py"
+    script.write_text(QUADRATIC)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+    def start(db: str) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, str(script), db, sampler, "40"], env=env, cwd=ROOT)
+
+    whole = f"sqlite:///{tmp_path / 'whole.db'}"
+    t0 = time.monotonic()
+    assert start(whole).wait() == 0
+    seconds = time.monotonic() - t0
+    cut = f"sqlite:///{tmp_path / 'cut.db'}"
+    rng = random.Random(sampler)
+    for _ in range(5):
+        proc = start(cut)
+        time.sleep(rng.uniform(0.5, seconds))
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert start(cut).wait() == 0
+    assert _told(cut) == _told(whole)
+
+
+def test_a_kill_between_a_batchs_stored_proposals_resumes_with_the_same_trials(
+    short_logs: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    config, problem = _problem(short_logs, SMALL.replace("search: {", "search: {sampler: cmaes, "))
+    whole = f"sqlite:///{tmp_path / 'whole.db'}"
+    run_search(problem, config.search, whole, Executor(problem))
+    add_trial = optuna.Study.add_trial
+    calls = {"n": 0}
+
+    def dies_at_the_seventh(study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
+        if not isinstance(study._storage, optuna.storages.InMemoryStorage):  # the store, not the copy
+            calls["n"] += 1
+            if calls["n"] == 7:  # the second batch's third proposal
+                raise KeyboardInterrupt
+        add_trial(study, trial)
+
+    cut = f"sqlite:///{tmp_path / 'cut.db'}"
+    with monkeypatch.context() as m:
+        m.setattr(optuna.Study, "add_trial", dies_at_the_seventh)
+        with pytest.raises(KeyboardInterrupt):
+            run_search(problem, config.search, cut, Executor(problem))
+    states = [s for _, s, _ in _params(cut)]
+    assert states == ["COMPLETE"] * 4 + ["RUNNING"] * 2  # whole trials only: none half-written
+    run_search(problem, config.search, cut, Executor(problem))
+    assert _params(cut) == _params(whole)
+
+
+def test_a_search_killed_inside_an_ask_by_an_older_version_resumes(short_logs: Path, tmp_path: Path) -> None:
+    """Searches before proposals were stored whole could leave a trial without some of its parameters or
+    its marks: such a store still resumes and completes its budget (its later draws differ from an
+    uninterrupted run's: the broken trial took a number)."""
+    config, problem = _problem(short_logs)
+    storage = f"sqlite:///{tmp_path / 'old.db'}"
+    run_search(problem, config.search.model_copy(update={"trials": 4}), storage, Executor(problem))
+    study = optuna.load_study(study_name="calibration", storage=storage)
+    space = {n: optuna.distributions.FloatDistribution(lo, hi) for n, lo, hi in
+             zip(problem.names, problem.low, problem.high, strict=True)}
+    half = study.ask({problem.names[0]: space[problem.names[0]]})  # killed after one parameter of two
+    assert half.number == 4
+    unmarked = study.ask(space)  # all its parameters, none of its marks
+    unmarked.set_user_attr("batch_start", 4)  # killed between two marks
+    outcome = run_search(problem, config.search.model_copy(update={"trials": 12}), storage, Executor(problem))
+    trials = outcome.study.trials
+    assert [t.state.name for t in trials].count("COMPLETE") == 12
+    assert trials[4].state.name == "FAIL" and trials[4].user_attrs["broken"]
+    assert trials[5].state.name == "COMPLETE" and trials[5].user_attrs["position"] == 0
+
+
 def test_results_do_not_depend_on_the_workers_and_patience_stops(short_logs: Path, tmp_path: Path) -> None:
     config, problem = _problem(short_logs, SMALL.replace("trials: 16", "trials: 8"))
     serial = f"sqlite:///{tmp_path / 'serial.db'}"

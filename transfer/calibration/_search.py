@@ -7,6 +7,9 @@ in any order) and told to the study in proposal order only when all of it is don
 trials is a function of the config and the logs only, not of the number of workers or of interruptions: a
 killed calibration leaves its unfinished batch in the storage as RUNNING trials with their parameters,
 and the resumed run evaluates those same parameters first, then goes on as the uninterrupted run would.
+Each proposal is asked on an in-memory copy of the study and stored whole, in one transaction (parameters,
+marks and the sampler's state): CMA-ES seeds a draw with the trial's number, so a trial half-written by a
+kill would shift the numbers, and with them the draws, of everything after it.
 
 Where the search starts. The source's own values are trial 0 with either sampler. CMA-ES's first
 generation is centred on them too (``search.start: source``, :func:`cma_start`), or on the ranges' middle
@@ -160,39 +163,21 @@ def run_search(
     inside = all(
         lo <= start[n] <= hi for n, lo, hi in zip(problem.names, problem.low, problem.high, strict=True)
     )
-    if not study.trials and inside:
-        study.enqueue_trial(start, user_attrs={"role": "source"})  # the uncalibrated source, trial 0
     evaluated, seconds, stopped = 0, 0.0, "budget"
     while True:
+        for _ in study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
+            study.ask(space)  # (searches before atomic asks) the source was enqueued, then the run killed
         done = finished_trials(study)
         running = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
         if progress is not None:
             progress(len(done), search.trials, _best(done))
         broken = [t for t in running if set(t.params) != set(problem.names)]
-        for t in broken:  # killed inside ask(): its parameters were never all drawn; ask that position again
+        for t in broken:  # (searches before atomic asks) killed inside ask(): ask that position again
             study._storage.set_trial_user_attr(t._trial_id, "broken", True)
             study.tell(t.number, state=TrialState.FAIL)
         running = [t for t in running if t not in broken]
         if running:  # an interrupted batch: its own start, size and positions
-            marked = [t for t in running if "batch_start" in t.user_attrs]
-            # no trial of a batch is told before all of it has been asked: one asked but not yet marked
-            # when the run was killed belongs to the batch that starts at the finished trials
-            first = marked[0].user_attrs["batch_start"] if marked else len(done)
-            size = (
-                marked[0].user_attrs["batch_size"]
-                if marked
-                else min(search.batch_size, search.trials - first)
-            )
-            members = [
-                t for t in study.get_trials(deepcopy=False) if t.user_attrs.get("batch_start") == first
-            ]
-            taken = {t.user_attrs["position"] for t in members}
-            for t in running:
-                if "batch_start" not in t.user_attrs:
-                    position = max(taken, default=-1) + 1
-                    for key, value in (("batch_start", first), ("batch_size", size), ("position", position)):
-                        study._storage.set_trial_user_attr(t._trial_id, key, value)
-                    taken.add(position)
+            first, size, taken = _interrupted_batch(study, running, len(done), search)
         else:
             if len(done) >= search.trials:
                 break
@@ -201,14 +186,10 @@ def run_search(
                 break
             first, size, taken = len(done), min(search.batch_size, search.trials - len(done)), set()
         batch = [(t.number, dict(t.params)) for t in running]
-        for position in range(size):
-            if position in taken:
-                continue
-            study.sampler = _sampler(search, _batch_seed(search.seed, first, position), x0)
-            trial = study.ask(space)
-            for key, value in (("batch_start", first), ("batch_size", size), ("position", position)):
-                trial.set_user_attr(key, value)
-            batch.append((trial.number, dict(trial.params)))
+        missing = [p for p in range(size) if p not in taken]
+        if missing:
+            source = start if inside and not study.get_trials(deepcopy=False) else None
+            batch += _propose(study, space, search, x0, first, size, missing, source)
         batch.sort()
         t0 = time.perf_counter()
         values = evaluate([{n: params[n] for n in problem.names} for _, params in batch])
@@ -220,6 +201,77 @@ def run_search(
                 study.tell(number, state=TrialState.FAIL)
         evaluated += len(batch)
     return SearchOutcome(study, evaluated, seconds, stopped)
+
+
+def _interrupted_batch(
+    study: optuna.Study, running: Sequence[optuna.trial.FrozenTrial], finished: int, search: SearchSection
+) -> tuple[int, int, set[int]]:
+    """The start, size and taken positions of the batch a kill interrupted (``running``: its asked, untold
+    trials). A trial that lacks its marks (asked one attribute at a time, by searches before atomic asks)
+    gets the next free position of the batch that starts at the ``finished`` trials."""
+    keys = ("batch_start", "batch_size", "position")
+    marked = [t for t in running if all(k in t.user_attrs for k in keys)]
+    first = marked[0].user_attrs["batch_start"] if marked else finished
+    size = marked[0].user_attrs["batch_size"] if marked else min(search.batch_size, search.trials - first)
+    members = [
+        t for t in study.get_trials(deepcopy=False)
+        if t.user_attrs.get("batch_start") == first and "position" in t.user_attrs
+    ]
+    taken = {t.user_attrs["position"] for t in members}
+    for t in running:
+        if t not in marked:
+            position = max(taken, default=-1) + 1
+            for key, value in (("batch_start", first), ("batch_size", size), ("position", position)):
+                study._storage.set_trial_user_attr(t._trial_id, key, value)
+            taken.add(position)
+    return first, size, taken
+
+
+def _propose(
+    study: optuna.Study,
+    space: Mapping[str, FloatDistribution],
+    search: SearchSection,
+    x0: Mapping[str, float] | None,
+    first: int,
+    size: int,
+    positions: Sequence[int],
+    source: Mapping[str, float] | None,
+) -> list[tuple[int, dict[str, float]]]:
+    """Ask the batch's ``positions`` and store each as one RUNNING trial, marks and sampler state included,
+    in one transaction; with ``source`` (the first batch of a search), position 0 is the source's values.
+
+    The sampler asks on an in-memory copy of the study, so a kill can only leave whole trials behind:
+    CMA-ES seeds each draw with the trial's number, and a trial half-written by a kill (then failed and
+    asked again) would shift every later number and with them the draws (a resumed search would have
+    parted from the uninterrupted one)."""
+    scratch = optuna.create_study(direction="minimize", storage=optuna.storages.InMemoryStorage())
+    scratch.add_trials(study.get_trials(deepcopy=False))
+    proposed = []
+    for position in positions:
+        marks = {"batch_start": first, "batch_size": size, "position": position}
+        if position == 0 and source is not None:  # the uncalibrated source, trial 0
+            params, system = dict(source), {"fixed_params": dict(source)}
+            marks = {"role": "source", **marks}
+        else:
+            scratch.sampler = _sampler(search, _batch_seed(search.seed, first, position), x0)
+            asked = scratch.ask(dict(space))
+            frozen = scratch._storage.get_trial(asked._trial_id)
+            params, system = dict(frozen.params), dict(frozen.system_attrs)
+        trial = optuna.trial.create_trial(
+            state=TrialState.RUNNING, params=params, distributions=dict(space), user_attrs=marks,
+            system_attrs=system,
+        )
+        if position == 0 and source is not None:
+            scratch.add_trial(trial)
+        else:  # the asked trial in the copy gets its marks, as the stored one has them
+            for key, value in marks.items():
+                scratch._storage.set_trial_user_attr(asked._trial_id, key, value)
+        study.add_trial(trial)
+        number = len(study.get_trials(deepcopy=False)) - 1
+        if number != len(scratch.get_trials(deepcopy=False)) - 1:  # pragma: no cover - another writer
+            raise RuntimeError(f"calibration storage changed while a batch was proposed (trial {number})")
+        proposed.append((number, params))
+    return proposed
 
 
 def _best(trials: Sequence[optuna.trial.FrozenTrial]) -> float:
