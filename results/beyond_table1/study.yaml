@@ -22,6 +22,7 @@ setups:
 - REAL-RAND/SIM-CAL-FROM-REAL/GP-SIM-CAL-PRIOR
 seeds:
 - 4
+- 5
 - 7
 - 8
 robot:
@@ -151,3 +152,4 @@ calibration:
     executor: process
     workers: 1
     address: null
+task_learning: {}
