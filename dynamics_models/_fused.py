@@ -26,7 +26,8 @@ faster than torch on that CPU (``docs/speed.md``).
 **The default is never the slower path.** So the first use on a machine
 times one exact moment-matching step with its gradient (the swimmer's sizes, ``n`` = 200, at the process's
 torch thread count) both ways and keeps the faster, recording the figures next to the library
-(``<library>.choice.json``, one entry per thread count); later processes read the decision.
+(``<library>.choice.json``, one entry per thread count); later processes read the decision, and
+processes that start together wait for the one that measures (a lock), so a machine takes one decision.
 ``SWIMGAIT_FUSED=1`` forces the kernel, ``0`` the torch path. Pairs are shared among OpenMP threads:
 loaded into a torch process the library binds to torch's own ``libgomp.so.1``, so it uses torch's thread
 pool and ``torch.set_num_threads`` (a second pool would compete with torch's spinning workers).
@@ -402,25 +403,38 @@ def choose(k: Kernel, *, remeasure: bool = False) -> dict:
     Returns:
         ``{"use_fused", "fused_ms", "torch_ms", "threads", "cpu", "vector_width", "sizes"}``.
     """
+    import fcntl
     import json
 
     threads = torch.get_num_threads()
     record = k.path.with_suffix(".choice.json")
-    try:
-        known = json.loads(record.read_text()) if record.exists() else {}
-    except ValueError:
-        known = {}
+
+    def recorded() -> dict:
+        try:
+            return json.loads(record.read_text()) if record.exists() else {}
+        except ValueError:
+            return {}
+
+    known = recorded()
     if str(threads) in known and not remeasure:
         return known[str(threads)]
-    fused_ms, torch_ms = (1e3 * t for t in _time_paths(k))
-    entry = {"use_fused": fused_ms <= torch_ms, "fused_ms": round(fused_ms, 3),
-             "torch_ms": round(torch_ms, 3), "threads": threads, "cpu": _cpu_name(),
-             "vector_width": k.vector_width,
-             "sizes": "exact GP, n = 200, E = 9 outputs, D = 20 inputs"}
-    known[str(threads)] = entry
-    tmp = record.with_suffix(f".{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(known, indent=1))
-    os.replace(tmp, record)
+    # One process measures; the others wait and read its decision. Without the lock, study workers that
+    # start together each timed the paths, and where the two are close they could choose differently (the
+    # paths agree to round-off, not bit for bit, so one study's records would depend on a timing race).
+    with open(record.with_suffix(".choice.lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        known = recorded()
+        if str(threads) in known and not remeasure:
+            return known[str(threads)]
+        fused_ms, torch_ms = (1e3 * t for t in _time_paths(k))
+        entry = {"use_fused": fused_ms <= torch_ms, "fused_ms": round(fused_ms, 3),
+                 "torch_ms": round(torch_ms, 3), "threads": threads, "cpu": _cpu_name(),
+                 "vector_width": k.vector_width,
+                 "sizes": "exact GP, n = 200, E = 9 outputs, D = 20 inputs"}
+        known[str(threads)] = entry
+        tmp = record.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(known, indent=1))
+        os.replace(tmp, record)
     log.info("fused kernel %.1f ms, torch path %.1f ms per step here: using %s", fused_ms, torch_ms,
              "the kernel" if entry["use_fused"] else "torch")
     return entry

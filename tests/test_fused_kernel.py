@@ -9,6 +9,7 @@ widest supported input.
 from __future__ import annotations
 
 import sys
+import time
 
 import pytest
 import torch
@@ -493,3 +494,30 @@ def test_the_default_is_the_faster_path_measured_once_and_recorded(tmp_path, mon
     assert "the torch path is faster than the fused kernel on this CPU" in caplog.text
     monkeypatch.setenv("SWIMGAIT_FUSED", "1")  # forcing the kernel skips the choice
     assert chosen_after(2e-3, 1e-3) is k
+
+
+def test_processes_that_choose_at_once_take_one_decision(tmp_path, monkeypatch):
+    """Study workers start together: one measures and the others read its decision, even where their
+    own timings would have chosen the other path (the paths agree to round-off, not bit for bit)."""
+    import threading
+
+    host = _fused.built_kernel()
+    if host is None:
+        pytest.skip("no C compiler: the fused kernel cannot be built here")
+    k = _copy_of(host, tmp_path)
+    calls = []
+
+    def timings(*args, **kwargs):  # each caller would see the other path as faster than the last did
+        calls.append(threading.get_ident())
+        time.sleep(0.3)  # long enough for the other callers to arrive and wait
+        return (1e-3, 2e-3) if len(calls) % 2 else (2e-3, 1e-3)
+
+    monkeypatch.setattr(_fused, "_time_paths", timings)
+    chosen = []
+    workers = [threading.Thread(target=lambda: chosen.append(_fused.choose(k))) for _ in range(3)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    assert len(calls) == 1 and len(chosen) == 3
+    assert all(c == chosen[0] for c in chosen) and chosen[0]["use_fused"]
