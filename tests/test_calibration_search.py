@@ -191,6 +191,14 @@ run_search(Problem(), search, sys.argv[1], evaluate)
 land (the store's transactions)."""
 
 
+def _stored_trials(db: Path) -> int:
+    try:  # read-only, so that polling never creates the tables the search is creating
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=0.1) as con:
+            return int(con.execute("select count(*) from trials").fetchone()[0])
+    except sqlite3.Error:
+        return 0
+
+
 def _told(storage: str) -> list[tuple[str, dict, float | None, dict]]:
     from transfer.calibration._search import finished_trials
 
@@ -213,15 +221,25 @@ def test_killed_at_any_moment_the_search_resumes_to_the_same_trials(sampler: str
     def start(db: str) -> subprocess.Popen:
         return subprocess.Popen([sys.executable, str(script), db, sampler, "40"], env=env, cwd=ROOT)
 
-    whole = f"sqlite:///{tmp_path / 'whole.db'}"
+    def searching(db: Path, proc: subprocess.Popen) -> float:
+        """Wait until the search has stored a trial (past the store's creation, which is not what is
+        tested); the time it took."""
+        t0 = time.monotonic()
+        while proc.poll() is None and _stored_trials(db) == 0:
+            time.sleep(0.01)
+        return time.monotonic() - t0
+
+    proc = start(f"sqlite:///{tmp_path / 'whole.db'}")
+    searching(tmp_path / "whole.db", proc)
     t0 = time.monotonic()
-    assert start(whole).wait() == 0
-    seconds = time.monotonic() - t0
-    cut = f"sqlite:///{tmp_path / 'cut.db'}"
+    assert proc.wait() == 0
+    seconds = time.monotonic() - t0  # the search itself
+    whole, cut = f"sqlite:///{tmp_path / 'whole.db'}", f"sqlite:///{tmp_path / 'cut.db'}"
     rng = random.Random(sampler)
     for _ in range(5):
         proc = start(cut)
-        time.sleep(rng.uniform(0.5, seconds))
+        searching(tmp_path / "cut.db", proc)
+        time.sleep(rng.uniform(0.0, seconds))
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
     assert start(cut).wait() == 0
