@@ -249,7 +249,8 @@ def _propose(
     proposed = []
     for position in positions:
         marks = {"batch_start": first, "batch_size": size, "position": position}
-        if position == 0 and source is not None:  # the uncalibrated source, trial 0
+        is_source = position == 0 and source is not None
+        if is_source:  # the uncalibrated source, trial 0
             params, system = dict(source), {"fixed_params": dict(source)}
             marks = {"role": "source", **marks}
         else:
@@ -261,7 +262,7 @@ def _propose(
             state=TrialState.RUNNING, params=params, distributions=dict(space), user_attrs=marks,
             system_attrs=system,
         )
-        if position == 0 and source is not None:
+        if is_source:
             scratch.add_trial(trial)
         else:  # the asked trial in the copy gets its marks, as the stored one has them
             for key, value in marks.items():
