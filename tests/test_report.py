@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from transfer.report import PAPER_TABLE1, bootstrap_ci, probability_of_improvement, table1
+from transfer.report import PAPER_TABLE1, bootstrap_ci, calibration_effect, probability_of_improvement, table1
 
 TR = "REAL-RAND/RAND"
 SIM = "SIM-RAND/RAND"
@@ -108,6 +108,35 @@ def test_probability_of_improvement_is_paired() -> None:
     # b vs a per (task, seed): 2>1 loss, 4<5 win, 3=3 tie, 9>3 loss -> (0 + 1 + 0.5 + 0) / 4
     assert out.loc["b", "p_improve"] == pytest.approx(0.375)
     assert out.loc["b", "n_pairs"] == 4
+
+
+def test_each_calibrated_setup_is_paired_with_its_uncalibrated_twin(tmp_path: Path) -> None:
+    cal, twin = "MIXED-CAL-ALL/SIM-CAL-FROM-REAL", "MIXED-ALL/SIM-FROM-REAL"
+    prior_cal = "REAL-RAND/SIM-CAL-FROM-REAL/GP-SIM-CAL-PRIOR"  # its twin is not in the study: no row
+    keys = [(t, s) for t in (1, 3) for s in (0, 1, 2)]
+    cal_scores = [9.0, 8.0, 7.0, 10.0, 6.0, 5.0]
+    twin_scores = [10.0, 8.0, 9.0, 9.0, 8.0, 9.0]  # per pair: -1, tie, -2, +1, -2, -4
+    columns = ((TR, [12.0] * 6), (twin, twin_scores), (cal, cal_scores), (prior_cal, [1.0] * 6))
+    rows = [{"setup": name, "task": t, "seed": s, "score": v}
+            for name, scores in columns for (t, s), v in zip(keys, scores, strict=True)]
+    out = calibration_effect(pd.DataFrame(rows), n_boot=200)
+    assert list(out["setup"]) == [cal] and list(out["twin"]) == [twin]
+    r = out.iloc[0]
+    assert r["diff"] == pytest.approx(-8.0 / 6) and r["n_pairs"] == 6
+    assert r["p_lower"] == pytest.approx(4.5 / 6)  # four lower, one tie
+    assert r["diff_lo"] <= r["diff"] <= r["diff_hi"] and r["diff_hi"] < 0.5
+    # in Table I: its own section and file, absent where no calibrated setup has its twin
+    records = pd.DataFrame([{"kind": "target", "setup": x["setup"], "task": x["task"], "seed": x["seed"],
+                             "iteration": k, "episode_loss": x["score"]} for x in rows for k in (1, 2)])
+    tab = table1(records, n_boot=200)
+    assert tab.calibration.iloc[0]["diff"] == pytest.approx(-8.0 / 6)
+    md = tab.to_markdown()
+    assert "## What calibration changes" in md
+    assert f"| {cal} | {twin} | -1.33 [" in md
+    assert "calibration" in tab.write(tmp_path)
+    plain = table1(_records(), n_boot=100)
+    assert plain.calibration.empty and "What calibration changes" not in plain.to_markdown()
+    assert "calibration" not in plain.write(tmp_path / "plain")
 
 
 def test_bootstrap_ci() -> None:

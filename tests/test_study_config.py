@@ -143,6 +143,25 @@ def test_unknown_setup_lists_valid_values() -> None:
     assert "1..6" in msg
 
 
+def test_a_calibrated_setups_twin_reads_the_source_simulator_where_it_reads_the_calibrated_one() -> None:
+    from transfer.study import Setup
+
+    twins = {
+        "SIM-CAL-RAND/RAND": "SIM-RAND/RAND",
+        "REAL-RAND/SIM-CAL-FROM-SIM": "REAL-RAND/SIM-FROM-SIM",
+        "SIM-CAL-ALL/SIM-CAL-FROM-SIM": "SIM-ALL/SIM-FROM-SIM",
+        "MIXED-CAL-ALL/SIM-CAL-FROM-REAL": "MIXED-ALL/SIM-FROM-REAL",
+        "REAL-RAND/RAND/GP-SIM-CAL-PRIOR": "REAL-RAND/RAND/GP-SIM-PRIOR",
+        "REAL-RAND/SIM-CAL-FROM-REAL/GP-SIM-PRIOR": "REAL-RAND/SIM-FROM-REAL/GP-SIM-PRIOR",
+    }
+    for name, twin in twins.items():
+        setup = Setup.model_validate(name)
+        assert setup.twin.name == twin and not setup.twin.calibrated
+        # the twin reads the source simulator's units wherever the setup reads the calibrated one's
+        assert len(setup.twin.needs) == len(setup.needs)
+    assert Setup.model_validate("MIXED-ALL/SIM-FROM-REAL").twin is None
+
+
 def test_unknown_task_lists_valid_tasks() -> None:
     msg = _error("name: x\ntasks: [1, barrel_roll]\n")
     assert "bad.yaml:2" in msg and "barrel_roll" in msg and "u_turn" in msg

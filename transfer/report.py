@@ -18,6 +18,9 @@ How the numbers are made (the paper ran one seed; this reports every seed):
    at which the setup's curve, averaged over seeds, is at or below tabula rasa's at its last iteration,
    with a bootstrap interval over seeds, and the target episodes run by then
    (:func:`iterations_to_baseline_final`).
+8. What calibration changes: each calibrated setup against its uncalibrated twin (``Setup.twin``: the
+   source simulator in place of the calibrated one), as in 5 and 6 but with the twin as the baseline
+   (:func:`calibration_effect`), where the study has both.
 
 Rows: the paper's setups first (in the study's order), then the setups beyond the paper
 (``transfer.study._config``: calibrated simulators, prior means).
@@ -41,7 +44,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from transfer.study._config import PAPER_SETUPS, TABULA_RASA
+from transfer.study._config import PAPER_SETUPS, TABULA_RASA, Setup
 from transfer.study._store import ResultsStore, write_parquet, write_text
 
 PAPER_TABLE1: dict[tuple[str, str], dict[str, float]] = {
@@ -87,6 +90,8 @@ class Table1:
         tasks: the tasks averaged over.
         episode_length: control periods per episode of the study (``None``: not known; a tuple: each
             task's own, in the order of ``tasks``).
+        calibration: :func:`calibration_effect` (each calibrated setup against its uncalibrated twin; empty
+            or ``None`` when the study has no such pair).
     """
 
     summary: pd.DataFrame
@@ -95,6 +100,7 @@ class Table1:
     confidence: float
     tasks: tuple[int, ...]
     episode_length: int | tuple[int, ...] | None = None
+    calibration: pd.DataFrame | None = None
 
     def paper_differences(self) -> list[str]:
         """How this study's protocol differs from the paper's Table I (empty: the paper's columns compare)."""
@@ -167,6 +173,7 @@ class Table1:
             rows.append(row)
         lines += _md_table(head, rows)
         lines += self._reach_markdown()
+        lines += self._calibration_markdown()
         lines += ["", "## Per seed (task-averaged curve of each seed)", ""]
         seed_rows = [
             [r.setup, str(r.seed)] + [_num(getattr(r, s)) for s in STATS]
@@ -203,8 +210,31 @@ class Table1:
             *_md_table(["setup", "iterations", "target episodes"], rows),
         ]
 
+    def _calibration_markdown(self) -> list[str]:
+        """The section on each calibrated setup against its uncalibrated twin (empty without a pair)."""
+        if self.calibration is None or self.calibration.empty:
+            return []
+        pct = int(round(self.confidence * 100))
+        rows = [
+            [str(r.setup), str(r.twin), _with_ci(r.diff, r.diff_lo, r.diff_hi),
+             _with_ci(r.p_lower, r.p_lower_lo, r.p_lower_hi), str(int(r.n_pairs))]
+            for r in self.calibration.itertuples(index=False)
+        ]
+        return [
+            "",
+            "## What calibration changes: each calibrated setup against its uncalibrated twin",
+            "",
+            "The twin is the same setup with the source simulator in place of the calibrated one. Minus the "
+            "twin: the mean over (task, seed) pairs of the setup's mean loss minus the twin's (negative: "
+            f"calibration lowered the loss), [{pct}% bootstrap CI over pairs]; P(below the twin): the "
+            "fraction of pairs where it is lower (ties count one half).",
+            "",
+            *_md_table(["setup", "uncalibrated twin", "minus the twin", "P(below the twin)", "pairs"], rows),
+        ]
+
     def write(self, folder: str | Path) -> dict[str, Path]:
-        """Write ``table1.md``, ``table1.csv``, ``table1_per_seed.csv`` and ``curves.csv`` into ``folder``.
+        """Write ``table1.md``, ``table1.csv``, ``table1_per_seed.csv`` and ``curves.csv`` into ``folder``
+        (and ``table1_calibration.csv`` where the study has calibrated setups beside their twins).
 
         Returns:
             Name → path of each file written.
@@ -220,6 +250,9 @@ class Table1:
         write_text(out["csv"], self.summary.to_csv(index=False))
         write_text(out["per_seed"], self.per_seed.to_csv(index=False))
         write_text(out["curves"], self.curves.to_csv(index=False))
+        if self.calibration is not None and not self.calibration.empty:
+            out["calibration"] = folder / "table1_calibration.csv"
+            write_text(out["calibration"], self.calibration.to_csv(index=False))
         return out
 
 
@@ -291,15 +324,70 @@ def bootstrap_ci(
     return float(np.quantile(means, alpha)), float(np.quantile(means, 1.0 - alpha))
 
 
+def _pair(scores: pd.DataFrame, setup: str, baseline: str) -> pd.DataFrame:
+    """``setup``'s scores ``x`` beside ``baseline``'s ``y`` on the same (task, seed), pairs with a missing
+    side dropped (empty when there is none)."""
+    def of(name: str) -> pd.Series:
+        return scores[scores["setup"] == name].set_index(["task", "seed"])["score"]
+
+    return pd.concat([of(setup).rename("x"), of(baseline).rename("y")], axis=1, join="inner").dropna()
+
+
 def _paired(scores: pd.DataFrame, baseline: str) -> list[tuple[str, pd.DataFrame]]:
-    """Per setup (in order of appearance): its scores ``x`` beside ``baseline``'s ``y`` on the same
-    (task, seed), pairs with a missing side dropped (empty when there is none)."""
-    base = scores[scores["setup"] == baseline].set_index(["task", "seed"])["score"]
-    out = []
-    for setup, grp in scores.groupby("setup", sort=False):
-        mine = grp.set_index(["task", "seed"])["score"]
-        out.append((setup, pd.concat([mine.rename("x"), base.rename("y")], axis=1, join="inner").dropna()))
-    return out
+    """Per setup (in order of appearance): :func:`_pair` against ``baseline``."""
+    return [(setup, _pair(scores, setup, baseline)) for setup in dict.fromkeys(scores["setup"])]
+
+
+def _lower_fraction(joined: pd.DataFrame) -> np.ndarray:
+    """Per pair: 1 where ``x < y``, 1/2 on a tie, else 0."""
+    return (joined["x"] < joined["y"]).to_numpy(float) + 0.5 * (joined["x"] == joined["y"]).to_numpy(float)
+
+
+def calibration_effect(
+    scores: pd.DataFrame,
+    *,
+    confidence: float = 0.95,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """What calibration changes: each calibrated setup against its uncalibrated twin (``Setup.twin``).
+
+    Args:
+        scores: columns ``setup, task, seed, score`` (lower is better); setups are named as in records.
+        confidence: interval level.
+        n_boot: bootstrap resamples of the (task, seed) pairs.
+        seed: resampling seed.
+
+    Returns:
+        One row per calibrated setup whose twin is in ``scores`` (in order of appearance): ``setup, twin,
+        diff, diff_lo, diff_hi`` (mean paired difference, setup minus twin; negative: calibration lowered the
+        loss), ``p_lower, p_lower_lo, p_lower_hi`` (fraction of pairs where the setup is lower, ties one
+        half; NaN with fewer than :data:`MIN_PAIRS_FOR_PROBABILITY` pairs) and ``n_pairs``.
+    """
+    columns = ["setup", "twin", "diff", "diff_lo", "diff_hi", "p_lower", "p_lower_lo", "p_lower_hi",
+               "n_pairs"]
+    names = list(dict.fromkeys(scores["setup"]))
+    rows = []
+    for name in names:
+        try:
+            twin = Setup.model_validate(name).twin
+        except ValueError:  # not a setup name of this version: no twin to compare with
+            continue
+        if twin is None or twin.name not in names:
+            continue
+        joined = _pair(scores, name, twin.name)
+        if joined.empty:
+            continue
+        d = (joined["x"] - joined["y"]).to_numpy(float)
+        wins = _lower_fraction(joined)
+        enough = wins.size >= MIN_PAIRS_FOR_PROBABILITY
+        lo, hi = bootstrap_ci(d, confidence=confidence, n_boot=n_boot, seed=seed)
+        plo, phi = bootstrap_ci(wins, confidence=confidence, n_boot=n_boot, seed=seed)
+        rows.append({"setup": name, "twin": twin.name, "diff": float(d.mean()), "diff_lo": lo, "diff_hi": hi,
+                     "p_lower": float(wins.mean()) if enough else np.nan,
+                     "p_lower_lo": plo if enough else np.nan, "p_lower_hi": phi if enough else np.nan,
+                     "n_pairs": int(d.size)})
+    return pd.DataFrame(rows, columns=columns)
 
 
 def probability_of_improvement(
@@ -336,9 +424,7 @@ def probability_of_improvement(
                 }
             )
             continue
-        wins = (joined["x"] < joined["y"]).to_numpy(float) + 0.5 * (joined["x"] == joined["y"]).to_numpy(
-            float
-        )
+        wins = _lower_fraction(joined)
         lo, hi = bootstrap_ci(wins, confidence=confidence, n_boot=n_boot, seed=seed)
         rows.append(
             {
@@ -556,6 +642,10 @@ def table1(
         scores.reset_index(), baseline, confidence=confidence, n_boot=n_boot, seed=seed
     ).set_index("setup")
 
+    calibration = calibration_effect(scores.reset_index(), confidence=confidence, n_boot=n_boot, seed=seed)
+    calibration = calibration.set_index("setup").reindex([s for s in order if s in set(calibration["setup"])])
+    calibration = calibration.reset_index()
+
     reach = iterations_to_baseline_final(
         records, baseline, bootstrap_episodes=bootstrap_episodes, confidence=confidence, n_boot=n_boot,
         seed=seed,
@@ -611,6 +701,7 @@ def table1(
         confidence=confidence,
         tasks=tasks,
         episode_length=episode_length,
+        calibration=calibration,
     )
 
 

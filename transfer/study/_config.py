@@ -87,10 +87,14 @@ EXPERIENCES: tuple[str, ...] = get_args(Experience)
 INITIAL_POLICIES: tuple[str, ...] = get_args(InitialPolicy)
 PRIOR_MEANS: tuple[str, ...] = get_args(PriorMean)
 
-CALIBRATED_NAMES = frozenset(
-    {"SIM-CAL-RAND", "SIM-CAL-ALL", "MIXED-CAL-ALL", "SIM-CAL-FROM-SIM", "SIM-CAL-FROM-REAL",
-     "GP-SIM-CAL-PRIOR"}
-)
+UNCALIBRATED: dict[str, str] = {
+    "SIM-CAL-RAND": "SIM-RAND", "SIM-CAL-ALL": "SIM-ALL", "MIXED-CAL-ALL": "MIXED-ALL",
+    "SIM-CAL-FROM-SIM": "SIM-FROM-SIM", "SIM-CAL-FROM-REAL": "SIM-FROM-REAL",
+    "GP-SIM-CAL-PRIOR": "GP-SIM-PRIOR",
+}
+"""Each calibrated setup part's counterpart from the uncalibrated source simulator (:attr:`Setup.twin`)."""
+
+CALIBRATED_NAMES = frozenset(UNCALIBRATED)
 """Setup parts that use the calibrated simulator (a study with any of them needs ``calibration``)."""
 
 _NEEDS: dict[str, frozenset[str]] = {
@@ -236,6 +240,17 @@ class Setup(BaseModel):
     def calibrated(self) -> bool:
         """Whether the setup uses the calibrated simulator (needs the study's ``calibration``)."""
         return bool({self.experience, self.policy, self.prior} & CALIBRATED_NAMES)
+
+    @property
+    def twin(self) -> Setup | None:
+        """The same setup with the source simulator in place of the calibrated one (each part in
+        :data:`UNCALIBRATED` replaced: ``MIXED-CAL-ALL/SIM-CAL-FROM-REAL`` has ``MIXED-ALL/SIM-FROM-REAL``).
+        What calibration changes is this setup against its twin. ``None`` for an uncalibrated setup."""
+        if not self.calibrated:
+            return None
+        return Setup(experience=UNCALIBRATED.get(self.experience, self.experience),
+                     policy=UNCALIBRATED.get(self.policy, self.policy),
+                     prior=None if self.prior is None else UNCALIBRATED.get(self.prior, self.prior))
 
     @property
     def uses_simulator(self) -> bool:
