@@ -50,11 +50,23 @@ from transfer.study._worker import build_source_robot, load_learner  # noqa: E40
 ANGLES = ("roll", "pitch", "yaw")
 
 
+def prior_name(scale: float, steps: int) -> str:
+    """The variant name of a held-out deficit with a prior (see :func:`variants`)."""
+    return f"process noise: all + held-out deficit, prior {scale:g} x noise over {steps} steps"
+
+
 def variants(
     sn2: torch.Tensor, searched: torch.Tensor | None, deficit: torch.Tensor | None,
-    with_bootstrap: torch.Tensor | None,
+    with_bootstrap: torch.Tensor | None, resid: list[np.ndarray] | None = None,
+    priors: list[tuple[float, int]] = (),
 ) -> dict[str, tuple]:
-    """name -> (process noise `S` or None, extra variance of the measured state `S` or None)."""
+    """name -> (process noise `S` or None, extra variance of the measured state `S` or None).
+
+    ``priors``: ``(K, N)`` pairs, each a variant whose held-out deficit starts at ``K`` times the GP's noise
+    variance, weighted as ``N`` held-out steps, and moves to the measured one as policy episodes come in:
+    ``(N K sn2 + sum of (r^2 - var)) / (N + steps)``, clipped at 0 (``resid``: the earlier policy episodes'
+    one-step ``r^2 - var``, `steps x S` each).
+    """
     out = {
         "as searched": (searched, None),
         "process noise: all": (sn2, None),
@@ -64,7 +76,24 @@ def variants(
         out["process noise: all + held-out deficit"] = (sn2 + deficit, None)
     if with_bootstrap is not None:
         out["process noise: all + held-out deficit incl. bootstrap"] = (sn2 + with_bootstrap, None)
+    held = np.concatenate(resid) if resid else np.zeros((0, sn2.shape[0]))
+    for scale, steps in priors:
+        total = steps * scale * sn2.numpy() + held.sum(0)
+        deficit_k = torch.as_tensor(np.maximum(total / (steps + len(held)), 0.0))
+        out[prior_name(scale, steps)] = (sn2 + deficit_k, None)
     return out
+
+
+def recal_factors(z_hist: list[np.ndarray], dim: int) -> dict[str, np.ndarray]:
+    """Variance factors `S` (>= 1) from earlier episodes' z-scores under the adopted prediction: the mean
+    z^2 over their steps, and the factor that would have put 90 % of their largest |z| within 3."""
+    if not z_hist:
+        return {"recalibrated: mean z^2": np.ones(dim), "recalibrated: 90 % of max |z|": np.ones(dim)}
+    zz = np.concatenate(z_hist)
+    worst = np.stack([np.abs(z).max(0) for z in z_hist])  # episodes x S
+    q = np.quantile(worst, 0.9, axis=0) if len(z_hist) > 1 else worst[0]
+    return {"recalibrated: mean z^2": np.maximum(1.0, (zz**2).mean(0)),
+            "recalibrated: 90 % of max |z|": np.maximum(1.0, (q / 3.0) ** 2)}
 
 
 def bootstrap_residuals(folder: Path, experience: list) -> list[np.ndarray]:
@@ -91,7 +120,9 @@ def bootstrap_residuals(folder: Path, experience: list) -> list[np.ndarray]:
     return out
 
 
-def run_episodes(results: Path, setup: str, tasks: list[int] | None) -> tuple[pd.DataFrame, pd.DataFrame]:
+def run_episodes(
+    results: Path, setup: str, tasks: list[int] | None, priors: list[tuple[float, int]] = ()
+) -> tuple[pd.DataFrame, pd.DataFrame]:
     store = ResultsStore(results)
     study = store.study()
     robot = build_source_robot(study)
@@ -113,6 +144,7 @@ def run_episodes(results: Path, setup: str, tasks: list[int] | None) -> tuple[pd
             names = list(robot.state_space.names)
             cfg = learner.config
             resid: list[np.ndarray] = []  # one-step (r^2 - predicted var) of earlier policy episodes
+            z_hist: list[np.ndarray] = []  # the adopted variant's z of earlier policy episodes, steps x S
             boot = bootstrap_residuals(folder, learner.experience)
             for rec in learner.records:
                 k = int(rec.iteration)
@@ -139,7 +171,9 @@ def run_episodes(results: Path, setup: str, tasks: list[int] | None) -> tuple[pd
                     deficit = torch.as_tensor(np.maximum(np.concatenate(resid).mean(0), 0.0))
                 if boot:
                     with_boot = torch.as_tensor(np.maximum(np.concatenate(boot + resid).mean(0), 0.0))
-                for name, (process, measured) in variants(sn2, searched, deficit, with_boot).items():
+                adopted = "process noise: all" + (" + held-out deficit" if deficit is not None else "")
+                for name, (process, measured) in variants(sn2, searched, deficit, with_boot, resid,
+                                                          priors).items():
                     with torch.no_grad():
                         r = rollout(
                             policy,
@@ -155,20 +189,18 @@ def run_episodes(results: Path, setup: str, tasks: list[int] | None) -> tuple[pd
                     var = torch.diagonal(torch.stack(list(r.covs)), dim1=-2, dim2=-1).numpy().copy()
                     if measured is not None:
                         var = var + measured.numpy()
-                    for angle in ANGLES:
-                        i = names.index(angle)
-                        n = min(len(mean), len(actual))
-                        z = (actual[1:n, i] - mean[1:n, i]) / np.sqrt(np.maximum(var[1:n, i], 1e-24))
-                        rows.append(
-                            {
-                                "task": task,
-                                "seed": seed,
-                                "iteration": k,
-                                "variant": name,
-                                "angle": angle,
-                                "max_abs_z": float(np.abs(z).max()),
-                            }
-                        )
+                    n = min(len(mean), len(actual))
+                    z_all = (actual[1:n] - mean[1:n]) / np.sqrt(np.maximum(var[1:n], 1e-24))
+                    scored = [(name, z_all)]
+                    if name == adopted:  # recalibrated: the adopted variance x the earlier episodes' factors
+                        for rname, factors in recal_factors(z_hist, len(names)).items():
+                            scored.append((rname, z_all / np.sqrt(factors)))
+                        z_hist.append(z_all)
+                    for vname, zz in scored:
+                        for angle in ANGLES:
+                            worst = float(np.abs(zz[:, names.index(angle)]).max())
+                            rows.append({"task": task, "seed": seed, "iteration": k, "variant": vname,
+                                         "angle": angle, "max_abs_z": worst})
                 # one-step: the GP at the observed states and commands
                 x, u = actual[:-1], episodes[k].commands
                 mu, var1 = model.predict(
@@ -204,10 +236,13 @@ def main() -> None:
     parser.add_argument("results", type=Path, nargs="+")
     parser.add_argument("--setup", default="REAL-RAND/RAND")
     parser.add_argument("--tasks", type=int, nargs="*", default=None)
+    parser.add_argument("--prior", type=float, nargs=2, action="append", default=[], metavar=("K", "N"),
+                        help="also a held-out deficit with a prior: K x the GP noise, weighted as N steps")
     args = parser.parse_args()
+    priors = [(float(k), int(n)) for k, n in args.prior]
     torch.set_num_threads(1)
     print(f"machine: {cpu_model()}, 1 thread")
-    frames = [run_episodes(r, args.setup, args.tasks) for r in args.results]
+    frames = [run_episodes(r, args.setup, args.tasks, priors) for r in args.results]
     rows = pd.concat([f[0] for f in frames], ignore_index=True)
     steps = pd.concat([f[1] for f in frames], ignore_index=True)
     if rows.empty:
@@ -231,6 +266,11 @@ def main() -> None:
         print("\nper task (process noise: all + held-out deficit):")
         sub = rows[rows["variant"] == "process noise: all + held-out deficit"]
         print(sub.groupby(["task", "angle"])["max_abs_z"].apply(lambda s: float((s <= 3).mean())).unstack())
+        print("\nper learning iteration, fraction with the largest |z| <= 3 (roll / pitch / yaw):")
+        bands = pd.cut(rows["iteration"], [0, 1, 2, 4, 10**6], labels=["1", "2", "3-4", "5+"])
+        per = rows.assign(band=bands).groupby(["variant", "band", "angle"], observed=True)["max_abs_z"]
+        within = per.apply(lambda s: float((s <= 3).mean())).unstack("angle")[list(ANGLES)]
+        print(within.apply(lambda r: " / ".join(f"{v:.2f}" for v in r), axis=1).unstack("band").to_string())
         print("\none-step calibration of the GP (fraction of steps with |z| <= 3; 0.997 if calibrated):")
         w = steps.assign(k=steps["within3"] * steps["n"])
         g = w.groupby(["task", "angle"])[["k", "n"]].sum()

@@ -221,6 +221,50 @@ def test_held_out_process_noise_measures_each_new_episode_against_the_model_that
     assert off.held_out_excess() is None and off._held_out == []
 
 
+def test_recalibrate_widens_the_predictions_by_the_z_scores_of_the_episodes_they_predicted(tmp_path) -> None:
+    """recalibrate: each policy episode is scored against the search's prediction for it; the mean z^2 per
+    entry (at least 1) scales every later predicted marginal's variance, in the search and the records;
+    saved and resumed exactly."""
+    config = TINY.model_copy(update={"recalibrate": True})
+    learner = _learner(seed=2, config=config)
+    learner.bootstrap()
+    assert learner.marginal_scale() is None  # nothing predicted and run yet
+    learner.iterate()
+    first = learner.search_predictions[1]
+    learner.iterate()
+    second = learner.search_predictions[2]
+    scale_1 = learner.marginal_scale()  # from iteration 1's episode only, when the second search ran
+    # by hand: z^2 of each episode's states against the unrecalibrated prediction made for it
+    parts = []
+    for k, prediction in ((1, first), (2, second)):
+        ep = learner.records[k - 1].episode
+        var = torch.diagonal(prediction.covs, dim1=-2, dim2=-1)[1:]
+        parts.append(((torch.as_tensor(ep.states[1:]) - prediction.means[1:]) ** 2 / var).numpy())
+    z2_1 = parts[0].mean(0)
+    # the second prediction was recalibrated by iteration 1's factors: undo them for its own z^2
+    parts[1] = parts[1] * np.maximum(z2_1, 1.0)
+    want = np.maximum(np.concatenate(parts).mean(0), 1.0)
+    np.testing.assert_allclose(learner.marginal_scale().numpy(), want, rtol=1e-10)
+    assert float(scale_1.max()) > 1.0  # this seed's model is over-confident on what its policy did
+    # the recalibrated prediction is the model's rollout with each variance times the factor
+    plain = _learner(config=TINY)
+    plain.experience, plain.model, plain._policy = learner.experience, learner.model, learner.policy
+    d = torch.diag(learner.marginal_scale().sqrt())
+    torch.testing.assert_close(learner.predict().covs[1:], d @ plain.predict().covs[1:] @ d)
+    # saved and resumed: the same factors, and the next iteration as without the interruption
+    path = learner.save(tmp_path / "run.json")
+    again = PILCOLearner.load(path, PendulumRobot())
+    torch.testing.assert_close(again.marginal_scale(), learner.marginal_scale())
+    learner.iterate()
+    again.iterate()
+    assert _numbers(again) == _numbers(learner)
+    # off (the default): nothing is recorded, the predictions are the model's
+    off = _learner(seed=2, config=TINY)
+    off.bootstrap()
+    off.iterate()
+    assert off.marginal_scale() is None and off._recal == []
+
+
 def test_restarts_follow_the_given_policy_family() -> None:
     """Restarts draw random policies shaped like the current one (here 2 basis functions, config says 3)."""
     robot = PendulumRobot()

@@ -209,3 +209,27 @@ def test_exploration_adds_b_times_the_loss_sd_and_keeps_exact_gradients() -> Non
         return rollout(_functional(policy, flat), model, loss, m0, s0, horizon=3, exploration=-0.5).objective
 
     assert torch.autograd.gradcheck(J, (flat0,), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_marginal_scale_recalibrates_the_marginals_the_loss_sees_and_not_the_propagation() -> None:
+    policy = RBFPolicy.random(STATE, CMD, 3, seed=1, init_state_std=[0.5, 0.5])
+    model, loss = RawGP(n=15, seed=2), _loss()
+    m0 = torch.tensor([0.1, np.pi - 0.4], dtype=D64)  # near the target: the loss is not saturated
+    s0 = torch.diag(torch.tensor([0.05, 0.1], dtype=D64))
+    scale = torch.tensor([4.0, 2.25], dtype=D64)
+    with torch.no_grad():
+        plain = rollout(policy, model, loss, m0, s0, horizon=4)
+        wide = rollout(policy, model, loss, m0, s0, horizon=4, marginal_scale=scale)
+    torch.testing.assert_close(wide.means, plain.means, rtol=0, atol=0)  # the propagation is the model's
+    torch.testing.assert_close(wide.covs[0], plain.covs[0], rtol=0, atol=0)  # the start is known as it is
+    d = torch.diag(scale.sqrt())
+    torch.testing.assert_close(wide.covs[1:], d @ plain.covs[1:] @ d, rtol=1e-14, atol=0)
+    torch.testing.assert_close(wide.losses, loss.expected(plain.means[1:], d @ plain.covs[1:] @ d))
+    assert float(wide.objective) > float(plain.objective)  # near the target a wider marginal costs more
+    flat0 = torch.as_tensor(policy.get_params()).requires_grad_(True)
+
+    def J(flat: torch.Tensor) -> torch.Tensor:
+        pol = _functional(policy, flat)
+        return rollout(pol, model, loss, m0, s0, horizon=3, marginal_scale=scale).objective
+
+    assert torch.autograd.gradcheck(J, (flat0,), eps=1e-6, atol=1e-6, rtol=1e-4)

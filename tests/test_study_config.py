@@ -563,6 +563,18 @@ def test_explore_above_reaches_the_learner_and_needs_an_exploration_weight() -> 
         assert "bad.yaml:3" in msg and "explore_above" in msg, msg
 
 
+def test_recalibrate_reaches_the_learner_and_leaves_earlier_hashes() -> None:
+    plain = study_from_yaml("name: x\n")
+    recal = study_from_yaml("name: x\nlearning: {recalibrate: true}\n")
+    assert recal.hash() != plain.hash() and study_from_yaml(recal.to_yaml()) == recal
+    assert "recalibrate" not in str(plain.identity())  # unset: earlier studies keep their hashes
+    from transfer.study._worker import learner_config
+
+    assert learner_config(recal, task=1).recalibrate and not learner_config(plain, task=1).recalibrate
+    msg = _error("learning:\n  recalibrate: sometimes\n")
+    assert "bad.yaml:2" in msg and "recalibrate" in msg, msg
+
+
 def test_loss_width_option_replaces_every_tasks_width() -> None:
     import numpy as np
     import torch

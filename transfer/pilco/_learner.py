@@ -42,7 +42,7 @@ from transfer.pilco._policy import (
     _space_to_dict,
     policy_inputs,
 )
-from transfer.pilco._propagate import Rollout, rollout
+from transfer.pilco._propagate import PSD_FLOOR, Rollout, rollout
 
 log = logging.getLogger(__name__)
 
@@ -188,6 +188,15 @@ class LearnerConfig(BaseModel):
         "the mean of (residual^2 - predicted variance incl. noise) over all such steps, where positive, is "
         "process noise from then on (the model's over-confidence measured on new data); False: none "
         "(pilcoV0.9)")
+    recalibrate: bool = Field(
+        False, description="recalibrate the predicted state marginals by the spread measured on held-out "
+        "data: each policy episode's states are scored against the search's prediction for it (made before "
+        "the model saw it) as z-scores per state entry, and from then on every predicted marginal's variance "
+        "is multiplied by the mean z^2 over all such steps, where it is above 1 (rollout's marginal_scale; "
+        "the propagation is unchanged). The search minimises, and the records hold, the expected loss under "
+        "marginals as wide as the model's measured errors, which grow over a horizon faster than "
+        "independent per-step noise (held_out_process_noise) can make them. False: the model's own "
+        "marginals (pilcoV0.9)")
     disturbance_std: dict[str, float] = Field(
         default_factory=dict, description="standard deviation per control period (state units) of a random "
         "disturbance the predicted rollouts add to these state entries, e.g. {'yaw_rate': 0.02}: forces the "
@@ -378,6 +387,10 @@ class PILCOLearner:
         # per policy episode: `S` sums of (one-step residual^2 - predicted variance) under the model that
         # chose its policy, and the number of steps (config.held_out_process_noise); saved
         self._held_out: list[tuple[list[float], int]] = []
+        # per policy episode: the sums over its steps of z^2 of its states against the (unrecalibrated)
+        # prediction of the search that chose its policy, per state entry, and the steps counted per entry
+        # (config.recalibrate); saved
+        self._recal: list[tuple[list[float], list[int]]] = []
         # iteration -> the analytic rollout of the policy the search chose, under the model it searched on:
         # what the search predicted the episode would do (the iterations run in this process)
         self.search_predictions: dict[int, Rollout] = {}
@@ -582,6 +595,31 @@ class PILCOLearner:
         steps = sum(n for _, n in self._held_out)
         return torch.as_tensor(np.maximum(total / steps, 0.0))
 
+    def marginal_scale(self) -> torch.Tensor | None:
+        """`S` variance factors (>= 1) of the recalibrated predictions (``config.recalibrate``): per state
+        entry the mean z^2 of the earlier policy episodes' states against the unrecalibrated predictions
+        made for them, or None when the option is off or no policy episode has been compared yet."""
+        if not self.config.recalibrate or not self._recal:
+            return None
+        sums = np.sum([np.asarray(z, dtype=np.float64) for z, _ in self._recal], axis=0)
+        counts = np.sum([np.asarray(c, dtype=np.float64) for _, c in self._recal], axis=0)
+        mean = np.divide(sums, counts, out=np.ones_like(sums), where=counts > 0)
+        return torch.as_tensor(np.maximum(mean, 1.0))
+
+    def _compare_prediction(self, prediction: Rollout, scale: torch.Tensor | None, ep: Episode) -> None:
+        """Add episode ``ep``'s z^2 against ``prediction`` (recalibrated by ``scale``, undone here) to the
+        record; entries predicted with no spread (an exactly known phase) are not counted."""
+        mean = prediction.means.detach().numpy()
+        var = torch.diagonal(prediction.covs.detach(), dim1=-2, dim2=-1).numpy()
+        if scale is not None:
+            var = var / scale.numpy()
+        n = min(len(mean), len(ep.states))
+        x = np.asarray(ep.states[1:n], dtype=np.float64)
+        m, v = mean[1:n], var[1:n]
+        counted = v > 10.0 * PSD_FLOOR
+        z2 = np.where(counted, (x - m) ** 2 / np.where(counted, v, 1.0), 0.0)
+        self._recal.append(([float(a) for a in z2.sum(0)], [int(c) for c in counted.sum(0)]))
+
     def _compare_held_out(self, model: Any, ep: Episode) -> None:
         """Add episode ``ep``'s one-step residuals under ``model`` (which did not see it) to the record."""
         x = torch.as_tensor(np.array(ep.states[:-1], dtype=np.float64))
@@ -646,7 +684,8 @@ class PILCOLearner:
         m0, s0 = self._search_start()
         with torch.no_grad():
             T = horizon or self.config.horizon
-            return rollout(policy or self.policy, self.model, self.loss, m0, s0, T, *self._noises())
+            return rollout(policy or self.policy, self.model, self.loss, m0, s0, T, *self._noises(),
+                           marginal_scale=self.marginal_scale())
 
     def iterate(self) -> IterationRecord:
         """One learning iteration: fit → optimise (from the current policy) → run one episode → record.
@@ -668,11 +707,13 @@ class PILCOLearner:
         T = self.config.horizon
 
         noises = self._noises()
+        scale = self.marginal_scale()
         b = self.search_exploration()
         loss = self.search_loss()
 
         def objective() -> torch.Tensor:
-            return rollout(policy, model, loss, m0, s0, T, *noises, exploration=b).objective
+            return rollout(policy, model, loss, m0, s0, T, *noises, exploration=b,
+                           marginal_scale=scale).objective
 
         def restart(k: int) -> np.ndarray:
             return self._random_policy(like=policy).get_params()
@@ -688,11 +729,14 @@ class PILCOLearner:
         )
         self.last_optimisation = result
         with torch.no_grad():
-            self.search_predictions[iteration] = rollout(policy, model, self.loss, m0, s0, T, *noises)
+            self.search_predictions[iteration] = rollout(policy, model, self.loss, m0, s0, T, *noises,
+                                                         marginal_scale=scale)
         params = policy.get_params().tolist()
         ep, cost = self._run(iteration)
         if self.config.held_out_process_noise:
             self._compare_held_out(model, ep)
+        if self.config.recalibrate:
+            self._compare_prediction(self.search_predictions[iteration], scale, ep)
         predicted = result.objective
         if b != 0.0 or loss is not self.loss:  # the record holds the expected J in the loss
             predicted = float(self.search_predictions[iteration].losses.sum())
@@ -741,6 +785,7 @@ class PILCOLearner:
             "model_hyperparameters": None if self._model_hyperparameters is None else {
                 k: v.tolist() for k, v in self._model_hyperparameters.items()},
             "held_out": [[s, n] for s, n in self._held_out],
+            "recalibration": [[z, c] for z, c in self._recal],
         }
 
     def save(self, path: str | Path) -> Path:
@@ -796,6 +841,7 @@ class PILCOLearner:
         for k, state in data["rng"].items():
             self._rng[k].bit_generator.state = state
         self._held_out = [(list(s), int(n)) for s, n in data.get("held_out", [])]  # absent in older saves
+        self._recal = [(list(z), [int(k) for k in c]) for z, c in data.get("recalibration", [])]  # likewise
         hyp = data.get("model_hyperparameters")  # absent in older saves: the next fit starts cold
         if hyp is not None:
             self._model_hyperparameters = {k: torch.tensor(v, dtype=torch.float64) for k, v in hyp.items()}

@@ -160,6 +160,7 @@ def rollout(
     policy_noise: Tensor | None = None,
     process_noise: Tensor | None = None,
     exploration: float = 0.0,
+    marginal_scale: Tensor | None = None,
 ) -> Rollout:
     """Predict ``horizon`` steps from ``N(init_mean, init_cov)`` and sum the expected losses.
 
@@ -178,6 +179,12 @@ def rollout(
             the search tries what the model is unsure of) and a positive one avoids it; 0 (pilco's
             default): the expected loss only. pilco adds it per width of a scale mixture; here it is the
             sd of the mixture's loss (the same for one width).
+        marginal_scale: `S` variance factors (> 0) that recalibrate the predicted state marginals
+            ``x_t, t >= 1``: each returned covariance is ``D s_t D`` with ``D = diag(sqrt(marginal_scale))``
+            (the correlations kept), and the losses are those of the recalibrated marginals; the
+            propagation itself is unchanged (the next step is taken from the model's own ``s_t``). For a
+            model whose spread is measured too narrow on held-out data (Kuleshov et al. 2018; Malik et al.
+            2019, calibrated model-based RL). None: the model's marginals.
 
     Returns:
         :class:`Rollout` (its ``objective`` carries the graph for autograd; its ``losses`` are the expected
@@ -192,6 +199,10 @@ def rollout(
         means.append(m)
         covs.append(s)
     means_t, covs_t = torch.stack(means), torch.stack(covs)
+    if marginal_scale is not None:
+        d = torch.sqrt(marginal_scale.to(covs_t.dtype))
+        scaled = covs_t[1:] * (d[:, None] * d[None, :])
+        covs_t = torch.cat([covs_t[:1], scaled], dim=0)
     if exploration == 0.0:
         lt = loss.expected(means_t[1:], covs_t[1:])  # all T steps in one batched call
         return Rollout(lt.sum(0), means_t, covs_t, lt)

@@ -136,7 +136,7 @@ _LATER_LEARNING_OPTIONS: dict[str, Any] = {
     "disturbance_std": {}, "held_out_process_noise": False, "bootstrap_hold": 1,
     "bootstrap_commands": "uniform", "exploration": 0.0, "exact_phases": False, "loss_width": None,
     "hold_rate_weight": None, "refine_below": None,
-    "explore_above": None, "angle_rate_mean": [],
+    "explore_above": None, "angle_rate_mean": [], "recalibrate": False,
 }
 """``learning`` options added after results were first committed, with their defaults: a study's identity
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
@@ -423,6 +423,13 @@ class LearningOptions(BaseModel):
         "predictions fell short on the policy episodes they had not seen (LearnerConfig."
         "held_out_process_noise: the model's measured over-confidence); false: none, as pilcoV0.9",
     )
+    recalibrate: bool = Field(
+        False,
+        description="predicted state marginals are widened by the spread measured on the run's own held-out "
+        "episodes: each variance times the mean z^2 of the earlier policy episodes' states against the "
+        "predictions made for them, where above 1 (LearnerConfig.recalibrate); the search minimises the "
+        "expected loss under them. false: the model's own marginals, as pilcoV0.9",
+    )
     exploration: float = Field(
         0.0,
         ge=-10.0,
@@ -563,6 +570,7 @@ class LearningOptions(BaseModel):
             "init_var_floor": self.init_var_floor,
             "disturbance_std": dict(self.disturbance_std),
             "held_out_process_noise": self.held_out_process_noise,
+            "recalibrate": self.recalibrate,
             "exploration": self.exploration,
             "explore_above": self.explore_above,
             "refine_below": self.refine_below,
