@@ -1,6 +1,7 @@
 """How well the dynamics model's predicted spread covers what the robot did, for the policies a run ran.
 
-Run: ``python bench/model_calibration.py RESULTS [RESULTS ...] [--setup REAL-RAND/RAND] [--tasks 3 4]``.
+Run: ``python bench/model_calibration.py RESULTS [RESULTS ...] [--setup REAL-RAND/RAND] [--tasks 3 4]
+[--prior K N]``.
 
 For every learning episode ``k >= 1`` of a results directory's runs of one setup, this takes the GP that
 iteration's search used (``units/<unit>/gp/iter_KKK.json``: its data and hyperparameters, so nothing is
@@ -16,13 +17,20 @@ start distribution under several ways of propagating the model's noise:
 - ``... + held-out deficit``: the GP noise plus the variance earlier models failed to predict on the policy
   episodes they had not seen (``LearnerConfig.held_out_process_noise``), from the second iteration on;
 - ``... incl. bootstrap``: that deficit also counting the random bootstrap episodes, each left out of the
-  first model in closed form (``GPDynamicsModel.held_out_residuals``), so it exists from the first iteration.
+  first model in closed form (``GPDynamicsModel.held_out_residuals``), so it exists from the first iteration;
+- ``... prior K x noise over N steps`` (``--prior K N``, repeatable): the held-out deficit starting at K times
+  the GP's noise variance, weighted as N held-out steps;
+- ``recalibrated: mean z^2``: the held-out deficit's prediction with each angle's variance times the mean
+  z^2 of the earlier policy episodes against their own such predictions (``LearnerConfig.recalibrate``
+  does this inside the search); ``recalibrated: 90 % of max |z|``: the factor that would have put 90 % of
+  those episodes' largest |z| within 3.
 
 For each it prints the fraction of episodes whose largest ``|z|`` per angle (roll, pitch, yaw; steps
 ``t >= 1``) is at most 3 (issue 18's goal: 90 %), and the factor by which the predicted sd would have to
 grow for 90 %. A second table gives the GP's one-step calibration on the same episodes: ``|z|`` of every
 observed state difference against the GP's point prediction at the observed state and command (noise
-included): for a calibrated GP about 99.7 % lie within 3.
+included): for a calibrated GP about 99.7 % lie within 3. A third table gives the first fraction per band of
+learning iterations (1, 2, 3-4, 5 on).
 """
 
 from __future__ import annotations
