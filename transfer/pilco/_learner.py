@@ -708,6 +708,11 @@ class PILCOLearner:
 
         noises = self._noises()
         scale = self.marginal_scale()
+        if scale is not None:
+            names = self.robot.state_space.names
+            top = sorted(range(len(names)), key=lambda i: -float(scale[i]))[:3]
+            log.info("predictions recalibrated: variance x %s", ", ".join(
+                f"{float(scale[i]):.3g} ({names[i]})" for i in top))
         b = self.search_exploration()
         loss = self.search_loss()
 
