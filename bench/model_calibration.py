@@ -96,12 +96,17 @@ def recal_factors(z_hist: list[np.ndarray], dim: int) -> dict[str, np.ndarray]:
     """Variance factors `S` (>= 1) from earlier episodes' z-scores under the adopted prediction: the mean
     z^2 over their steps, and the factor that would have put 90 % of their largest |z| within 3."""
     if not z_hist:
-        return {"recalibrated: mean z^2": np.ones(dim), "recalibrated: 90 % of max |z|": np.ones(dim)}
+        names = ("mean z^2", "90 % of max |z|", "median |z| / 0.674", "mean z^2 of the lower 90 % of steps")
+        return {f"recalibrated: {n}": np.ones(dim) for n in names}
     zz = np.concatenate(z_hist)
     worst = np.stack([np.abs(z).max(0) for z in z_hist])  # episodes x S
     q = np.quantile(worst, 0.9, axis=0) if len(z_hist) > 1 else worst[0]
+    z2 = np.sort(zz**2, axis=0)
+    trimmed = z2[: max(1, int(round(0.9 * len(z2))))].mean(0)
     return {"recalibrated: mean z^2": np.maximum(1.0, (zz**2).mean(0)),
-            "recalibrated: 90 % of max |z|": np.maximum(1.0, (q / 3.0) ** 2)}
+            "recalibrated: 90 % of max |z|": np.maximum(1.0, (q / 3.0) ** 2),
+            "recalibrated: median |z| / 0.674": np.maximum(1.0, (np.median(np.abs(zz), 0) / 0.6745) ** 2),
+            "recalibrated: mean z^2 of the lower 90 % of steps": np.maximum(1.0, trimmed)}
 
 
 def bootstrap_residuals(folder: Path, experience: list) -> list[np.ndarray]:
