@@ -208,17 +208,27 @@ def test_held_out_process_noise_measures_each_new_episode_against_the_model_that
     i = int(want.argmax())
     assert bool((learner.predict().covs[2:, i, i] > plain.predict().covs[2:, i, i]).all())
     # saved and resumed: the same excess, and the next iteration as without the interruption
-    path = learner.save(tmp_path / "run.json")
-    again = PILCOLearner.load(path, PendulumRobot())
-    torch.testing.assert_close(again.held_out_excess(), learner.held_out_excess())
+    _assert_resumes_the_same(learner, tmp_path, PILCOLearner.held_out_excess)
+    # off (the default): nothing is recorded and the noises are pilcoV0.9's
+    off = _one_default_iteration()
+    assert off.held_out_excess() is None and off._held_out == []
+
+
+def _assert_resumes_the_same(learner: PILCOLearner, tmp_path, measure: Callable) -> None:
+    """Saved and loaded, ``learner`` gives the same ``measure(learner)`` and then the same next iteration."""
+    again = PILCOLearner.load(learner.save(tmp_path / "run.json"), PendulumRobot())
+    torch.testing.assert_close(measure(again), measure(learner))
     learner.iterate()
     again.iterate()
     assert _numbers(again) == _numbers(learner)
-    # off (the default): nothing is recorded and the noises are pilcoV0.9's
+
+
+def _one_default_iteration() -> PILCOLearner:
+    """The learner of those tests with the default config, after its bootstrap and one iteration."""
     off = _learner(seed=2, config=TINY)
     off.bootstrap()
     off.iterate()
-    assert off.held_out_excess() is None and off._held_out == []
+    return off
 
 
 def test_recalibrate_widens_the_predictions_by_the_z_scores_of_the_episodes_they_predicted(tmp_path) -> None:
@@ -252,16 +262,9 @@ def test_recalibrate_widens_the_predictions_by_the_z_scores_of_the_episodes_they
     d = torch.diag(learner.marginal_scale().sqrt())
     torch.testing.assert_close(learner.predict().covs[1:], d @ plain.predict().covs[1:] @ d)
     # saved and resumed: the same factors, and the next iteration as without the interruption
-    path = learner.save(tmp_path / "run.json")
-    again = PILCOLearner.load(path, PendulumRobot())
-    torch.testing.assert_close(again.marginal_scale(), learner.marginal_scale())
-    learner.iterate()
-    again.iterate()
-    assert _numbers(again) == _numbers(learner)
+    _assert_resumes_the_same(learner, tmp_path, PILCOLearner.marginal_scale)
     # off (the default): nothing is recorded, the predictions are the model's
-    off = _learner(seed=2, config=TINY)
-    off.bootstrap()
-    off.iterate()
+    off = _one_default_iteration()
     assert off.marginal_scale() is None and off._recal == []
 
 
