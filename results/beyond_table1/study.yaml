@@ -23,6 +23,7 @@ setups:
 seeds:
 - 4
 - 5
+- 6
 - 7
 - 8
 robot:
@@ -63,6 +64,7 @@ learning:
   angle_rate_mean: []
   process_noise: true
   held_out_process_noise: true
+  recalibrate: false
   exploration: 0.0
   explore_above: null
   loss_width: null
