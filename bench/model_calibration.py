@@ -23,14 +23,15 @@ start distribution under several ways of propagating the model's noise:
 - ``recalibrated: mean z^2``: the held-out deficit's prediction with each angle's variance times the mean
   z^2 of the earlier policy episodes against their own such predictions (``LearnerConfig.recalibrate``
   does this inside the search); ``recalibrated: 90 % of max |z|``: the factor that would have put 90 % of
-  those episodes' largest |z| within 3.
+  those episodes' largest |z| within 3; ``median |z| / 0.674`` and ``mean z^2 of the lower 90 % of
+  steps``: robust estimates of the same factor.
 
 For each it prints the fraction of episodes whose largest ``|z|`` per angle (roll, pitch, yaw; steps
 ``t >= 1``) is at most 3 (issue 18's goal: 90 %), and the factor by which the predicted sd would have to
 grow for 90 %. A second table gives the GP's one-step calibration on the same episodes: ``|z|`` of every
 observed state difference against the GP's point prediction at the observed state and command (noise
-included): for a calibrated GP about 99.7 % lie within 3. A third table gives the first fraction per band of
-learning iterations (1, 2, 3-4, 5 on).
+included): for a calibrated GP about 99.7 % lie within 3. A third table gives the first table's fraction per
+band of learning iterations (1, 2, 3-4, 5 on).
 """
 
 from __future__ import annotations
@@ -92,21 +93,30 @@ def variants(
     return out
 
 
+def _trimmed_mean(z2: np.ndarray) -> np.ndarray:
+    """Per column, the mean of the lower 90 % of ``z2``'s entries."""
+    low = np.sort(z2, axis=0)
+    return low[: max(1, int(round(0.9 * len(low))))].mean(0)
+
+
+RECAL_FACTORS = {
+    "mean z^2": lambda zz, worst: (zz**2).mean(0),
+    "90 % of max |z|": lambda zz, worst: (np.quantile(worst, 0.9, axis=0) / 3.0) ** 2,
+    "median |z| / 0.674": lambda zz, worst: (np.median(np.abs(zz), 0) / 0.6745) ** 2,
+    "mean z^2 of the lower 90 % of steps": lambda zz, worst: _trimmed_mean(zz**2),
+}
+"""Ways to estimate a variance factor `S` from the earlier episodes' z (`steps x S`, all steps) and their
+largest |z| (`episodes x S`)."""
+
+
 def recal_factors(z_hist: list[np.ndarray], dim: int) -> dict[str, np.ndarray]:
-    """Variance factors `S` (>= 1) from earlier episodes' z-scores under the adopted prediction: the mean
-    z^2 over their steps, and the factor that would have put 90 % of their largest |z| within 3."""
+    """``"recalibrated: <name>"`` -> variance factors `S` (>= 1; 1 before any episode) of each of
+    :data:`RECAL_FACTORS`, from earlier episodes' z-scores under the adopted prediction."""
     if not z_hist:
-        names = ("mean z^2", "90 % of max |z|", "median |z| / 0.674", "mean z^2 of the lower 90 % of steps")
-        return {f"recalibrated: {n}": np.ones(dim) for n in names}
+        return {f"recalibrated: {name}": np.ones(dim) for name in RECAL_FACTORS}
     zz = np.concatenate(z_hist)
     worst = np.stack([np.abs(z).max(0) for z in z_hist])  # episodes x S
-    q = np.quantile(worst, 0.9, axis=0) if len(z_hist) > 1 else worst[0]
-    z2 = np.sort(zz**2, axis=0)
-    trimmed = z2[: max(1, int(round(0.9 * len(z2))))].mean(0)
-    return {"recalibrated: mean z^2": np.maximum(1.0, (zz**2).mean(0)),
-            "recalibrated: 90 % of max |z|": np.maximum(1.0, (q / 3.0) ** 2),
-            "recalibrated: median |z| / 0.674": np.maximum(1.0, (np.median(np.abs(zz), 0) / 0.6745) ** 2),
-            "recalibrated: mean z^2 of the lower 90 % of steps": np.maximum(1.0, trimmed)}
+    return {f"recalibrated: {name}": np.maximum(1.0, f(zz, worst)) for name, f in RECAL_FACTORS.items()}
 
 
 def bootstrap_residuals(folder: Path, experience: list) -> list[np.ndarray]:
