@@ -208,6 +208,36 @@ def test_a_local_ray_cluster_gets_time_to_start_on_a_busy_machine(monkeypatch: p
     assert calls[-1]["wait"] == "300"
 
 
+def test_a_local_ray_cluster_that_fails_to_start_is_tried_once_more() -> None:
+    """A local start that fails (on a loaded machine Ray's GCS server once never wrote its port file) is
+    shut down and tried again; a second failure is raised, and a remote cluster's error is never retried."""
+    from transfer._ray import LOCAL_START_TRIES, init_ray
+
+    class FlakyRay:  # stands in for the ray module: its first ``fails`` starts raise
+        def __init__(self, fails: int) -> None:
+            self.fails, self.inits, self.shutdowns = fails, 0, 0
+
+        def init(self, **kwargs) -> None:
+            self.inits += 1
+            if self.inits <= self.fails:
+                raise RuntimeError("Timed out waiting for file gcs_server_port")
+
+        def shutdown(self) -> None:
+            self.shutdowns += 1
+
+    once = FlakyRay(fails=1)
+    init_ray(once, None, 2)
+    assert (once.inits, once.shutdowns) == (2, 1)
+    always = FlakyRay(fails=LOCAL_START_TRIES)
+    with pytest.raises(RuntimeError, match="gcs_server_port"):
+        init_ray(always, None, 2)
+    assert always.inits == LOCAL_START_TRIES
+    remote = FlakyRay(fails=1)
+    with pytest.raises(RuntimeError):
+        init_ray(remote, "10.0.0.1:6379", 2)
+    assert remote.inits == 1
+
+
 def test_single_robot_mode_queues_target_episodes(full: Path, tmp_path: Path) -> None:
     from transfer.report import robot_utilisation
 
