@@ -8,8 +8,10 @@ iteration's search used (``units/<unit>/gp/iter_KKK.json``: its data and hyperpa
 refitted), the policy that ran (the record's parameters), and predicts the episode again from the search's
 start distribution under several ways of propagating the model's noise:
 
-- ``as searched``: the study's own settings (its ``process_noise``; should reproduce the committed
-  ``predictions/``);
+- ``as searched``: the search's own process noise (the study's ``process_noise``, its held-out deficit
+  with ``held_out_process_noise``, its ``disturbance_std``), without ``recalibrate``'s factors: it
+  reproduces the unit's ``predictions/`` for a study without ``recalibrate`` (the largest relative
+  difference of the predicted sd is printed);
 - ``process noise: all``: the GP's noise variance added to every state entry's difference at every step
   (``LearnerConfig.process_noise=True``), i.e. the unexplained variation treated as process noise;
 - ``... + measured``: as the previous, and the angles compared as *measured*: the GP noise variance added to
@@ -143,6 +145,23 @@ def bootstrap_residuals(folder: Path, experience: list) -> list[np.ndarray]:
     return out
 
 
+def prediction_mismatch(folder: Path, k: int, names: list[str], mean: np.ndarray, var: np.ndarray) -> float:
+    """The largest relative difference between the predicted sd ``sqrt(var)`` `(T + 1) x S` and the one the
+    search saved for iteration ``k`` (``predictions/iter_KKK.parquet``), over steps ``t >= 1`` and the entries
+    it predicted with spread; nan when the unit kept no predictions."""
+    path = folder / "predictions" / f"iter_{k:03d}.parquet"
+    if not path.exists():
+        return float("nan")
+    saved = pd.read_parquet(path)
+    saved = saved[saved["step"] >= 1]
+    sd = np.sqrt(np.maximum(var, 0.0))
+    mine = sd[saved["step"].to_numpy(), [names.index(e) for e in saved["entry"]]]
+    keep = saved["sd"].to_numpy() > 1e-4
+    if not keep.any():
+        return float("nan")
+    return float(np.max(np.abs(mine[keep] - saved["sd"].to_numpy()[keep]) / saved["sd"].to_numpy()[keep]))
+
+
 def run_episodes(
     results: Path, setup: str, tasks: list[int] | None, priors: list[tuple[float, int]] = ()
 ) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -151,6 +170,8 @@ def run_episodes(
     robot = build_source_robot(study)
     chosen = Setup.model_validate(setup)
     rows, steps = [], []
+    mismatch: list[float] = []  # per episode: "as searched" against the unit's predictions/ (nan: none)
+    recal = False
     for task in study.tasks:
         if tasks and task not in tasks:
             continue
@@ -166,6 +187,7 @@ def run_episodes(
             learner = load_learner(folder / "learner.ckpt", robot)
             names = list(robot.state_space.names)
             cfg = learner.config
+            recal = bool(cfg.recalibrate)
             resid: list[np.ndarray] = []  # one-step (r^2 - predicted var) of earlier policy episodes
             z_hist: list[np.ndarray] = []  # the adopted variant's z of earlier policy episodes, steps x S
             boot = bootstrap_residuals(folder, learner.experience)
@@ -192,6 +214,15 @@ def run_episodes(
                 deficit = with_boot = None
                 if resid:
                     deficit = torch.as_tensor(np.maximum(np.concatenate(resid).mean(0), 0.0))
+                # the search's own process noise (transfer.pilco.PILCOLearner._noises): the GP's noise as
+                # configured, the held-out deficit of the earlier policy episodes, the disturbances
+                if cfg.held_out_process_noise and deficit is not None:
+                    searched = deficit if searched is None else searched + deficit
+                if cfg.disturbance_std:
+                    extra = torch.zeros_like(sn2)
+                    for entry, std in cfg.disturbance_std.items():
+                        extra[names.index(entry)] = std**2
+                    searched = extra if searched is None else searched + extra
                 if boot:
                     with_boot = torch.as_tensor(np.maximum(np.concatenate(boot + resid).mean(0), 0.0))
                 adopted = "process noise: all" + (" + held-out deficit" if deficit is not None else "")
@@ -213,6 +244,8 @@ def run_episodes(
                     if measured is not None:
                         var = var + measured.numpy()
                     n = min(len(mean), len(actual))
+                    if name == "as searched":
+                        mismatch.append(prediction_mismatch(folder, k, names, mean, var))
                     z_all = (actual[1:n] - mean[1:n]) / np.sqrt(np.maximum(var[1:n], 1e-24))
                     scored = [(name, z_all)]
                     if name == adopted:  # recalibrated: the adopted variance x the earlier episodes' factors
@@ -244,6 +277,11 @@ def run_episodes(
                     )
             print(f"  {unit}: {len(learner.records)} iterations", flush=True)
     robot.close()
+    known = [v for v in mismatch if np.isfinite(v)]
+    if known:
+        note = " (recalibrate: the factors are not in it)" if recal else ""
+        print(f"  'as searched' against the units' predictions/: largest relative sd difference "
+              f"{max(known):.2e} over {len(known)} episodes{note}")
     return pd.DataFrame(rows), pd.DataFrame(steps)
 
 
