@@ -300,26 +300,31 @@ def _linear_outputs(
     what: str = "linear_outputs", all_allowed: bool = False,
 ) -> list[list[Any]]:
     """Validated ``linear_outputs`` (or ``linear_mean``): ``[[state index, [S + F coefficients]], ...]``
-    sorted by index."""
+    sorted by index; a ``linear_outputs`` entry may carry a third item, a constant (its map is then
+    affine: ``a . (x, u) + c``), kept only where it is not 0."""
     S, width = state_space.dim, state_space.dim + command_dim
-    out: dict[int, list[float]] = {}
+    affine = what == "linear_outputs"
+    out: dict[int, list[Any]] = {}
     for item in spec:
         try:
-            j, coefficients = item
-            j, a = int(j), [float(c) for c in coefficients]
+            j, coefficients, *rest = item
+            j, a, c = int(j), [float(v) for v in coefficients], [float(v) for v in rest]
         except (TypeError, ValueError):
+            c = [math.nan]
+        if len(c) > int(affine) or not all(math.isfinite(v) for v in c):
+            extra = ", and optionally a constant" if affine else ""
             raise ConfigError(
-                f"{what} entry {item!r}: each is (state index, {width} coefficients over (x, u))"
+                f"{what} entry {item!r}: each is (state index, {width} coefficients over (x, u){extra})"
             ) from None
-        if not 0 <= j < S or j in out or len(a) != width or not all(math.isfinite(c) for c in a):
+        if not 0 <= j < S or j in out or len(a) != width or not all(math.isfinite(v) for v in a):
             raise ConfigError(
                 f"{what} entry {item!r}: the state index must be a distinct one of 0..{S - 1} "
                 f"({', '.join(state_space.names)}) and the {width} coefficients finite"
             )
-        out[j] = a
+        out[j] = [a, *(v for v in c if v != 0.0)]
     if len(out) == S and not all_allowed:
         raise ConfigError("linear_outputs covers every state entry: the GP would model nothing")
-    return [[j, out[j]] for j in sorted(out)]
+    return [[j, *out[j]] for j in sorted(out)]
 
 
 class GPDynamicsModel:
@@ -360,7 +365,9 @@ class GPDynamicsModel:
             is ``A sin(psi) + b``: smooth in ``sin psi``, far too fast in ``f`` for the kernel. ``psi`` is
             linear in the command, so its sin/cos moments under a Gaussian input stay exact.
         linear_outputs: state entries whose difference is a known linear function of the state and
-            command, ``Delta_j = a_j . (x, u)``: each ``(state_index, a_j)`` with ``S + F`` coefficients.
+            command, ``Delta_j = a_j . (x, u) [+ c_j]``: each ``(state_index, a_j)`` with ``S + F``
+            coefficients, or ``(state_index, a_j, c_j)`` with a constant (a PLC phase whose frequency is
+            held fixed advances by the same ``2 pi T f`` every period).
             They are not fitted: :meth:`predict` and :meth:`predict_moments` give them exactly (zero
             noise; under a Gaussian ``(x, u)`` a linear map's moments and its covariance with the GP's
             outputs are exact), and the GP models the other entries (:attr:`outputs`). A PLC oscillator
@@ -450,7 +457,7 @@ class GPDynamicsModel:
             )
         linear = _linear_outputs(linear_outputs, state_space, F)
         lin_mean = _linear_outputs(linear_mean, state_space, F, what="linear_mean", all_allowed=True)
-        both = sorted({j for j, _ in linear} & {j for j, _ in lin_mean})
+        both = sorted({e[0] for e in linear} & {j for j, _ in lin_mean})
         if both:
             raise ConfigError(
                 f"linear_mean and linear_outputs both name {[state_space.names[j] for j in both]}: an entry"
@@ -521,12 +528,13 @@ class GPDynamicsModel:
         for k, (f, p, T) in enumerate(phases):
             W[k, S + f], W[k, S + p] = 2.0 * math.pi * T, 1.0
         self._phase_map = W
-        known = [j for j, _ in linear]
+        known = [e[0] for e in linear]
         self._known = known
         self._outputs = [j for j in range(S) if j not in set(known)]
         # where each state entry sits in [GP outputs, linear outputs]: the join's permutation, once
         self._join_order = torch.tensor(self._outputs + known, dtype=torch.long).argsort()
-        self._linear_map = torch.tensor([a for _, a in linear], dtype=DT).reshape(len(linear), self.input_dim)
+        self._linear_map = torch.tensor([e[1] for e in linear], dtype=DT).reshape(len(linear), self.input_dim)
+        self._linear_bias = torch.tensor([e[2] if len(e) > 2 else 0.0 for e in linear], dtype=DT)
         # the linear prior mean of the GP outputs, E x (S + F) (zero rows for outputs without one)
         mean_map = torch.zeros(len(self._outputs), self.input_dim, dtype=DT)
         for j, a in lin_mean:
@@ -712,7 +720,7 @@ class GPDynamicsModel:
     def _check_linear(self, eps: Sequence[Episode], x: Tensor, u: Tensor, delta: Tensor) -> None:
         """DataError naming the first episode and step where a ``linear_outputs`` entry's difference is not
         its map's value (relative tolerance 1e-6)."""
-        pred = torch.cat([x, u], dim=-1) @ self._linear_map.T
+        pred = torch.cat([x, u], dim=-1) @ self._linear_map.T + self._linear_bias
         actual = delta[:, self._known]
         bad = (actual - pred).abs() > 1e-9 + 1e-6 * actual.abs()
         if bool(bad.any()):
@@ -1127,7 +1135,8 @@ class GPDynamicsModel:
         mu[:, out] = mu_e * ys + self._prior_at(x, u)[:, out]
         var[:, out] = var_e * ys**2
         if self._known:
-            mu[:, self._known] = torch.cat([x, u], dim=-1) @ self._linear_map.to(x.device).T
+            mu[:, self._known] = (torch.cat([x, u], dim=-1) @ self._linear_map.to(x.device).T
+                                  + self._linear_bias.to(x.device))
         if include_noise:
             var = var + self.noise_variances().to(x.device)
         return mu, var
@@ -1281,7 +1290,7 @@ class GPDynamicsModel:
         ca = cov @ A.T  # Cov[(x, u), Delta_k], ... x D_in x k
         cross = C.transpose(-1, -2) @ A.T  # Cov[Delta_gp, Delta_k], ... x E x k
         order = self._join_order.to(mean.device)
-        M = torch.cat([M, mean @ A.T], dim=-1)[..., order]
+        M = torch.cat([M, mean @ A.T + self._linear_bias.to(mean.device)], dim=-1)[..., order]
         top = torch.cat([Sd, cross], dim=-1)
         bottom = torch.cat([cross.transpose(-1, -2), A @ ca], dim=-1)
         Sd = torch.cat([top, bottom], dim=-2)[..., order, :][..., :, order]

@@ -13,7 +13,7 @@ from sim.errors import (
     SimulationDivergedError,
     SwimgaitError,
 )
-from sim.interface import CommandSpace, Episode, Robot, StateSpace, random_policy, run_episode
+from sim.interface import CommandSpace, Episode, HeldCommands, Robot, StateSpace, random_policy, run_episode
 
 __all__ = [
     "CommandError",
@@ -21,6 +21,7 @@ __all__ = [
     "ConfigError",
     "DataError",
     "Episode",
+    "HeldCommands",
     "LogSchemaError",
     "ModelFittingError",
     "Robot",

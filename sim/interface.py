@@ -166,6 +166,25 @@ class CommandSpace:
                 )
         return np.clip(u, self.low, self.high)
 
+    def without(self, names: Sequence[str]) -> CommandSpace:
+        """This space less the entries ``names`` (what a learner commands when those are held fixed:
+        :class:`HeldCommands`). A binary group keeps its other entries; a group left empty goes.
+
+        Raises:
+            CommandError: a name is not an entry (the error lists the valid ones), or every entry is named.
+        """
+        unknown = [n for n in names if n not in self.names]
+        if unknown:
+            raise CommandError(f"unknown command entries {unknown}; valid: {', '.join(self.names)}")
+        keep = [i for i, n in enumerate(self.names) if n not in names]
+        if not keep:
+            raise CommandError(
+                f"every command entry is held ({', '.join(self.names)}): nothing left to command"
+            )
+        kept = (tuple(n for n in grp if n not in names) for grp in self.binary_groups)
+        groups = tuple(g for g in kept if g)
+        return CommandSpace(tuple(self.names[i] for i in keep), self.low[keep], self.high[keep], groups)
+
 
 class Robot(abc.ABC):
     """An episodic robot driven by one command per control period.
@@ -217,6 +236,82 @@ class Robot(abc.ABC):
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release resources (renderers, connections). Default: nothing."""
+
+
+class HeldCommands(Robot):
+    """A robot with some command entries held at fixed values; the learner commands the others.
+
+    Its :attr:`command_space` is ``robot.command_space.without(held)``; :meth:`step` fills the held values
+    in and steps ``robot``. Everything else (state, reset, sensors, stop) is ``robot``'s, and attributes it
+    does not define are looked up on ``robot`` (a simulator's extras: rendering, snapshots). Episode
+    metadata records each held value as ``held.<entry>`` (``meta.held.<entry>`` in a log), so that a replay
+    of the log can rebuild the full commands (``sim.replay``).
+
+    Args:
+        robot: the robot driven.
+        held: command entry name → value in that entry's units, within its bounds.
+
+    Raises:
+        CommandError: an unknown entry (the error lists the valid ones), a value that is not finite or is
+            outside its bounds, or every entry held.
+    """
+
+    def __init__(self, robot: Robot, held: dict[str, float]) -> None:
+        full = robot.command_space
+        self.command_space = full.without(list(held))
+        values = full.low.copy()
+        for name, value in held.items():
+            i = full.names.index(name)
+            v = float(value)
+            if not np.isfinite(v) or not full.low[i] - 1e-12 <= v <= full.high[i] + 1e-12:
+                raise CommandError(
+                    f"held command {name!r} = {value!r} is outside its bounds [{full.low[i]:.6g}, "
+                    f"{full.high[i]:.6g}]"
+                )
+            values[i] = v
+        self.robot = robot
+        self.held = {n: float(values[full.names.index(n)]) for n in full.names if n in held}
+        self._values = values
+        self._free = np.array([i for i, n in enumerate(full.names) if n not in held])
+        self.state_space = robot.state_space
+        self.control_period = robot.control_period
+        self.name = robot.name
+
+    def full_command(self, command: Any) -> np.ndarray:
+        """The robot's full command for this space's `F` ``command`` (validated), the held values filled
+        in."""
+        u = self._values.copy()
+        u[self._free] = self.command_space.validate(command)
+        return u
+
+    def reset(self, seed: int | None = None, **kwargs: Any) -> np.ndarray:
+        return self.robot.reset(seed, **kwargs)
+
+    def step(self, command: np.ndarray) -> np.ndarray:
+        return self.robot.step(self.full_command(command))
+
+    def sensors(self) -> dict[str, float]:
+        return self.robot.sensors()
+
+    def initial_state_distribution(self) -> tuple[np.ndarray, np.ndarray] | None:
+        return self.robot.initial_state_distribution()
+
+    def metadata(self) -> dict[str, Any]:
+        return {**self.robot.metadata(), **{f"held.{n}": v for n, v in self.held.items()}}
+
+    def safe_command(self) -> np.ndarray:
+        return np.clip(self.robot.safe_command()[self._free], self.command_space.low, self.command_space.high)
+
+    def stop(self) -> None:
+        self.robot.stop()
+
+    def close(self) -> None:
+        self.robot.close()
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "robot" or name.startswith("__"):  # not yet set (unpickling) or a protocol lookup
+            raise AttributeError(name)
+        return getattr(self.robot, name)
 
 
 @dataclass

@@ -17,8 +17,9 @@ therefore also sets the direction of the flipper's average thrust (see :mod:`sim
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -118,8 +119,9 @@ def plc_command_phases(command_space: CommandSpace, period: float) -> list[tuple
 
 
 def plc_phase_advances(
-    state_space: StateSpace, command_space: CommandSpace, period: float
-) -> list[tuple[int, list[float]]]:
+    state_space: StateSpace, command_space: CommandSpace, period: float,
+    held: Mapping[str, float] | None = None,
+) -> list[tuple[Any, ...]]:
     """The PLC oscillator phases' exact dynamics, as the option
     ``dynamics_models.GPDynamicsModel(linear_outputs=...)``: over a control period ``T`` a flipper's phase
     ``<flipper>_phase`` advances by ``2 pi T f`` (its commanded frequency), whatever else happens.
@@ -127,21 +129,30 @@ def plc_phase_advances(
     Args:
         state_space: the learner's state (``sim.sensors.swimmer_state_space``); flippers without a phase
             entry are skipped.
-        command_space: names ``"<flipper>.<field>"`` (:func:`plc_command_space`).
+        command_space: names ``"<flipper>.<field>"`` (:func:`plc_command_space`, or the part of it a
+            learner commands when some entries are held: ``CommandSpace.without``).
         period: the control period ``T``, seconds.
+        held: entries held fixed (``sim.interface.HeldCommands``), name → value: a held frequency makes
+            the advance a constant.
 
     Returns:
-        ``(phase state index, coefficients over (x, u))`` per flipper with a phase entry and a frequency
-        command: ``2 pi T`` on the frequency, 0 elsewhere.
+        ``(phase state index, coefficients over (x, u))`` per flipper with a phase entry and a commanded
+        frequency: ``2 pi T`` on the frequency, 0 elsewhere; ``(phase state index, zeros, 2 pi T f)`` per
+        flipper whose frequency ``f`` is held.
     """
-    S, names = state_space.dim, list(command_space.names)
-    out = []
-    for i, name in enumerate(names):
-        flipper, _, field = name.rpartition(".")
-        if field == "frequency" and f"{flipper}_phase" in state_space.names:
-            a = [0.0] * (S + len(names))
-            a[S + i] = 2.0 * np.pi * float(period)
-            out.append((state_space.names.index(f"{flipper}_phase"), a))
+    S, names, held = state_space.dim, list(command_space.names), dict(held or {})
+    out: list[tuple[Any, ...]] = []
+    for flipper in FLIPPERS:
+        name = f"{flipper}.frequency"
+        if f"{flipper}_phase" not in state_space.names or (name not in names and name not in held):
+            continue
+        a = [0.0] * (S + len(names))
+        j = state_space.names.index(f"{flipper}_phase")
+        if name in names:
+            a[S + names.index(name)] = 2.0 * np.pi * float(period)
+            out.append((j, a))
+        else:
+            out.append((j, a, 2.0 * np.pi * float(period) * float(held[name])))
     return out
 
 

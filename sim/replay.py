@@ -76,7 +76,8 @@ class LoggedEpisode:
         episode: its ``episode`` index in that file.
         states: `(T + 1) x S` measured states in :func:`replay_state_names` order (rad/s, rad, m, rad, rad;
             the phases are computed from the commands when the log lacks them).
-        commands: `T x F` commands (``"<flipper>.<field>"`` order of :func:`sim.plc.plc_command_space`).
+        commands: `T x F` commands (``"<flipper>.<field>"`` order of :func:`sim.plc.plc_command_space`;
+            an entry a ``HeldCommands`` robot held is filled in from the log's ``meta.held.<entry>``).
         flippers: the active flippers, model order.
         control_period: seconds per command.
         truth: the ``meta.hydro.*`` values the log recorded (a simulated robot's true parameters; empty for
@@ -174,12 +175,19 @@ def _episode_from_rows(rows: pd.DataFrame, source: str, episode: int, path: str)
         )
     obs_names = BODY_STATE.names + tuple(encoder_name(f) for f in flippers)
     cmd_names = tuple(f"{f}.{k}" for f in flippers for k in PLC_FIELDS)
+    held = {  # entries a sim.interface.HeldCommands robot held fixed: in meta.held.<entry>, not in cmd.*
+        n: _meta_value(rows, "held." + n, where) for n in cmd_names
+        if CMD_PREFIX + n not in rows.columns and META_PREFIX + "held." + n in rows.columns
+    }
+    rows = rows.assign(**{CMD_PREFIX + n: float(v) for n, v in held.items()})
     missing = [OBS_PREFIX + n for n in obs_names if OBS_PREFIX + n not in rows.columns]
     missing += [CMD_PREFIX + n for n in cmd_names if CMD_PREFIX + n not in rows.columns]
     if missing:
         raise LogSchemaError(
             f"{where}: missing columns {missing}; replaying a swimmer log with active flippers "
-            f"{list(flippers)} needs obs.<{', '.join(obs_names)}> and cmd.<flipper>.<{', '.join(PLC_FIELDS)}>"
+            f"{list(flippers)} needs obs.<{', '.join(obs_names)}> and "
+            f"cmd.<flipper>.<{', '.join(PLC_FIELDS)}> (or, for an entry the robot held fixed, "
+            "meta.held.<flipper>.<field>)"
         )
     extra_cmd = [
         c for c in rows.columns if c.startswith(CMD_PREFIX) and c[len(CMD_PREFIX) :] not in cmd_names

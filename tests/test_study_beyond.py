@@ -615,3 +615,35 @@ def test_a_merge_takes_calibrated_units_only_from_the_same_calibration(beyond: P
     units = plan_units(plain)
     assert set(_records(out)["unit"]) == {u.id for u in units if u.kind not in ("prior-sim", "prior-cal")}
     assert json.loads((out / "manifest.json").read_text())["merged_from"][0]["units_taken"] == len(units)
+
+
+def test_a_study_with_held_commands_calibrates_and_transfers_from_its_logs(tmp_path: Path) -> None:
+    """``learning.held_commands`` end to end: the target's random episodes are logged with the learner's
+    commands and the held values, the calibration replays them (filling the held entries in), and the
+    calibrated simulator's policy and prior GP move to the target on the same four-entry command layout."""
+    from sim.logs import read_log
+
+    held = {"frequency": 3.5, "phase": 0.0}
+    text = _study_text(setups=["REAL-RAND/RAND", "REAL-RAND/SIM-CAL-FROM-REAL/GP-SIM-CAL-PRIOR"])
+    data = yaml.safe_load(text)
+    data["learning"] = {**data["learning"], "held_commands": held, "exact_phases": True}
+    (tmp_path / "held.yaml").write_text(yaml.safe_dump(data))
+    out = tmp_path / "out"
+    study = load_study(tmp_path / "held.yaml", overrides={"output": str(out)})
+    run_study(study, progress=False, report=True)
+    store = ResultsStore(out)
+    assert all(store.is_done(u.id) for u in plan_units(study))
+    logs = read_log(store.unit_dir("target-rand_task1_seed0") / "episodes.parquet")
+    assert sorted(c for c in logs.columns if c.startswith("cmd.")) == [
+        "cmd.back_left.amplitude", "cmd.back_left.offset", "cmd.back_right.amplitude", "cmd.back_right.offset"]
+    assert (logs["meta.held.back_left.frequency"] == 3.5).all() and (logs["meta.held.back_right.phase"] == 0).all()
+    done = json.loads((store.unit_dir("calibration_task1_seed0") / "done.json").read_text())
+    assert done["trials"] == 12 and done["heldout_after"] <= done["heldout_before"]
+    policy = json.loads((store.unit_dir("cal-from-real_task1_seed0") / "policy.json").read_text())
+    assert policy["command_space"]["names"] == [
+        "back_left.amplitude", "back_left.offset", "back_right.amplitude", "back_right.offset"]
+    prior = json.loads((store.unit_dir("prior-cal_task1_seed0") / "prior.json").read_text())
+    assert prior["command_dim"] == 4
+    rec = store.records()
+    target = rec[(rec["kind"] == "target")]
+    assert target["episode_loss"].notna().all() and len(target) == 2 * study.learning.target_iterations + 1

@@ -136,7 +136,7 @@ _LATER_LEARNING_OPTIONS: dict[str, Any] = {
     "disturbance_std": {}, "held_out_process_noise": False, "bootstrap_hold": 1,
     "bootstrap_commands": "uniform", "exploration": 0.0, "exact_phases": False, "loss_width": None,
     "hold_rate_weight": None, "refine_below": None,
-    "explore_above": None, "angle_rate_mean": [], "recalibrate": False,
+    "explore_above": None, "angle_rate_mean": [], "recalibrate": False, "held_commands": {},
 }
 """``learning`` options added after results were first committed, with their defaults: a study's identity
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
@@ -417,6 +417,16 @@ class LearningOptions(BaseModel):
         "state does not carry), a list of state names, true (all) or false (none, as pilcoV0.9)",
     )
 
+    held_commands: dict[str, float] = Field(
+        default_factory=dict,
+        description="command entries held fixed, so that the learner's policy and model command only the "
+        "others (sim.interface.HeldCommands on every robot of the study's learning runs): a PLC field "
+        "(amplitude, frequency, phase, offset) for every active flipper, or one entry "
+        "'<flipper>.<field>', each with its value in the field's units and bounds (amplitude 0-1 rad, "
+        "frequency 0-3.5 Hz, phase -pi..pi rad, offset -pi/2..pi/2 rad). {frequency: 3.5, phase: 0}: every "
+        "flipper flaps at the fastest rate, in phase, and the learner commands amplitude and offset (the "
+        "body torques of the hand-written controllers); {}: the learner commands every entry, as the paper",
+    )
     held_out_process_noise: bool = Field(
         False,
         description="predicted rollouts add as process noise the variance by which earlier models' one-step "
@@ -582,6 +592,51 @@ class LearningOptions(BaseModel):
         if not (isinstance(value, bool) or value == "encoders"):
             _check_state_names(value, "process_noise is 'encoders', true, false or")
         return value
+
+    def held_entries(self, active_flippers: Sequence[str]) -> dict[str, float]:
+        """:attr:`held_commands` as command entries of a swimmer driving ``active_flippers``
+        (``"<flipper>.<field>"`` -> value), a field's value repeated for every flipper.
+
+        Raises:
+            ValueError: an unknown field, flipper or entry, a value outside its bounds, an entry given twice
+                (as a field and as itself), every entry held, or the phase held while the frequency is
+                commanded with ``command_phases`` on (the phase feature needs both).
+        """
+        from sim.errors import CommandError
+        from sim.plc import PLC_FIELDS, plc_command_space
+
+        space = plc_command_space(active_flippers)
+        out: dict[str, float] = {}
+        for key, value in self.held_commands.items():
+            names = [f"{f}.{key}" for f in active_flippers] if key in PLC_FIELDS else [key]
+            if names == [key] and key not in space.names:
+                raise ValueError(
+                    f"held_commands: {key!r} is neither a PLC field ({', '.join(PLC_FIELDS)}) nor a command "
+                    f"entry of the active flippers ({', '.join(space.names)})"
+                )
+            for n in names:
+                if n in out:
+                    raise ValueError(f"held_commands: {n} is held twice (as a field and as an entry)")
+                out[n] = float(value)
+        try:
+            space.without(list(out))
+            for n, v in out.items():
+                i = space.names.index(n)
+                if not np.isfinite(v) or not space.low[i] <= v <= space.high[i]:
+                    raise CommandError(
+                        f"{n} = {v:g} is outside its bounds [{space.low[i]:.6g}, {space.high[i]:.6g}]"
+                    )
+        except CommandError as exc:
+            raise ValueError(f"held_commands: {exc}") from None
+        if self.command_phases:
+            lone = [n for n in out if n.endswith(".phase") and n.replace(".phase", ".frequency") not in out]
+            if lone:
+                raise ValueError(
+                    f"held_commands: {lone[0]} is held while its frequency is commanded, and the command "
+                    "phase feature (command_phases: true) needs both: hold the frequency too, or set "
+                    "command_phases: false"
+                )
+        return {n: out[n] for n in space.names if n in out}
 
     def process_noise_entries(self, active_flippers: Sequence[str]) -> bool | tuple[str, ...]:
         """``LearnerConfig.process_noise`` for a swimmer driving ``active_flippers`` ('encoders' resolved)."""
@@ -925,6 +980,12 @@ class Study(BaseModel):
             raise ValueError(problem)
         for task in self.task_learning:
             self.learning_for(task)  # raises on options that are not learning's
+        for task in self.tasks:
+            try:
+                self.learning_for(task).held_entries(self.robot.active_flippers)
+            except ValueError as exc:
+                where = f"task_learning.{task}" if task in self.task_learning else "learning"
+                raise ValueError(f"{where}.{exc}") from None
         return self
 
     def learning_for(self, task: int) -> LearningOptions:

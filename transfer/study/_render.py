@@ -71,10 +71,10 @@ def render_iteration(
         )
     from sim.logs import read_episodes
     from sim.render import render_episode
-    from transfer.study._worker import build_target_robot
+    from transfer.study._worker import build_target_robot, learners_robot
 
     episode = read_episodes(path)[0]
-    robot = build_target_robot(study)
+    robot = learners_robot(build_target_robot(study), study, task)
     image = (
         Path(output)
         if output is not None

@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from sim.errors import ConfigError
-from sim.interface import Robot
+from sim.interface import HeldCommands, Robot
 from transfer.study._config import Study, study_from_dict
 from transfer.study._store import (
     ResultsError,
@@ -171,14 +171,15 @@ def learner_config(study: Study, task: int | None = None) -> Any:
 
     learning = study.learning if task is None else study.learning_for(task)
     options = learning.learner_options()
-    space = plc_command_space(study.robot.active_flippers)
+    held = learning.held_entries(study.robot.active_flippers)
+    space = plc_command_space(study.robot.active_flippers).without(list(held))  # what the learner commands
     if learning.command_phases and "command_phases" not in options["gp_options"]:
         options["gp_options"] = {**options["gp_options"],
                                  "command_phases": plc_command_phases(space, study.robot.command_period)}
     states = swimmer_state_space(study.robot.active_flippers)
     if learning.exact_phases and "linear_outputs" not in options["gp_options"]:
         options["gp_options"] = {**options["gp_options"], "linear_outputs": plc_phase_advances(
-            states, space, study.robot.command_period)}
+            states, space, study.robot.command_period, held)}
     if learning.angle_rate_mean:
         options["gp_options"] = {**options["gp_options"], "linear_mean": angle_rate_means(
             states, space.dim, learning.angle_rate_mean, study.robot.command_period)}
@@ -344,15 +345,26 @@ def _unit_log(path: Path) -> logging.Handler:
 
 
 def _robot_for(unit: Unit, study: Study, channel: Any, store: ResultsStore) -> Robot:
+    """The robot a unit's learner drives: its simulator or the target, with the task's held command
+    entries (``learning.held_commands``) held."""
     if unit.kind in ("source-rand", "sim-from-sim", "sim-from-real"):
-        return build_source_robot(study)
-    if unit.kind in CALIBRATED_KINDS:
-        return build_source_robot(study, hydro=calibrated_hydro(store, unit.task, unit.seed))
-    if channel is not None:
+        robot = build_source_robot(study)
+    elif unit.kind in CALIBRATED_KINDS:
+        robot = build_source_robot(study, hydro=calibrated_hydro(store, unit.task, unit.seed))
+    elif channel is not None:
         from transfer.study._robot import QueuedRobot
 
-        return QueuedRobot(channel, _horizon(study, unit.task), unit.id)
-    return build_target_robot(study, client=remote_client(study, unit.id), task=unit.task)
+        robot = QueuedRobot(channel, _horizon(study, unit.task), unit.id)
+    else:
+        robot = build_target_robot(study, client=remote_client(study, unit.id), task=unit.task)
+    return learners_robot(robot, study, unit.task)
+
+
+def learners_robot(robot: Robot, study: Study, task: int) -> Robot:
+    """``robot`` as the study's learners of ``task`` drive it: wrapped in ``sim.interface.HeldCommands``
+    when ``learning.held_commands`` (or the task's own) holds command entries, else ``robot`` itself."""
+    held = study.learning_for(task).held_entries(study.robot.active_flippers)
+    return HeldCommands(robot, held) if held else robot
 
 
 def remote_client(study: Study, unit_id: str) -> str:
