@@ -634,14 +634,14 @@ def test_a_study_with_held_commands_calibrates_and_transfers_from_its_logs(tmp_p
     store = ResultsStore(out)
     assert all(store.is_done(u.id) for u in plan_units(study))
     logs = read_log(store.unit_dir("target-rand_task1_seed0") / "episodes.parquet")
-    assert sorted(c for c in logs.columns if c.startswith("cmd.")) == [
-        "cmd.back_left.amplitude", "cmd.back_left.offset", "cmd.back_right.amplitude", "cmd.back_right.offset"]
-    assert (logs["meta.held.back_left.frequency"] == 3.5).all() and (logs["meta.held.back_right.phase"] == 0).all()
+    learned = ["back_left.amplitude", "back_left.offset", "back_right.amplitude", "back_right.offset"]
+    assert sorted(c for c in logs.columns if c.startswith("cmd.")) == ["cmd." + n for n in learned]
+    assert (logs["meta.held.back_left.frequency"] == 3.5).all()
+    assert (logs["meta.held.back_right.phase"] == 0).all()
     done = json.loads((store.unit_dir("calibration_task1_seed0") / "done.json").read_text())
     assert done["trials"] == 12 and done["heldout_after"] <= done["heldout_before"]
     policy = json.loads((store.unit_dir("cal-from-real_task1_seed0") / "policy.json").read_text())
-    assert policy["command_space"]["names"] == [
-        "back_left.amplitude", "back_left.offset", "back_right.amplitude", "back_right.offset"]
+    assert policy["command_space"]["names"] == learned
     prior = json.loads((store.unit_dir("prior-cal_task1_seed0") / "prior.json").read_text())
     assert prior["command_dim"] == 4
     rec = store.records()
