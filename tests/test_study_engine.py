@@ -214,13 +214,13 @@ def test_a_local_ray_cluster_that_fails_to_start_is_tried_once_more() -> None:
     from transfer._ray import LOCAL_START_TRIES, init_ray
 
     class FlakyRay:  # stands in for the ray module: its first ``fails`` starts raise
-        def __init__(self, fails: int) -> None:
-            self.fails, self.inits, self.shutdowns = fails, 0, 0
+        def __init__(self, fails: int, error: type[Exception] = RuntimeError) -> None:
+            self.fails, self.inits, self.shutdowns, self.error = fails, 0, 0, error
 
         def init(self, **kwargs) -> None:
             self.inits += 1
             if self.inits <= self.fails:
-                raise RuntimeError("Timed out waiting for file gcs_server_port")
+                raise self.error("Timed out waiting for file gcs_server_port")
 
         def shutdown(self) -> None:
             self.shutdowns += 1
@@ -228,6 +228,9 @@ def test_a_local_ray_cluster_that_fails_to_start_is_tried_once_more() -> None:
     once = FlakyRay(fails=1)
     init_ray(once, None, 2)
     assert (once.inits, once.shutdowns) == (2, 1)
+    raylet = FlakyRay(fails=1, error=Exception)  # "The current node timed out during startup"
+    init_ray(raylet, None, 2)
+    assert (raylet.inits, raylet.shutdowns) == (2, 1)
     always = FlakyRay(fails=LOCAL_START_TRIES)
     with pytest.raises(RuntimeError, match="gcs_server_port"):
         init_ray(always, None, 2)

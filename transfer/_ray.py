@@ -15,7 +15,9 @@ LOCAL_START_WAIT_S = 120
 
 LOCAL_START_TRIES = 2
 """Starts of a local cluster tried before its error is raised. On a loaded 2-core machine a local start
-has been seen to fail once (its GCS server never wrote its port file) and succeed on the next try."""
+has been seen to fail once and succeed on the next try: its GCS server never wrote its port file (a
+RuntimeError), or its raylet did not register within Ray's fixed 30 s ("The current node timed out during
+startup", a plain Exception)."""
 
 
 def init_ray(ray: Any, address: str | None, workers: int) -> None:
@@ -33,7 +35,7 @@ def init_ray(ray: Any, address: str | None, workers: int) -> None:
         try:
             ray.init(**kwargs)
             return
-        except RuntimeError as exc:
+        except Exception as exc:  # Ray raises RuntimeError or a plain Exception for a start that timed out
             if attempt == LOCAL_START_TRIES:
                 raise
             log.warning("a local Ray cluster did not start (%s); trying again (%d of %d)", exc, attempt + 1,
