@@ -57,6 +57,8 @@ learning:
   process_noise: true
   held_out_process_noise: true
   exact_phases: true
+  held_commands: {frequency: 3.5, phase: 0.0}  # both flippers flap at full rate, in phase: the
+                                              # learner commands amplitude and offset (docs/seven-tasks.md)
   hold_rate_weight: 10
   refine_below: 0.5
 target:

@@ -34,6 +34,8 @@ learning:
   process_noise: true
   held_out_process_noise: true
   exact_phases: true
+  held_commands: {frequency: 3.5, phase: 0.0}  # both flippers flap at full rate, in phase: the
+                                              # learner commands amplitude and offset (docs/seven-tasks.md)
   hold_rate_weight: 10     # 1/(rad/s)^2 on each body rate towards 0, in angle tasks' refined loss only
   refine_below: 0.5        # ... searched once the last episode's loss is at most 0.5 x the random mean
 target:
