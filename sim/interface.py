@@ -185,6 +185,26 @@ class CommandSpace:
         groups = tuple(g for g in kept if g)
         return CommandSpace(tuple(self.names[i] for i in keep), self.low[keep], self.high[keep], groups)
 
+    def held_values(self, held: dict[str, float]) -> np.ndarray:
+        """An `F` command with ``held``'s values in their entries (the lower bounds elsewhere).
+
+        Raises:
+            CommandError: a name is not an entry (the error lists the valid ones), or a value is not finite
+                or outside its entry's bounds (the error names both).
+        """
+        unknown = [n for n in held if n not in self.names]
+        if unknown:
+            raise CommandError(f"unknown command entries {unknown}; valid: {', '.join(self.names)}")
+        values = self.low.copy()
+        for name, value in held.items():
+            i, v = self.names.index(name), float(value)
+            if not np.isfinite(v) or not self.low[i] - 1e-12 <= v <= self.high[i] + 1e-12:
+                raise CommandError(
+                    f"{name} = {v:g} is outside its bounds [{self.low[i]:.6g}, {self.high[i]:.6g}]"
+                )
+            values[i] = v
+        return values
+
 
 class Robot(abc.ABC):
     """An episodic robot driven by one command per control period.
@@ -259,16 +279,7 @@ class HeldCommands(Robot):
     def __init__(self, robot: Robot, held: dict[str, float]) -> None:
         full = robot.command_space
         self.command_space = full.without(list(held))
-        values = full.low.copy()
-        for name, value in held.items():
-            i = full.names.index(name)
-            v = float(value)
-            if not np.isfinite(v) or not full.low[i] - 1e-12 <= v <= full.high[i] + 1e-12:
-                raise CommandError(
-                    f"held command {name!r} = {value!r} is outside its bounds [{full.low[i]:.6g}, "
-                    f"{full.high[i]:.6g}]"
-                )
-            values[i] = v
+        values = full.held_values(held)
         self.robot = robot
         self.held = {n: float(values[full.names.index(n)]) for n in full.names if n in held}
         self._values = values

@@ -620,12 +620,7 @@ class LearningOptions(BaseModel):
                 out[n] = float(value)
         try:
             space.without(list(out))
-            for n, v in out.items():
-                i = space.names.index(n)
-                if not np.isfinite(v) or not space.low[i] <= v <= space.high[i]:
-                    raise CommandError(
-                        f"{n} = {v:g} is outside its bounds [{space.low[i]:.6g}, {space.high[i]:.6g}]"
-                    )
+            space.held_values(out)
         except CommandError as exc:
             raise ValueError(f"held_commands: {exc}") from None
         if self.command_phases:
