@@ -541,6 +541,34 @@ def test_hold_rate_weight_adds_the_body_rates_to_angle_tasks_losses_only_and_ref
         robot.close()
     msg = _error("learning:\n  refine_below: 0.5\n")
     assert "bad.yaml" in msg and "refine_below" in msg and "hold_rate_weight" in msg, msg
+
+
+def test_hold_rate_weight_per_rate_weighs_only_the_rates_it_names() -> None:
+    """``hold_rate_weight: {yaw_rate: 10, pitch_rate: 4}`` adds those two rates with their own weights and
+    leaves the roll rate out; bad names and weights are refused with the field and what is valid."""
+    from sim.tasks import get_task
+
+    every = study_from_yaml("learning: {hold_rate_weight: 10}\n")
+    some = study_from_yaml("learning: {hold_rate_weight: {yaw_rate: 10, pitch_rate: 4}}\n")
+    assert some.learning.hold_rate_weight == {"yaw_rate": 10.0, "pitch_rate": 4.0}
+    assert some.hash() != every.hash() and study_from_yaml(some.to_yaml()) == some
+    belly = some.learning.task_with_loss(get_task(3))
+    assert "roll_rate" not in belly.weights and "roll_rate" not in belly.target
+    assert (belly.weights["yaw_rate"], belly.weights["pitch_rate"]) == (10.0, 4.0)
+    assert belly.target["yaw_rate"] == belly.target["pitch_rate"] == 0.0
+    assert every.learning.task_with_loss(get_task(3)).weights["roll_rate"] == 10.0
+    assert some.learning.task_with_loss(get_task(5)) == get_task(5)  # a rate task keeps its loss
+    # one rate mapped to every rate's weight is the number's loss
+    full = study_from_yaml("learning: {hold_rate_weight: {roll_rate: 10, pitch_rate: 10, yaw_rate: 10}}\n")
+    assert full.learning.task_with_loss(get_task(1)) == every.learning.task_with_loss(get_task(1))
+    # a task's own refine_below deferral works with the mapping too
+    assert study_from_yaml("learning: {hold_rate_weight: {yaw_rate: 10}, refine_below: 0.5}\n").learning \
+        .refine_below == 0.5
+    for bad, what in (("{yaw: 10}", "roll_rate, pitch_rate, yaw_rate"), ("{}", "names body rates"),
+                      ("{yaw_rate: -1}", "hold_rate_weight.yaw_rate"),
+                      ("{yaw_rate: fast}", "hold_rate_weight.yaw_rate")):
+        msg = _error(f"learning:\n  hold_rate_weight: {bad}\n")
+        assert "bad.yaml:2" in msg and what in msg, msg
     for bad in ("0", "-1", ".nan", "soon"):
         msg = _error(f"learning:\n  hold_rate_weight: 10\n  refine_below: {bad}\n")
         assert "bad.yaml:3" in msg and "refine_below" in msg, msg

@@ -464,14 +464,16 @@ class LearningOptions(BaseModel):
         "width. Episode losses and the search's predictions are in this loss; the run criterion's loss "
         "half stays in the task's own (transfer.report.task_success)",
     )
-    hold_rate_weight: float | None = Field(
-        None, ge=0, allow_inf_nan=False,
+    hold_rate_weight: float | dict[str, float] | None = Field(
+        None,
         description="a loss weight, 1/(rad/s)^2, on each of the three body rates (roll_rate, pitch_rate, "
         "yaw_rate) towards 0, added to every angle task's loss (a held attitude is one that does not turn "
         "on: without it a turn that passes its target costs almost nothing until it is some 30 degrees "
-        "past). 10 makes a 0.1 rad/s (6 degrees/s) drift cost about what a 18-degree miss does; rate tasks "
-        "(sim.tasks.Task.kind 'rate') are left alone; null: the task's own weights. Like loss_width it "
-        "shapes the learner's loss only: the run criterion's loss half stays in the task's own",
+        "past). 10 makes a 0.1 rad/s (6 degrees/s) drift cost about what a 18-degree miss does; a mapping "
+        "weighs only the rates it names, each its own, e.g. {yaw_rate: 10, pitch_rate: 10} (a roll that "
+        "must go fast on its way, held still in heading); rate tasks (sim.tasks.Task.kind 'rate') are left "
+        "alone; null: the task's own weights. Like loss_width it shapes the learner's loss only: the run "
+        "criterion's loss half stays in the task's own",
     )
     refine_below: float | None = Field(
         None, gt=0, allow_inf_nan=False,
@@ -489,6 +491,27 @@ class LearningOptions(BaseModel):
         "search must then correct forces the model does not explain, and learns feedback "
         "(LearnerConfig.disturbance_std); {}: none, as pilcoV0.9",
     )
+
+    @field_validator("hold_rate_weight", mode="before")
+    @classmethod
+    def _rate_weights(cls, value: Any) -> Any:
+        from sim.sensors import BODY_RATES
+
+        def weight(w: Any, where: str) -> float:
+            if isinstance(w, (bool, str)) or not isinstance(w, (int, float)) or not np.isfinite(w) or w < 0:
+                raise ValueError(f"{where} must be a finite number >= 0, 1/(rad/s)^2 (got {w!r})")
+            return float(w)
+
+        if value is None:
+            return None
+        if isinstance(value, Mapping):
+            unknown = [k for k in value if k not in BODY_RATES]
+            if unknown or not value:
+                raise ValueError(
+                    f"hold_rate_weight names body rates, {', '.join(BODY_RATES)}, each with its weight "
+                    f"(got {dict(value)!r})")
+            return {k: weight(v, f"hold_rate_weight.{k}") for k, v in value.items()}
+        return weight(value, "hold_rate_weight")
 
     @field_validator("loss_width", mode="before")
     @classmethod
@@ -520,8 +543,9 @@ class LearningOptions(BaseModel):
 
     def task_with_loss(self, task: Any) -> Any:
         """``task`` (a ``sim.tasks.Task``) with the loss the learner optimises: :attr:`loss_width` as its
-        loss width and, for an angle task, :attr:`hold_rate_weight` on the body rates towards 0 (a rate the
-        task already targets keeps its own target and weight). ``task`` itself when neither is set."""
+        loss width and, for an angle task, :attr:`hold_rate_weight` on the body rates towards 0 (every
+        rate, or those a mapping names; a rate the task already targets keeps its own target and weight).
+        ``task`` itself when neither is set."""
         import dataclasses
 
         from sim.sensors import BODY_RATES
@@ -529,10 +553,12 @@ class LearningOptions(BaseModel):
         if self.loss_width is not None:
             task = dataclasses.replace(task, width=self.loss_width)
         if self.hold_rate_weight is not None and task.kind == "angle":
-            extra = [r for r in BODY_RATES if r not in task.target]
+            weights = (dict(self.hold_rate_weight) if isinstance(self.hold_rate_weight, Mapping)
+                       else dict.fromkeys(BODY_RATES, float(self.hold_rate_weight)))
+            extra = {r: w for r, w in weights.items() if r not in task.target}
             task = dataclasses.replace(
-                task, target={**task.target, **{r: 0.0 for r in extra}},
-                weights={**task.weights, **{r: float(self.hold_rate_weight) for r in extra}})
+                task, target={**task.target, **dict.fromkeys(extra, 0.0)},
+                weights={**task.weights, **extra})
         return task
 
     @field_validator("disturbance_std")
