@@ -498,7 +498,7 @@ class LearningOptions(BaseModel):
         from sim.sensors import BODY_RATES
 
         def weight(w: Any, where: str) -> float:
-            if isinstance(w, (bool, str)) or not isinstance(w, (int, float)) or not np.isfinite(w) or w < 0:
+            if isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w) or w < 0:
                 raise ValueError(f"{where} must be a finite number >= 0, 1/(rad/s)^2 (got {w!r})")
             return float(w)
 
