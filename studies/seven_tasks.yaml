@@ -3,16 +3,17 @@
 # task 7), 12 seeds per task: seeds 4-15, because the learner settings below were chosen on seeds 0-3
 # (docs/seven-tasks.md), so the pass rates are judged on seeds they were not chosen on. The target here is
 # the source simulator itself (profile "identical"); `bench/seven_tasks.py` also runs it on the default
-# "real" target and writes the pass rates. The swimmer's settings beyond pilcoV0.9's defaults: the GP's
-# noise as process noise on every entry plus the over-confidence measured on held-out episodes (the
-# model's calibration), two extra optimiser starts per iteration (seeds stuck on a plateau) whose RBF
-# centres lie on visited states, random bootstrap commands held for 4 periods (so the robot shows the
-# model what a sustained command does), the flippers' oscillator phases predicted exactly, and a policy
-# that does not see those phases (two clocks that carry nothing it can act on; the GP still sees them),
-# and, once a run's last episode has halved the random episodes' loss, searches whose angle-task loss also
-# asks for body rates near zero (the hold of a found manoeuvre; the records and the run criterion keep the
-# task's own loss). Two speed settings: restarts only while a search is still far from the target, and
-# the FITC sparse GP (100 pseudo-inputs) past 150 points.
+# "real" target and writes the pass rates. The swimmer's settings beyond pilcoV0.9's defaults: both
+# back flippers held at full flapping, in phase, so the learner commands each one's amplitude and offset
+# (held_commands); the GP's noise as process noise on every entry plus the over-confidence measured on
+# held-out episodes (the model's calibration); two extra optimiser starts per iteration (seeds stuck on a
+# plateau) whose RBF centres lie on visited states; random bootstrap commands held for 4 periods (so the
+# robot shows the model what a sustained command does); the flippers' oscillator phases predicted exactly,
+# and a policy that does not see those phases (two clocks that carry nothing it can act on; the GP still
+# sees them); and, once a run's last episode has halved the random episodes' loss, searches whose
+# angle-task loss also asks for body rates near zero (the hold of a found manoeuvre; the records and the
+# run criterion keep the task's own loss). Two speed settings: restarts only while a search is still far
+# from the target, and the FITC sparse GP (100 pseudo-inputs) past 150 points.
 #
 #   python bench/seven_tasks.py            # both robots, resumable, CSV + figure under results/seven-tasks/
 name: seven-tasks
