@@ -664,6 +664,30 @@ def test_refined_loss_is_searched_only_while_the_last_episode_is_near_the_target
     assert _numbers(loaded) == _numbers(always) and loaded.search_loss() is loaded.refined_loss
 
 
+def test_refined_searches_skip_the_restarts_when_told() -> None:
+    robot = PendulumRobot()
+    loss = SaturatingLoss.from_task(SwingUpTask(), robot.state_space)
+    refined = SaturatingLoss(robot.state_space, loss.target, loss.weights * 2.0, 0.5)
+
+    def run(refined_restarts: bool) -> PILCOLearner:
+        config = TINY.model_copy(update={"refine_below": 1e6, "restarts": 2, "plateau_restarts": 1,
+                                         "refined_restarts": refined_restarts})
+        learner = PILCOLearner(robot, loss, config=config, seed=3, refined_loss=refined)
+        learner.bootstrap(2)
+        starts = []
+        for _ in range(3):
+            learner.iterate()
+            starts.append(len(learner.last_optimisation.start_objectives))
+        return learner, starts
+
+    (every, every_starts), (single, single_starts) = run(True), run(False)
+    assert [r.optimiser["refined"] for r in single.records] == [False, True, True]
+    assert every_starts[0] == single_starts[0] >= 3  # the first search is of the task's loss: restarts run
+    assert min(every_starts[1:]) >= 3 and single_starts[1:] == [1, 1]
+    assert single.records[0].policy_params == every.records[0].policy_params
+    assert [r.optimiser["best_start"] for r in single.records[1:]] == [0, 0]
+
+
 def test_restarts_skipped_once_the_first_start_is_below_the_restart_level() -> None:
     policy, objective, target = _saturating_toy()
 

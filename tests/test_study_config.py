@@ -217,6 +217,11 @@ def test_policy_inputs_screened_starts_and_restart_level_are_checked_and_leave_o
     skipping = study_from_yaml("name: x\nlearning:\n  optimiser: {restarts: 2, restart_level: 0.5}\n")
     assert skipping.learning.learner_options()["restart_level"] == 0.5
     assert study_from_yaml("name: x\nlearning:\n  optimiser: {restart_level: null}\n").hash() == plain.hash()
+    single = study_from_yaml("name: x\nlearning:\n  optimiser: {refined_restarts: false}\n")
+    assert single.learning.learner_options()["refined_restarts"] is False and single.hash() != plain.hash()
+    same = study_from_yaml("name: x\nlearning:\n  optimiser: {refined_restarts: true}\n")
+    assert same.hash() == plain.hash()
+    assert "refined_restarts" in _error("learning:\n  optimiser: {refined_restarts: sometimes}\n")
     for bad in ("0", "1.5", ".nan", "soon"):
         msg = _error(f"learning:\n  optimiser:\n    restart_level: {bad}\n")
         assert "bad.yaml:3" in msg and "restart_level" in msg, msg

@@ -125,6 +125,11 @@ class LearnerConfig(BaseModel):
         "loss per step times the horizon: a search whose start from the current policy already predicts a "
         "low loss skips them (they seldom beat it there, and they are most of a search's time); None: "
         "always (pilcoV0.9 has no restarts)")
+    refined_restarts: bool = Field(
+        True, description="whether searches of the refined loss (refine_below) run the restarts and "
+        "plateau restarts too; False: a refined search starts from the current policy only (a run there has "
+        "already halved its loss, and the refined objective's extra terms keep it above restart_level, "
+        "so the restarts run although they seldom win)")
     screen_starts: int = Field(
         0, ge=0, description="before each search, the predicted J (one rollout, no gradient) of this many "
         "fresh random policies of the current family is compared with the current policy's, and the search "
@@ -725,11 +730,13 @@ class PILCOLearner:
 
         if self.config.screen_starts:
             self._screen_starts(policy, objective)
+        single = loss is not self.loss and not self.config.refined_restarts
         result = optimise_policy(
-            policy, objective, max_iterations=self.config.max_iterations, restarts=self.config.restarts,
-            max_evaluations=self.config.max_evaluations,
+            policy, objective, max_iterations=self.config.max_iterations,
+            restarts=0 if single else self.config.restarts, max_evaluations=self.config.max_evaluations,
             max_seconds=self.config.max_seconds, restart_params=restart,
-            plateau=self.config.plateau_level * T, plateau_restarts=self.config.plateau_restarts,
+            plateau=self.config.plateau_level * T,
+            plateau_restarts=0 if single else self.config.plateau_restarts,
             restart_above=-math.inf if self.config.restart_level is None else self.config.restart_level * T,
         )
         self.last_optimisation = result

@@ -142,7 +142,7 @@ _LATER_LEARNING_OPTIONS: dict[str, Any] = {
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
 
 _LATER_OPTIMISER_OPTIONS: dict[str, Any] = {"max_evaluations": None, "screen_starts": 0,
-                                             "restart_level": None}
+                                             "restart_level": None, "refined_restarts": True}
 """The same for ``learning.optimiser``."""
 
 _LATER_POLICY_OPTIONS: dict[str, Any] = {"ignored_states": [], "bias_scale": 0.0, "centres": "start"}
@@ -339,6 +339,9 @@ class OptimiserOptions(BaseModel):
         description="the restarts run only while the search's best predicted loss per step is at or above "
         "this (0-1 of the saturating loss): a search whose start from the current policy already predicts "
         "a loss this low skips them (LearnerConfig.restart_level); null: always")
+    refined_restarts: bool = Field(
+        True, description="whether searches of the refined loss (learning.refine_below) run the restarts "
+        "too; false: they start from the current policy only (LearnerConfig.refined_restarts)")
     screen_starts: int = Field(
         0, ge=0, le=10_000, description="fresh random policies whose predicted loss is compared with the "
         "current policy's before each search; the search starts from the best (0: none, pilcoV0.9)")
@@ -600,6 +603,7 @@ class LearningOptions(BaseModel):
             "max_evaluations": self.optimiser.max_evaluations,
             "restarts": self.optimiser.restarts,
             "restart_level": self.optimiser.restart_level,
+            "refined_restarts": self.optimiser.refined_restarts,
             "screen_starts": self.optimiser.screen_starts,
             "max_seconds": self.optimiser.max_seconds,
             "gp_options": dict(self.gp),
