@@ -28,6 +28,7 @@ robot:
 learning:
   bootstrap_episodes: 5
   bootstrap_hold: 4
+  bootstrap_commands: uniform
   target_iterations: 10
   sim_iterations: 10
   sim_policy: best
@@ -45,6 +46,7 @@ learning:
     max_evaluations: null
     restarts: 2
     restart_level: 0.5
+    refined_restarts: true
     screen_starts: 0
     max_seconds: 1800.0
   gp:
@@ -55,7 +57,11 @@ learning:
   exact_phases: true
   angle_rate_mean: []
   process_noise: true
+  held_commands:
+    frequency: 3.5
+    phase: 0.0
   held_out_process_noise: true
+  recalibrate: false
   exploration: 0.0
   explore_above: null
   loss_width: null
@@ -76,7 +82,8 @@ target:
   pace: 0.0
 executor:
   kind: process
-  workers: 2
+  workers: 1
   address: null
   threads_per_worker: 1
-output: /work/runs/table1/seed4
+output: /work/runs/t1h-seed4
+task_learning: {}

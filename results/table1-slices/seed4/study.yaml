@@ -24,6 +24,7 @@ robot:
 learning:
   bootstrap_episodes: 5
   bootstrap_hold: 4
+  bootstrap_commands: uniform
   target_iterations: 10
   sim_iterations: 10
   sim_policy: best
@@ -49,9 +50,15 @@ learning:
   init_var_floor: 0.0001
   command_phases: true
   exact_phases: true
+  angle_rate_mean: []
   process_noise: true
+  held_commands:
+    frequency: 3.5
+    phase: 0.0
   held_out_process_noise: true
+  recalibrate: false
   exploration: 0.0
+  explore_above: null
   loss_width: null
   hold_rate_weight: 10.0
   refine_below: 0.5
@@ -70,7 +77,8 @@ target:
   pace: 0.0
 executor:
   kind: process
-  workers: 2
+  workers: 1
   address: null
   threads_per_worker: 1
-output: /work/runs/table1/seed4
+output: /work/runs/t1h-seed4
+task_learning: {}

@@ -24,6 +24,7 @@ robot:
 learning:
   bootstrap_episodes: 5
   bootstrap_hold: 4
+  bootstrap_commands: uniform
   target_iterations: 10
   sim_iterations: 10
   sim_policy: best
@@ -41,6 +42,7 @@ learning:
     max_evaluations: null
     restarts: 2
     restart_level: 0.5
+    refined_restarts: true
     screen_starts: 0
     max_seconds: 1800.0
   gp:
@@ -49,8 +51,13 @@ learning:
   init_var_floor: 0.0001
   command_phases: true
   exact_phases: true
+  angle_rate_mean: []
   process_noise: true
+  held_commands:
+    frequency: 3.5
+    phase: 0.0
   held_out_process_noise: true
+  recalibrate: false
   exploration: 0.0
   explore_above: null
   loss_width: null
@@ -74,4 +81,5 @@ executor:
   workers: 2
   address: null
   threads_per_worker: 1
-output: /work/runs/table1/seed8
+output: /work/runs/t1h-seed8
+task_learning: {}

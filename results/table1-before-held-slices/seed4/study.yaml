@@ -1,0 +1,76 @@
+name: table1
+description: Table I of Meger et al. 2015 - six ways of transferring simulator knowledge
+  to the target.
+tasks:
+- 1
+- 3
+- 4
+- 6
+setups:
+- REAL-RAND/RAND
+- SIM-RAND/RAND
+- REAL-RAND/SIM-FROM-SIM
+- REAL-RAND/SIM-FROM-REAL
+- SIM-ALL/SIM-FROM-SIM
+- MIXED-ALL/SIM-FROM-REAL
+seeds:
+- 4
+robot:
+  active_flippers:
+  - back_left
+  - back_right
+  episode_length: 20
+  command_period: 1.0
+learning:
+  bootstrap_episodes: 5
+  bootstrap_hold: 4
+  target_iterations: 10
+  sim_iterations: 10
+  sim_policy: best
+  policy:
+    kind: rbf
+    n_basis: 10
+    target_scale: 1.0
+    bias_scale: 0.0
+    centres: experience
+    ignored_states:
+    - back_left_phase
+    - back_right_phase
+  optimiser:
+    max_iterations: 20
+    max_evaluations: null
+    restarts: 2
+    restart_level: 0.5
+    screen_starts: 0
+    max_seconds: 1800.0
+  gp:
+    max_exact_points: 150
+    n_inducing: 100
+  init_var_floor: 0.0001
+  command_phases: true
+  exact_phases: true
+  process_noise: true
+  held_out_process_noise: true
+  exploration: 0.0
+  loss_width: null
+  hold_rate_weight: 10.0
+  refine_below: 0.5
+  disturbance_std: {}
+source:
+  hydro: {}
+  kwargs: {}
+target:
+  profile: real
+  hydro: {}
+  overrides: {}
+  import: null
+  kwargs: {}
+  remote: null
+  single_robot: null
+  pace: 0.0
+executor:
+  kind: process
+  workers: 2
+  address: null
+  threads_per_worker: 1
+output: /work/runs/table1/seed4
