@@ -5,7 +5,7 @@ Run: ``python bench/paired_differences.py RESULTS [--baseline REAL-RAND/RAND] [-
 Reads ``RESULTS/records.parquet`` (a finished or merged study; its units need not be there) and prints
 three Markdown tables of the target runs' episode losses (the task's loss summed over the episode, as
 Table I's), each setup minus the baseline, paired by seed, with a 95 % percentile bootstrap interval over
-the seeds (``--resamples`` resamples, seeded):
+the seeds (``transfer.report.bootstrap_ci``, the report's own, ``--resamples`` resamples, seeded):
 
 - the task-averaged mean over all learning iterations (Table I's mean), with on how many seeds the setup
   is below the baseline and each seed's difference;
@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from transfer.report import bootstrap_ci
 from transfer.study import PAPER_SETUPS
 
 
@@ -41,15 +42,8 @@ def per_seed(records: pd.DataFrame, first: int = 1, last: int | None = None) -> 
     return r.groupby(["setup", "task", "seed"]).episode_loss.mean().unstack("seed")
 
 
-def interval(d: np.ndarray, rng: np.random.Generator, resamples: int) -> tuple[float, float]:
-    """95 % percentile bootstrap interval of the mean of ``d`` (shape ``(n_seeds,)``)."""
-    means = d[rng.integers(0, len(d), size=(resamples, len(d)))].mean(axis=1)
-    lo, hi = np.percentile(means, [2.5, 97.5])
-    return float(lo), float(hi)
-
-
-def _cell(d: np.ndarray, rng: np.random.Generator, resamples: int) -> str:
-    lo, hi = interval(d, rng, resamples)
+def _cell(d: np.ndarray, resamples: int) -> str:
+    lo, hi = bootstrap_ci(d, n_boot=resamples)
     mark = "**" if hi < 0 or lo > 0 else ""
     return f"{mark}{d.mean():+.2f} [{lo:+.2f}, {hi:+.2f}]{mark}"
 
@@ -61,7 +55,6 @@ def main() -> None:
     parser.add_argument("--resamples", type=int, default=20000)
     args = parser.parse_args()
     records = pd.read_parquet(args.results / "records.parquet")
-    rng = np.random.default_rng(0)
     full = per_seed(records)
     present = set(full.index.get_level_values("setup"))
     if args.baseline not in present:
@@ -80,14 +73,14 @@ def main() -> None:
     print(f"| {args.baseline} | {base.mean():.2f} | - | - | - |")
     for s in setups:
         d = averaged.loc[s].to_numpy() - base
-        print(f"| {s} | {averaged.loc[s].mean():.2f} | {_cell(d, rng, args.resamples)} | "
+        print(f"| {s} | {averaged.loc[s].mean():.2f} | {_cell(d, args.resamples)} | "
               f"{int((d < 0).sum())} of {len(d)} | " + " / ".join(f"{v:+.2f}" for v in d) + " |")
 
     print("\nper task, mean over the learning iterations, minus the baseline ("
           + ", ".join(f"task {t}: {full.loc[(args.baseline, t)].mean():.2f}" for t in tasks) + ")\n")
     print("| setup | " + " | ".join(f"task {t}" for t in tasks) + " |\n|---" * 1 + "|---" * len(tasks) + "|")
     for s in setups:
-        cells = [_cell(full.loc[(s, t)].to_numpy() - full.loc[(args.baseline, t)].to_numpy(), rng,
+        cells = [_cell(full.loc[(s, t)].to_numpy() - full.loc[(args.baseline, t)].to_numpy(),
                        args.resamples) for t in tasks]
         print(f"| {s} | " + " | ".join(cells) + " |")
 
@@ -98,7 +91,7 @@ def main() -> None:
         print(f"\n{name} iterations ({first}-{last}), task-averaged; {args.baseline} {b.mean():.2f}\n")
         print(f"| setup | mean loss | minus {args.baseline} |\n|---|---|---|")
         for s in setups:
-            cell = _cell(part.loc[s].to_numpy() - b, rng, args.resamples)
+            cell = _cell(part.loc[s].to_numpy() - b, args.resamples)
             print(f"| {s} | {part.loc[s].mean():.2f} | {cell} |")
 
 

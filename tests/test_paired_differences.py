@@ -5,7 +5,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 BENCH = Path(__file__).resolve().parents[1] / "bench" / "paired_differences.py"
@@ -35,13 +34,6 @@ def test_per_seed_means_the_learning_iterations_of_target_runs_only() -> None:
     assert m.loc[("MIXED-ALL/SIM-FROM-REAL", 1), 6] == 11.0 + 2.0 - 7.0
     late = paired.per_seed(_records(), first=3, last=3)
     assert late.loc[("REAL-RAND/RAND", 1), 5] == 14.0
-
-
-def test_interval_covers_the_mean_and_collapses_for_equal_values() -> None:
-    rng = np.random.default_rng(0)
-    lo, hi = paired.interval(np.array([-5.0, -6.0, -7.0]), rng, 2000)
-    assert -7.0 <= lo < -6.0 < hi <= -5.0
-    assert paired.interval(np.full(4, 2.5), rng, 100) == (2.5, 2.5)
 
 
 def test_the_script_prints_the_paired_tables(tmp_path) -> None:
