@@ -62,6 +62,7 @@ from dynamics_models.moment_match import (
     validate_gaussian,
 )
 from dynamics_models.trig import trig_moments
+from dynamics_models.trig_product import TrigProductMean
 from sim.errors import ConfigError, DataError, ModelFittingError
 from sim.interface import Episode, StateSpace, as_episodes
 
@@ -295,6 +296,32 @@ def _curbed_mll_class():
     return CurbedExactMLL
 
 
+def _product_term(
+    term: Sequence[Any], state_space: StateSpace, command_dim: int, known: set[int]
+) -> list[Any]:
+    """A validated ``product_mean`` term ``[state index, a, b, kind, c]`` (indices into ``(x, u)``)."""
+    S, width = state_space.dim, state_space.dim + command_dim
+    try:
+        j, a, b, kind, c = term
+        j, a, b, c = int(j), int(a), int(b), float(c)
+    except (TypeError, ValueError):
+        raise ConfigError(
+            f"product_mean term {term!r}: each is (state index, factor index, angle index, 'sin' or 'cos', "
+            f"coefficient), the indices into (x, u) of width {width}"
+        ) from None
+    if not 0 <= j < S or j in known:
+        raise ConfigError(
+            f"product_mean term {term!r}: the state index must be one of 0..{S - 1} "
+            f"({', '.join(state_space.names)}) that the GP models (not a linear_outputs entry)"
+        )
+    if not (0 <= a < width and 0 <= b < width) or kind not in ("sin", "cos") or not math.isfinite(c):
+        raise ConfigError(
+            f"product_mean term {term!r}: the factor and angle indices must be in 0..{width - 1}, the "
+            "kind 'sin' or 'cos' and the coefficient finite"
+        )
+    return [j, a, b, str(kind), c]
+
+
 def _linear_outputs(
     spec: Sequence[Sequence[Any]], state_space: StateSpace, command_dim: int, *,
     what: str = "linear_outputs", all_allowed: bool = False,
@@ -381,6 +408,15 @@ class GPDynamicsModel:
             moments under a Gaussian ``(x, u)`` and its covariance with the GP's outputs are exact, as for
             ``linear_outputs``. With a GP ``prior_mean`` the two models must have the same ``linear_mean``
             (the prior's posterior mean carries it). ``()``: a zero prior mean (pilcoV0.9).
+        product_mean: a prior mean of products for modelled entries: each ``(state_index, a, b, kind, c)``
+            adds ``c * z_a * trig(z_b)`` to ``E[Delta_j]`` (``z = (x, u)``, ``a`` and ``b`` indices into it,
+            ``kind`` ``"sin"`` or ``"cos"``); an entry may have several terms, and a ``linear_mean`` too.
+            A rigid body's Euler-angle rates are such sums of its body rates (at zero pitch the heading
+            turns at ``q sin(roll) + r cos(roll)``: the same body yaw rate turns it the other way upside
+            down), so the GP learns only what the kinematics leave. Exact mean, covariance and
+            ``Cov[(x, u), .]`` (:class:`~dynamics_models.trig_product.TrigProductMean`); its covariance
+            with the GP's outputs through its expected gradient, as the sin/cos inputs are chained. With
+            a GP ``prior_mean`` the two models must have the same ``product_mean``. ``()``: none.
         prior_mean: None (zero prior mean), a fitted :class:`GPDynamicsModel` (e.g. fitted to simulator
             data; its posterior mean is used as this model's prior mean, and :meth:`predict_moments` stays
             exact), or a callable ``prior(x (N, S), u (N, F)) -> (N, S)`` on float64 tensors (then only
@@ -414,6 +450,7 @@ class GPDynamicsModel:
         command_phases: Sequence[Sequence[float]] = (),
         linear_outputs: Sequence[Sequence[Any]] = (),
         linear_mean: Sequence[Sequence[Any]] = (),
+        product_mean: Sequence[Sequence[Any]] = (),
         prior_mean: GPDynamicsModel | PriorMean | None = None,
         name: str = "dynamics GP",
     ) -> None:
@@ -463,7 +500,14 @@ class GPDynamicsModel:
                 f"linear_mean and linear_outputs both name {[state_space.names[j] for j in both]}: an entry"
                 " is either known exactly (linear_outputs) or modelled around a linear prior mean"
             )
+        known_ = {e[0] for e in linear}
+        products = [_product_term(t, state_space, F, known_) for t in product_mean]
         if isinstance(prior_mean, GPDynamicsModel):
+            if prior_mean.options.get("product_mean", []) != products:
+                raise ConfigError(
+                    f"prior_mean {prior_mean.name!r} has another product_mean than this model: the prior's "
+                    "posterior mean carries its product mean, so the two must agree"
+                )
             if prior_mean.options.get("linear_outputs", []) != linear:
                 raise ConfigError(
                     f"prior_mean {prior_mean.name!r} has other linear_outputs than this model: the analytic "
@@ -490,8 +534,10 @@ class GPDynamicsModel:
             raise ConfigError(
                 "prior_mean must be None, a fitted GPDynamicsModel or a callable (x, u) -> Delta"
             )
-        elif prior_mean is not None and lin_mean:
-            raise ConfigError("linear_mean with a callable prior_mean: put the linear part in the callable")
+        elif prior_mean is not None and (lin_mean or products):
+            raise ConfigError(
+                "linear_mean or product_mean with a callable prior_mean: put them in the callable"
+            )
         self.state_space = state_space
         self.command_dim = int(command_dim)
         self.options = {
@@ -517,6 +563,8 @@ class GPDynamicsModel:
             self.options["linear_outputs"] = linear
         if lin_mean:
             self.options["linear_mean"] = lin_mean
+        if products:
+            self.options["product_mean"] = products
         self.prior_mean = prior_mean
         self.name = name
         S = state_space.dim
@@ -540,6 +588,10 @@ class GPDynamicsModel:
         for j, a in lin_mean:
             mean_map[self._outputs.index(j)] = torch.tensor(a, dtype=DT)
         self._mean_map = mean_map if lin_mean else None
+        self._product = TrigProductMean(
+            [(self._outputs.index(j), a, b, kind, c) for j, a, b, kind, c in products], self.input_dim,
+            len(self._outputs),
+        ) if products else None
         self._state: dict[str, Tensor | None] | None = None
         self._matcher: GPMomentMatcher | None = None
         self.fit_log: list[str] = []
@@ -779,8 +831,11 @@ class GPDynamicsModel:
             return self.prior_mean.predict(x, u)[0]
         if self.prior_mean is None:
             out = torch.zeros_like(x)
+            xu = torch.cat([x, u], dim=-1)
             if self._mean_map is not None:
-                out[:, self._outputs] = torch.cat([x, u], dim=-1) @ self._mean_map.to(x.device).T
+                out[:, self._outputs] = xu @ self._mean_map.to(x.device).T
+            if self._product is not None:
+                out[:, self._outputs] = out[:, self._outputs] + self._product(xu)
             return out
         out = _to_tensor(self.prior_mean(x, u), "prior_mean(x, u)")
         if out.shape != x.shape:
@@ -1259,6 +1314,8 @@ class GPDynamicsModel:
         V = Vxz @ Vz if return_v else None
         if self._mean_map is not None:
             M, Sd, C, V = self._with_linear_mean(mean, cov, M, Sd, C, V)
+        if self._product is not None:
+            M, Sd, C, V = self._with_product_mean(mean, cov, M, Sd, C, V)
         if self._known:
             M, Sd, C, V = self._with_linear(mean, cov, M, Sd, C, V)
         if include_noise:
@@ -1280,6 +1337,22 @@ class GPDynamicsModel:
         C = C + cl
         if V is not None:  # inv(cov) cov L^T = L^T
             V = V + L.T
+        return M, Sd, C, V
+
+    def _with_product_mean(
+        self, mean: Tensor, cov: Tensor, M: Tensor, Sd: Tensor, C: Tensor, V: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+        """The GP outputs' moments with the product prior mean ``h(x, u)`` added (after the linear mean):
+        mean ``+ E[h]``, covariance ``+ Var[h] + G' C + C' G`` (``G = E[grad h]``, ``C = Cov[(x, u),
+        Delta_gp]``: ``h``'s covariance with the GP through its expected linearisation), ``C + cov G``
+        (exact: Stein's lemma) and ``V + G``."""
+        Mh, Sh, G = self._product.moments(mean, cov)  # ... x E, ... x E x E, ... x D_in x E
+        gc = G.transpose(-1, -2) @ C  # ~ Cov[h, Delta_gp], ... x E x E
+        M = M + Mh
+        Sd = Sd + Sh + gc + gc.transpose(-1, -2)
+        C = C + cov @ G
+        if V is not None:
+            V = V + G
         return M, Sd, C, V
 
     def _with_linear(

@@ -109,6 +109,37 @@ def swimmer_state_space(
     )
 
 
+def kinematic_means(
+    state_space: StateSpace, command_dim: int, period: float
+) -> tuple[list[tuple[int, list[float]]], list[tuple[int, int, int, str, float]]]:
+    """The attitude angles' prior mean over a control period ``T`` from the rigid body's kinematics at zero
+    pitch, as the options ``dynamics_models.GPDynamicsModel(linear_mean=..., product_mean=...)``:
+    ``roll`` by ``T p``, ``pitch`` by ``T (q cos(roll) - r sin(roll))``, ``yaw`` by ``T (q sin(roll) +
+    r cos(roll))`` (``p, q, r`` the body rates at the start of the period). Upside down (roll 180 deg) a
+    body yaw rate turns the heading the other way and a body pitch rate pitches the nose the other way.
+
+    Args:
+        state_space: the learner's state (:func:`swimmer_state_space`: the body rates and the angles).
+        command_dim: the number of command entries ``F``.
+        period: the control period ``T``, seconds.
+
+    Returns:
+        ``(linear_mean, product_mean)``: roll's linear term, and pitch's and yaw's product terms.
+    """
+    names = list(state_space.names)
+    need = [n for n in (*BODY_RATES, "roll", "pitch", "yaw") if n not in names]
+    if need:
+        raise ConfigError(f"kinematic_means: the state has no {need} ({names})")
+    p, q, r, roll = (names.index(n) for n in (*BODY_RATES, "roll"))
+    T = float(period)
+    a = [0.0] * (len(names) + int(command_dim))
+    a[p] = T
+    pitch, yaw = names.index("pitch"), names.index("yaw")
+    products = [(pitch, q, roll, "cos", T), (pitch, r, roll, "sin", -T),
+                (yaw, q, roll, "sin", T), (yaw, r, roll, "cos", T)]
+    return [(names.index("roll"), a)], products
+
+
 def angle_rate_means(
     state_space: StateSpace, command_dim: int, angles: Sequence[str], period: float
 ) -> list[tuple[int, list[float]]]:

@@ -137,6 +137,7 @@ _LATER_LEARNING_OPTIONS: dict[str, Any] = {
     "bootstrap_commands": "uniform", "exploration": 0.0, "exact_phases": False, "loss_width": None,
     "hold_rate_weight": None, "refine_below": None,
     "explore_above": None, "angle_rate_mean": [], "recalibrate": False, "held_commands": {},
+    "kinematic_mean": False,
 }
 """``learning`` options added after results were first committed, with their defaults: a study's identity
 (and hash) leaves each out while it has its default, so existing results keep their hashes."""
@@ -413,6 +414,15 @@ class LearningOptions(BaseModel):
         "far from the data); exact moments. T p is the roll angle's rate at small pitch; pitch and yaw "
         "follow their body rates only near level flight. []: a zero prior mean, as pilcoV0.9",
     )
+    kinematic_mean: bool = Field(
+        False,
+        description="the attitude angles' change over a control period T has the dynamics GP's prior mean "
+        "T times the Euler-angle rates at zero pitch, from the body rates and the roll angle: roll T p, "
+        "pitch T (q cos(roll) - r sin(roll)), yaw T (q sin(roll) + r cos(roll)) (sim.sensors."
+        "kinematic_means; the GP's linear_mean and product_mean, exact moments). Upside down the same body "
+        "yaw rate turns the heading the other way: with this the model knows it before it has data there, "
+        "and the GP learns what the kinematics leave. Replaces angle_rate_mean (not both). false: none",
+    )
     process_noise: bool | Literal["encoders"] | tuple[str, ...] = Field(
         "encoders",
         description="state entries whose dynamics-GP noise the predicted rollouts add at every step as "
@@ -542,6 +552,11 @@ class LearningOptions(BaseModel):
                 f"explore_above ({self.explore_above}) says when the exploration weight stops applying, and "
                 "exploration is 0: set exploration (e.g. -1.0, optimism), or remove explore_above"
             )
+        if self.kinematic_mean and self.angle_rate_mean:
+            raise ValueError(
+                f"kinematic_mean gives every attitude angle its prior mean, and angle_rate_mean "
+                f"{list(self.angle_rate_mean)} gives some of them another: set one of the two"
+            )
         return self
 
     def task_with_loss(self, task: Any) -> Any:
@@ -584,9 +599,10 @@ class LearningOptions(BaseModel):
         if "linear_outputs" in value:  # indices into one state layout: the study names what it means
             raise ValueError("linear_outputs is set by learning.exact_phases: true (the flippers' PLC phases "
                              "predicted exactly), not by hand")
-        if "linear_mean" in value:
-            raise ValueError("linear_mean is set by learning.angle_rate_mean (angles whose prior mean "
-                             "follows their body rates), not by hand")
+        if "linear_mean" in value or "product_mean" in value:
+            raise ValueError("linear_mean and product_mean are set by learning.angle_rate_mean or "
+                             "learning.kinematic_mean (angles whose prior mean follows the body rates), "
+                             "not by hand")
         _check_gp_values(value)
         return value
 

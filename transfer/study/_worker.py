@@ -166,7 +166,7 @@ def learner_config(study: Study, task: int | None = None) -> Any:
     """The ``LearnerConfig`` of the study's learning runs of ``task`` (its episode length may be the task's
     own: ``robot.episode_length: task``)."""
     from sim.plc import plc_command_phases, plc_command_space, plc_phase_advances
-    from sim.sensors import angle_rate_means, swimmer_state_space
+    from sim.sensors import angle_rate_means, kinematic_means, swimmer_state_space
     from transfer.pilco import LearnerConfig
 
     learning = study.learning if task is None else study.learning_for(task)
@@ -183,6 +183,9 @@ def learner_config(study: Study, task: int | None = None) -> Any:
     if learning.angle_rate_mean:
         options["gp_options"] = {**options["gp_options"], "linear_mean": angle_rate_means(
             states, space.dim, learning.angle_rate_mean, study.robot.command_period)}
+    if learning.kinematic_mean:
+        linear, products = kinematic_means(states, space.dim, study.robot.command_period)
+        options["gp_options"] = {**options["gp_options"], "linear_mean": linear, "product_mean": products}
     return LearnerConfig(
         horizon=_horizon(study, task),
         n_bootstrap=learning.bootstrap_episodes,
