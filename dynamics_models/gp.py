@@ -62,7 +62,7 @@ from dynamics_models.moment_match import (
     validate_gaussian,
 )
 from dynamics_models.trig import trig_moments
-from dynamics_models.trig_product import TrigProductMean
+from dynamics_models.trig_product import TrigProductMean, parse_term
 from sim.errors import ConfigError, DataError, ModelFittingError
 from sim.interface import Episode, StateSpace, as_episodes
 
@@ -301,14 +301,7 @@ def _product_term(
 ) -> list[Any]:
     """A validated ``product_mean`` term ``[state index, a, b, kind, c]`` (indices into ``(x, u)``)."""
     S, width = state_space.dim, state_space.dim + command_dim
-    try:
-        j, a, b, kind, c = term
-        j, a, b, c = int(j), int(a), int(b), float(c)
-    except (TypeError, ValueError):
-        raise ConfigError(
-            f"product_mean term {term!r}: each is (state index, factor index, angle index, 'sin' or 'cos', "
-            f"coefficient), the indices into (x, u) of width {width}"
-        ) from None
+    j, a, b, kind, c = parse_term(term, first="state index")
     if not 0 <= j < S or j in known:
         raise ConfigError(
             f"product_mean term {term!r}: the state index must be one of 0..{S - 1} "

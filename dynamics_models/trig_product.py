@@ -32,10 +32,23 @@ from torch import Tensor
 
 from sim.errors import ConfigError
 
-__all__ = ["TrigProductMean"]
+__all__ = ["TrigProductMean", "parse_term"]
 
 DT = torch.float64
 _KINDS = {"cos": 1.0 + 0.0j, "sin": -1.0j}  # trig(x) = Re(w e^{i x})
+
+
+def parse_term(term: Sequence[Any], what: str = "product_mean", first: str = "output") -> tuple[
+        int, int, int, str, float]:
+    """``(first, a, b, kind, c)`` of one term as ``(int, int, int, str, float)``, or a
+    :class:`~sim.errors.ConfigError` saying what a term is (ranges are the caller's to check)."""
+    try:
+        j, a, b, kind, c = term
+        return int(j), int(a), int(b), str(kind), float(c)
+    except (TypeError, ValueError):
+        raise ConfigError(
+            f"{what} term {term!r}: each is ({first}, factor index, angle index, 'sin' or 'cos', coefficient)"
+        ) from None
 
 
 class TrigProductMean:
@@ -57,14 +70,7 @@ class TrigProductMean:
                  what: str = "product_mean") -> None:
         rows = []
         for term in terms:
-            try:
-                j, a, b, kind, c = term
-                j, a, b, c = int(j), int(a), int(b), float(c)
-            except (TypeError, ValueError):
-                raise ConfigError(
-                    f"{what} term {term!r}: each is (output, factor index, angle index, 'sin' or 'cos', "
-                    "coefficient)"
-                ) from None
+            j, a, b, kind, c = parse_term(term, what)
             if not (0 <= j < n_outputs and 0 <= a < dim and 0 <= b < dim) or kind not in _KINDS:
                 raise ConfigError(
                     f"{what} term {term!r}: the output must be in 0..{n_outputs - 1}, the factor and angle "
