@@ -17,6 +17,11 @@ or a target profile of ``sim.robots.TARGET_PROFILES`` (``real`` is the studies' 
 
     python bench/task_optimum.py --task 7 --seconds 20 --seed 0
     python bench/task_optimum.py --task 6 --robot real --seed 0
+    python bench/task_optimum.py --task 6 --robot real --average 4 --check 8   # in expectation
+
+``--average K`` searches one sequence for the mean loss over K seeds (K noise draws: gusts, sensor errors),
+a bound for a policy without feedback in expectation rather than on one known draw; ``--check N`` runs the
+best sequence on N seeds it was not searched on.
 
 Figures go in ``docs/swimmer-v2.md``.
 """
@@ -53,10 +58,10 @@ def _make_robot(name: str):
     return make_source_robot() if name == "source" else make_target_robot(name)
 
 
-def _init(task: int, seed: int, seconds: int, robot: str) -> None:
+def _init(task: int, seeds: tuple[int, ...], seconds: int, robot: str) -> None:
     global _robot, _job
     _robot = _make_robot(robot)
-    _job = (get_task(task), seed, seconds)
+    _job = (get_task(task), seeds, seconds)
 
 
 def _command(p: np.ndarray) -> np.ndarray:
@@ -64,11 +69,17 @@ def _command(p: np.ndarray) -> np.ndarray:
     return np.array([a_left, FREQUENCY, 0.0, b_left, a_right, FREQUENCY, 0.0, b_right])
 
 
-def _loss(params: np.ndarray) -> float:
-    task, seed, seconds = _job
-    plan = params.reshape(seconds, 4)
+def _episode_loss(plan: np.ndarray, seed: int) -> float:
+    task, _, seconds = _job
     episode = run_episode(_robot, lambda x, t: _command(plan[t]), seconds, seed=seed, record_sensors=False)
     return float(task.loss(episode.states[1:], _robot.state_space).sum())
+
+
+def _loss(params: np.ndarray) -> float:
+    """The mean episode loss of one command sequence over the searched seeds."""
+    _, seeds, seconds = _job
+    plan = params.reshape(seconds, 4)
+    return float(np.mean([_episode_loss(plan, seed) for seed in seeds]))
 
 
 def _clip(x: np.ndarray) -> np.ndarray:
@@ -85,6 +96,12 @@ def main() -> None:
     parser.add_argument("--task", default="7", help="task number or name")
     parser.add_argument("--seconds", type=int, default=None, help="episode length (default: the task's)")
     parser.add_argument("--seed", type=int, default=0, help="the episode's seed")
+    parser.add_argument("--average", type=int, default=1,
+                        help="search the mean loss over this many seeds (seed, seed + 1, ...): one command "
+                        "sequence for every noise draw, a bound for a policy without feedback in expectation")
+    parser.add_argument("--check", type=int, default=0,
+                        help="then run the best sequence on this many other seeds (from seed + 1000) and "
+                        "print its mean loss there: how much of the optimum fitted the searched noise")
     parser.add_argument("--iterations", type=int, default=150, help="cross-entropy iterations")
     parser.add_argument("--population", type=int, default=60, help="command sequences per iteration")
     parser.add_argument("--elite", type=int, default=8, help="best sequences the next iteration is fit to")
@@ -98,14 +115,17 @@ def main() -> None:
     task = get_task(int(args.task) if args.task.isdigit() else args.task)
     seconds = args.seconds or task.episode_length
     print(f"machine: {cpu_model()}, {os.cpu_count()} cores, python {platform.python_version()}")
-    print(f"task {task.number} ({task.name}) on {args.robot}, {seconds} s, seed {args.seed}: cross-entropy "
+    last = args.seed + args.average - 1
+    seeds_text = f"seed {args.seed}" if args.average <= 1 else f"seeds {args.seed}-{last}"
+    print(f"task {task.number} ({task.name}) on {args.robot}, {seconds} s, {seeds_text}: cross-entropy "
           f"search over {seconds} x 4 command entries, {args.iterations} x {args.population} episodes")
     rng = np.random.default_rng(args.seed)
     dim = seconds * 4
     mean = np.tile([0.8, 0.0, 0.8, 0.0], seconds)
     spread = np.tile([0.5, 1.2, 0.5, 1.2], seconds)
     start = time.perf_counter()
-    init = (task.number, args.seed, seconds, args.robot)
+    seeds = tuple(range(args.seed, args.seed + max(1, args.average)))
+    init = (task.number, seeds, seconds, args.robot)
     with Pool(args.processes, initializer=_init, initargs=init) as pool:
         still = pool.map(_loss, [np.zeros(dim)])[0]
         best, best_plan = math.inf, mean
@@ -126,8 +146,12 @@ def main() -> None:
                                hold=args.hold, seed=args.seed)
     print(f"random episodes' mean loss ({args.random_episodes} episodes, commands held {args.hold} periods) "
           f"{rand:.2f}; best found = {best / rand:.3f} of it")
-    _init(task.number, args.seed, seconds, args.robot)
+    _init(task.number, seeds, seconds, args.robot)
     plan = best_plan.reshape(seconds, 4)
+    if args.check > 0:
+        checked = [_episode_loss(plan, args.seed + 1000 + k) for k in range(args.check)]
+        print(f"the best sequence on {args.check} other seeds: mean loss {np.mean(checked):.2f} = "
+              f"{np.mean(checked) / rand:.3f} of the random mean (sd {np.std(checked):.2f})")
     episode = run_episode(
         _robot, lambda x, t: _command(plan[t]), seconds, seed=args.seed, record_sensors=False
     )
