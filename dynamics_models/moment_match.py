@@ -64,6 +64,7 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from dynamics_models import _fused
+from dynamics_models._shapes import broadcast_shapes
 from sim.errors import DataError, ModelFittingError
 
 __all__ = [
@@ -128,7 +129,7 @@ def _check_finite(t: Tensor, name: str) -> None:
 
 def _broadcast(shapes: dict[str, torch.Size]) -> torch.Size:
     try:
-        return torch.broadcast_shapes(*shapes.values())
+        return broadcast_shapes(*shapes.values())
     except RuntimeError:
         desc = ", ".join(f"{k} {tuple(v)}" for k, v in shapes.items())
         raise DataError(f"leading batch dimensions do not broadcast: {desc}") from None
@@ -572,7 +573,7 @@ def _pair_operands(u: Tensor, T: Tensor, g: Tensor, const: Tensor, pairs: _Pairs
         kern = _fused.kernel()
     if kern is None:
         return _pair_operands_torch(u, T, g, const, pairs.ia, pairs.ib)
-    batch = torch.broadcast_shapes(u.shape[:-3], T.shape[:-3], g.shape[:-2], const.shape[:-1])
+    batch = broadcast_shapes(u.shape[:-3], T.shape[:-3], g.shape[:-2], const.shape[:-1])
     E, m, P = u.shape[-3], u.shape[-2], T.shape[-3]
     left, right = _PairOperands.apply(
         _flat(u, batch, (E, m, D)), _flat(T, batch, (P, D, D)), _flat(g, batch, (E, m)),
@@ -656,7 +657,7 @@ class _MeanBlock(torch.autograd.Function):
     def forward(ctx, mean, cov, centres, ell, sf2, beta, kern):  # type: ignore[override]
         ctx.set_materialize_grads(False)
         E, m, D, Ec = beta.shape[-2], beta.shape[-1], mean.shape[-1], centres.shape[-3]
-        batch = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2], centres.shape[:-3], ell.shape[:-2],
+        batch = broadcast_shapes(mean.shape[:-1], cov.shape[:-2], centres.shape[:-3], ell.shape[:-2],
                                        sf2.shape[:-1], beta.shape[:-2])
 
         def flat(x: Tensor, tail: tuple[int, ...]) -> Tensor:
@@ -708,7 +709,7 @@ def _pair_contract_kernel(centres: Tensor, ell: Tensor, Wc: Tensor | None, D: in
 def _pair_contract(kern: _fused.Kernel, u: Tensor, shift: Tensor, T: Tensor, g: Tensor, const: Tensor,
                    wl: Tensor, wr: Tensor, Wc: Tensor | None, pairs: _Pairs) -> Tensor:
     """``val`` `B x P` of :class:`_PairContract`, the arguments broadcast and flattened to its shapes."""
-    batch = torch.broadcast_shapes(u.shape[:-3], shift.shape[:-2], T.shape[:-3], g.shape[:-2],
+    batch = broadcast_shapes(u.shape[:-3], shift.shape[:-2], T.shape[:-3], g.shape[:-2],
                                    const.shape[:-1], wl.shape[:-2], wr.shape[:-2])
     E, m, D = u.shape[-3:]
     P = T.shape[-3]

@@ -18,6 +18,7 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from dynamics_models import _fused
+from dynamics_models._shapes import broadcast_shapes
 from dynamics_models.moment_match import _to_tensor, validate_gaussian
 
 __all__ = ["trig_moments"]
@@ -153,7 +154,7 @@ class _TrigMoments(torch.autograd.Function):
     def backward(ctx, gM, gS, gVb):  # type: ignore[override]
         it, m, es, ec, dm, dp, cmin, cplus, smin, splus, ee = ctx.saved_tensors
         A = m.shape[-1]
-        batch = torch.broadcast_shapes(m.shape[:-1], dm.shape[:-2])
+        batch = broadcast_shapes(m.shape[:-1], dm.shape[:-2])
         zA = m.new_zeros(batch + (A,))  # the gradients below are built out of place: one zero serves all
         g_es, g_ec = zA, zA
         if gM is not None:
@@ -212,7 +213,7 @@ class _TrigMomentsFused(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, mean, cov, it, e, kern):  # type: ignore[override]
-        batch = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
+        batch = broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
         D, A = mean.shape[-1], it.shape[0]
         mb = mean.detach().expand(batch + (D,)).reshape(-1, D).contiguous()
         cb = cov.detach().expand(batch + (D, D)).reshape(-1, D, D).contiguous()

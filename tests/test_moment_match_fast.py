@@ -353,3 +353,20 @@ def test_trig_moments_broadcast_batches(contract_path):
             for k in range(4)]
     torch.testing.assert_close(gm, sum(lg[0] for lg in loop), rtol=1e-13, atol=1e-15)
     torch.testing.assert_close(gc, sum(lg[1] for lg in loop), rtol=1e-13, atol=1e-15)
+
+
+def test_broadcast_shapes_matches_torch_and_refuses_what_torch_refuses():
+    import itertools
+
+    from dynamics_models._shapes import broadcast_shapes
+
+    sizes = [(), (1,), (3,), (2, 1), (1, 3), (2, 3), (4, 1, 1), (4, 2, 3), (5,), (2, 5)]
+    for shapes in itertools.product(sizes, repeat=3):
+        try:
+            want = torch.broadcast_shapes(*shapes)
+        except RuntimeError:
+            with pytest.raises(RuntimeError, match="do not broadcast"):
+                broadcast_shapes(*shapes)
+            continue
+        assert broadcast_shapes(*shapes) == want
+    assert broadcast_shapes(torch.Size([2, 1]), torch.Size([7])) == torch.Size([2, 7])

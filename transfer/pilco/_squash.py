@@ -22,6 +22,7 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from dynamics_models import _fused
+from dynamics_models._shapes import broadcast_shapes
 
 
 def sin_moments(
@@ -144,7 +145,7 @@ class _SquashMomentsFused(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, mean, cov, centre, half, kern):  # type: ignore[override]
-        batch = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
+        batch = broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
         F = mean.shape[-1]
         mb = mean.detach().expand(batch + (F,)).reshape(-1, F).contiguous()
         cb = cov.detach().expand(batch + (F, F)).reshape(-1, F, F).contiguous()
