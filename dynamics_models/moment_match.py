@@ -658,7 +658,7 @@ class _MeanBlock(torch.autograd.Function):
         ctx.set_materialize_grads(False)
         E, m, D, Ec = beta.shape[-2], beta.shape[-1], mean.shape[-1], centres.shape[-3]
         batch = broadcast_shapes(mean.shape[:-1], cov.shape[:-2], centres.shape[:-3], ell.shape[:-2],
-                                       sf2.shape[:-1], beta.shape[:-2])
+                                 sf2.shape[:-1], beta.shape[:-2])
 
         def flat(x: Tensor, tail: tuple[int, ...]) -> Tensor:
             return x.detach().expand(batch + tail).reshape((-1,) + tail).contiguous()
@@ -710,7 +710,7 @@ def _pair_contract(kern: _fused.Kernel, u: Tensor, shift: Tensor, T: Tensor, g: 
                    wl: Tensor, wr: Tensor, Wc: Tensor | None, pairs: _Pairs) -> Tensor:
     """``val`` `B x P` of :class:`_PairContract`, the arguments broadcast and flattened to its shapes."""
     batch = broadcast_shapes(u.shape[:-3], shift.shape[:-2], T.shape[:-3], g.shape[:-2],
-                                   const.shape[:-1], wl.shape[:-2], wr.shape[:-2])
+                             const.shape[:-1], wl.shape[:-2], wr.shape[:-2])
     E, m, D = u.shape[-3:]
     P = T.shape[-3]
     val = _PairContract.apply(
